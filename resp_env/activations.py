@@ -1,0 +1,60 @@
+"""Output activations that turn a model's raw per-agent scores into responsibilities gamma (Table I ablation).
+
+Every activation respects the convexity floor of the filter: agent i's Hessian block is ``2 (gamma_i + beta1) I``,
+so the QP is convex only for ``gamma_i > -beta1``. The floor is ``-beta1 + margin``. ``none`` and ``tanh`` can go
+below it; they are floored here by a smooth softplus so the model keeps gradient (the filter additionally clamps
+hard and reports it, see ``resp_env.filter``). Absent agents get gamma = 1 (any positive value is inert).
+
+Shapes: ``raw (..., N)``, ``present (..., N)`` -> ``gamma (..., N)``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+ACTIVATIONS = ("none", "softmax", "clip0", "clip_neg_beta", "tanh")
+ABSENT_GAMMA = 1.0
+
+
+def convexity_floor(beta1: float, margin: float) -> float:
+    """Smallest gamma the filter accepts: ``-beta1 + margin``."""
+    return -beta1 + margin
+
+
+def _soft_floor(x: Array, floor: float, sharpness: float = 20.0) -> Array:
+    """``max(x, floor)`` smoothed: equal to x well above the floor, never below it."""
+    return floor + jax.nn.softplus(sharpness * (x - floor)) / sharpness
+
+
+def apply_activation(
+    name: str,
+    raw: Float[Array, "... N"],
+    present: Bool[Array, "... N"],
+    beta1: float,
+    margin: float,
+) -> Float[Array, "... N"]:
+    """Map raw scores to gamma.
+
+    - ``none``: identity (softly floored at the convexity floor).
+    - ``softmax``: softmax over present agents (sums to 1 over them, as in prior work).
+    - ``clip0``: ``max(raw, 0)``.
+    - ``clip_neg_beta``: ``max(raw, -beta1 + margin)``.
+    - ``tanh``: ``tanh(raw)`` in (-1, 1), softly floored.
+    """
+    floor = convexity_floor(beta1, margin)
+    if name == "none":
+        gamma = _soft_floor(raw, floor)
+    elif name == "softmax":
+        logits = jnp.where(present, raw, -jnp.inf)
+        gamma = jax.nn.softmax(logits, axis=-1, where=present)
+    elif name == "clip0":
+        gamma = jnp.maximum(raw, 0.0)
+    elif name == "clip_neg_beta":
+        gamma = jnp.maximum(raw, floor)
+    elif name == "tanh":
+        gamma = _soft_floor(jnp.tanh(raw), floor)
+    else:
+        raise ValueError(f"unknown gamma activation {name!r}; choose one of {', '.join(ACTIVATIONS)}")
+    return jnp.where(present, gamma, ABSENT_GAMMA)
