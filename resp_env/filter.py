@@ -34,7 +34,8 @@ class FilterParams(eqx.Module):
     """Static settings of the filter.
 
     ``u_max`` is the default symmetric box ``|u_c| <= u_max`` used when no per-agent bounds are passed.
-    ``iterations`` is the fixed interior-point iteration count of the structured solver (and qpax's cap);
+    ``iterations`` is the fixed interior-point iteration count of the structured solver (``None``: 12 in float32,
+    25 in float64, see ``resp_env.structured_qp``) and qpax's cap (at least 50);
     ``tol`` is the KKT residual under which ``diagnostics.converged`` is set.
     """
 
@@ -44,7 +45,7 @@ class FilterParams(eqx.Module):
     u_max: float = eqx.field(static=True, default=5.0)
     cbf: CBFParams = eqx.field(static=True, default=CBFParams())
     solver: str = eqx.field(static=True, default="qpax")
-    iterations: int = eqx.field(static=True, default=20)
+    iterations: int | None = eqx.field(static=True, default=None)
     tol: float = eqx.field(static=True, default=1e-3)
 
     @property
@@ -177,10 +178,10 @@ def _solve_qpax(qp: FilterQP, params: FilterParams) -> tuple[Array, Array, Array
     q_mat = jnp.diag(qp.hess_diag)
     a_eq = jnp.zeros((0, n), dtype)
     b_eq = jnp.zeros((0,), dtype)
-    x = qpax.solve_qp_primal(q_mat, qp.linear, a_eq, b_eq, a, c, solver_tol=1e-8, max_iter=max(params.iterations, 50))
+    x = qpax.solve_qp_primal(q_mat, qp.linear, a_eq, b_eq, a, c, solver_tol=1e-8, max_iter=max(params.iterations or 0, 50))
     # Duals and iteration count for the diagnostics only (no gradient needed through them).
     _, _, z, _, _, iters = qpax.solve_qp(
-        *jax.lax.stop_gradient((q_mat, qp.linear, a_eq, b_eq, a, c)), solver_tol=1e-8, max_iter=max(params.iterations, 50)
+        *jax.lax.stop_gradient((q_mat, qp.linear, a_eq, b_eq, a, c)), solver_tol=1e-8, max_iter=max(params.iterations or 0, 50)
     )
     return x, z, iters
 

@@ -13,7 +13,10 @@ import sys
 from typing import Callable, Sequence
 
 # Modules that register commands, in --help order.
-COMMAND_MODULES: list[str] = []
+COMMAND_MODULES: list[str] = [
+    "training.cli.highway",
+    "training.cli.data",
+]
 
 
 class CommandLine:

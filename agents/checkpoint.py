@@ -1,0 +1,101 @@
+"""Model checkpoints a policy can load without the training stack: Equinox leaves plus a JSON config.
+
+``save_model(path, model)`` writes ``<path>.eqx`` (``eqx.tree_serialise_leaves``) and ``<path>.json``
+(``{"format", "format_version", "kind", "config", "metadata"}``), both atomically. ``load_model(path)`` rebuilds
+the skeleton from the JSON and reads the leaves. A model class takes part by having ``KIND`` (a string),
+``config.to_dict()`` and a classmethod ``from_config(values: dict, key) -> model``, and by being listed in
+``MODEL_KINDS`` (``"kind": "module:Class"``, imported on load) or added with ``register_model_kind``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import equinox as eqx
+import jax
+
+FORMAT_NAME = "resp-model"
+FORMAT_VERSION = 1
+MODEL_KINDS: dict[str, str] = {"mlp_cvae": "agents.mlp_cvae:MLPCVAE"}
+
+
+def register_model_kind(kind: str, target: str) -> None:
+    """Make ``load_model`` able to rebuild models of ``kind``; ``target`` is ``"package.module:ClassName"``."""
+    MODEL_KINDS[kind] = target
+
+
+def checkpoint_paths(path: str | os.PathLike) -> tuple[Path, Path]:
+    """``(leaves.eqx, config.json)`` for a checkpoint stem, or for either of its two files."""
+    path = Path(path)
+    if path.suffix in (".eqx", ".json"):
+        path = path.with_suffix("")
+    return path.with_name(path.name + ".eqx"), path.with_name(path.name + ".json")
+
+
+def _atomic_write(path: Path, write) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            write(handle)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_model(path: str | os.PathLike, model: Any, metadata: dict | None = None) -> Path:
+    """Write ``model`` as a checkpoint stem ``path``; returns the stem."""
+    leaves_path, config_path = checkpoint_paths(path)
+    header = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "kind": type(model).KIND,
+        "config": model.config.to_dict(),
+        "metadata": metadata or {},
+    }
+    _atomic_write(leaves_path, lambda f: eqx.tree_serialise_leaves(f, model))
+    _atomic_write(config_path, lambda f: f.write(json.dumps(header, indent=2).encode()))
+    return leaves_path.with_suffix("")
+
+
+def read_header(path: str | os.PathLike) -> dict:
+    """The JSON half of a checkpoint, validated."""
+    _, config_path = checkpoint_paths(path)
+    if not config_path.exists():
+        raise FileNotFoundError(f"model checkpoint config {config_path} does not exist")
+    try:
+        header = json.loads(config_path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{config_path} is not a resp model config: {err}") from None
+    if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
+        raise ValueError(f"{config_path} is not a resp model config")
+    if header.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{config_path} has model format version {header.get('format_version')!r}; expected {FORMAT_VERSION}")
+    if header.get("kind") not in MODEL_KINDS:
+        raise ValueError(f"{config_path}: unknown model kind {header.get('kind')!r}; known: {sorted(MODEL_KINDS)}")
+    return header
+
+
+def model_class(kind: str) -> type:
+    module_name, _, class_name = MODEL_KINDS[kind].partition(":")
+    return getattr(importlib.import_module(module_name), class_name)
+
+
+def load_model(path: str | os.PathLike) -> Any:
+    """Rebuild the model saved at checkpoint stem ``path`` (or either of its files)."""
+    header = read_header(path)
+    leaves_path, _ = checkpoint_paths(path)
+    if not leaves_path.exists():
+        raise FileNotFoundError(f"model checkpoint leaves {leaves_path} do not exist")
+    skeleton = model_class(header["kind"]).from_config(header["config"], jax.random.PRNGKey(0))
+    try:
+        return eqx.tree_deserialise_leaves(leaves_path, skeleton)
+    except Exception as err:  # equinox raises assorted errors for truncated or mismatched files
+        raise ValueError(f"{leaves_path} does not match its config {header['config']}: {err}") from None

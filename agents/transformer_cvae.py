@@ -1,0 +1,381 @@
+"""Sequence-conditioned responsibility CVAE (the paper's Sec. "Sequence-Conditioned Responsibility Prediction").
+
+An AgentFormer-style transformer over the padded multi-agent history of one ``SceneSample``:
+
+1. **Context encoder**: one token per (time, agent) of the last ``history_steps`` steps, flattened time-major
+   (index ``t * N + n``); features ``[type, x, y, vx, vy, cos psi, sin psi]`` (scaled) are embedded, a sinusoidal
+   time encoding is concatenated and projected; ``n_layers`` agent-aware self-attention layers (see
+   ``agents.attention``). Unobserved tokens are masked as keys and only see themselves as queries.
+2. **Prior** ``p(z | s_past)``: per-agent Gaussian from the masked time-mean of the agent's context tokens.
+3. **Posterior** ``q(z | s_past, u)``: one token per agent embedding its observed control ``u`` at T, refined by
+   ``n_layers`` decoder layers (self-attention among agents, cross-attention to the context), then a Gaussian head.
+4. **Decoder**: one query per agent from ``z``, its pooled context and its current state / desired control,
+   ``n_layers`` decoder layers, then a head giving the raw responsibility score -> ``gamma`` via
+   ``resp_env.activations`` -> ``resp_env.filter.responsibility_filter`` -> ``u_hat``. With ``direct_u`` the same
+   head predicts ``u_hat`` itself (the paper's "Direct u prediction" baseline; no filter).
+
+All public functions take ONE scene (``SceneSample`` without batch axis); use ``jax.vmap`` for batches. No agent
+slot embedding is used, so permuting agent slots permutes every output; padded slots cannot change present ones.
+
+Shapes (N agent slots, Z latent size, K samples): ``gamma (N,)``, ``u_hat (N, 2)``, latent means / log-variances
+``(N, Z)``; ``sample_controls`` returns ``(K, N, 2)`` and ``(K, N)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any, ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, PRNGKeyArray
+
+from agents.attention import DecoderLayer, EncoderLayer, _dense
+from agents.checkpoint import register_model_kind
+from resp_env.activations import ACTIVATIONS, apply_activation
+from resp_env.cbf import CBFParams
+from resp_env.filter import FilterParams, FilterResult, responsibility_filter
+from resp_env.sample import SceneSample
+
+TOKEN_FEATURES = 7  # type, x, y, vx, vy, cos psi, sin psi
+AGENT_FEATURES = 8  # px, py, vx, vy, u_des x, u_des y, radius, type
+
+
+@dataclasses.dataclass(frozen=True)
+class TransformerCVAEConfig:
+    """Architecture, filter and training hyper-parameters (JSON round-trippable; recorded with every run).
+
+    Paper defaults (Sec. V-B): 4 layers, 8 heads, embedding 64, hidden 256, latent 32, batch 32, lr 1e-3,
+    100 epochs, beta annealing, history 30 steps (3 s). ``quick()`` is a CPU-sized variant.
+    ``sigma`` is the decoder's fixed std of ``p(u | s, z)`` (m/s^2). ``beta_*`` define the KL anneal
+    (``training.losses.KLSchedule``: kind, maximum, start and length in steps); ``kl_free_nats`` is a per-agent
+    floor on the KL (AgentFormer uses 2.0). ``max_steps > 0`` caps the optimisation steps per epoch at
+    ``ceil(max_steps / epochs)`` (quick runs on large caches).
+    """
+
+    n_layers: int = 4
+    n_heads: int = 8
+    embed: int = 64
+    hidden: int = 256
+    latent: int = 32
+    history_steps: int = 30
+    activation: str = "tanh"
+    direct_u: bool = False
+    desired: str = "linear_feedback"
+    position_scale: float = 10.0
+    velocity_scale: float = 10.0
+    control_scale: float = 1.0
+    sigma: float = 0.5
+    beta_schedule: str = "linear"
+    beta_max: float = 1.0
+    beta_start: int = 0
+    beta_length: int = 2000
+    kl_free_nats: float = 0.0
+    batch_size: int = 32
+    learning_rate: float = 1e-3
+    epochs: int = 100
+    max_steps: int = 0  # 0: no cap beyond epochs
+    seed: int = 0
+    filter_beta1: float = 0.1
+    filter_beta2: float = 1000.0
+    filter_solver: str = "qpax"
+    filter_iterations: int = 20
+    cbf_a1: float = 1.0
+    cbf_a2: float = 1.0
+    cbf_margin: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"unknown gamma activation {self.activation!r}; choose one of {', '.join(ACTIVATIONS)}")
+        if self.embed % self.n_heads:
+            raise ValueError(f"embed {self.embed} must be divisible by n_heads {self.n_heads}")
+
+    @staticmethod
+    def quick(**overrides: Any) -> "TransformerCVAEConfig":
+        """A configuration that trains in minutes on 2 CPU cores."""
+        base = dict(
+            n_layers=2, n_heads=4, embed=32, hidden=64, latent=8, history_steps=10, epochs=4, max_steps=800,
+            beta_length=400,
+        )
+        base.update(overrides)
+        return TransformerCVAEConfig(**base)
+
+    def filter_params(self) -> FilterParams:
+        return FilterParams(
+            beta1=self.filter_beta1,
+            beta2=self.filter_beta2,
+            solver=self.filter_solver,
+            iterations=self.filter_iterations,
+            cbf=CBFParams(a1=self.cbf_a1, a2=self.cbf_a2, margin=self.cbf_margin),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_dict(data: dict[str, Any]) -> "TransformerCVAEConfig":
+        known = {f.name for f in dataclasses.fields(TransformerCVAEConfig)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown TransformerCVAEConfig keys: {sorted(unknown)}")
+        return TransformerCVAEConfig(**data)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+class Context(eqx.Module):
+    """Encoded history of one scene: ``memory (T*N, d)``, ``memory_valid (T*N,)``, ``memory_agent (T*N,)``
+    (slot of each token), ``summary (N, d)`` (per-agent pooled context) and ``present (N,)``."""
+
+    memory: Float[Array, "M d"]
+    memory_valid: Bool[Array, "M"]
+    memory_agent: Array
+    summary: Float[Array, "N d"]
+    present: Bool[Array, "N"]
+
+
+class Prediction(eqx.Module):
+    """One decoded sample: ``gamma (N,)`` (NaN-free; 0 for ``direct_u``), ``u_hat (N, 2)``, ``slack ()``."""
+
+    gamma: Float[Array, "N"]
+    u_hat: Float[Array, "N 2"]
+    slack: Float[Array, ""]
+
+
+def time_encoding(n_steps: int, dim: int) -> np.ndarray:
+    """Sinusoidal encoding of step offsets ``-(n_steps-1) .. 0`` (the conditioning time is 0): ``(n_steps, dim)``."""
+    offsets = np.arange(n_steps, dtype=np.float64) - (n_steps - 1)
+    freqs = np.exp(-np.log(1000.0) * np.arange(0, dim, 2) / dim)
+    angles = offsets[:, None] * freqs[None, :]
+    enc = np.zeros((n_steps, dim))
+    enc[:, 0::2] = np.sin(angles)
+    enc[:, 1::2] = np.cos(angles)[:, : dim // 2]
+    return enc.astype(np.float32)
+
+
+def gaussian_kl(q_mean: Array, q_log_var: Array, p_mean: Array, p_log_var: Array) -> Array:
+    """``KL(N(q) || N(p))`` of diagonal Gaussians, summed over the last axis: ``(..., Z) -> (...)``."""
+    return 0.5 * jnp.sum(
+        p_log_var - q_log_var + (jnp.exp(q_log_var) + (q_mean - p_mean) ** 2) / jnp.exp(p_log_var) - 1.0, axis=-1
+    )
+
+
+class _MLP(eqx.Module):
+    layers: tuple[eqx.nn.Linear, ...]
+
+    def __init__(self, sizes: list[int], *, key: PRNGKeyArray):
+        keys = jax.random.split(key, len(sizes) - 1)
+        self.layers = tuple(eqx.nn.Linear(a, b, key=k) for a, b, k in zip(sizes[:-1], sizes[1:], keys))
+
+    def __call__(self, x: Array) -> Array:
+        for layer in self.layers[:-1]:
+            x = jax.nn.gelu(_dense(layer, x))
+        return _dense(self.layers[-1], x)
+
+
+class TransformerCVAE(eqx.Module):
+    """The responsibility transformer CVAE (or its direct-u variant). Build with ``TransformerCVAE(config, key)``."""
+
+    token_embed: eqx.nn.Linear
+    token_project: eqx.nn.Linear
+    encoder: tuple[EncoderLayer, ...]
+    encoder_norm: eqx.nn.LayerNorm
+    prior_head: _MLP
+    posterior_embed: _MLP
+    posterior_layers: tuple[DecoderLayer, ...]
+    posterior_head: _MLP
+    decoder_embed: _MLP
+    decoder_layers: tuple[DecoderLayer, ...]
+    decoder_norm: eqx.nn.LayerNorm
+    output_head: _MLP
+    config: TransformerCVAEConfig = eqx.field(static=True)
+
+    KIND: ClassVar[str] = "transformer_cvae"
+
+    def __init__(self, config: TransformerCVAEConfig, key: PRNGKeyArray):
+        c = config
+        keys = iter(jax.random.split(key, 16 + 3 * c.n_layers))
+        d = c.embed
+        self.token_embed = eqx.nn.Linear(TOKEN_FEATURES, d, key=next(keys))
+        self.token_project = eqx.nn.Linear(2 * d, d, key=next(keys))
+        self.encoder = tuple(EncoderLayer(d, c.n_heads, c.hidden, key=next(keys)) for _ in range(c.n_layers))
+        self.encoder_norm = eqx.nn.LayerNorm(d)
+        self.prior_head = _MLP([d, c.hidden, 2 * c.latent], key=next(keys))
+        self.posterior_embed = _MLP([2 + AGENT_FEATURES + d, c.hidden, d], key=next(keys))
+        self.posterior_layers = tuple(DecoderLayer(d, c.n_heads, c.hidden, key=next(keys)) for _ in range(c.n_layers))
+        self.posterior_head = _MLP([d, c.hidden, 2 * c.latent], key=next(keys))
+        self.decoder_embed = _MLP([c.latent + AGENT_FEATURES + d, c.hidden, d], key=next(keys))
+        self.decoder_layers = tuple(DecoderLayer(d, c.n_heads, c.hidden, key=next(keys)) for _ in range(c.n_layers))
+        self.decoder_norm = eqx.nn.LayerNorm(d)
+        self.output_head = _MLP([d, c.hidden, 2 if c.direct_u else 1], key=next(keys))
+        self.config = config
+
+    @classmethod
+    def from_config(cls, values: dict[str, Any], key: PRNGKeyArray) -> "TransformerCVAE":
+        """Checkpoint protocol (``agents.checkpoint``): a fresh model from ``config.to_dict()`` output."""
+        return cls(TransformerCVAEConfig.from_dict(values), key)
+
+    # -- encoder -----------------------------------------------------------------------------------------------
+    def encode_context(self, sample: SceneSample) -> Context:
+        """Encode the last ``history_steps`` steps of ``sample.history`` (one scene)."""
+        c = self.config
+        hist = sample.history[-c.history_steps :]
+        mask = sample.history_mask[-c.history_steps :]
+        n_steps, n_agents = mask.shape
+        if n_steps != c.history_steps:
+            raise ValueError(f"sample has {n_steps} history steps; the model needs {c.history_steps}")
+        feats = jnp.concatenate(
+            [
+                hist[..., 0:1],
+                hist[..., 1:3] / c.position_scale,
+                hist[..., 3:5] / c.velocity_scale,
+                jnp.cos(hist[..., 5:6]),
+                jnp.sin(hist[..., 5:6]),
+            ],
+            axis=-1,
+        )
+        feats = jnp.where(mask[..., None] & jnp.isfinite(feats), feats, 0.0).reshape(n_steps * n_agents, -1)
+        emb = _dense(self.token_embed, feats)
+        times = jnp.repeat(jnp.asarray(time_encoding(n_steps, c.embed), emb.dtype), n_agents, axis=0)
+        x = _dense(self.token_project, jnp.concatenate([emb, times], axis=-1))
+        valid = mask.reshape(-1)
+        agent = jnp.tile(jnp.arange(n_agents), n_steps)
+        same = agent[:, None] == agent[None, :]
+        eye = jnp.eye(n_steps * n_agents, dtype=bool)
+        allowed = valid[None, :] | eye
+        for layer in self.encoder:
+            x = layer(x, same, allowed)
+        x = jax.vmap(self.encoder_norm)(x)
+        x = jnp.where(valid[:, None], x, 0.0)
+        per_agent = x.reshape(n_steps, n_agents, -1)
+        counts = jnp.maximum(mask.sum(0), 1)[:, None]
+        summary = per_agent.sum(0) / counts
+        present = sample.present & mask.any(0)
+        return Context(memory=x, memory_valid=valid, memory_agent=agent, summary=summary, present=present)
+
+    def _agent_features(self, sample: SceneSample) -> Float[Array, "N 8"]:
+        c = self.config
+        s = sample.states
+        feats = jnp.concatenate(
+            [
+                s[:, :2] / c.position_scale,
+                s[:, 2:] / c.velocity_scale,
+                sample.u_des / c.control_scale,
+                sample.radii[:, None],
+                sample.history[-1, :, 0:1],
+            ],
+            axis=-1,
+        )
+        return jnp.where(sample.present[:, None] & jnp.isfinite(feats), feats, 0.0)
+
+    def _masks(self, ctx: Context) -> tuple[Array, Array, Array, Array]:
+        n_agents = ctx.summary.shape[0]
+        slots = jnp.arange(n_agents)
+        self_same = slots[:, None] == slots[None, :]
+        self_allowed = ctx.present[None, :] | self_same
+        cross_same = slots[:, None] == ctx.memory_agent[None, :]
+        cross_allowed = jnp.broadcast_to(ctx.memory_valid[None, :], cross_same.shape)
+        return self_same, self_allowed, cross_same, cross_allowed
+
+    def _refine(self, layers: tuple[DecoderLayer, ...], x: Array, ctx: Context) -> Array:
+        masks = self._masks(ctx)
+        for layer in layers:
+            x = layer(x, ctx.memory, *masks)
+        return x
+
+    @staticmethod
+    def _gaussian(raw: Array) -> tuple[Array, Array]:
+        mean, log_var = jnp.split(raw, 2, axis=-1)
+        return mean, jnp.clip(log_var, -10.0, 6.0)
+
+    def prior(self, ctx: Context) -> tuple[Float[Array, "N Z"], Float[Array, "N Z"]]:
+        """``p(z | s_past)``: per-agent mean and log-variance."""
+        return self._gaussian(self.prior_head(ctx.summary))
+
+    def posterior(self, ctx: Context, sample: SceneSample) -> tuple[Float[Array, "N Z"], Float[Array, "N Z"]]:
+        """``q(z | s_past, u)`` from the observed control ``sample.u``."""
+        c = self.config
+        u = jnp.where(sample.present[:, None] & jnp.isfinite(sample.u), sample.u / c.control_scale, 0.0)
+        x = self.posterior_embed(jnp.concatenate([u, self._agent_features(sample), ctx.summary], axis=-1))
+        x = self._refine(self.posterior_layers, x, ctx)
+        return self._gaussian(self.posterior_head(x))
+
+    # -- decoder -----------------------------------------------------------------------------------------------
+    def raw_output(self, ctx: Context, sample: SceneSample, z: Float[Array, "N Z"]) -> Float[Array, "N out"]:
+        """Decoder head before the activation: ``(N, 1)`` raw gamma scores, or ``(N, 2)`` controls (direct_u)."""
+        x = self.decoder_embed(jnp.concatenate([z, self._agent_features(sample), ctx.summary], axis=-1))
+        x = self._refine(self.decoder_layers, x, ctx)
+        return self.output_head(jax.vmap(self.decoder_norm)(x))
+
+    def decode(self, ctx: Context, sample: SceneSample, z: Float[Array, "N Z"]) -> Prediction:
+        """``z -> gamma -> filter -> u_hat`` (or ``z -> u_hat`` for ``direct_u``). Absent agents get ``u_hat = 0``."""
+        c = self.config
+        raw = self.raw_output(ctx, sample, z)
+        present = sample.present
+        if c.direct_u:
+            u_hat = jnp.where(present[:, None], raw * c.control_scale, 0.0)
+            return Prediction(gamma=jnp.zeros(present.shape, u_hat.dtype), u_hat=u_hat, slack=jnp.zeros((), u_hat.dtype))
+        params = c.filter_params()
+        gamma = apply_activation(c.activation, raw[:, 0], present, params.beta1, params.gamma_margin)
+        result: FilterResult = responsibility_filter(
+            jnp.where(present[:, None], sample.u_des, 0.0), sample.states, gamma, present, sample.radii, params
+        )
+        return Prediction(gamma=gamma, u_hat=result.u, slack=result.slack)
+
+    # -- sampling ----------------------------------------------------------------------------------------------
+    def sample_controls(
+        self, sample: SceneSample, key: PRNGKeyArray, n_samples: int
+    ) -> tuple[Float[Array, "K N 2"], Float[Array, "K N"]]:
+        """Draw ``n_samples`` z from the prior (context encoded once) and decode each: ``(u_hat, gamma)``."""
+        ctx = self.encode_context(sample)
+        mean, log_var = self.prior(ctx)
+        noise = jax.random.normal(key, (n_samples,) + mean.shape, mean.dtype)
+        z = mean + jnp.exp(0.5 * log_var) * noise
+        preds = jax.vmap(lambda zz: self.decode(ctx, sample, zz))(z)
+        return preds.u_hat, preds.gamma
+
+    def prior_mean_prediction(self, sample: SceneSample) -> Prediction:
+        """Deterministic prediction at the prior mean (for tests and plots)."""
+        ctx = self.encode_context(sample)
+        mean, _ = self.prior(ctx)
+        return self.decode(ctx, sample, mean)
+
+    def sigma(self) -> Float[Array, "1 2"]:
+        """Fixed std of ``p(u | s, z)`` (m/s^2), shape ``(1, 2)``: broadcasts over any number of agent slots."""
+        return jnp.full((1, 2), self.config.sigma)
+
+    def reconstruct(self, key: PRNGKeyArray, sample: SceneSample) -> tuple[Array, Array, Array]:
+        """Training path of ``training.losses``: z ~ q(z | s, u) -> u_hat. Returns ``(u_hat (N, 2), gamma (N,),
+        kl ())`` with the KL summed over present agents (each floored at ``kl_free_nats``)."""
+        terms = self.training_terms(sample, key)
+        kl = gaussian_kl(terms["posterior_mean"], terms["posterior_log_var"], terms["prior_mean"], terms["prior_log_var"])
+        kl = jnp.maximum(kl, self.config.kl_free_nats)
+        return terms["u_hat"], terms["gamma"], jnp.sum(jnp.where(terms["present"], kl, 0.0))
+
+    def training_terms(self, sample: SceneSample, key: PRNGKeyArray) -> dict[str, Array]:
+        """Quantities for the ELBO of one scene with one reparameterised posterior draw.
+
+        Returns ``u_hat (N, 2)``, ``gamma (N,)``, ``posterior_mean/log_var``, ``prior_mean/log_var`` ``(N, Z)`` and
+        ``present (N,)`` (agents whose terms count).
+        """
+        ctx = self.encode_context(sample)
+        p_mean, p_log_var = self.prior(ctx)
+        q_mean, q_log_var = self.posterior(ctx, sample)
+        z = q_mean + jnp.exp(0.5 * q_log_var) * jax.random.normal(key, q_mean.shape, q_mean.dtype)
+        pred = self.decode(ctx, sample, z)
+        return dict(
+            u_hat=pred.u_hat,
+            gamma=pred.gamma,
+            posterior_mean=q_mean,
+            posterior_log_var=q_log_var,
+            prior_mean=p_mean,
+            prior_log_var=p_log_var,
+            present=ctx.present,
+        )
+
+
+register_model_kind(TransformerCVAE.KIND, "agents.transformer_cvae:TransformerCVAE")

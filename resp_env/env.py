@@ -1,0 +1,260 @@
+"""The functional multi-agent simulator: pure ``reset`` and ``step`` over ``EnvState`` (gymnax/jumanji style).
+
+Every agent is a 2-D double integrator that acts through the joint responsibility filter. Both functions are
+jit-able (``EnvParams`` and the scenario are static, hashable modules) and vmap-able over keys/states::
+
+    state, obs = reset(key, params, scenario)
+    state, obs, rewards, terminated, truncated, info = step(key, state, actions, params)
+
+Action modes (``EnvParams.action_mode``):
+
+- ``responsibility``: ``actions (N,)`` or ``(N, 1)`` is each agent's gamma; the desired policy
+  (``EnvParams.desired_policy``) gives u_des and the filter projects it jointly.
+- ``control``: ``actions (N, 2)`` is each agent's desired acceleration, projected by the filter with the sampled
+  gamma (``EnvState.gamma``), or only clipped to ``|u_c| <= u_max`` when ``use_filter`` is off.
+
+Done flags (per slot, ``(N,)``): ``terminated`` = the agent passed its exit or collided (with
+``terminate_on_collision``); ``truncated`` = the time limit ``horizon`` was reached while it was still active.
+A terminated agent leaves; its slot is free for arrivals from the next step on. Arrivals (``EnvParams.arrivals``)
+enter free slots and get fresh ids ``state.next_id, next_id + 1, ...``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Union
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from resp_env.cbf import pair_indices
+from resp_env.desired import DesiredContext, desired_control
+from resp_env.dynamics import step as integrate
+from resp_env.env_routes import advance_waypoints, target_heading
+from resp_env.env_types import EnvParams, EnvState, StepInfo
+from resp_env.filter import responsibility_filter
+from resp_env.observation import observe
+from resp_env.rewards import compute_rewards
+from resp_env.types import Scene
+
+NO_PAIR_DISTANCE = 1e6
+ScenarioLike = Union[Callable[[jax.Array], Scene], Scene]
+
+
+def pad_scene(scene: Scene, n_slots: int) -> Scene:
+    """Pad a scene with empty slots up to ``n_slots`` (raises ``ValueError`` if it has more slots than that)."""
+    n = scene.states.shape[-2]
+    if n > n_slots:
+        raise ValueError(f"scene has {n} agent slots but EnvParams.max_agents is {n_slots}; raise max_agents")
+    if n == n_slots:
+        return scene
+    extra = n_slots - n
+
+    def pad(x, fill):
+        widths = [(0, extra)] + [(0, 0)] * (x.ndim - 1)
+        return jnp.pad(x, widths, constant_values=fill)
+
+    return Scene(
+        states=pad(scene.states, 0.0),
+        present=pad(scene.present, False),
+        radii=pad(scene.radii, 0.0),
+        route=pad(scene.route, 0.0),
+        desired_speed=pad(scene.desired_speed, 0.0),
+        u_des=pad(scene.u_des, 0.0),
+        agent_id=pad(scene.agent_id, -1),
+    )
+
+
+def reset(key: jax.Array, params: EnvParams, scenario: ScenarioLike) -> tuple[EnvState, Float[Array, "N D"]]:
+    """Start an episode: ``scenario(key)`` (or a given ``Scene``) padded to ``params.max_agents`` slots.
+
+    Returns ``(state, obs (N, D))``. Empty slots get ``agent_id = -1``; ``next_id`` is one past the largest id.
+    """
+    k_scene, k_gamma = jax.random.split(key)
+    scene = scenario if isinstance(scenario, Scene) else scenario(k_scene)
+    scene = pad_scene(scene, params.max_agents)
+    present = jnp.asarray(scene.present, bool)
+    states = jnp.asarray(scene.states)
+    agent_id = jnp.where(present, jnp.asarray(scene.agent_id, jnp.int32), -1)
+    state = EnvState(
+        states=states,
+        present=present,
+        agent_id=agent_id,
+        radii=jnp.asarray(scene.radii, states.dtype),
+        route=jnp.asarray(scene.route, states.dtype),
+        target_index=jnp.ones(params.max_agents, jnp.int32),
+        desired_speed=jnp.asarray(scene.desired_speed, states.dtype),
+        u_des=jnp.asarray(scene.u_des, states.dtype),
+        gamma=params.gamma.sample(k_gamma, states, present),
+        time=jnp.zeros((), jnp.int32),
+        next_id=jnp.max(agent_id, initial=-1) + 1,
+        key=key,
+    )
+    return state, observe(state, params)
+
+
+def desired_controls(state: EnvState, params: EnvParams) -> Float[Array, "N 2"]:
+    """u_des ``(N, 2)`` of the configured desired policy, heading along each agent's route (0 for empty slots)."""
+    heading = target_heading(state.states[:, :2], state.route, state.target_index)
+    ctx = DesiredContext(
+        desired_speed=state.desired_speed,
+        heading=heading,
+        recent_accel=state.u_des,
+        yaw_rate=jnp.zeros_like(state.desired_speed),
+    )
+    u = desired_control(params.desired_policy, state.states, ctx, params.desired_gain)
+    return jnp.where(state.present[:, None], u, 0.0)
+
+
+def pairwise_clearance(
+    states: Float[Array, "N 4"], radii: Float[Array, "N"], present: Bool[Array, "N"]
+) -> tuple[Float[Array, ""], Bool[Array, "N"]]:
+    """Smallest clearance ``|p_i - p_j| - r_i - r_j`` over present pairs, and which agents overlap another."""
+    n = states.shape[0]
+    if n < 2:
+        return jnp.asarray(NO_PAIR_DISTANCE, states.dtype), jnp.zeros(n, bool)
+    ii, jj = pair_indices(n)
+    gap = jnp.linalg.norm(states[ii, :2] - states[jj, :2], axis=-1) - radii[ii] - radii[jj]
+    both = present[ii] & present[jj]
+    gap = jnp.where(both, gap, NO_PAIR_DISTANCE)
+    hit = gap < 0.0
+    collided = jnp.zeros(n, bool).at[ii].max(hit).at[jj].max(hit)
+    return jnp.min(gap), collided
+
+
+def _admit_arrivals(key: jax.Array, state: EnvState, free: Bool[Array, "N"], params: EnvParams) -> tuple[EnvState, Bool[Array, "N"]]:
+    """Place the arrival process's candidates into ``free`` slots, in order; returns the state and spawned mask."""
+    n = params.max_agents
+    k_cand, k_gamma = jax.random.split(key)
+    cand = params.arrivals(k_cand, state, params)
+    wants = cand.present & (state.time < params.horizon)
+    cand_rank = jnp.cumsum(wants) - 1  # (M,)
+    slot_rank = jnp.cumsum(free) - 1  # (N,)
+    match = free[:, None] & wants[None, :] & (slot_rank[:, None] == cand_rank[None, :])  # (N, M)
+    spawned = jnp.any(match, axis=1)
+    pick = jnp.argmax(match, axis=1)  # candidate per slot (meaningful where spawned)
+    new_ids = state.next_id + cand_rank[pick]
+
+    def take(field, current):
+        chosen = field[pick]
+        mask = spawned.reshape((n,) + (1,) * (chosen.ndim - 1))
+        return jnp.where(mask, chosen.astype(current.dtype), current)
+
+    fresh_gamma = params.gamma.sample(k_gamma, state.states, jnp.ones(n, bool))
+    n_spawned = jnp.sum(spawned).astype(jnp.int32)
+    state = EnvState(
+        states=take(cand.states, state.states),
+        present=state.present | spawned,
+        agent_id=jnp.where(spawned, new_ids.astype(jnp.int32), state.agent_id),
+        radii=take(cand.radii, state.radii),
+        route=take(cand.route, state.route),
+        target_index=jnp.where(spawned, 1, state.target_index),
+        desired_speed=take(cand.desired_speed, state.desired_speed),
+        u_des=take(cand.u_des, state.u_des),
+        gamma=jnp.where(spawned, fresh_gamma, state.gamma),
+        time=state.time,
+        next_id=state.next_id + n_spawned,
+        key=state.key,
+    )
+    return state, spawned
+
+
+def _gamma_from_actions(actions: Array, n: int) -> Array:
+    return jnp.reshape(actions, (n,))
+
+
+def step(
+    key: jax.Array, state: EnvState, actions: Array, params: EnvParams
+) -> tuple[EnvState, Float[Array, "N D"], Float[Array, "N"], Bool[Array, "N"], Bool[Array, "N"], StepInfo]:
+    """Advance one step of ``params.dt``; returns ``(state, obs (N, D), rewards (N,), terminated (N,),
+    truncated (N,), info: StepInfo)``.
+
+    ``actions``: ``(N,)``/``(N, 1)`` gammas (``responsibility``) or ``(N, 2)`` accelerations (``control``); entries
+    of empty slots are ignored. Outputs of a slot refer to the agent in ``info.agent_id`` (see ``StepInfo``).
+    """
+    n = params.max_agents
+    k_gamma, k_arrivals = jax.random.split(key)
+    present = state.present
+    if params.gamma.resample == "step":
+        state = eqx_replace(state, gamma=params.gamma.sample(k_gamma, state.states, present))
+    heading = target_heading(state.states[:, :2], state.route, state.target_index)
+    if params.action_mode == "responsibility":
+        gamma = _gamma_from_actions(jnp.asarray(actions, state.states.dtype), n)
+        u_des = desired_controls(state, params)
+    else:
+        gamma = state.gamma
+        u_des = jnp.where(present[:, None], jnp.reshape(jnp.asarray(actions, state.states.dtype), (n, 2)), 0.0)
+    gamma = jnp.where(present, gamma, state.gamma)
+    u_clipped = jnp.clip(u_des, -params.filter.u_max, params.filter.u_max)
+    if params.use_filter:
+        result = responsibility_filter(u_des, state.states, gamma, present, state.radii, params.filter)
+        filter_ok = jnp.all(jnp.isfinite(result.u)) & jnp.isfinite(result.slack)
+        u_safe = jnp.where(filter_ok, result.u, u_clipped)
+        slack = jnp.where(filter_ok, result.slack, 0.0)
+    else:
+        u_safe = u_clipped
+        slack = jnp.zeros((), state.states.dtype)
+        filter_ok = jnp.ones((), bool)
+    u_safe = jnp.where(present[:, None], u_safe, 0.0)
+
+    moved = jnp.where(present[:, None], integrate(state.states, u_safe, params.dt), state.states)
+    min_distance, collided = pairwise_clearance(moved, state.radii, present)
+    target_index, exited = advance_waypoints(moved[:, :2], state.route, state.target_index, params.waypoint_lookahead)
+    arrived = present & exited
+    collided = present & collided
+    rewards = compute_rewards(moved[:, 2:], heading, u_safe, u_des, collided, arrived, present, params.rewards, params.dt)
+
+    done_agent = arrived | (collided & params.terminate_on_collision)
+    terminated = present & done_agent
+    time = state.time + 1
+    truncated = present & ~terminated & (time >= params.horizon)
+
+    stepped = eqx_replace(state, states=moved, target_index=target_index, time=time, key=key)
+    if params.arrivals is not None and params.arrivals.max_per_step > 0:
+        combined, spawned = _admit_arrivals(k_arrivals, stepped, ~present, params)
+    else:
+        combined, spawned = stepped, jnp.zeros(n, bool)
+    obs = observe(combined, params)
+    still = (present & ~terminated) | spawned
+    next_state = eqx_replace(combined, present=still, agent_id=jnp.where(still, combined.agent_id, -1))
+    no_more = (~jnp.any(still)) & (params.arrivals is None)
+    info = StepInfo(
+        u_des=u_des,
+        u_safe=u_safe,
+        gamma=gamma,
+        slack=slack,
+        min_distance=min_distance,
+        collided=collided,
+        arrived=arrived,
+        acted=present,
+        spawned=spawned,
+        agent_id=jnp.where(present | spawned, combined.agent_id, -1),
+        filter_ok=filter_ok,
+        episode_done=(time >= params.horizon) | no_more,
+    )
+    return next_state, obs, rewards, terminated, truncated, info
+
+
+def eqx_replace(state: EnvState, **changes) -> EnvState:
+    """A copy of ``state`` with some fields replaced (``EnvState`` is immutable)."""
+    return dataclasses.replace(state, **changes)
+
+
+def scene_of(state: EnvState) -> Scene:
+    """The ``Scene`` an ``EnvState`` corresponds to (to restart an episode from it with ``reset``)."""
+    return Scene(
+        states=state.states,
+        present=state.present,
+        radii=state.radii,
+        route=state.route,
+        desired_speed=state.desired_speed,
+        u_des=state.u_des,
+        agent_id=state.agent_id,
+    )
+
+
+__all__ = [
+    "NO_PAIR_DISTANCE", "desired_controls", "pad_scene", "pairwise_clearance", "reset", "scene_of", "step",
+    "eqx_replace",
+]

@@ -1,0 +1,55 @@
+"""Route following on waypoint polylines: which waypoint an agent heads to, and when it has left at the exit.
+
+A route is ``(W, 2)`` waypoints; waypoint 0 is the entry and ``W - 1`` the exit. Shorter routes are padded by
+repeating their last waypoint (zero-length segments are passed at once). An agent heading to waypoint ``k`` has
+*passed* it once its position, projected on the segment ``k-1 -> k``, lies within ``lookahead`` of it (the exit
+uses no lookahead: it must really be crossed). All functions broadcast over a leading slot axis ``(N, ...)``.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+
+def _passed(position: Array, route: Array, index: Array, lookahead: float) -> Array:
+    """Whether each agent has passed waypoint ``index`` (shapes ``(N, 2)``, ``(N, W, 2)``, ``(N,)``)."""
+    n_waypoints = route.shape[-2]
+    target = jnp.take_along_axis(route, index[:, None, None], axis=1)[:, 0]
+    previous = jnp.take_along_axis(route, jnp.maximum(index - 1, 0)[:, None, None], axis=1)[:, 0]
+    segment = target - previous
+    length = jnp.linalg.norm(segment, axis=-1)
+    along = jnp.sum((position - target) * segment, axis=-1) / jnp.maximum(length, 1e-6)
+    margin = jnp.where(index >= n_waypoints - 1, 0.0, lookahead)
+    return (length < 1e-6) | (along >= -margin)
+
+
+def advance_waypoints(
+    position: Float[Array, "N 2"], route: Float[Array, "N W 2"], index: Int[Array, "N"], lookahead: float
+) -> tuple[Int[Array, "N"], Bool[Array, "N"]]:
+    """Move each agent's target past every waypoint it has passed; returns ``(new_index, passed_exit)``.
+
+    Unrolled ``W`` times (W is small and static), so a step may skip several close or padded waypoints.
+    """
+    n_waypoints = route.shape[-2]
+    last = n_waypoints - 1
+    for _ in range(n_waypoints):
+        passed = _passed(position, route, index, lookahead)
+        index = jnp.where(passed & (index < last), index + 1, index)
+    exited = (index >= last) & _passed(position, route, index, lookahead)
+    return index, exited
+
+
+def target_heading(position: Float[Array, "N 2"], route: Float[Array, "N W 2"], index: Int[Array, "N"]) -> Float[Array, "N"]:
+    """Heading (rad) from each agent to its target waypoint; along the last segment once on top of it."""
+    target = jnp.take_along_axis(route, index[:, None, None], axis=1)[:, 0]
+    previous = jnp.take_along_axis(route, jnp.maximum(index - 1, 0)[:, None, None], axis=1)[:, 0]
+    to_target = target - position
+    near = jnp.linalg.norm(to_target, axis=-1, keepdims=True) < 1e-3
+    direction = jnp.where(near, target - previous, to_target)
+    return jnp.arctan2(direction[:, 1], direction[:, 0])
+
+
+def target_point(route: Float[Array, "N W 2"], index: Int[Array, "N"]) -> Float[Array, "N 2"]:
+    """The waypoint each agent is heading to."""
+    return jnp.take_along_axis(route, index[:, None, None], axis=1)[:, 0]

@@ -1,0 +1,164 @@
+"""Pytrees of the simulator: parameters, state, per-step info, and the arrival-process interface.
+
+Shapes use ``N`` = ``EnvParams.max_agents`` agent slots and ``W`` = waypoints per route. A batch of environments
+(``jax.vmap`` over ``reset``/``step``) adds a leading axis ``B`` to every array of ``EnvState`` and ``StepInfo``.
+``EnvParams`` has only static fields: it is hashable, so it can be a static argument of ``jax.jit``.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+from jaxtyping import Array, Bool, Float, Int
+
+from resp_env.cbf import CBFParams
+from resp_env.filter import FilterParams
+from resp_env.gamma_sampler import GammaSampler
+from resp_env.types import Scene
+
+ACTION_MODES = ("responsibility", "control")
+
+
+class RewardWeights(eqx.Module):
+    """Weights of the per-agent reward (``resp_env.rewards``):
+
+    ``r_i = progress * (v_i . t_i) dt - deviation * |u_safe_i - u_des_i|^2 dt - collision * collided_i
+    + arrival * arrived_i``, with ``t_i`` the unit vector towards the agent's current route waypoint.
+    """
+
+    progress: float = eqx.field(static=True, default=1.0)
+    deviation: float = eqx.field(static=True, default=0.1)
+    collision: float = eqx.field(static=True, default=10.0)
+    arrival: float = eqx.field(static=True, default=1.0)
+
+
+class EnvState(eqx.Module):
+    """State of one environment (all arrays; slots of departed agents are reused by later arrivals).
+
+    - ``states (N, 4)``: ``[px, py, vx, vy]`` (m, m/s).
+    - ``present (N,)``: slot holds an active agent.
+    - ``agent_id (N,)``: id of the agent in each slot (-1 when empty); ids are never reused within an episode.
+    - ``radii (N,)``: disc radius (m).
+    - ``route (N, W, 2)``: waypoint polyline per agent; the last waypoint is its exit/goal.
+    - ``target_index (N,)``: index into ``route`` of the waypoint the agent is heading to (>= 1).
+    - ``desired_speed (N,)``: target speed of the ``linear_feedback`` desired policy (m/s).
+    - ``u_des (N, 2)``: the agent's constant desired acceleration (used by ``constant_acceleration``).
+    - ``gamma (N,)``: gamma drawn by the sampler (per episode, or refreshed every step).
+    - ``time ()``: steps taken since reset.
+    - ``next_id ()``: the id the next arriving agent receives.
+    - ``key``: the PRNG key of the step (or reset) that produced this state, for replays.
+    """
+
+    states: Float[Array, "N 4"]
+    present: Bool[Array, "N"]
+    agent_id: Int[Array, "N"]
+    radii: Float[Array, "N"]
+    route: Float[Array, "N W 2"]
+    target_index: Int[Array, "N"]
+    desired_speed: Float[Array, "N"]
+    u_des: Float[Array, "N 2"]
+    gamma: Float[Array, "N"]
+    time: Int[Array, ""]
+    next_id: Int[Array, ""]
+    key: jax.Array
+
+
+class StepInfo(eqx.Module):
+    """What ``step`` reports besides observations, rewards and done flags (per slot unless noted).
+
+    A slot's outputs refer to the agent named by ``agent_id``: an agent that acted this step (``acted``; it may
+    have terminated, in which case the returned state has freed its slot) or one that arrived this step
+    (``spawned``; its reward is 0). Arrivals only take slots that were free before the step, so the two never mix.
+
+    - ``u_des (N, 2)``: desired control fed to the filter (the action in ``control`` mode).
+    - ``u_safe (N, 2)``: applied control (filter output, or the clipped desired control with the filter off).
+    - ``gamma (N,)``: gamma used by the filter (the action in ``responsibility`` mode, else the sampled gamma).
+    - ``slack ()``: the filter's slack eps (0 with the filter off).
+    - ``min_distance ()``: smallest clearance ``|p_i - p_j| - r_i - r_j`` over present pairs after the move
+      (m; ``NO_PAIR_DISTANCE`` when fewer than two agents); negative means a collision.
+    - ``collided (N,)``: the agent overlaps another after the move.
+    - ``arrived (N,)``: the agent passed its exit this step.
+    - ``acted (N,)``: slot held an agent at the start of the step.
+    - ``spawned (N,)``: an agent arrived into this slot during the step.
+    - ``agent_id (N,)``: agent each slot's outputs belong to (-1 when neither acted nor spawned).
+    - ``filter_ok ()``: the filter returned finite controls (else the clipped desired control was applied).
+    - ``episode_done ()``: nothing more can happen: time limit reached, or no agent left and no arrival process.
+    """
+
+    u_des: Float[Array, "N 2"]
+    u_safe: Float[Array, "N 2"]
+    gamma: Float[Array, "N"]
+    slack: Float[Array, ""]
+    min_distance: Float[Array, ""]
+    collided: Bool[Array, "N"]
+    arrived: Bool[Array, "N"]
+    acted: Bool[Array, "N"]
+    spawned: Bool[Array, "N"]
+    agent_id: Int[Array, "N"]
+    filter_ok: Bool[Array, ""]
+    episode_done: Bool[Array, ""]
+
+
+class ArrivalProcess(eqx.Module):
+    """Interface of a scenario's arrival process, called inside the jitted ``step``.
+
+    ``__call__(key, state, params)`` returns a ``Scene`` of ``max_per_step`` candidate agents whose ``present``
+    marks those that want to enter now (the process checks its own spawn clearance against ``state``). The env
+    places them, in order, into slots that were free before the step; candidates beyond the free slots are
+    dropped. ``agent_id`` of the candidates is ignored (the env assigns fresh ids).
+    """
+
+    max_per_step: int = eqx.field(static=True, default=0)
+
+    def __call__(self, key: jax.Array, state: EnvState, params: "EnvParams") -> Scene:
+        raise NotImplementedError(f"{type(self).__name__} must implement __call__(key, state, params) -> Scene")
+
+
+def _default_filter() -> FilterParams:
+    # A 0.2 m radius margin absorbs the zero-order-hold discretisation of the continuous-time CBF at dt = 0.1.
+    return FilterParams(cbf=CBFParams(margin=0.2))
+
+
+class EnvParams(eqx.Module):
+    """Static configuration of the simulator.
+
+    - ``dt``: step (s); ``horizon``: steps until truncation; ``max_agents``: slots N.
+    - ``filter``: the responsibility filter's settings; ``use_filter``: apply it (else clip to ``|u| <= u_max``).
+    - ``action_mode``: ``"responsibility"`` (action = the agent's gamma, shape ``(N,)`` or ``(N, 1)``; the filter
+      projects the desired policy's controls) or ``"control"`` (action = acceleration ``(N, 2)``, filtered with the
+      sampled gamma).
+    - ``desired_policy``, ``desired_gain``: name and gain of the ``resp_env.desired`` policy giving u_des.
+    - ``gamma``: the gamma sampler (fixed / uniform / corridor_bimodal; per episode or per step).
+    - ``gamma_action_range``: bounds of the responsibility action space.
+    - ``rewards``: reward weights; ``n_neighbours``: neighbours in the observation.
+    - ``waypoint_lookahead``: distance (m, along the segment) before a route waypoint at which the agent turns to
+      the next one; the exit itself must be passed.
+    - ``terminate_on_collision``: collided agents terminate (and leave); else they stay and only get the penalty.
+    - ``arrivals``: the scenario's arrival process (``None``: no arrivals after reset).
+    """
+
+    dt: float = eqx.field(static=True, default=0.1)
+    horizon: int = eqx.field(static=True, default=200)
+    max_agents: int = eqx.field(static=True, default=6)
+    filter: FilterParams = eqx.field(static=True, default_factory=_default_filter)
+    use_filter: bool = eqx.field(static=True, default=True)
+    action_mode: str = eqx.field(static=True, default="responsibility")
+    desired_policy: str = eqx.field(static=True, default="linear_feedback")
+    desired_gain: float = eqx.field(static=True, default=0.5)
+    gamma: GammaSampler = eqx.field(static=True, default=GammaSampler())
+    gamma_action_range: tuple[float, float] = eqx.field(static=True, default=(0.0, 1.0))
+    rewards: RewardWeights = eqx.field(static=True, default=RewardWeights())
+    n_neighbours: int = eqx.field(static=True, default=4)
+    waypoint_lookahead: float = eqx.field(static=True, default=2.0)
+    terminate_on_collision: bool = eqx.field(static=True, default=True)
+    arrivals: ArrivalProcess | None = eqx.field(static=True, default=None)
+
+    def __check_init__(self):
+        if self.action_mode not in ACTION_MODES:
+            raise ValueError(f"unknown action_mode {self.action_mode!r}; choose one of {', '.join(ACTION_MODES)}")
+        if self.max_agents < 1:
+            raise ValueError(f"max_agents must be >= 1, got {self.max_agents}")
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        if self.dt <= 0:
+            raise ValueError(f"dt must be > 0, got {self.dt}")

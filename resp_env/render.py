@@ -1,0 +1,81 @@
+"""Top-down drawing of a scene (matplotlib, Agg canvas: headless-safe).
+
+Agents are discs of their CBF radius coloured by gamma (viridis over ``gamma_range``), with velocity arrows and
+their remaining route drawn faintly. ``render_rgb`` returns an ``(H, W, 3)`` uint8 image.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import PatchCollection
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle
+
+
+class SceneRenderer:
+    """Reusable figure for drawing frames; ``extent = (xmin, xmax, ymin, ymax)`` in m."""
+
+    def __init__(self, extent: tuple[float, float, float, float], size_px: int = 480, gamma_range=(0.0, 1.0)):
+        self.extent = extent
+        self.gamma_range = gamma_range
+        dpi = 80
+        self.figure = Figure(figsize=(size_px / dpi, size_px / dpi), dpi=dpi)
+        self.canvas = FigureCanvasAgg(self.figure)
+        self.axes = self.figure.add_axes([0.0, 0.0, 1.0, 1.0])
+
+    def draw(self, states, present, radii, gamma, route=None, title: str | None = None) -> None:
+        """Draw one frame: ``states (N, 4)``, ``present (N,)``, ``radii (N,)``, ``gamma (N,)``, ``route (N, W, 2)``."""
+        states, present = np.asarray(states), np.asarray(present, bool)
+        radii, gamma = np.asarray(radii), np.asarray(gamma)
+        ax = self.axes
+        ax.clear()
+        xmin, xmax, ymin, ymax = self.extent
+        ax.set_xlim(xmin, xmax)
+        ax.set_ylim(ymin, ymax)
+        ax.set_aspect("equal")
+        ax.set_facecolor("#f4f4f4")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        idx = np.nonzero(present)[0]
+        if route is not None:
+            for i in idx:
+                ax.plot(route[i, :, 0], route[i, :, 1], color="0.75", lw=1.0, zorder=1)
+        if idx.size:
+            lo, hi = self.gamma_range
+            colours = _viridis((gamma[idx] - lo) / max(hi - lo, 1e-9))
+            discs = [Circle((states[i, 0], states[i, 1]), radii[i]) for i in idx]
+            ax.add_collection(PatchCollection(discs, facecolors=colours, edgecolors="k", linewidths=0.8, zorder=2))
+            ax.quiver(
+                states[idx, 0], states[idx, 1], states[idx, 2], states[idx, 3],
+                angles="xy", scale_units="xy", scale=1.0, width=0.004, color="crimson", zorder=3,
+            )
+        if title:
+            ax.text(0.02, 0.97, title, transform=ax.transAxes, va="top", fontsize=9)
+
+    def rgb(self) -> np.ndarray:
+        self.canvas.draw()
+        return np.asarray(self.canvas.buffer_rgba())[..., :3].copy()
+
+
+def _viridis(values: np.ndarray) -> np.ndarray:
+    from matplotlib import colormaps
+
+    return colormaps["viridis"](np.clip(values, 0.0, 1.0))
+
+
+def render_rgb(states, present, radii, gamma, extent, route=None, title=None, size_px: int = 480) -> np.ndarray:
+    """One-off frame as an ``(size_px, size_px, 3)`` uint8 array."""
+    renderer = SceneRenderer(extent, size_px)
+    renderer.draw(states, present, radii, gamma, route, title)
+    return renderer.rgb()
+
+
+def extent_of(route: np.ndarray, present: np.ndarray, pad: float = 2.0) -> tuple[float, float, float, float]:
+    """A square window around the routes of present agents (fallback when a scenario gives no extent)."""
+    pts = np.asarray(route)[np.asarray(present, bool)].reshape(-1, 2)
+    if pts.size == 0:
+        return (-10.0, 10.0, -10.0, 10.0)
+    centre = 0.5 * (pts.min(0) + pts.max(0))
+    half = 0.5 * float(np.max(pts.max(0) - pts.min(0))) + pad
+    return (centre[0] - half, centre[0] + half, centre[1] - half, centre[1] + half)

@@ -1,0 +1,378 @@
+"""Structure-exploiting primal-dual interior point for the responsibility filter QP (``FilterQP``).
+
+Problem (one scene, ``n = 2N + 1`` variables ``x = [u_1x, u_1y, ..., u_Nx, u_Ny, eps]``, ``P = C(N, 2)`` pairs):
+
+    min 0.5 x' diag(hess_diag) x + linear' x
+    s.t. A x <= c   with rows, in the ``dense_inequalities`` order,
+         pairs  -(n_p.(u_i - u_j) + eps) <= h_p       (P rows, 5 nonzeros each)
+         upper   u <= upper                           (2N rows)
+         lower  -u <= -lower                          (2N rows)
+         slack  -eps <= 0                             (1 row)
+
+Method: Mehrotra predictor-corrector with a fixed iteration count (no data-dependent control flow, so a batch
+runs in lockstep). Each iteration eliminates slacks and multipliers and factors the reduced ``n x n`` matrix
+
+    K = diag(hess_diag + box weights) + sum_p w_p a_p a_p'      (w = z / s, a_p the pair row)
+
+which is assembled directly from per-pair 2x2 blocks (no dense ``A``), and factors it by a Cholesky unrolled over
+columns and vectorised across the batch. Arrays are laid out batch-last, ``(..., B)``, so every operation is a
+wide elementwise loop over scenes; small constant incidence matrices replace scatters.
+
+float32 safeguards: the barrier weights ``z / s`` are clamped to ``[0, w_max]`` (``1e6`` in float32, ``1e12`` in
+float64) and each Cholesky pivot is floored at its Hessian diagonal entry, which is a proven lower bound
+(``K >= diag(hess_diag)``), so the factor never sees a zero or negative pivot from round-off.
+
+Iterations (``FilterParams.iterations`` overrides): 12 in float32, 25 in float64. Supported accuracy, measured on
+random 2..12-agent scenes with active constraints (``tests/test_filter.py``): float64 agrees with OSQP/scipy to
+1e-6 with KKT residual below 1e-6; float32 controls agree with the float64 solution to 2e-2 (worst case; typically
+1e-4) with constraint violation below 1e-3.
+
+Gradients: ``jax.custom_vjp`` differentiates the KKT conditions implicitly at the returned point (one extra
+reduced solve with the factor of the final iterate), never through the unrolled loop. Gradients reach
+``hess_diag, linear, rows.normal, rows.h, lower, upper`` (hence gamma, u_des and the states through ``build_qp``).
+Near an active-set switch the clamped barrier weights make the gradient a smooth interpolation (finite, bounded).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from resp_env.cbf import PairRows, pair_indices
+
+ITERATIONS_FLOAT32 = 12
+ITERATIONS_FLOAT64 = 25
+_W_MAX = {np.dtype(np.float32): 1e6, np.dtype(np.float64): 1e12}
+_TINY = {np.dtype(np.float32): 1e-30, np.dtype(np.float64): 1e-200}
+_STEP_FRACTION = 0.99
+
+
+def default_iterations(dtype) -> int:
+    """Fixed iteration count for a dtype (float32: 12, float64: 25)."""
+    return ITERATIONS_FLOAT64 if jnp.dtype(dtype) == jnp.float64 else ITERATIONS_FLOAT32
+
+
+def _pair_start(n_agents: int, i: int) -> int:
+    """Pairs run (0,1), (0,2), ..., (0,N-1), (1,2), ...: agent i's pairs with later agents start here."""
+    return i * n_agents - i * (i + 1) // 2
+
+
+def _pair_index(n_agents: int, i: int, k: int) -> int:
+    return _pair_start(n_agents, i) + (k - i - 1)
+
+
+class _Problem(NamedTuple):
+    """One batch of QPs, batch-last: ``hd, f (n, B)``, ``normal (P, 2, B)``, ``c (m, B)`` (dense order)."""
+
+    hd: jax.Array
+    f: jax.Array
+    normal: jax.Array
+    c: jax.Array
+
+
+class _Factor(NamedTuple):
+    """Block Cholesky factor of K over 2x2 blocks (agents, then [eps, dummy]): for block column i,
+    ``diag[i] = (l00, l10, l11)`` (each ``(B,)``) and ``sub[i] (N - i, 2, 2, B)`` (block rows below i)."""
+
+    diag: tuple
+    sub: tuple
+
+
+class _Residuals(NamedTuple):
+    """What the backward pass needs: the problem, the solution, barrier weights and the stored factor."""
+
+    prob: _Problem
+    x: jax.Array
+    z: jax.Array
+    w: jax.Array
+    factor: _Factor
+
+
+def _sizes(prob: _Problem) -> tuple[int, int]:
+    n_pairs = prob.normal.shape[0]
+    n_agents = (prob.hd.shape[0] - 1) // 2
+    return n_agents, n_pairs
+
+
+def _pair_difference(v_u: jax.Array) -> jax.Array:
+    """``v_i - v_j`` for every pair, ``v_u (N, ..., B) -> (P, ..., B)`` (static slices, one fused loop)."""
+    n_agents = v_u.shape[0]
+    return jnp.concatenate([v_u[i : i + 1] - v_u[i + 1 :] for i in range(n_agents - 1)], axis=0)
+
+
+def _pair_scatter(values: jax.Array, n_agents: int, sign: float) -> jax.Array:
+    """``out_k = sum_{pairs (k, l)} v_p + sign * sum_{pairs (i, k)} v_p``: ``(P, ..., B) -> (N, ..., B)``."""
+    out = []
+    for k in range(n_agents):
+        start = _pair_start(n_agents, k)
+        total = jnp.sum(values[start : start + n_agents - 1 - k], axis=0)
+        for i in range(k):
+            total = total + sign * values[_pair_index(n_agents, i, k)]
+        out.append(total)
+    return jnp.stack(out, axis=0)
+
+
+def _split(prob: _Problem, t: jax.Array):
+    n_agents, n_pairs = _sizes(prob)
+    n_u = 2 * n_agents
+    return t[:n_pairs], t[n_pairs : n_pairs + n_u], t[n_pairs + n_u : n_pairs + 2 * n_u], t[-1:]
+
+
+def _apply_a(prob: _Problem, v: jax.Array) -> jax.Array:
+    """``A v`` for ``v (n, B)`` -> ``(m, B)``."""
+    n_agents, _ = _sizes(prob)
+    v_e = v[-1:]
+    diff = _pair_difference(v[:-1].reshape(n_agents, 2, -1))  # (P, 2, B)
+    pair = -(jnp.sum(prob.normal * diff, axis=1) + v_e)
+    return jnp.concatenate([pair, v[:-1], -v[:-1], -v_e], axis=0)
+
+
+def _apply_at(prob: _Problem, t: jax.Array) -> jax.Array:
+    """``A' t`` for ``t (m, B)`` -> ``(n, B)``."""
+    n_agents, _ = _sizes(prob)
+    t_pair, t_up, t_lo, t_eps = _split(prob, t)
+    scatter = _pair_scatter(prob.normal * t_pair[:, None], n_agents, -1.0)  # (N, 2, B)
+    u_part = -scatter.reshape(2 * n_agents, -1) + t_up - t_lo
+    e_part = -jnp.sum(t_pair, axis=0, keepdims=True) - t_eps
+    return jnp.concatenate([u_part, e_part], axis=0)
+
+
+class _Blocks(NamedTuple):
+    """K = H + A' diag(w) A in 2x2 blocks: ``diag (N + 1, 2, 2, B)``, ``pair (P, 2, 2, B)`` (block (i, j) of
+    pair p is ``-pair[p]``), ``eps_col (N, 2, B)`` (the eps row of block (N, i))."""
+
+    diag: jax.Array
+    pair: jax.Array
+    eps_col: jax.Array
+
+
+def _assemble(prob: _Problem, w: jax.Array) -> _Blocks:
+    """Reduced matrix in block form, built from the per-pair 2x2 blocks ``w_p n_p n_p'``."""
+    n_agents, _ = _sizes(prob)
+    w_pair, w_up, w_lo, w_eps = _split(prob, w)
+    wn = prob.normal * w_pair[:, None]  # (P, 2, B)
+    outer = wn[:, :, None] * prob.normal[:, None, :]  # (P, 2, 2, B)
+    eye2 = jnp.asarray(np.eye(2), prob.hd.dtype)[None, :, :, None]
+    box = (prob.hd[:-1] + w_up + w_lo).reshape(n_agents, 2, 1, -1)
+    agent_diag = _pair_scatter(outer, n_agents, 1.0) + eye2 * box
+    # Last block: [eps, dummy]; the dummy variable has unit weight and zero right-hand side, so it stays 0.
+    k_ee = prob.hd[-1] + jnp.sum(w_pair, axis=0) + w_eps[0]
+    one, zero = jnp.ones_like(k_ee), jnp.zeros_like(k_ee)
+    last = jnp.stack([jnp.stack([k_ee, zero]), jnp.stack([zero, one])])[None]
+    # Pair row a_p = -[n_p at i, -n_p at j, 1 at eps]: the (eps, u_i) entry is +w_p n_p, (eps, u_j) is -w_p n_p.
+    eps_col = _pair_scatter(wn, n_agents, -1.0)
+    return _Blocks(jnp.concatenate([agent_diag, last], axis=0), outer, eps_col)
+
+
+def _block_column(blocks: _Blocks, i: int, n_agents: int) -> jax.Array:
+    """Block column i of K on and below the diagonal: ``(N + 1 - i, 2, 2, B)``, [row block, row, col]."""
+    if i == n_agents:
+        return blocks.diag[n_agents:]
+    start = _pair_start(n_agents, i)
+    off = -blocks.pair[start : start + n_agents - 1 - i]
+    eps_row = blocks.eps_col[i][None, None]  # (1, 1, 2, B)
+    last = jnp.concatenate([eps_row, jnp.zeros_like(eps_row)], axis=1)
+    return jnp.concatenate([blocks.diag[i : i + 1], off, last], axis=0)
+
+
+def _cholesky(blocks: _Blocks, pivot_floor: jax.Array) -> _Factor:
+    """Left-looking block Cholesky over 2x2 blocks, unrolled; pivots floored at ``pivot_floor (n, B)``."""
+    n_agents = blocks.eps_col.shape[0]
+    floor = jnp.concatenate([pivot_floor, jnp.ones_like(pivot_floor[:1])], axis=0).reshape(n_agents + 1, 2, -1)
+    diag, sub = [], []
+    for i in range(n_agents + 1):
+        col = _block_column(blocks, i, n_agents)
+        for c in range(i):
+            l_kc = sub[c][i - c - 1 :]  # (R, 2, 2, B)
+            l_ic = sub[c][i - c - 1]  # (2, 2, B)
+            col = col - jnp.sum(l_kc[:, :, None] * l_ic[None, None], axis=3)
+        l00 = jnp.sqrt(jnp.maximum(col[0, 0, 0], floor[i, 0]))
+        l10 = col[0, 1, 0] / l00
+        l11 = jnp.sqrt(jnp.maximum(col[0, 1, 1] - l10 * l10, floor[i, 1]))
+        diag.append((l00, l10, l11))
+        rest = col[1:]
+        x0 = rest[:, :, 0] / l00
+        x1 = (rest[:, :, 1] - l10 * x0) / l11
+        sub.append(jnp.stack([x0, x1], axis=2))
+    return _Factor(tuple(diag), tuple(sub))
+
+
+def _chol_solve(factor: _Factor, rhs: jax.Array) -> jax.Array:
+    """Solve ``K x = rhs`` with the block factor, ``rhs (n, B) -> (n, B)``."""
+    n_blocks = len(factor.diag)
+    rest = jnp.concatenate([rhs, jnp.zeros_like(rhs[:1])], axis=0).reshape(n_blocks, 2, -1)
+    ys = []
+    for i in range(n_blocks):
+        l00, l10, l11 = factor.diag[i]
+        y0 = rest[0, 0] / l00
+        y1 = (rest[0, 1] - l10 * y0) / l11
+        y = jnp.stack([y0, y1])
+        ys.append(y)
+        rest = rest[1:] - jnp.sum(factor.sub[i] * y[None, None], axis=2)
+    tail = None
+    for i in range(n_blocks - 1, -1, -1):
+        l00, l10, l11 = factor.diag[i]
+        y = ys[i]
+        if tail is not None:
+            y = y - jnp.sum(factor.sub[i] * tail[:, :, None], axis=(0, 1))
+        x1 = y[1] / l11
+        x0 = (y[0] - l10 * x1) / l00
+        x = jnp.stack([x0, x1])[None]
+        tail = x if tail is None else jnp.concatenate([x, tail], axis=0)
+    return tail.reshape(2 * n_blocks, -1)[:-1]
+
+
+def _max_step(v: jax.Array, dv: jax.Array) -> jax.Array:
+    """Largest ``alpha <= 1`` keeping ``v + alpha dv >= 0`` (per scene)."""
+    ratio = jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), 1.0)
+    return jnp.minimum(jnp.min(ratio, axis=0), 1.0)
+
+
+def _weights(s: jax.Array, z: jax.Array) -> jax.Array:
+    w_max = _W_MAX[np.dtype(s.dtype)]
+    return jnp.clip(z / s, 0.0, w_max)
+
+
+def _initial_point(prob: _Problem) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """CVXOPT-style start: least squares with unit weights, then shift slacks and multipliers positive."""
+    m = prob.c.shape[0]
+    ones = jnp.ones((m,) + prob.c.shape[1:], prob.c.dtype)
+    factor = _cholesky(_assemble(prob, ones), prob.hd)
+    x = _chol_solve(factor, -prob.f + _apply_at(prob, prob.c))
+    z = _apply_a(prob, x) - prob.c
+    s = -z
+    shift_s = -jnp.min(s, axis=0)
+    s = jnp.where(shift_s < 0, s, s + 1.0 + shift_s)
+    shift_z = -jnp.min(z, axis=0)
+    z = jnp.where(shift_z < 0, z, z + 1.0 + shift_z)
+    return x, s, z
+
+
+def _iterate(prob: _Problem, n_iterations: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    tiny = _TINY[np.dtype(prob.hd.dtype)]
+    m = prob.c.shape[0]
+
+    def newton(factor, w, s, r_d, r_p, r_c):
+        rhs = -r_d - _apply_at(prob, w * r_p - r_c / s)
+        dx = _chol_solve(factor, rhs)
+        a_dx = _apply_a(prob, dx)
+        ds = -r_p - a_dx
+        dz = w * (a_dx + r_p) - r_c / s
+        return dx, ds, dz
+
+    def body(_, carry):
+        x, s, z = carry
+        w = _weights(s, z)
+        factor = _cholesky(_assemble(prob, w), prob.hd)
+        r_d = prob.hd * x + prob.f + _apply_at(prob, z)
+        r_p = _apply_a(prob, x) + s - prob.c
+        sz = s * z
+        mu = jnp.sum(sz, axis=0) / m
+        # Predictor (affine scaling) direction.
+        dx_a, ds_a, dz_a = newton(factor, w, s, r_d, r_p, sz)
+        alpha_a = jnp.minimum(_max_step(s, ds_a), _max_step(z, dz_a))
+        mu_a = jnp.sum((s + alpha_a * ds_a) * (z + alpha_a * dz_a), axis=0) / m
+        sigma = jnp.clip(mu_a / jnp.maximum(mu, tiny), 0.0, 1.0) ** 3
+        # Corrector with centring.
+        r_c = sz + ds_a * dz_a - sigma * mu
+        dx, ds, dz = newton(factor, w, s, r_d, r_p, r_c)
+        alpha = _STEP_FRACTION * jnp.minimum(_max_step(s, ds), _max_step(z, dz))
+        x = x + alpha * dx
+        s = jnp.maximum(s + alpha * ds, tiny)
+        z = jnp.maximum(z + alpha * dz, tiny)
+        return x, s, z
+
+    return jax.lax.fori_loop(0, n_iterations, body, _initial_point(prob))
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(4,))
+def _solve_batch_last(hd, f, normal, c, n_iterations):
+    x, _, z = _iterate(_Problem(hd, f, normal, c), n_iterations)
+    return x, z
+
+
+def _solve_fwd(hd, f, normal, c, n_iterations):
+    prob = _Problem(hd, f, normal, c)
+    x, s, z = _iterate(prob, n_iterations)
+    w = _weights(s, z)
+    factor = _cholesky(_assemble(prob, w), prob.hd)
+    return (x, z), _Residuals(prob, x, z, w, factor)
+
+
+def _solve_bwd(n_iterations, res: _Residuals, cotangents):
+    """Adjoint of the KKT system [[H, 0, A'], [A, I, 0], [0, Z, S]] at the solution, reduced to one K solve."""
+    x_bar, z_bar = cotangents
+    prob, x, z, w = res.prob, res.x, res.z, res.w
+    n_agents, n_pairs = _sizes(prob)
+    lam_x = _chol_solve(res.factor, x_bar + _apply_at(prob, w * z_bar))
+    lam_c = w * (_apply_a(prob, lam_x) - z_bar)  # multiplier of the primal-feasibility rows
+    hd_bar = -lam_x * x
+    f_bar = -lam_x
+    c_bar = lam_c
+    lam_diff = _pair_difference(lam_x[:-1].reshape(n_agents, 2, -1))  # (P, 2, B)
+    x_diff = _pair_difference(x[:-1].reshape(n_agents, 2, -1))
+    normal_bar = z[:n_pairs, None] * lam_diff + lam_c[:n_pairs, None] * x_diff
+    return hd_bar, f_bar, normal_bar, c_bar
+
+
+_solve_batch_last.defvjp(_solve_fwd, _solve_bwd)
+
+
+def _constraint_rhs(rows: PairRows, lower: jax.Array, upper: jax.Array) -> jax.Array:
+    """``c`` of ``dense_inequalities`` for leading-batch inputs: ``(B, m)``."""
+    batch = rows.h.shape[0]
+    zeros = jnp.zeros((batch, 1), rows.h.dtype)
+    return jnp.concatenate([rows.h, upper.reshape(batch, -1), -lower.reshape(batch, -1), zeros], axis=1)
+
+
+def solve_structured_batch(qp, params) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Solve a batch of filter QPs stacked on a leading axis (``FilterQP`` with ``hess_diag (B, n)`` etc.).
+
+    Returns ``x (B, n)``, duals ``(B, m)`` in the ``dense_inequalities`` ordering and the iteration count ``()``.
+    Differentiable (implicitly, see the module docstring).
+    """
+    dtype = qp.hess_diag.dtype
+    n_iterations = params.iterations if params.iterations is not None else default_iterations(dtype)
+    c = _constraint_rhs(qp.rows, qp.lower.astype(dtype), qp.upper.astype(dtype))
+    x, z = _solve_batch_last(
+        qp.hess_diag.T,
+        qp.linear.T,
+        jnp.transpose(qp.rows.normal.astype(dtype), (1, 2, 0)),
+        c.T,
+        int(n_iterations),
+    )
+    return x.T, z.T, jnp.asarray(n_iterations, jnp.int32)
+
+
+def solve_structured(qp, params) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Solve one filter QP: ``x (n,)``, duals ``(m,)`` (``dense_inequalities`` order), iterations ``()``.
+
+    Works under ``jax.vmap``; for large batches ``solve_structured_batch`` is faster (batch-last kernels).
+    """
+    batched = jax.tree_util.tree_map(lambda a: a[None], qp)
+    x, z, iters = solve_structured_batch(batched, params)
+    return x[0], z[0], iters
+
+
+def structured_kkt_residual(qp, x: jax.Array, duals: jax.Array) -> jax.Array:
+    """Same quantity as ``filter.kkt_residual`` for one scene, computed from the pair structure (no dense A)."""
+    dtype = qp.hess_diag.dtype
+    c = _constraint_rhs(jax.tree_util.tree_map(lambda a: a[None], qp.rows), qp.lower[None], qp.upper[None])[0]
+    prob = _Problem(qp.hess_diag[:, None], qp.linear[:, None], qp.rows.normal.astype(dtype)[:, :, None], c[:, None])
+    z = duals[:, None]
+    stationarity = prob.hd * x[:, None] + prob.f + _apply_at(prob, z)
+    gap = prob.c - _apply_a(prob, x[:, None])
+    return jnp.max(
+        jnp.stack(
+            [
+                jnp.max(jnp.abs(stationarity)),
+                jnp.max(jnp.maximum(-gap, 0.0)),
+                jnp.max(jnp.abs(z * gap)),
+                jnp.max(jnp.maximum(-z, 0.0)),
+            ]
+        )
+    )

@@ -1,0 +1,210 @@
+"""A 4-way unsignalised intersection with right-hand traffic and a configurable arrival process.
+
+Geometry (m): the roads run along the x and y axes; the conflict box is ``|x|, |y| <= box_half``; each direction
+drives ``lane_offset`` to the right of the road's centre line. Arms are numbered by the direction agents enter
+from: 0 = west (heading +x), 1 = south (+y), 2 = east (-x), 3 = north (-y). An agent enters at ``arm_length``
+from the centre and follows a straight, left or right route (waypoint polyline through the box, quarter-circle
+arcs for turns) to the exit ``arm_length`` out on its destination arm.
+
+Routes have ``W = n_arc + 2`` waypoints (entry, stop line .. arc .. box edge, exit); straight routes are padded
+by repeating the exit.
+
+Arrival processes (``IntersectionConfig.arrival_process``): ``"poisson"`` (each arm independently, rate
+``arrival_rate`` per second: probability ``1 - exp(-rate dt)`` per step), ``"periodic"`` (one agent per arm
+every ``arrival_period`` seconds, arms phase-shifted by a quarter period) and ``"none"``. An arrival enters only
+if no agent is within ``spawn_clearance`` of its entry point and a slot is free.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from resp_env.env_types import ArrivalProcess, EnvParams, EnvState
+from resp_env.gamma_sampler import GammaSampler
+from resp_env.types import Scene
+
+ROUTES = ("straight", "left", "right")
+ARRIVAL_PROCESSES = ("poisson", "periodic", "none")
+N_ARMS = 4
+
+
+class IntersectionConfig(eqx.Module):
+    """Geometry, traffic and arrival settings of the intersection (all static)."""
+
+    max_agents: int = eqx.field(static=True, default=8)
+    n_initial: int = eqx.field(static=True, default=4)
+    arm_length: float = eqx.field(static=True, default=30.0)
+    box_half: float = eqx.field(static=True, default=8.0)
+    lane_offset: float = eqx.field(static=True, default=2.0)
+    radius: float = eqx.field(static=True, default=1.0)
+    speed: tuple[float, float] = eqx.field(static=True, default=(3.0, 5.0))
+    route_probs: tuple[float, float, float] = eqx.field(static=True, default=(0.5, 0.25, 0.25))
+    initial_distance: tuple[float, float] = eqx.field(static=True, default=(12.0, 28.0))
+    arrival_process: str = eqx.field(static=True, default="poisson")
+    arrival_rate: float = eqx.field(static=True, default=0.2)
+    arrival_period: float = eqx.field(static=True, default=8.0)
+    spawn_clearance: float = eqx.field(static=True, default=10.0)
+    n_arc: int = eqx.field(static=True, default=6)
+
+    def __check_init__(self):
+        if self.arrival_process not in ARRIVAL_PROCESSES:
+            raise ValueError(
+                f"unknown arrival_process {self.arrival_process!r}; choose one of {', '.join(ARRIVAL_PROCESSES)}"
+            )
+        if self.n_initial > self.max_agents:
+            raise ValueError(f"n_initial={self.n_initial} exceeds max_agents={self.max_agents}")
+        if len(self.route_probs) != 3 or min(self.route_probs) < 0 or sum(self.route_probs) <= 0:
+            raise ValueError(f"route_probs must be 3 non-negative weights (straight, left, right), got {self.route_probs}")
+        if not 0 < self.lane_offset < self.box_half < self.arm_length:
+            raise ValueError("need 0 < lane_offset < box_half < arm_length")
+        if self.n_arc < 2:
+            raise ValueError(f"n_arc must be >= 2, got {self.n_arc}")
+
+
+def _rotation(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s], [s, c]])
+
+
+def route_table(config: IntersectionConfig) -> np.ndarray:
+    """All routes, ``(N_ARMS, 3, W, 2)`` indexed ``[arm, route]`` with route order ``ROUTES``."""
+    s, o, length, m = config.box_half, config.lane_offset, config.arm_length, config.n_arc
+    # Routes of arm 0 (entering from the west, heading +x, lane y = -o); other arms are rotations of these.
+    angles_right = np.linspace(np.pi / 2, 0.0, m)  # centre (-s, -s), radius s - o: from (-s, -o) to (-o, -s)
+    right_arc = np.stack([-s + (s - o) * np.cos(angles_right), -s + (s - o) * np.sin(angles_right)], -1)
+    right = np.concatenate([[[-length, -o]], right_arc, [[-o, -length]]])
+    angles_left = np.linspace(-np.pi / 2, 0.0, m)  # centre (-s, s), radius s + o: from (-s, -o) to (o, s)
+    left_arc = np.stack([-s + (s + o) * np.cos(angles_left), s + (s + o) * np.sin(angles_left)], -1)
+    left = np.concatenate([[[-length, -o]], left_arc, [[o, length]]])
+    straight_core = np.array([[-length, -o], [-s, -o], [s, -o], [length, -o]])
+    pad = np.repeat(straight_core[-1:], m + 2 - len(straight_core), axis=0)
+    straight = np.concatenate([straight_core, pad])
+    arm0 = np.stack([straight, left, right])  # (3, W, 2)
+    table = np.stack([arm0 @ _rotation(k * np.pi / 2).T for k in range(N_ARMS)])
+    return table.astype(np.float32)
+
+
+def _route_probs(config: IntersectionConfig) -> jnp.ndarray:
+    p = np.asarray(config.route_probs, np.float64)
+    return jnp.asarray(np.log(p / p.sum() + 1e-30), jnp.float32)
+
+
+def _agents_on_arms(key: jax.Array, config: IntersectionConfig, arms: jnp.ndarray, distance: jnp.ndarray) -> Scene:
+    """Agents on ``arms (M,)`` at ``distance (M,)`` from the centre, heading in, with sampled routes and speeds."""
+    k_route, k_speed = jax.random.split(key)
+    m = arms.shape[0]
+    table = jnp.asarray(route_table(config))
+    route_kind = jax.random.categorical(k_route, _route_probs(config), shape=(m,))
+    route = table[arms, route_kind]  # (M, W, 2)
+    speed = jax.random.uniform(k_speed, (m,), minval=config.speed[0], maxval=config.speed[1])
+    inward = (route[:, 1] - route[:, 0]) / jnp.linalg.norm(route[:, 1] - route[:, 0], axis=-1, keepdims=True)
+    # Entry point moved to the requested distance along the arm; the route starts there.
+    position = route[:, 1] - inward * (distance - config.box_half)[:, None]
+    route = route.at[:, 0].set(position)
+    states = jnp.concatenate([position, inward * speed[:, None]], axis=-1)
+    return Scene(
+        states=states,
+        present=jnp.ones(m, bool),
+        radii=jnp.full((m,), config.radius),
+        route=route,
+        desired_speed=speed,
+        u_des=jnp.zeros((m, 2)),
+        agent_id=jnp.arange(m, dtype=jnp.int32),
+    )
+
+
+def intersection_scene(key: jax.Array, config: IntersectionConfig = IntersectionConfig()) -> Scene:
+    """Initial scene: ``n_initial`` agents spread over the arms (slot i on arm i mod 4, queued further out),
+    in ``max_agents`` slots (the rest empty, for arrivals)."""
+    k_d, k_agents = jax.random.split(key)
+    n0 = config.n_initial
+    arms = jnp.arange(n0) % N_ARMS
+    queue = jnp.arange(n0) // N_ARMS
+    lo, hi = config.initial_distance
+    distance = jax.random.uniform(k_d, (n0,), minval=lo, maxval=hi) + queue * config.spawn_clearance
+    initial = _agents_on_arms(k_agents, config, arms, distance)
+    extra = config.max_agents - n0
+    w = initial.route.shape[1]
+    return Scene(
+        states=jnp.concatenate([initial.states, jnp.zeros((extra, 4))]),
+        present=jnp.concatenate([initial.present, jnp.zeros(extra, bool)]),
+        radii=jnp.concatenate([initial.radii, jnp.zeros(extra)]),
+        route=jnp.concatenate([initial.route, jnp.zeros((extra, w, 2))]),
+        desired_speed=jnp.concatenate([initial.desired_speed, jnp.zeros(extra)]),
+        u_des=jnp.zeros((config.max_agents, 2)),
+        agent_id=jnp.concatenate([jnp.arange(n0, dtype=jnp.int32), jnp.full((extra,), -1, jnp.int32)]),
+    )
+
+
+class IntersectionArrivals(ArrivalProcess):
+    """One candidate per arm per step, entering at ``arm_length`` (see the module docstring)."""
+
+    config: IntersectionConfig = eqx.field(static=True, default=IntersectionConfig())
+    max_per_step: int = eqx.field(static=True, default=N_ARMS)
+
+    def __call__(self, key: jax.Array, state: EnvState, params: EnvParams) -> Scene:
+        config = self.config
+        k_when, k_agents = jax.random.split(key)
+        arms = jnp.arange(N_ARMS)
+        cand = _agents_on_arms(k_agents, config, arms, jnp.full((N_ARMS,), config.arm_length))
+        if config.arrival_process == "poisson":
+            p = 1.0 - np.exp(-config.arrival_rate * params.dt)
+            wants = jax.random.bernoulli(k_when, p, (N_ARMS,))
+        elif config.arrival_process == "periodic":
+            period = max(int(round(config.arrival_period / params.dt)), 1)
+            phase = (arms * period) // N_ARMS
+            wants = (state.time % period) == phase
+        else:
+            wants = jnp.zeros(N_ARMS, bool)
+        gap = jnp.linalg.norm(cand.states[:, None, :2] - state.states[None, :, :2], axis=-1)  # (4, N)
+        clear = jnp.all(~state.present[None, :] | (gap >= config.spawn_clearance), axis=1)
+        return Scene(
+            states=cand.states,
+            present=wants & clear,
+            radii=cand.radii,
+            route=cand.route,
+            desired_speed=cand.desired_speed,
+            u_des=cand.u_des,
+            agent_id=cand.agent_id,
+        )
+
+
+class IntersectionScenario(eqx.Module):
+    """Registered scenario ``intersection``: ``scenario(key) -> Scene``, its arrival process and default params."""
+
+    config: IntersectionConfig = eqx.field(static=True, default=IntersectionConfig())
+    name: str = eqx.field(static=True, default="intersection")
+
+    @property
+    def max_agents(self) -> int:
+        return self.config.max_agents
+
+    @property
+    def arrivals(self) -> IntersectionArrivals | None:
+        if self.config.arrival_process == "none":
+            return None
+        return IntersectionArrivals(config=self.config)
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        x = self.config.arm_length + 2.0
+        return (-x, x, -x, x)
+
+    def __call__(self, key: jax.Array) -> Scene:
+        return intersection_scene(key, self.config)
+
+    def default_params(self, **overrides) -> EnvParams:
+        """Linear feedback to the desired speed along the route, uniform gamma, this scenario's arrivals."""
+        fields = dict(
+            max_agents=self.config.max_agents,
+            desired_policy="linear_feedback",
+            desired_gain=1.0,
+            horizon=300,
+            gamma=GammaSampler(kind="uniform", low=0.1, high=1.0),
+            arrivals=self.arrivals,
+        )
+        fields.update(overrides)
+        return EnvParams(**fields)

@@ -1,0 +1,146 @@
+"""``resp data interaction`` (recordings -> scene cache) and ``resp data stats`` (distributions of a cache)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from resp_env.desired import DESIRED_POLICIES
+
+
+def register(cli) -> None:
+    p = cli.command("data", "interaction", "Turn INTERACTION track files into a cache of fixed-shape training scenes.")
+    p.add_argument("--root", required=True, help="dataset root holding recorded_trackfiles/")
+    p.add_argument("--scenario", required=True, help="scenario directory name under recorded_trackfiles/")
+    p.add_argument("--files", nargs="+", default=None, help="track file names to use (default: all in the scenario)")
+    p.add_argument("--desired", default="linear_feedback", choices=DESIRED_POLICIES, help="desired-control policy")
+    p.add_argument("--out", required=True, help="cache file to write (.npz)")
+    p.add_argument("--desired-speed", type=float, default=None, help="fixed desired speed (m/s); default: scene max")
+    p.add_argument("--n-max", type=int, default=6, help="agent slots per scene (ego + nearest)")
+    p.add_argument("--history", type=int, default=30, help="history steps (10 Hz)")
+    p.add_argument("--horizon", type=int, default=30, help="ground-truth future steps (10 Hz)")
+    p.add_argument("--accel-window", type=int, default=1, help="odd moving-average window of the control (frames)")
+    p.add_argument("--radius-mode", default="half_width", choices=("half_width", "covering"))
+    p.add_argument("--test-fraction", type=float, default=0.2)
+    p.add_argument("--block-frames", type=int, default=300, help="split block length (frames)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the split")
+    p.set_defaults(func=run_interaction)
+
+    s = cli.command("data", "stats", "Print and plot the distributions of a scene cache.")
+    s.add_argument("cache", help="cache written by `resp data interaction`")
+    s.add_argument("--plots", default=None, help="directory for the PNGs and stats.json (default: CACHE_stats/)")
+    s.set_defaults(func=run_stats)
+
+
+def run_interaction(args: argparse.Namespace) -> int:
+    from training.data.cache import save_scene_set
+    from training.data.interaction import read_scenario
+    from training.data.scenes import SceneConfig, build_scene_set
+    from training.data.split import SplitConfig
+
+    config = SceneConfig(n_max=args.n_max, history=args.history, horizon=args.horizon,
+                         accel_window=args.accel_window, radius_mode=args.radius_mode,
+                         desired_policy=args.desired, desired_speed=args.desired_speed)
+    split = SplitConfig(test_fraction=args.test_fraction, block_frames=args.block_frames, seed=args.seed)
+    t0 = time.perf_counter()
+    table, summary = read_scenario(args.root, args.scenario, args.files, progress=True)
+    t_read = time.perf_counter()
+    scene_set = build_scene_set(table, summary, config, split, progress=True)
+    t_index = time.perf_counter()
+    samples = scene_set.samples(progress=True)  # materialise once: checks every scene and times the builder
+    t_build = time.perf_counter()
+    bad = ~np.isfinite(samples.history).all(axis=(1, 2, 3))
+    if bad.any():
+        raise ValueError(f"{int(bad.sum())} scenes have non-finite features (first: scene {int(np.argmax(bad))})")
+    scene_set.metadata["command"] = {"root": str(args.root), "scenario": args.scenario, "files": args.files}
+    path = save_scene_set(scene_set, args.out)
+    t_save = time.perf_counter()
+    meta = scene_set.metadata
+    n = scene_set.n_scenes
+    print(f"read {meta['read']['rows_read']} rows from {len(meta['read']['files'])} file(s) in {t_read - t0:.2f} s")
+    for reason, count in sorted(meta["skipped_rows"].items()):
+        print(f"  skipped {count} rows: {reason} (e.g. {', '.join(meta['skipped_examples'].get(reason, [])[:3])})")
+    print(f"  gaps in tracks: {meta['read']['gaps']} ({meta['read']['gap_frames']} missing frames, left unobserved)")
+    print(f"rows used: {meta['rows_used']} (= read - skipped), one ego scene each; "
+          f"{meta['skipped_scenes']['split_boundary']} excluded at split boundaries")
+    print(f"scenes: {n} (train {meta['split']['n_train']}, test {meta['split']['n_test']}); "
+          f"agents beyond n_max: {meta['scenes']['agents_beyond_n_max']} agent-scene pairs; "
+          f"overlapping discs at T: {meta['scenes']['overlapping_pairs_at_T']} pairs")
+    build_s = t_build - t_read
+    print(f"built in {build_s:.2f} s ({n / max(build_s, 1e-9):.0f} scenes/s; index {t_index - t_read:.2f} s), "
+          f"total {t_save - t0:.2f} s; cache {path} {os.path.getsize(path) / 1e6:.2f} MB; desired policy {args.desired}")
+    return 0
+
+
+def _percentiles(values: np.ndarray) -> dict:
+    qs = (1, 5, 25, 50, 75, 95, 99)
+    return {"n": int(values.size), "mean": float(values.mean()), **{f"p{q}": float(np.percentile(values, q)) for q in qs}}
+
+
+def run_stats(args: argparse.Namespace) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from training.data.cache import load_scene_set
+    from resp_env.features import rotate
+
+    cache = Path(args.cache)
+    scene_set = load_scene_set(cache)
+    table = scene_set.table
+    plots = Path(args.plots) if args.plots else cache.with_name(cache.stem + "_stats")
+    plots.mkdir(parents=True, exist_ok=True)
+    # Accelerations in each agent's own frame (longitudinal along psi, lateral to its left).
+    local = rotate(scene_set.control, -table.psi)
+    speed = np.hypot(table.vx, table.vy)
+    source_frame = table.row_source * (int(table.frame.max()) + 1) + table.frame
+    _, agents_per_frame = np.unique(source_frame, return_counts=True)
+    ego_split = scene_set.split
+    stats = {
+        "cache": str(cache),
+        "desired": scene_set.metadata["desired"],
+        "accel_longitudinal": _percentiles(local[:, 0]),
+        "accel_lateral": _percentiles(local[:, 1]),
+        "accel_norm": _percentiles(np.hypot(local[:, 0], local[:, 1])),
+        "speed": _percentiles(speed),
+        "agents_per_frame": _percentiles(agents_per_frame.astype(float)),
+        "scenes": {"train": int((ego_split == 0).sum()), "test": int((ego_split == 1).sum())},
+        "fraction_accel_norm_below_0.5": float((np.hypot(local[:, 0], local[:, 1]) < 0.5).mean()),
+    }
+    for name in ("accel_longitudinal", "accel_lateral", "speed", "agents_per_frame"):
+        s = stats[name]
+        print(f"{name:>20}: n={s['n']} mean={s['mean']:.3f} p5={s['p5']:.3f} p50={s['p50']:.3f} p95={s['p95']:.3f}")
+    print(f"{'scenes':>20}: train {stats['scenes']['train']}, test {stats['scenes']['test']}; "
+          f"|a| < 0.5 m/s^2 in {100 * stats['fraction_accel_norm_below_0.5']:.1f}% of rows")
+
+    def save(fig, name):
+        fig.tight_layout()
+        fig.savefig(plots / name, dpi=120)
+        plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    bins = np.linspace(-4, 4, 161)
+    ax.hist(np.clip(local[:, 0], -4, 4), bins=bins, alpha=0.6, label="longitudinal")
+    ax.hist(np.clip(local[:, 1], -4, 4), bins=bins, alpha=0.6, label="lateral")
+    ax.set(xlabel="acceleration (m/s$^2$, clipped to ±4)", ylabel="rows", title="Accelerations (agent frame)")
+    ax.legend()
+    save(fig, "acceleration.png")
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.hist(speed, bins=80)
+    ax.set(xlabel="speed (m/s)", ylabel="rows", title="Speeds")
+    save(fig, "speed.png")
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.hist(agents_per_frame, bins=np.arange(agents_per_frame.max() + 2) - 0.5)
+    ax.set(xlabel="agents in the frame", ylabel="frames", title="Agents per frame")
+    save(fig, "agents_per_frame.png")
+    tmp = plots / "stats.json.tmp"
+    tmp.write_text(json.dumps(stats, indent=2))
+    os.replace(tmp, plots / "stats.json")
+    print(f"wrote {plots}/acceleration.png, speed.png, agents_per_frame.png, stats.json")
+    return 0

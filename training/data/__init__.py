@@ -1,0 +1,1 @@
+"""Datasets of resp: synthetic corridor data, recorded scenes, batching."""

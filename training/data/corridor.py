@@ -1,0 +1,263 @@
+"""Synthetic corridor dataset with ground-truth responsibilities (the paper's synthetic experiment).
+
+Each example: a two-agent corridor scene from ``scenarios.corridor.corridor_scene`` (desired control = constant
+acceleration), a responsibility allocation drawn from the ground-truth law
+``resp_env.gamma_laws.corridor_bimodal`` (50% around ``[0.5 + skew, 0.5 - skew]``, 50% the opposite, skew growing
+with the agents' x-distance; ``gamma_2 = 1 - gamma_1``), and the observed control ``u`` from Problem 2
+(``resp_env.filter.batched_filter``). Saved as one ``.npz`` with the arrays and a JSON header (format version,
+config, seed), written atomically.
+
+Arrays of a dataset of ``n`` scenes (world frame): ``states (n, N, 4)``, ``present (n, N)``, ``radii (n, N)``,
+``u_des (n, N, 2)``, ``u (n, N, 2)``, ``gamma (n, N)``, ``mode (n,)`` (0: agent 1 is the less responsible one),
+``desired_speed (n, N)``, ``slack (n,)``, ``converged (n,)``, ``active (n,)`` (the pair constraint binds).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from resp_env.desired import DesiredContext
+from resp_env.dynamics import step as dynamics_step
+from resp_env.filter import FilterParams, batched_filter, default_bounds
+from resp_env.gamma_laws import CorridorBimodalLaw, sample_corridor_bimodal
+from resp_env.sample import AGENT_TYPE_VEHICLE, SceneSample
+from scenarios.corridor import CorridorConfig, corridor_scene
+
+FORMAT_NAME = "resp-corridor"
+FORMAT_VERSION = 1
+ARRAY_FIELDS = ("states", "present", "radii", "u_des", "u", "gamma", "mode", "desired_speed", "slack", "converged", "active")
+FUTURE_DT = 0.1  # the one-step future stored in SceneSample.future (s)
+
+
+@dataclasses.dataclass(frozen=True)
+class CorridorDataConfig:
+    """Everything that defines a corridor dataset besides ``n`` and ``seed`` (recorded in the file).
+
+    ``corridor``: keyword arguments of ``CorridorConfig``; ``law``: of ``CorridorBimodalLaw``; the filter fields are
+    those of ``FilterParams`` used to solve Problem 2. ``chunk``: scenes solved per batched-filter call.
+    """
+
+    corridor: dict = dataclasses.field(default_factory=dict)
+    law: dict = dataclasses.field(default_factory=dict)
+    beta1: float = FilterParams().beta1
+    beta2: float = FilterParams().beta2
+    u_max: float = FilterParams().u_max
+    solver: str = FilterParams().solver
+    chunk: int = 2048
+
+    def __post_init__(self) -> None:
+        if self.chunk < 1:
+            raise ValueError(f"chunk must be >= 1, got {self.chunk}")
+        if self.beta1 <= 0:
+            raise ValueError(f"beta1 must be > 0 (it keeps the QP convex), got {self.beta1}")
+        for name, cls in (("corridor", CorridorConfig), ("law", CorridorBimodalLaw)):
+            known = {f.name for f in dataclasses.fields(cls)}
+            unknown = set(getattr(self, name)) - known
+            if unknown:
+                raise ValueError(f"unknown {name} option(s) {sorted(unknown)}; known: {sorted(known)}")
+        if self.corridor_config().n_agents != 2:
+            raise ValueError("the synthetic corridor law is defined for exactly 2 agents")
+
+    def corridor_config(self) -> CorridorConfig:
+        return CorridorConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in self.corridor.items()})
+
+    def law_config(self) -> CorridorBimodalLaw:
+        return CorridorBimodalLaw(**self.law)
+
+    def filter_params(self) -> FilterParams:
+        return FilterParams(beta1=self.beta1, beta2=self.beta2, u_max=self.u_max, solver=self.solver)
+
+
+@dataclasses.dataclass(frozen=True)
+class CorridorDataset:
+    """A generated (or loaded) corridor dataset: host numpy arrays (see module docstring) plus its provenance."""
+
+    arrays: dict[str, np.ndarray]
+    config: CorridorDataConfig
+    seed: int
+
+    def __len__(self) -> int:
+        return int(self.arrays["states"].shape[0])
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.arrays[name]
+
+    def subset(self, index: np.ndarray) -> "CorridorDataset":
+        return CorridorDataset({k: v[index] for k, v in self.arrays.items()}, self.config, self.seed)
+
+
+def _generate_chunk(keys: jax.Array, corridor: CorridorConfig, law: CorridorBimodalLaw, params: FilterParams) -> dict:
+    def one_scene(key):
+        k_scene, k_gamma = jax.random.split(key)
+        scene = corridor_scene(k_scene, corridor)
+        gamma, mode = sample_corridor_bimodal(k_gamma, scene.states, law)
+        return scene, gamma, mode
+
+    scenes, gamma, mode = jax.vmap(one_scene)(keys)
+    n_agents = scenes.states.shape[1]
+    lower, upper = default_bounds(n_agents, params, scenes.states.dtype)
+    batch = (keys.shape[0],) + lower.shape
+    result = batched_filter(
+        scenes.u_des, scenes.states, gamma, scenes.present, scenes.radii, params,
+        jnp.broadcast_to(lower, batch), jnp.broadcast_to(upper, batch),
+    )
+    return {
+        "states": scenes.states,
+        "present": scenes.present,
+        "radii": scenes.radii,
+        "u_des": scenes.u_des,
+        "u": result.u,
+        "gamma": gamma,
+        "mode": mode,
+        "desired_speed": scenes.desired_speed,
+        "slack": result.slack,
+        "converged": result.diagnostics.converged,
+        "active": jnp.any(result.diagnostics.active_pairs, axis=-1),
+    }
+
+
+def generate_corridor(
+    n: int, seed: int, config: CorridorDataConfig = CorridorDataConfig(), progress: bool = True
+) -> CorridorDataset:
+    """Sample ``n`` corridor scenes with ground-truth gamma and their Problem-2 controls (deterministic in ``seed``).
+
+    Scene ``k`` uses key ``fold_in(PRNGKey(seed), k)``, so a dataset's first scenes do not depend on ``n``.
+    """
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    corridor, law, params = config.corridor_config(), config.law_config(), config.filter_params()
+    chunk_fn = jax.jit(lambda keys: _generate_chunk(keys, corridor, law, params))
+    root = jax.random.PRNGKey(seed)
+    chunk = min(config.chunk, n)
+    parts: list[dict] = []
+    with tqdm(total=n, desc="corridor scenes", unit="scene", disable=not progress) as bar:
+        for start in range(0, n, chunk):
+            count = min(chunk, n - start)
+            # Pad the last chunk to the compiled size instead of compiling a second shape.
+            index = jnp.arange(start, start + chunk)
+            keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(index)
+            out = jax.device_get(chunk_fn(keys))
+            parts.append({k: np.asarray(v)[:count] for k, v in out.items()})
+            bar.update(count)
+    arrays = {k: np.concatenate([p[k] for p in parts]) for k in ARRAY_FIELDS}
+    return CorridorDataset(arrays, config, seed)
+
+
+def _header(dataset: CorridorDataset) -> dict:
+    return {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "n": len(dataset),
+        "seed": dataset.seed,
+        "config": dataclasses.asdict(dataset.config),
+        "law": "corridor_bimodal (resp_env.gamma_laws)",
+    }
+
+
+def save_corridor(path: str | os.PathLike, dataset: CorridorDataset) -> Path:
+    """Write ``dataset`` to ``path`` (``.npz``) atomically: a temporary file in the same folder, then ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header = np.frombuffer(json.dumps(_header(dataset)).encode(), dtype=np.uint8)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            np.savez(handle, header=header, **dataset.arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def load_corridor(path: str | os.PathLike) -> CorridorDataset:
+    """Read a file written by ``save_corridor``; clear errors for missing, unreadable or wrong-version files."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"corridor dataset {path} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            contents = {k: data[k] for k in data.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
+        raise ValueError(f"{path} is not a readable resp corridor dataset (.npz): {err}") from None
+    if "header" not in contents:
+        raise ValueError(f"{path} is not a resp corridor dataset: no header")
+    try:
+        header = json.loads(contents.pop("header").tobytes().decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: corrupt dataset header ({err})") from None
+    if header.get("format") != FORMAT_NAME:
+        raise ValueError(f"{path} is not a resp corridor dataset (format {header.get('format')!r})")
+    if header.get("format_version") != FORMAT_VERSION:
+        raise ValueError(
+            f"{path} has corridor format version {header.get('format_version')!r}; this resp reads version "
+            f"{FORMAT_VERSION}: regenerate it with `resp data corridor`"
+        )
+    missing = [k for k in ARRAY_FIELDS if k not in contents]
+    if missing:
+        raise ValueError(f"{path}: corridor dataset lacks arrays {missing}")
+    config = CorridorDataConfig(**header["config"])
+    return CorridorDataset({k: contents[k] for k in ARRAY_FIELDS}, config, int(header["seed"]))
+
+
+def to_scene_samples(dataset: CorridorDataset, dtype=np.float32) -> SceneSample:
+    """The dataset as a batched ``SceneSample`` (leading axis n) with a one-step history (T = 1) and H = 1.
+
+    Frame: centred on agent 1 (the ego, slot 0), x-axis along its velocity. ``future`` holds the positions after
+    ``FUTURE_DT`` under the observed control; ``gamma_true`` the ground truth (``gamma_known`` all True).
+    """
+    states = dataset["states"].astype(np.float64)
+    u, u_des = dataset["u"].astype(np.float64), dataset["u_des"].astype(np.float64)
+    origin = states[:, 0, :2]
+    yaw = np.arctan2(states[:, 0, 3], states[:, 0, 2])
+    cos, sin = np.cos(yaw), np.sin(yaw)
+    # Rows of R(yaw)^T: world -> ego frame.
+    rot = np.stack([np.stack([cos, sin], -1), np.stack([-sin, cos], -1)], -2)  # (n, 2, 2)
+
+    def to_local(vec):
+        return np.einsum("nab,nkb->nka", rot, vec)
+
+    pos = to_local(states[..., :2] - origin[:, None])
+    vel = to_local(states[..., 2:])
+    local_states = np.concatenate([pos, vel], -1)
+    local_u, local_u_des = to_local(u), to_local(u_des)
+    present = dataset["present"].astype(bool)
+    n, n_agents = present.shape
+    heading = np.arctan2(vel[..., 1], vel[..., 0])
+    history = np.concatenate(
+        [np.full((n, n_agents, 1), AGENT_TYPE_VEHICLE, np.float64), local_states, heading[..., None]], -1
+    )[:, None]
+    future = np.asarray(dynamics_step(local_states, local_u, FUTURE_DT))[:, None, :, :2]
+    desired = DesiredContext(
+        desired_speed=dataset["desired_speed"].astype(dtype),
+        heading=heading.astype(dtype),
+        recent_accel=local_u_des.astype(dtype),
+        yaw_rate=np.zeros((n, n_agents), dtype),
+    )
+    return SceneSample(
+        history=history.astype(dtype),
+        history_mask=present[:, None],
+        states=local_states.astype(dtype),
+        present=present,
+        radii=dataset["radii"].astype(dtype),
+        u=local_u.astype(dtype),
+        u_des=local_u_des.astype(dtype),
+        desired=desired,
+        future=future.astype(dtype),
+        future_mask=present[:, None],
+        gamma_true=dataset["gamma"].astype(dtype),
+        gamma_known=np.ones((n, n_agents), bool),
+        ego_origin=origin.astype(dtype),
+        ego_yaw=yaw.astype(dtype),
+    )

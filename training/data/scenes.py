@@ -1,0 +1,296 @@
+"""Recorded tracks -> fixed-shape, ego-centred training scenes (``resp_env.sample.SceneSample``).
+
+A scene exists for every frame T and every agent (the ego) observed at T: the ego in slot 0 and its
+``n_max - 1`` nearest agents (L2 distance at T, same recording) in slots 1.., nearest first, padded with empty
+slots. Per slot: ``history`` steps T-history+1..T (masks for steps the agent was not observed), the control at T,
+its disc radius, and ``horizon`` ground-truth future positions T+1..T+horizon (masked likewise). Features and the
+ego frame come from ``resp_env.features.observe_scene``, the function learned policies use online.
+
+Control at T (``row_controls``): the forward difference ``(v_{T+1} - v_T) / dt`` of the recorded velocities,
+which is the exact inverse of ``resp_env.dynamics.step`` (the control that, held for dt, produces the next
+recorded velocity). At a track's last frame before its end or a gap, the backward difference. Rows with neither
+neighbour frame (isolated single frames) have no control and are skipped (``isolated_frame``). Optional
+smoothing: a centred moving average of ``accel_window`` (odd) forward differences within each contiguous run.
+Default 1 (none): the dataset's velocities are already smoothed by its tracker; on the sample recording a window
+of 3 or 5 moves the |a| percentiles by under 1%.
+
+Radii (``agent_radius``): vehicles get half their width (``radius_mode="half_width"``, default) - the largest
+disc inside the footprint. Queued cars are a few metres apart centre to centre, and the CBF needs
+``b = |dp|^2 - (r_i + r_j)^2 >= 0`` at recorded states: on the sample recording the closest vehicle centres are
+3.3 m apart, so half-width discs (sum ~1.8 m) never violate it, while covering discs (``"covering"``, half the
+diagonal, sum ~4.9 m) violate it in about 0.1% of pairs (the slack absorbs those). Pedestrians/bicycles (and
+vehicles without a size) get ``pedestrian_radius`` (default 0.5 m).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from resp_env.desired import DESIRED_POLICIES
+from resp_env.features import nearest_slots, observe_scene
+from resp_env.sample import AGENT_TYPE_PEDESTRIAN, SceneSample
+from training.data.interaction import FRAME_MS, ReadSummary, TrackTable, recording_of_file
+from training.data.split import SPLIT_NAMES, SplitConfig, split_scenes
+
+RADIUS_MODES = ("half_width", "covering")
+DT = FRAME_MS / 1000.0
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneConfig:
+    """How scenes are cut from tracks (recorded in every cache's metadata).
+
+    ``desired_speed``: ``None`` for the scene's maximum observed speed over its history window (the paper's
+    default), else a fixed value in m/s. ``recent_window``: steps used for the recent acceleration / yaw rate of
+    the desired context.
+    """
+
+    n_max: int = 6
+    history: int = 30
+    horizon: int = 30
+    accel_window: int = 1
+    recent_window: int = 3
+    radius_mode: str = "half_width"
+    pedestrian_radius: float = 0.5
+    desired_policy: str = "linear_feedback"
+    desired_speed: float | None = None
+    desired_gain: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.desired_policy not in DESIRED_POLICIES:
+            raise ValueError(f"unknown desired policy {self.desired_policy!r}; choose one of {', '.join(DESIRED_POLICIES)}")
+        if self.radius_mode not in RADIUS_MODES:
+            raise ValueError(f"unknown radius_mode {self.radius_mode!r}; choose one of {', '.join(RADIUS_MODES)}")
+        if self.accel_window < 1 or self.accel_window % 2 == 0:
+            raise ValueError(f"accel_window must be a positive odd number, got {self.accel_window}")
+        if self.n_max < 1 or self.history < 2 or self.horizon < 1 or self.recent_window < 1:
+            raise ValueError(f"n_max >= 1, history >= 2, horizon >= 1 and recent_window >= 1 required: {self}")
+
+
+def _runs(table: TrackTable) -> tuple[np.ndarray, np.ndarray]:
+    """Start and stop rows of the contiguous runs (same track, consecutive frames)."""
+    cont = (table.track[1:] == table.track[:-1]) & (np.diff(table.frame) == 1)
+    breaks = np.flatnonzero(~cont) + 1
+    return np.r_[0, breaks], np.r_[breaks, table.n_rows]
+
+
+def row_controls(table: TrackTable, accel_window: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """World-frame acceleration per row ``(R, 2)`` and which rows have one ``(R,)`` (see the module docstring)."""
+    vel = np.stack([table.vx, table.vy], -1)
+    accel = np.zeros_like(vel)
+    has = np.zeros(table.n_rows, bool)
+    for start, stop in zip(*_runs(table)):
+        if stop - start < 2:
+            continue
+        forward = np.diff(vel[start:stop], axis=0) / DT
+        if accel_window > 1:
+            half = accel_window // 2
+            cum = np.concatenate([np.zeros((1, 2)), np.cumsum(forward, axis=0)])
+            idx = np.arange(len(forward))
+            lo, hi = np.maximum(idx - half, 0), np.minimum(idx + half + 1, len(forward))
+            forward = (cum[hi] - cum[lo]) / (hi - lo)[:, None]
+        accel[start:stop - 1] = forward
+        accel[stop - 1] = forward[-1]
+        has[start:stop] = True
+    return accel, has
+
+
+def agent_radius(table: TrackTable, config: SceneConfig) -> np.ndarray:
+    """Disc radius per row ``(R,)`` (m), see the module docstring."""
+    if config.radius_mode == "half_width":
+        radius = 0.5 * table.width
+    else:
+        radius = 0.5 * np.hypot(table.length, table.width)
+    use_default = (table.row_agent_type == AGENT_TYPE_PEDESTRIAN) | ~np.isfinite(radius)
+    return np.where(use_default, config.pedestrian_radius, radius)
+
+
+def select_rows(table: TrackTable, keep: np.ndarray) -> TrackTable:
+    """The table restricted to rows ``keep (R,)`` bool (tracks are kept as they are)."""
+    return dataclasses.replace(table, **{name: getattr(table, name)[keep] for name in TrackTable.ROW_FIELDS})
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneSet:
+    """Scenes as indices into their tracks; ``samples()`` materialises ``SceneSample`` arrays.
+
+    ``table``: usable rows (R); ``control (R, 2)``: world acceleration per row; ``radius (R,)``;
+    ``scene_rows (S, n_max)``: row of each slot at T (-1 empty; slot 0 the ego); ``split (S,)``: 0 train, 1 test;
+    ``metadata``: JSON-able dict (config, desired policy, split, skipped summary, sources).
+    """
+
+    table: TrackTable
+    control: np.ndarray
+    radius: np.ndarray
+    scene_rows: np.ndarray
+    split: np.ndarray
+    config: SceneConfig
+    metadata: dict
+
+    @property
+    def n_scenes(self) -> int:
+        return int(self.scene_rows.shape[0])
+
+    def indices(self, split: str | None = None) -> np.ndarray:
+        """Scene indices of ``"train"``, ``"test"`` or all (``None``)."""
+        if split is None:
+            return np.arange(self.n_scenes)
+        if split not in SPLIT_NAMES:
+            raise ValueError(f"unknown split {split!r}; choose train or test")
+        return np.flatnonzero(self.split == SPLIT_NAMES[split])
+
+    def scene_frame(self) -> np.ndarray:
+        return self.table.frame[self.scene_rows[:, 0]]
+
+    def scene_recording(self) -> np.ndarray:
+        return recording_of_file(self.table.files)[self.table.row_source[self.scene_rows[:, 0]]]
+
+    def samples(self, split: str | None = None, indices: np.ndarray | None = None, progress: bool = False,
+                chunk: int = 4096) -> SceneSample:
+        """Materialise scenes (a split, or explicit ``indices``) as a ``SceneSample`` of NumPy arrays with a
+        leading scene axis (float32 / bool)."""
+        idx = self.indices(split) if indices is None else np.asarray(indices)
+        parts = [materialize(self, idx[i:i + chunk]) for i in
+                 tqdm(range(0, max(len(idx), 1), chunk), desc="scenes", disable=not progress)]
+        return concatenate_samples(parts)
+
+
+def concatenate_samples(parts: list[SceneSample]) -> SceneSample:
+    import jax
+
+    return jax.tree_util.tree_map(lambda *leaves: np.concatenate(leaves, axis=0), *parts)
+
+
+def _window_rows(scene_set: SceneSet, scene_idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row of each slot at every step T-history+1..T+horizon: ``(S, history + horizon, N)``, -1 where unobserved."""
+    table, cfg = scene_set.table, scene_set.config
+    rows_t = scene_set.scene_rows[scene_idx]
+    filled = rows_t >= 0
+    safe_rows = np.where(filled, rows_t, 0)
+    track = table.track[safe_rows]
+    frame_t = table.frame[rows_t[:, 0]]
+    first = int(table.frame.min()) - cfg.history
+    span = int(table.frame.max()) - first + cfg.horizon + 1
+    keys = table.track * span + (table.frame - first)  # increasing: rows are sorted by (track, frame)
+    offsets = np.arange(-cfg.history + 1, cfg.horizon + 1)
+    query = track[:, None, :] * span + (frame_t[:, None, None] + offsets[None, :, None] - first)
+    pos = np.minimum(np.searchsorted(keys, query), len(keys) - 1)
+    found = (keys[pos] == query) & filled[:, None, :]
+    return np.where(found, pos, -1), safe_rows
+
+
+def materialize(scene_set: SceneSet, scene_idx: np.ndarray) -> SceneSample:
+    """``SceneSample`` (NumPy, float32) of the scenes ``scene_idx (S,)``."""
+    table, cfg = scene_set.table, scene_set.config
+    rows, rows_t = _window_rows(scene_set, scene_idx)
+    mask = rows >= 0
+    safe = np.where(mask, rows, 0)
+    states = np.stack([table.x[safe], table.y[safe], table.vx[safe], table.vy[safe]], -1)
+    hist, fut = slice(0, cfg.history), slice(cfg.history, None)
+    filled = scene_set.scene_rows[scene_idx] >= 0
+    sample = observe_scene(
+        states[:, hist],
+        table.psi[safe[:, hist]],
+        mask[:, hist],
+        np.where(filled, table.row_agent_type[rows_t], 0),
+        np.where(filled, scene_set.radius[rows_t], 0.0),
+        desired_policy=cfg.desired_policy,
+        desired_speed=cfg.desired_speed,
+        desired_gain=cfg.desired_gain,
+        recent_window=cfg.recent_window,
+        dt=DT,
+        control=np.where(filled[..., None], scene_set.control[rows_t], 0.0),
+        future=states[:, fut, :, :2],
+        future_mask=mask[:, fut],
+    )
+    import jax
+
+    return jax.tree_util.tree_map(
+        lambda a: np.asarray(a) if np.asarray(a).dtype == bool else np.asarray(a, np.float32), sample
+    )
+
+
+def scene_index(table: TrackTable, radius: np.ndarray, n_max: int, progress: bool = False) -> tuple[np.ndarray, dict]:
+    """Slots of every (frame, ego) scene: ``(S, n_max)`` rows (ego first, then nearest; -1 empty), and counts of
+    agents left out beyond ``n_max`` and of agent pairs whose discs overlap at T (per frame, not per scene)."""
+    recording = recording_of_file(table.files)[table.row_source]
+    order = np.lexsort((table.track, table.frame, recording))
+    key = recording[order] * (int(table.frame.max()) + 1) + table.frame[order]
+    bounds = np.flatnonzero(np.diff(key)) + 1
+    starts, stops = np.r_[0, bounds], np.r_[bounds, len(order)]
+    out = np.full((table.n_rows, n_max), -1, np.int64)
+    beyond = 0
+    overlapping = 0
+    agents_per_frame = np.zeros(len(starts), np.int64)
+    for g, (start, stop) in enumerate(tqdm(zip(starts, stops), total=len(starts), desc="scenes", disable=not progress)):
+        rows = order[start:stop]
+        m = len(rows)
+        agents_per_frame[g] = m
+        positions = np.stack([table.x[rows], table.y[rows]], -1)
+        slots = nearest_slots(positions, np.ones(m, bool), np.arange(m), n_max)
+        out[rows] = np.where(slots >= 0, rows[np.maximum(slots, 0)], -1)
+        beyond += max(m - n_max, 0) * m
+        if m > 1:
+            i, j = np.triu_indices(m, 1)
+            dist = np.hypot(*(positions[i] - positions[j]).T)
+            overlapping += int((dist < radius[rows][i] + radius[rows][j]).sum())
+    counts = {
+        "agents_beyond_n_max": int(beyond),
+        "overlapping_pairs_at_T": int(overlapping),
+        "frames": int(len(starts)),
+        "agents_per_frame_mean": float(agents_per_frame.mean()) if len(starts) else 0.0,
+        "agents_per_frame_max": int(agents_per_frame.max()) if len(starts) else 0,
+    }
+    return out, counts
+
+
+def build_scene_set(
+    table: TrackTable,
+    summary: ReadSummary,
+    config: SceneConfig = SceneConfig(),
+    split_config: SplitConfig = SplitConfig(),
+    progress: bool = False,
+) -> SceneSet:
+    """Scenes of every (frame, ego) of ``table``, split into train/test; the metadata records everything skipped.
+
+    Row accounting: ``rows_read = rows_used + sum(skipped row reasons)``; every used row is one ego scene, of
+    which ``split_boundary`` are excluded by the split.
+    """
+    controls, has_control = row_controls(table, config.accel_window)
+    skipped = dict(summary.skipped)
+    examples = dict(summary.skipped_examples)
+    n_isolated = int((~has_control).sum())
+    if n_isolated:
+        skipped["isolated_frame"] = n_isolated
+        examples["isolated_frame"] = [f"{table.files[table.row_source[r]]}:{table.line[r]}"
+                                      for r in np.flatnonzero(~has_control)[:10]]
+    table = select_rows(table, has_control)
+    controls = controls[has_control]
+    radius = agent_radius(table, config)
+    rows, counts = scene_index(table, radius, config.n_max, progress)
+    recording = recording_of_file(table.files)[table.row_source]
+    frames = {int(r): (int(table.frame[recording == r].min()), int(table.frame[recording == r].max()))
+              for r in np.unique(recording)}
+    labels, split_info = split_scenes(recording[rows[:, 0]], table.frame[rows[:, 0]], frames,
+                                      config.history, config.horizon, split_config)
+    kept = labels >= 0
+    split_info.update(n_train=int((labels == 0).sum()), n_test=int((labels == 1).sum()),
+                      split_boundary=int((~kept).sum()))
+    metadata = {
+        "config": dataclasses.asdict(config),
+        "desired": {"policy": config.desired_policy, "gain": config.desired_gain,
+                    "desired_speed": "scene_max" if config.desired_speed is None else config.desired_speed},
+        "split": split_info,
+        "read": summary.to_json(),
+        "skipped_rows": skipped,
+        "skipped_examples": examples,
+        "skipped_scenes": {"split_boundary": int((~kept).sum())},
+        "rows_used": int(table.n_rows),
+        "scenes": counts | {"total": int(kept.sum())},
+        "dt": DT,
+    }
+    return SceneSet(table=table, control=controls, radius=radius, scene_rows=rows[kept], split=labels[kept],
+                    config=config, metadata=metadata)

@@ -1,0 +1,148 @@
+"""Autoregressive multi-agent rollouts from a ``SceneSample`` (the paper's evaluation protocol, Sec. V-B).
+
+Each step: rebuild the ``SceneSample`` of the current history window with ``resp_env.features.observe_scene``
+(re-centred on the ego, desired context and ``u_des`` recomputed causally from the rolled-out history, exactly as
+the data pipeline builds recorded samples), ask a policy for controls in that ego frame (the CVAE: z from the
+prior -> gamma -> filter -> u), rotate them back, integrate with ``resp_env.dynamics.step``, shift the history
+window by one step, repeat. The loop is a ``lax.scan``; K independent rollouts per scene (z redrawn every step) and
+scenes are vmapped, and the whole thing is jitted per chunk of scenes.
+
+Frame: the initial sample's ego frame (its positions are what ``SceneSample.future`` holds). Agents present at T
+are rolled out for the whole horizon; agents absent at T stay absent. Headings of the rebuilt history follow the
+velocity (held when slower than ``resp_env.features.HEADING_MIN_SPEED``), as for simulated double integrators.
+
+A policy is ``policy(sample, key) -> (u (N, 2), gamma (N,))`` for ONE scene in its ego frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from agents.transformer_cvae import TransformerCVAE
+from resp_env.dynamics import DEFAULT_DT, step as dynamics_step
+from resp_env.features import HEADING_MIN_SPEED, observe_scene, rotate
+from resp_env.sample import SceneSample
+
+Policy = Callable[[SceneSample, jax.Array], tuple[jax.Array, jax.Array]]
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+    """How rebuilt samples are made: the dataset's desired policy and its settings (from the cache metadata)."""
+
+    desired: str = "linear_feedback"
+    desired_gain: float = 0.5
+    recent_window: int = 3
+    dt: float = DEFAULT_DT
+
+
+class RolloutResult(eqx.Module):
+    """``positions (H, N, 2)`` in the initial ego frame, ``gamma (H, N)`` used at each step, ``u (H, N, 2)``."""
+
+    positions: jax.Array
+    gamma: jax.Array
+    u: jax.Array
+
+
+def model_policy(model: TransformerCVAE) -> Policy:
+    """One prior sample of the CVAE per step: ``u_hat`` and ``gamma`` (zeros for direct-u)."""
+
+    def policy(sample: SceneSample, key: jax.Array):
+        u, gamma = model.sample_controls(sample, key, 1)
+        return u[0], gamma[0]
+
+    return policy
+
+
+def desired_policy(sample: SceneSample, key: jax.Array):
+    """Follow ``u_des`` (recomputed each step by ``observe_scene``); gamma reported as zeros."""
+    return sample.u_des, jnp.zeros(sample.present.shape, sample.u_des.dtype)
+
+
+def rollout_scene(policy: Policy, sample: SceneSample, key: jax.Array, horizon: int, config: RolloutConfig) -> RolloutResult:
+    """Roll one scene forward ``horizon`` steps (jit-able, vmap-able)."""
+    hist = sample.history
+    states_w = hist[..., 1:5]
+    heading_w = hist[..., 5]
+    mask_w = sample.history_mask
+    present = sample.present
+    agent_type = hist[-1, :, 0]
+    radii = sample.radii
+    speed = jnp.max(jnp.where(present, sample.desired.desired_speed, 0.0))
+
+    def body(carry, step_key):
+        states_w, heading_w, mask_w = carry
+        current = observe_scene(
+            states_w, heading_w, mask_w, agent_type, radii,
+            desired_policy=config.desired, desired_speed=speed, desired_gain=config.desired_gain,
+            recent_window=config.recent_window, dt=config.dt,
+        )
+        u_local, gamma = policy(current, step_key)
+        u_world = rotate(jnp.where(present[:, None], u_local, 0.0), current.ego_yaw)
+        new_state = dynamics_step(states_w[-1], u_world, config.dt)
+        new_state = jnp.where(present[:, None], new_state, 0.0)
+        speed_now = jnp.linalg.norm(new_state[:, 2:], axis=-1)
+        new_heading = jnp.where(
+            speed_now >= HEADING_MIN_SPEED, jnp.arctan2(new_state[:, 3], new_state[:, 2]), heading_w[-1]
+        )
+        states_w = jnp.concatenate([states_w[1:], new_state[None]], axis=0)
+        heading_w = jnp.concatenate([heading_w[1:], new_heading[None]], axis=0)
+        mask_w = jnp.concatenate([mask_w[1:], present[None]], axis=0)
+        return (states_w, heading_w, mask_w), (new_state[:, :2], gamma, u_world)
+
+    keys = jax.random.split(key, horizon)
+    _, (positions, gammas, controls) = jax.lax.scan(body, (states_w, heading_w, mask_w), keys)
+    return RolloutResult(positions=positions, gamma=gammas, u=controls)
+
+
+def rollout_batch(
+    policy: Policy,
+    samples: SceneSample,
+    key: jax.Array,
+    horizon: int,
+    n_samples: int,
+    config: RolloutConfig,
+    chunk: int = 64,
+    progress: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
+    """K = ``n_samples`` rollouts of every scene of a batched host ``SceneSample``.
+
+    Returns NumPy ``positions (S, K, H, N, 2)`` and ``gamma (S, K, H, N)``. Scenes go in chunks of ``chunk``
+    (the last chunk is padded by repetition so only one shape is compiled).
+    """
+    n = int(samples.present.shape[0])
+
+    @eqx.filter_jit
+    def run(chunk_samples, chunk_keys):
+        def per_scene(sample, scene_key):
+            ks = jax.random.split(scene_key, n_samples)
+            return jax.vmap(lambda k: rollout_scene(policy, sample, k, horizon, config))(ks)
+
+        return jax.vmap(per_scene)(chunk_samples, chunk_keys)
+
+    scene_keys = jax.random.split(key, max(n, 1))
+    size = min(chunk, n)
+    positions, gammas = [], []
+    for start in tqdm(range(0, n, size), desc="rollout", disable=not progress):
+        index = np.arange(start, start + size) % n
+        part = jax.tree_util.tree_map(lambda x: jnp.asarray(x[index]), samples)
+        out = run(part, scene_keys[index])
+        valid = min(size, n - start)
+        positions.append(np.asarray(out.positions)[:valid])
+        gammas.append(np.asarray(out.gamma)[:valid])
+    return np.concatenate(positions), np.concatenate(gammas)
+
+
+def follow_desired(
+    samples: SceneSample, horizon: int, config: RolloutConfig, chunk: int = 256
+) -> np.ndarray:
+    """The "following u_des" baseline for ``config.desired``: ``(S, 1, H, N, 2)``."""
+    positions, _ = rollout_batch(desired_policy, samples, jax.random.PRNGKey(0), horizon, 1, config, chunk)
+    return positions

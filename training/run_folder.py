@@ -1,0 +1,103 @@
+"""A run folder: config, metrics and plots of one training/evaluation run, every file written atomically.
+
+Layout (``training.train`` and the CLI fill it): ``config.json`` (everything needed to rerun, seeds included),
+``metrics.jsonl`` (one JSON object per epoch), ``loss.png``, ``checkpoints/`` (resumable training state),
+``model.eqx`` + ``model.json`` (the final model, ``agents.checkpoint``), and evaluation outputs (``metrics.json``,
+figures, ``report.md``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterable
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if hasattr(value, "item") and getattr(value, "ndim", 1) == 0:
+        value = value.item()
+    elif hasattr(value, "tolist"):
+        return _jsonable(value.tolist())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None  # JSON has no NaN/inf
+    return value
+
+
+def write_json(path: str | os.PathLike, value: Any) -> Path:
+    """Atomic, indented JSON (numpy/JAX scalars and arrays converted; non-finite floats become null)."""
+    return atomic_write_bytes(path, (json.dumps(_jsonable(value), indent=2) + "\n").encode())
+
+
+def write_jsonl(path: str | os.PathLike, rows: Iterable[dict]) -> Path:
+    """Atomic JSON-lines file, one object per row."""
+    text = "".join(json.dumps(_jsonable(row)) + "\n" for row in rows)
+    return atomic_write_bytes(path, text.encode())
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path} is not valid JSON: {err}") from None
+
+
+def plot_loss_curves(history: list[dict], path: str | os.PathLike, keys: Iterable[str] = ("loss", "nll", "kl")) -> Path:
+    """One panel per loss term against the epoch (PNG)."""
+    keys = [k for k in keys if any(k in row for row in history)]
+    fig, axes = plt.subplots(1, max(len(keys), 1), figsize=(4 * max(len(keys), 1), 3), squeeze=False)
+    for ax, key in zip(axes[0], keys):
+        epochs = [row["epoch"] for row in history if row.get(key) is not None]
+        values = [row[key] for row in history if row.get(key) is not None]
+        ax.plot(epochs, values, marker="o", ms=3)
+        ax.set_xlabel("epoch")
+        ax.set_title(key)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def save_figure(fig, path: str | os.PathLike, dpi: int = 110) -> Path:
+    """Save a matplotlib figure atomically as PNG and close it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=dpi)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path

@@ -1,0 +1,251 @@
+"""The generic training loop shared by the responsibility CVAEs (MLP here, the transformer later).
+
+Protocol (nothing model-specific in here):
+
+- ``model``: any Equinox module; its inexact arrays are trained. For the final ``model.eqx``/``model.json`` it
+  must follow ``agents.checkpoint``'s protocol (``KIND``, ``config.to_dict()``, ``from_config``).
+- ``loss_fn(model, batch, key, step) -> (loss (), aux: dict[str, scalar])``: ``batch`` is a ``SceneSample``
+  with a leading batch axis, ``key`` a fresh PRNG key per step, ``step`` the global step (an int32 array, for
+  schedules). ``training.losses.make_elbo_loss`` makes one.
+- ``data``: a batched ``SceneSample`` of host (numpy) arrays; each epoch is cut into ``len // batch_size`` full
+  batches (the remainder is dropped, so every step has the compiled shape) by ``batches`` (default
+  ``shuffled_batches``; any ``(data, batch_size, key) -> Iterable[SceneSample]`` works).
+
+Behaviour: optax Adam (``learning_rate``, optional global-norm clipping); a tqdm bar with the running loss terms;
+a NaN guard (a step whose loss or gradient is not finite is skipped; after ``max_bad_steps`` such steps training
+stops with ``TrainingDiverged``); deterministic keys (shuffling from ``fold_in(seed, epoch)``, step keys from
+``fold_in(seed, step)``, so a resumed run repeats an uninterrupted one); a resumable checkpoint after every
+``checkpoint_every`` epochs; the run folder's ``config.json``, ``metrics.jsonl`` and ``loss.png``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm.auto import tqdm
+
+from agents.checkpoint import save_model
+from resp_env.sample import SceneSample
+from training.run_folder import atomic_write_bytes, plot_loss_curves, read_json, write_json, write_jsonl
+
+STATE_FORMAT_VERSION = 1
+
+
+class TrainingDiverged(RuntimeError):
+    """Raised when more than ``max_bad_steps`` steps had a non-finite loss or gradient."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings of one run (recorded in ``config.json``)."""
+
+    epochs: int = 40
+    batch_size: int = 64
+    learning_rate: float = 1e-3
+    seed: int = 0
+    max_bad_steps: int = 20
+    checkpoint_every: int = 1
+    grad_clip: float | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "batch_size", "max_bad_steps", "checkpoint_every"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer; got {value!r}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate must be > 0; got {self.learning_rate!r}")
+        if self.grad_clip is not None and not self.grad_clip > 0:
+            raise ValueError(f"grad_clip must be > 0 or None; got {self.grad_clip!r}")
+
+
+@dataclasses.dataclass
+class TrainResult:
+    model: Any
+    history: list[dict]
+    steps: int
+    bad_steps: int
+    wall_time_s: float
+    run_dir: Path
+
+
+def dataset_size(data: SceneSample) -> int:
+    return int(data.states.shape[0])
+
+
+def take(data: SceneSample, index: np.ndarray) -> SceneSample:
+    """Rows ``index`` of a batched SceneSample (host arrays stay on the host)."""
+    return jax.tree.map(lambda a: a[index], data)
+
+
+def shuffled_batches(data: SceneSample, batch_size: int, key: jax.Array) -> Iterator[SceneSample]:
+    """Full batches of a random permutation (drawn from ``key``); the last partial batch is dropped."""
+    n = dataset_size(data)
+    order = np.asarray(jax.random.permutation(key, n))
+    for start in range(0, n - batch_size + 1, batch_size):
+        yield take(data, order[start : start + batch_size])
+
+
+def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+    adam = optax.adam(config.learning_rate)
+    if config.grad_clip is None:
+        return adam
+    return optax.chain(optax.clip_by_global_norm(config.grad_clip), adam)
+
+
+def _select(flag: jax.Array, new: Any, old: Any) -> Any:
+    """``new`` where ``flag`` else ``old``, leaf by leaf over arrays (static parts are shared)."""
+    new_arrays, static = eqx.partition(new, eqx.is_array)
+    old_arrays, _ = eqx.partition(old, eqx.is_array)
+    chosen = jax.tree.map(lambda a, b: jnp.where(flag, a, b), new_arrays, old_arrays)
+    return eqx.combine(chosen, static)
+
+
+def make_train_step(loss_fn: Callable, optimizer: optax.GradientTransformation) -> Callable:
+    """One guarded Adam step: ``(model, opt_state, batch, key, step) -> (model, opt_state, loss, aux, finite)``."""
+
+    @eqx.filter_jit
+    def train_step(model, opt_state, batch, key, step):
+        (loss, aux), grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(model, batch, key, step)
+        grad_leaves = jax.tree.leaves(eqx.filter(grads, eqx.is_inexact_array))
+        finite = jnp.isfinite(loss) & jnp.all(jnp.stack([jnp.all(jnp.isfinite(g)) for g in grad_leaves]))
+        # Zero the gradient of a bad step so the discarded update cannot raise floating-point errors either.
+        grads = jax.tree.map(lambda g: jnp.where(finite, g, 0.0) if eqx.is_inexact_array(g) else g, grads)
+        updates, new_opt_state = optimizer.update(grads, opt_state, eqx.filter(model, eqx.is_inexact_array))
+        new_model = eqx.apply_updates(model, updates)
+        return _select(finite, new_model, model), _select(finite, new_opt_state, opt_state), loss, aux, finite
+
+    return train_step
+
+
+def _state_paths(run_dir: Path) -> tuple[Path, Path]:
+    return run_dir / "checkpoints" / "state.eqx", run_dir / "checkpoints" / "state.json"
+
+
+def _save_state(run_dir: Path, model, opt_state, info: dict) -> None:
+    leaves_path, info_path = _state_paths(run_dir)
+    buffer = io.BytesIO()
+    eqx.tree_serialise_leaves(buffer, (model, opt_state))
+    atomic_write_bytes(leaves_path, buffer.getvalue())
+    write_json(info_path, {"format_version": STATE_FORMAT_VERSION, **info})
+
+
+def _load_state(run_dir: Path, model, opt_state, config: TrainConfig):
+    leaves_path, info_path = _state_paths(run_dir)
+    if not (leaves_path.exists() and info_path.exists()):
+        raise FileNotFoundError(f"nothing to resume in {run_dir}: no checkpoints/state.eqx + state.json")
+    info = read_json(info_path)
+    if info.get("format_version") != STATE_FORMAT_VERSION:
+        raise ValueError(f"{info_path}: training-state version {info.get('format_version')!r}, expected {STATE_FORMAT_VERSION}")
+    saved = {k: v for k, v in info["train_config"].items() if k not in ("epochs", "progress")}
+    current = {k: v for k, v in dataclasses.asdict(config).items() if k not in ("epochs", "progress")}
+    if saved != current:
+        raise ValueError(f"cannot resume {run_dir}: its training config {saved} differs from {current}")
+    try:
+        model, opt_state = eqx.tree_deserialise_leaves(leaves_path, (model, opt_state))
+    except Exception as err:
+        raise ValueError(f"{leaves_path} does not match this model/optimiser: {err}") from None
+    return model, opt_state, info
+
+
+def train(
+    model: Any,
+    loss_fn: Callable,
+    data: SceneSample,
+    config: TrainConfig,
+    run_dir: str | Path,
+    *,
+    batches: Callable[[SceneSample, int, jax.Array], Iterable[SceneSample]] = shuffled_batches,
+    run_info: dict | None = None,
+    resume: bool = False,
+    on_epoch_end: Callable[[int, Any], dict] | None = None,
+) -> TrainResult:
+    """Train ``model`` on ``data`` with ``loss_fn``; see the module docstring for the protocol.
+
+    ``run_info`` (JSON-able) is stored in ``config.json`` next to the training config and the model config.
+    ``on_epoch_end(epoch, model) -> dict`` may add validation numbers to that epoch's metrics row.
+    ``resume=True`` continues from ``run_dir/checkpoints`` (the training config must match, ``epochs`` may grow).
+    """
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    n = dataset_size(data)
+    if n < config.batch_size:
+        raise ValueError(f"{n} training examples are fewer than one batch of {config.batch_size}")
+    steps_per_epoch = n // config.batch_size
+    optimizer = make_optimizer(config)
+    opt_state = optimizer.init(eqx.filter(model, eqx.is_inexact_array))
+    history: list[dict] = []
+    start_epoch, step, bad_steps, elapsed_before = 0, 0, 0, 0.0
+    if resume:
+        model, opt_state, info = _load_state(run_dir, model, opt_state, config)
+        history, start_epoch = info["history"], info["epochs_done"]
+        step, bad_steps, elapsed_before = info["step"], info["bad_steps"], info.get("wall_time_s", 0.0)
+    model_config = model.config.to_dict() if hasattr(getattr(model, "config", None), "to_dict") else None
+    write_json(
+        run_dir / "config.json",
+        {"train": dataclasses.asdict(config), "model_kind": getattr(type(model), "KIND", type(model).__name__),
+         "model": model_config, "n_train": n, **(run_info or {})},
+    )
+    train_step = make_train_step(loss_fn, optimizer)
+    root = jax.random.PRNGKey(config.seed)
+    shuffle_root, step_root = jax.random.fold_in(root, 0), jax.random.fold_in(root, 1)
+    started = time.perf_counter()
+    total_steps = config.epochs * steps_per_epoch
+    with tqdm(total=total_steps, initial=step, desc="train", unit="step", disable=not config.progress) as bar:
+        for epoch in range(start_epoch, config.epochs):
+            sums: dict[str, float] = {}
+            good = 0
+            for batch in batches(data, config.batch_size, jax.random.fold_in(shuffle_root, epoch)):
+                key = jax.random.fold_in(step_root, step)
+                model, opt_state, loss, aux, finite = train_step(model, opt_state, batch, key, jnp.int32(step))
+                step += 1
+                bar.update(1)
+                if not bool(finite):
+                    bad_steps += 1
+                    bar.set_postfix(bad=bad_steps)
+                    if bad_steps > config.max_bad_steps:
+                        raise TrainingDiverged(
+                            f"{bad_steps} steps with non-finite loss/gradient (limit {config.max_bad_steps}); "
+                            f"last good checkpoint in {run_dir / 'checkpoints'}"
+                        )
+                    continue
+                good += 1
+                terms = {"loss": float(loss), **{k: float(v) for k, v in aux.items()}}
+                for k, v in terms.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                if good % 10 == 1:
+                    bar.set_postfix({k: f"{v / good:.3g}" for k, v in sums.items()} | {"ep": epoch + 1})
+            row = {"epoch": epoch + 1, "step": step, "bad_steps": bad_steps,
+                   "time_s": elapsed_before + time.perf_counter() - started}
+            row.update({k: v / max(good, 1) for k, v in sums.items()})
+            if on_epoch_end is not None:
+                row.update(on_epoch_end(epoch + 1, model))
+            history.append(row)
+            write_jsonl(run_dir / "metrics.jsonl", history)
+            if (epoch + 1) % config.checkpoint_every == 0 or epoch + 1 == config.epochs:
+                _save_state(run_dir, model, opt_state, {
+                    "epochs_done": epoch + 1, "step": step, "bad_steps": bad_steps, "history": history,
+                    "train_config": dataclasses.asdict(config), "wall_time_s": row["time_s"],
+                })
+    wall = elapsed_before + time.perf_counter() - started
+    if hasattr(type(model), "KIND"):
+        save_model(run_dir / "model", model, {"steps": step, "epochs": config.epochs, "seed": config.seed})
+    if history:
+        plot_loss_curves(history, run_dir / "loss.png")
+    return TrainResult(model=model, history=history, steps=step, bad_steps=bad_steps, wall_time_s=wall, run_dir=run_dir)
+
+
+def describe(result: TrainResult) -> str:
+    last = result.history[-1] if result.history else {}
+    return json.dumps({"steps": result.steps, "bad_steps": result.bad_steps, "wall_time_s": round(result.wall_time_s, 1),
+                       **{k: round(v, 4) for k, v in last.items() if isinstance(v, float)}})

@@ -1,0 +1,157 @@
+"""Training of the transformer responsibility CVAE (and its direct-u variant).
+
+The loop is the shared one (``training.train.train``) with the shared ELBO (``training.losses.make_elbo_loss``,
+beta annealed by ``KLSchedule``); what is specific here is the model and data parallelism: parameters are
+replicated and every batch is sharded over all visible devices (``training.sharding``), so the same jitted step
+runs on one or many devices.
+
+``synthetic_scene_samples`` builds a small, physically consistent ``SceneSample`` batch (constant-acceleration
+agents, desired policy = constant acceleration) for tests and benchmarks without recorded data.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable, Iterator
+
+import jax
+import numpy as np
+
+from agents.checkpoint import load_model
+from agents.transformer_cvae import TransformerCVAE, TransformerCVAEConfig
+from resp_env.desired import DesiredContext
+from resp_env.dynamics import DEFAULT_DT
+from resp_env.sample import SceneSample
+from training.losses import KLSchedule, make_elbo_loss
+from training.sharding import data_mesh, replicate, shard_batch
+from training.train import TrainConfig, TrainResult, shuffled_batches, train
+
+def kl_schedule(config: TransformerCVAEConfig) -> KLSchedule:
+    return KLSchedule(kind=config.beta_schedule, beta_max=config.beta_max, start=config.beta_start, length=config.beta_length)
+
+
+def train_config(config: TransformerCVAEConfig, progress: bool = True) -> TrainConfig:
+    return TrainConfig(
+        epochs=config.epochs, batch_size=config.batch_size, learning_rate=config.learning_rate, seed=config.seed,
+        grad_clip=1.0, progress=progress,
+    )
+
+
+def sharded_batches(mesh, max_steps_per_epoch: int = 0) -> Callable:
+    """A ``training.train`` batch source: shuffled full batches, each sharded over ``mesh`` along the batch axis;
+    at most ``max_steps_per_epoch`` batches per epoch when > 0."""
+
+    def batches(data: SceneSample, batch_size: int, key: jax.Array) -> Iterator[SceneSample]:
+        for i, batch in enumerate(shuffled_batches(data, batch_size, key)):
+            if max_steps_per_epoch and i >= max_steps_per_epoch:
+                return
+            yield shard_batch(batch, mesh)
+
+    return batches
+
+
+def train_transformer(
+    config: TransformerCVAEConfig,
+    data: SceneSample,
+    run_dir: str | Path,
+    *,
+    devices: list | None = None,
+    progress: bool = True,
+    run_info: dict | None = None,
+) -> TrainResult:
+    """Train a ``TransformerCVAE`` on a batched host ``SceneSample`` with the shared loop (``training.train``) and
+    ELBO (``training.losses``), data-parallel over ``devices`` (default: all visible). Writes the run folder
+    (``config.json``, ``metrics.jsonl``, ``loss.png``, ``model.eqx`` + ``model.json``) and returns the result.
+
+    ``config.batch_size`` must be a multiple of the device count.
+    """
+    mesh = data_mesh(devices)
+    n_devices = mesh.devices.size
+    if config.batch_size % n_devices:
+        raise ValueError(f"batch size {config.batch_size} is not a multiple of the {n_devices} devices")
+    model = TransformerCVAE(config, jax.random.PRNGKey(config.seed))
+    model = replicate(model, mesh)
+    per_epoch = -(-config.max_steps // config.epochs) if config.max_steps > 0 else 0
+    info = {"n_devices": n_devices, **(run_info or {})}
+    return train(
+        model, make_elbo_loss(kl_schedule(config)), data, train_config(config, progress), run_dir,
+        batches=sharded_batches(mesh, per_epoch), run_info=info,
+    )
+
+
+def load_transformer(run_dir: str | Path) -> TransformerCVAE:
+    """The final model of a training run folder (``<run>/model.eqx`` + ``model.json``)."""
+    path = Path(run_dir) / "model.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: is {run_dir} a finished transformer training run?")
+    model = load_model(Path(run_dir) / "model")
+    if not isinstance(model, TransformerCVAE):
+        raise ValueError(f"{path} holds a {type(model).__name__}, not a TransformerCVAE")
+    return model
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# synthetic data for tests and benchmarks
+def synthetic_scene_samples(
+    seed: int,
+    n_scenes: int,
+    n_agents: int = 4,
+    history: int = 10,
+    horizon: int = 10,
+    n_present: int | None = None,
+    dt: float = DEFAULT_DT,
+) -> SceneSample:
+    """Constant-acceleration agents on parallel lanes, as a batched numpy ``SceneSample``.
+
+    Each agent keeps a random acceleration ``a`` (|a| <= 0.5 m/s^2) over history and future; ``u = u_des = a``,
+    ``desired.recent_accel = a``, yaw rate from ``a``. The first ``n_present`` slots (default all) are present.
+    """
+    rng = np.random.default_rng(seed)
+    n_present = n_agents if n_present is None else n_present
+    shape = (n_scenes, n_agents)
+    # One lane per slot, 6 m apart, all heading roughly +x: the CBF stays inactive, so ``u`` is reproducible by
+    # the filter with a large gamma.
+    lane = rng.permutation(np.arange(n_agents))[None, :] * 6.0 + rng.uniform(-0.5, 0.5, shape)
+    p_now = np.stack([rng.uniform(-20, 20, shape), lane], axis=-1)
+    p_now = p_now - p_now[:, :1]  # ego-centred frame
+    v_now = np.stack([rng.uniform(3.0, 6.0, shape), rng.uniform(-0.3, 0.3, shape)], axis=-1)
+    accel = rng.uniform(-0.5, 0.5, shape + (2,))
+    t_hist = (np.arange(history) - (history - 1)) * dt  # ..., -dt, 0
+    t_fut = np.arange(1, horizon + 1) * dt
+    pos_h = p_now[None] + v_now[None] * t_hist[:, None, None, None] + 0.5 * accel[None] * t_hist[:, None, None, None] ** 2
+    vel_h = v_now[None] + accel[None] * t_hist[:, None, None, None]
+    pos_f = p_now[None] + v_now[None] * t_fut[:, None, None, None] + 0.5 * accel[None] * t_fut[:, None, None, None] ** 2
+    psi = np.arctan2(vel_h[..., 1], vel_h[..., 0])
+    hist = np.concatenate([np.zeros(pos_h.shape[:-1] + (1,)), pos_h, vel_h, psi[..., None]], axis=-1)
+    hist = np.moveaxis(hist, 0, 1)  # (B, T, N, 6)
+    present = np.zeros(shape, bool)
+    present[:, :n_present] = True
+    hist_mask = np.broadcast_to(present[:, None, :], (n_scenes, history, n_agents)).copy()
+    hist = np.where(hist_mask[..., None], hist, 0.0)
+    states = np.concatenate([p_now, v_now], axis=-1)
+    speed_sq = np.maximum(np.sum(v_now**2, -1), 1e-6)
+    yaw_rate = (v_now[..., 0] * accel[..., 1] - v_now[..., 1] * accel[..., 0]) / speed_sq
+    f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
+    desired = DesiredContext(
+        desired_speed=f32(np.sqrt(speed_sq)),
+        heading=f32(np.arctan2(v_now[..., 1], v_now[..., 0])),
+        recent_accel=f32(accel),
+        yaw_rate=f32(yaw_rate),
+    )
+    zeros_n = np.zeros(shape, np.float32)
+    return SceneSample(
+        history=f32(hist),
+        history_mask=hist_mask,
+        states=f32(np.where(present[..., None], states, 0.0)),
+        present=present,
+        radii=np.full(shape, 1.0, np.float32),
+        u=f32(np.where(present[..., None], accel, 0.0)),
+        u_des=f32(np.where(present[..., None], accel, 0.0)),
+        desired=desired,
+        future=f32(np.moveaxis(pos_f, 0, 1)),
+        future_mask=np.broadcast_to(present[:, None, :], (n_scenes, horizon, n_agents)).copy(),
+        gamma_true=zeros_n,
+        gamma_known=np.zeros(shape, bool),
+        ego_origin=np.zeros((n_scenes, 2), np.float32),
+        ego_yaw=np.zeros((n_scenes,), np.float32),
+    )
