@@ -17,6 +17,7 @@ All methods work on one scene (a ``SceneSample`` without batch axis); ``jax.vmap
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, ClassVar
 
 import equinox as eqx
@@ -132,7 +133,7 @@ class MLPCVAE(eqx.Module):
         self.posterior = mlp(scene_size + 2 * n, latent_out, k_post)
         self.prior = mlp(scene_size, latent_out, k_prior)
         self.decoder = mlp(config.latent_dim + scene_size, decoder_out, k_dec)
-        self.log_sigma = jnp.full((n, 2), jnp.log(config.sigma))
+        self.log_sigma = jnp.full((n, 2), math.log(config.sigma), dtype=float)  # strong dtype: no jit retrace
         self.config = config
 
     @classmethod

@@ -16,7 +16,18 @@ from resp_env.filter import (
     responsibility_filter,
 )
 
+from resp_env.env import desired_controls, pad_scene, pairwise_clearance, reset, scene_of
+from resp_env.env import step as env_step
+from resp_env.env_types import ArrivalProcess, EnvParams, EnvState, RewardWeights, StepInfo
+from resp_env.gamma_sampler import GammaSampler
+from resp_env.observation import observation_size, observe
+from resp_env.rollout import Trajectory, default_policy, desired_control_policy, rollout, rollout_jit, sampled_gamma_policy
+
 __all__ = [
+    "desired_controls", "pad_scene", "pairwise_clearance", "reset", "scene_of", "env_step",
+    "ArrivalProcess", "EnvParams", "EnvState", "RewardWeights", "StepInfo", "GammaSampler",
+    "observation_size", "observe",
+    "Trajectory", "default_policy", "desired_control_policy", "rollout", "rollout_jit", "sampled_gamma_policy",
     "ACTIVATIONS", "apply_activation", "convexity_floor",
     "CBFParams", "PairRows", "dense_constraint_matrix", "pair_indices", "pair_rows",
     "DESIRED_POLICIES", "DesiredContext", "desired_control",

@@ -20,7 +20,9 @@ Reward: ``resp_env.rewards`` (progress along the route, minus filter deviation a
 arrival bonus). Infos per agent: ``u_des (2,)``, ``u_safe (2,)``, ``gamma``, ``slack``, ``min_distance`` (scene's
 smallest pairwise clearance, m), ``collision``, ``arrived``, ``active``, ``slot``, ``agent_id``.
 
-``reset(seed, options={"scene": Scene})`` starts from the given scene (replays, counterfactuals).
+``reset(seed, options={"scene": Scene})`` starts from the given scene (replays, counterfactuals);
+``options={"key": k}`` uses ``k`` as the episode key, so the episode replays environment b of
+``rollout(key, ...)`` when ``k = jax.random.split(key, n_envs)[b]`` and the agents act like the rollout's policy.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from resp_env.env import step as core_step
 from resp_env.env_types import EnvParams, EnvState
 from resp_env.observation import observation_size
 from resp_env.render import SceneRenderer, extent_of
-from resp_env.rollout import default_policy
+from resp_env.rollout import default_policy, step_key_stream
 from resp_env.types import Scene
 
 _reset_jit = jax.jit(core_reset, static_argnums=(1, 2))
@@ -120,6 +122,9 @@ class RespParallelEnv(ParallelEnv):
         elif self._key is None:
             self._key = jax.random.PRNGKey(np.random.SeedSequence().entropy % (2**31))
         self._key, k_reset = jax.random.split(self._key)
+        if (options or {}).get("key") is not None:
+            k_reset = jnp.asarray(options["key"])
+        self._step_stream = step_key_stream(k_reset)
         scene = (options or {}).get("scene")
         if scene is not None and not isinstance(scene, Scene):
             raise TypeError(f"options['scene'] must be a resp_env.types.Scene, got {type(scene).__name__}")
@@ -180,7 +185,7 @@ class RespParallelEnv(ParallelEnv):
             raise RuntimeError("call reset() before step()")
         if not self.agents:
             return {}, {}, {}, {}, {}
-        self._key, k_step = jax.random.split(self._key)
+        _, k_step = jax.random.split(jax.random.fold_in(self._step_stream, int(self.state.time)))
         was_present = np.asarray(self.state.present)
         self.state, obs, rewards, terminated, truncated, info = _step_jit(
             k_step, self.state, self._action_array(actions), self.params

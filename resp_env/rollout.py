@@ -78,6 +78,13 @@ class Trajectory(eqx.Module):
         return self.u_safe.shape[1]
 
 
+def step_key_stream(episode_key: jax.Array) -> jax.Array:
+    """Base of an episode's step keys: step t uses ``fold_in(step_key_stream(k), t)``, split into
+    ``(policy key, env key)``. Reset consumes the episode key itself. The PettingZoo wrapper follows the same
+    scheme, so an episode replays identically there (``reset(options={"key": k})``)."""
+    return jax.random.fold_in(episode_key, 1)
+
+
 def rollout(
     key: jax.Array,
     params: EnvParams,
@@ -88,7 +95,8 @@ def rollout(
 ) -> tuple[EnvState, Trajectory]:
     """Roll out ``n_envs`` independent episodes for ``n_steps``; returns ``(final_state, trajectory)``.
 
-    Environment b uses ``jax.random.split(key, n_envs)[b]``, so a given key always gives the same batch.
+    Environment b's episode key is ``jax.random.split(key, n_envs)[b]`` (see ``step_key_stream``), so a given
+    key always gives the same batch.
     ``policy=None`` uses ``default_policy(params)``. ``scenario`` may also be one ``Scene`` (shared by all).
     Jit with ``params``, ``scenario``, ``policy``, ``n_envs``, ``n_steps`` static (``rollout_jit``).
     """
@@ -97,8 +105,7 @@ def rollout(
     policy = default_policy(params) if policy is None else policy
     env_keys = jax.random.split(key, n_envs)
     state, obs = jax.vmap(lambda k: reset(k, params, scenario))(env_keys)
-    # Step keys come from a separate stream of each env key (reset consumes the key itself).
-    step_keys = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, 1), n_steps))(env_keys)
+    stream = jax.vmap(step_key_stream)(env_keys)
 
     def one_env_step(k, s, o):
         k_policy, k_step = jax.random.split(k)
@@ -107,8 +114,9 @@ def rollout(
 
     batched_step = jax.vmap(one_env_step)
 
-    def body(carry, keys_t):
+    def body(carry, t):
         s, o = carry
+        keys_t = jax.vmap(lambda k: jax.random.fold_in(k, t))(stream)
         record = (s.states, s.present, s.agent_id, s.radii, s.route)
         s_next, o_next, rewards, terminated, truncated, info = batched_step(keys_t, s, o)
         out = record + (
@@ -118,7 +126,7 @@ def rollout(
         )
         return (s_next, o_next), out
 
-    (final, _), out = jax.lax.scan(body, (state, obs), jnp.swapaxes(step_keys, 0, 1))
+    (final, _), out = jax.lax.scan(body, (state, obs), jnp.arange(n_steps))
     (states, present, agent_id, radii, route, u_des, u_safe, gamma, slack, min_distance, rewards, terminated,
      truncated, collided, arrived, acted, episode_done, final_states) = out
 

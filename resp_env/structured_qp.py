@@ -35,7 +35,7 @@ Near an active-set switch the clamped barrier weights make the gradient a smooth
 
 from __future__ import annotations
 
-from functools import partial
+from functools import lru_cache, partial
 from typing import NamedTuple
 
 import jax
@@ -75,8 +75,7 @@ class _Problem(NamedTuple):
 
 
 class _Factor(NamedTuple):
-    """Block Cholesky factor of K over 2x2 blocks (agents, then [eps, dummy]): for block column i,
-    ``diag[i] = (l00, l10, l11)`` (each ``(B,)``) and ``sub[i] (N - i, 2, 2, B)`` (block rows below i)."""
+    """Cholesky factor of K by columns: ``diag[j] (B,)`` and ``sub[j] (n - j - 1, B)`` (rows below j)."""
 
     diag: tuple
     sub: tuple
@@ -141,89 +140,81 @@ def _apply_at(prob: _Problem, t: jax.Array) -> jax.Array:
     return jnp.concatenate([u_part, e_part], axis=0)
 
 
-class _Blocks(NamedTuple):
-    """K = H + A' diag(w) A in 2x2 blocks: ``diag (N + 1, 2, 2, B)``, ``pair (P, 2, 2, B)`` (block (i, j) of
-    pair p is ``-pair[p]``), ``eps_col (N, 2, B)`` (the eps row of block (N, i))."""
+@lru_cache(maxsize=None)
+def _column_index(n_agents: int) -> tuple[np.ndarray, ...]:
+    """For each column j of K, the rows of ``_entry_table`` that hold ``K[j:, j]`` (static gather indices).
 
-    diag: jax.Array
-    pair: jax.Array
-    eps_col: jax.Array
+    Table rows: ``-w n_x n_x, -w n_x n_y, -w n_y n_y`` per pair (3P), the same three of every agent's diagonal
+    block (3N), the (eps, u) entries (2N), ``K[eps, eps]`` (1).
+    """
+    n_pairs = n_agents * (n_agents - 1) // 2
+    n_u = 2 * n_agents
+    diag0, eps0, ee = 3 * n_pairs, 3 * n_pairs + 3 * n_agents, 3 * n_pairs + 5 * n_agents
+    entry = np.zeros((n_u + 1, n_u + 1), np.int32)
+    sym = ((0, 1), (1, 2))  # component pair (a, b) -> which of xx, xy, yy
+    for i in range(n_agents):
+        for a in range(2):
+            for b in range(2):
+                entry[2 * i + a, 2 * i + b] = diag0 + 3 * i + sym[a][b]
+                for k in range(i + 1, n_agents):
+                    p = _pair_index(n_agents, i, k)
+                    entry[2 * k + a, 2 * i + b] = entry[2 * i + b, 2 * k + a] = 3 * p + sym[a][b]
+            entry[n_u, 2 * i + a] = entry[2 * i + a, n_u] = eps0 + 2 * i + a
+    entry[n_u, n_u] = ee
+    return tuple(entry[j:, j].copy() for j in range(n_u + 1))
 
 
-def _assemble(prob: _Problem, w: jax.Array) -> _Blocks:
-    """Reduced matrix in block form, built from the per-pair 2x2 blocks ``w_p n_p n_p'``."""
+def _entry_table(prob: _Problem, w: jax.Array) -> jax.Array:
+    """The distinct entries of ``K = H + A' diag(w) A`` as ``(3P + 5N + 1, B)`` (see ``_column_index``)."""
     n_agents, _ = _sizes(prob)
     w_pair, w_up, w_lo, w_eps = _split(prob, w)
-    wn = prob.normal * w_pair[:, None]  # (P, 2, B)
-    outer = wn[:, :, None] * prob.normal[:, None, :]  # (P, 2, 2, B)
-    eye2 = jnp.asarray(np.eye(2), prob.hd.dtype)[None, :, :, None]
-    box = (prob.hd[:-1] + w_up + w_lo).reshape(n_agents, 2, 1, -1)
-    agent_diag = _pair_scatter(outer, n_agents, 1.0) + eye2 * box
-    # Last block: [eps, dummy]; the dummy variable has unit weight and zero right-hand side, so it stays 0.
-    k_ee = prob.hd[-1] + jnp.sum(w_pair, axis=0) + w_eps[0]
-    one, zero = jnp.ones_like(k_ee), jnp.zeros_like(k_ee)
-    last = jnp.stack([jnp.stack([k_ee, zero]), jnp.stack([zero, one])])[None]
+    nx, ny = prob.normal[:, 0], prob.normal[:, 1]
+    wx, wy = w_pair * nx, w_pair * ny
+    outer = jnp.stack([wx * nx, wx * ny, wy * ny], axis=1)  # (P, 3, B)
+    box = (prob.hd[:-1] + w_up + w_lo).reshape(n_agents, 2, -1)
+    agent = _pair_scatter(outer, n_agents, 1.0)
+    agent = agent + jnp.stack([box[:, 0], jnp.zeros_like(box[:, 0]), box[:, 1]], axis=1)
     # Pair row a_p = -[n_p at i, -n_p at j, 1 at eps]: the (eps, u_i) entry is +w_p n_p, (eps, u_j) is -w_p n_p.
-    eps_col = _pair_scatter(wn, n_agents, -1.0)
-    return _Blocks(jnp.concatenate([agent_diag, last], axis=0), outer, eps_col)
+    eps_col = _pair_scatter(jnp.stack([wx, wy], axis=1), n_agents, -1.0)
+    k_ee = prob.hd[-1:] + jnp.sum(w_pair, axis=0, keepdims=True) + w_eps
+    batch = prob.hd.shape[-1]
+    return jnp.concatenate(
+        [-outer.reshape(-1, batch), agent.reshape(-1, batch), eps_col.reshape(-1, batch), k_ee], axis=0
+    )
 
 
-def _block_column(blocks: _Blocks, i: int, n_agents: int) -> jax.Array:
-    """Block column i of K on and below the diagonal: ``(N + 1 - i, 2, 2, B)``, [row block, row, col]."""
-    if i == n_agents:
-        return blocks.diag[n_agents:]
-    start = _pair_start(n_agents, i)
-    off = -blocks.pair[start : start + n_agents - 1 - i]
-    eps_row = blocks.eps_col[i][None, None]  # (1, 1, 2, B)
-    last = jnp.concatenate([eps_row, jnp.zeros_like(eps_row)], axis=1)
-    return jnp.concatenate([blocks.diag[i : i + 1], off, last], axis=0)
-
-
-def _cholesky(blocks: _Blocks, pivot_floor: jax.Array) -> _Factor:
-    """Left-looking block Cholesky over 2x2 blocks, unrolled; pivots floored at ``pivot_floor (n, B)``."""
-    n_agents = blocks.eps_col.shape[0]
-    floor = jnp.concatenate([pivot_floor, jnp.ones_like(pivot_floor[:1])], axis=0).reshape(n_agents + 1, 2, -1)
+def _cholesky(table: jax.Array, pivot_floor: jax.Array) -> _Factor:
+    """Left-looking Cholesky of K (given by its entry table), unrolled over columns and vectorised over the
+    batch; each pivot is floored at ``pivot_floor (n, B)``."""
+    n = pivot_floor.shape[0]
+    columns = _column_index((n - 1) // 2)
     diag, sub = [], []
-    for i in range(n_agents + 1):
-        col = _block_column(blocks, i, n_agents)
-        for c in range(i):
-            l_kc = sub[c][i - c - 1 :]  # (R, 2, 2, B)
-            l_ic = sub[c][i - c - 1]  # (2, 2, B)
-            col = col - jnp.sum(l_kc[:, :, None] * l_ic[None, None], axis=3)
-        l00 = jnp.sqrt(jnp.maximum(col[0, 0, 0], floor[i, 0]))
-        l10 = col[0, 1, 0] / l00
-        l11 = jnp.sqrt(jnp.maximum(col[0, 1, 1] - l10 * l10, floor[i, 1]))
-        diag.append((l00, l10, l11))
-        rest = col[1:]
-        x0 = rest[:, :, 0] / l00
-        x1 = (rest[:, :, 1] - l10 * x0) / l11
-        sub.append(jnp.stack([x0, x1], axis=2))
+    for j in range(n):
+        col = table[columns[j]]
+        for c in range(j):
+            col = col - sub[c][j - c - 1 :] * sub[c][j - c - 1]
+        pivot = jnp.sqrt(jnp.maximum(col[0], pivot_floor[j]))
+        diag.append(pivot)
+        sub.append(col[1:] / pivot)
     return _Factor(tuple(diag), tuple(sub))
 
 
 def _chol_solve(factor: _Factor, rhs: jax.Array) -> jax.Array:
-    """Solve ``K x = rhs`` with the block factor, ``rhs (n, B) -> (n, B)``."""
-    n_blocks = len(factor.diag)
-    rest = jnp.concatenate([rhs, jnp.zeros_like(rhs[:1])], axis=0).reshape(n_blocks, 2, -1)
+    """Solve ``L L' x = rhs`` for ``rhs (n, B)``."""
+    n = rhs.shape[0]
     ys = []
-    for i in range(n_blocks):
-        l00, l10, l11 = factor.diag[i]
-        y0 = rest[0, 0] / l00
-        y1 = (rest[0, 1] - l10 * y0) / l11
-        y = jnp.stack([y0, y1])
-        ys.append(y)
-        rest = rest[1:] - jnp.sum(factor.sub[i] * y[None, None], axis=2)
-    tail = None
-    for i in range(n_blocks - 1, -1, -1):
-        l00, l10, l11 = factor.diag[i]
-        y = ys[i]
-        if tail is not None:
-            y = y - jnp.sum(factor.sub[i] * tail[:, :, None], axis=(0, 1))
-        x1 = y[1] / l11
-        x0 = (y[0] - l10 * x1) / l00
-        x = jnp.stack([x0, x1])[None]
-        tail = x if tail is None else jnp.concatenate([x, tail], axis=0)
-    return tail.reshape(2 * n_blocks, -1)[:-1]
+    rest = rhs
+    for j in range(n):
+        y_j = rest[0] / factor.diag[j]
+        ys.append(y_j)
+        rest = rest[1:] - factor.sub[j] * y_j
+    xs = [None] * n
+    for j in range(n - 1, -1, -1):
+        acc = ys[j]
+        for k in range(j + 1, n):
+            acc = acc - factor.sub[j][k - j - 1] * xs[k]
+        xs[j] = acc / factor.diag[j]
+    return jnp.stack(xs, axis=0)
 
 
 def _max_step(v: jax.Array, dv: jax.Array) -> jax.Array:
@@ -241,7 +232,7 @@ def _initial_point(prob: _Problem) -> tuple[jax.Array, jax.Array, jax.Array]:
     """CVXOPT-style start: least squares with unit weights, then shift slacks and multipliers positive."""
     m = prob.c.shape[0]
     ones = jnp.ones((m,) + prob.c.shape[1:], prob.c.dtype)
-    factor = _cholesky(_assemble(prob, ones), prob.hd)
+    factor = _cholesky(_entry_table(prob, ones), prob.hd)
     x = _chol_solve(factor, -prob.f + _apply_at(prob, prob.c))
     z = _apply_a(prob, x) - prob.c
     s = -z
@@ -267,7 +258,7 @@ def _iterate(prob: _Problem, n_iterations: int) -> tuple[jax.Array, jax.Array, j
     def body(_, carry):
         x, s, z = carry
         w = _weights(s, z)
-        factor = _cholesky(_assemble(prob, w), prob.hd)
+        factor = _cholesky(_entry_table(prob, w), prob.hd)
         r_d = prob.hd * x + prob.f + _apply_at(prob, z)
         r_p = _apply_a(prob, x) + s - prob.c
         sz = s * z
@@ -299,7 +290,7 @@ def _solve_fwd(hd, f, normal, c, n_iterations):
     prob = _Problem(hd, f, normal, c)
     x, s, z = _iterate(prob, n_iterations)
     w = _weights(s, z)
-    factor = _cholesky(_assemble(prob, w), prob.hd)
+    factor = _cholesky(_entry_table(prob, w), prob.hd)
     return (x, z), _Residuals(prob, x, z, w, factor)
 
 

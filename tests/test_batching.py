@@ -1,5 +1,6 @@
 """Fixed-shape batches of SceneSample arrays: shapes, padding masks, drop_last, reproducible shuffling."""
 
+import equinox as eqx
 import jax
 import numpy as np
 import pytest
@@ -17,9 +18,8 @@ def samples(n=10, t=4, agents=3, horizon=5):
     sample = observe_scene(states, rng.normal(size=(n, t, agents)), mask, np.zeros((n, agents), int),
                            np.full((n, agents), 0.9), desired_policy="constant_velocity", horizon=horizon)
     # Tag each scene with its index (in gamma_true) to track it through batching.
-    return jax.tree_util.tree_map(np.asarray, sample).__class__(
-        **{**{k: getattr(sample, k) for k in sample.__dataclass_fields__},
-           "gamma_true": np.repeat(np.arange(n, dtype=np.float32)[:, None], agents, 1)})
+    tag = np.repeat(np.arange(n, dtype=np.float32)[:, None], agents, 1)
+    return eqx.tree_at(lambda s: s.gamma_true, sample, tag)
 
 
 def test_batches_have_fixed_shapes_and_pad_the_last_one():

@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 
-from resp_env.desired import DesiredContext, desired_control
+from resp_env.desired import desired_control
 from resp_env.features import ego_to_world, nearest_slots, observe_scene, rotate
 from training.data.cache import load_scene_set, read_metadata, save_scene_set
 from training.data.export import export_rollout, filtered_rollout
@@ -158,4 +158,8 @@ def test_nearest_slots_orders_by_distance_and_pads():
     pos = np.array([[0.0, 0.0], [5.0, 0.0], [1.0, 1.0], [-2.0, 0.0]])
     present = np.array([True, True, True, False])
     np.testing.assert_array_equal(nearest_slots(pos, present, 0, 3), [0, 2, 1])
-    np.testing.assert_array_equal(nearest_slots(pos, present, np.array([1, 2]), 5), [[1, 2, 0, -1, -1], [2, 0, 1, -1, -1]])
+    expect = [[1, 2, 0, -1, -1], [2, 0, 1, -1, -1]]
+    np.testing.assert_array_equal(nearest_slots(pos, present, np.array([1, 2]), 5), expect)
+    online = jax.jit(nearest_slots, static_argnums=3)(jax.numpy.asarray(pos), jax.numpy.asarray(present),
+                                                      jax.numpy.array([1, 2]), 5)
+    np.testing.assert_array_equal(online, expect)

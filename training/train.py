@@ -182,6 +182,9 @@ def train(
     if n < config.batch_size:
         raise ValueError(f"{n} training examples are fewer than one batch of {config.batch_size}")
     steps_per_epoch = n // config.batch_size
+    # Weakly typed leaves (arrays built from Python scalars) would come back strongly typed after one step and
+    # make the jitted step compile twice.
+    model = jax.tree.map(lambda x: jnp.array(x, dtype=x.dtype) if eqx.is_array(x) else x, model)
     optimizer = make_optimizer(config)
     opt_state = optimizer.init(eqx.filter(model, eqx.is_inexact_array))
     history: list[dict] = []

@@ -16,6 +16,7 @@ from typing import Callable, Sequence
 COMMAND_MODULES: list[str] = [
     "training.cli.highway",
     "training.cli.data",
+    "training.cli.transformer",
 ]
 
 

@@ -25,7 +25,7 @@ What is recorded, and what highway-env itself logs:
 
 - highway-env's ``Vehicle.velocity`` is ``speed * (cos psi, sin psi)``: it ignores the slip angle (its own TODO in
   ``kinematics.py``), while positions move with ``speed * (cos(psi + beta), sin(psi + beta))``,
-  ``beta = arctan(tan(steering) / 2)``; in the turns beta reaches ~15 deg. The files carry the *realised*
+  ``beta = arctan(tan(steering) / 2)``; in the turns beta reaches ~16 deg (p99). The files carry the *realised*
   velocity instead (with slip, from the steering that the step from this frame to the next applies), so that
   ``p[k+1] = p[k] + v[k] * 0.1`` holds exactly except at a collision, where highway-env adds an impact offset.
   This matches INTERACTION, whose velocities follow the positions; ``psi_rad`` is the body heading (wrapped to
@@ -35,6 +35,8 @@ What is recorded, and what highway-env itself logs:
   to a stop with 1 s time constant) in ``clip_actions``. Neither goes into the files (the layout has no
   acceleration column): the real-data pipeline differentiates the recorded velocities, which include the
   centripetal part and the change of slip.
+- Speeds are not clipped at 0: a stopped IDM vehicle closer than its desired gap creeps backwards (to ~-2 m/s;
+  ~6 % of rows). The files keep it as simulated.
 - highway-env's world frame is a screen frame (its rendering draws y downwards, and traffic keeps right on screen),
   i.e. left-hand traffic in a y-up frame. The files negate y, vy and psi, a mirror image that makes the traffic
   right-hand in a y-up frame like the INTERACTION recordings; the dynamics are unchanged by the reflection.
@@ -45,8 +47,8 @@ What is recorded, and what highway-env itself logs:
 Incidents (see ``detect_crashes``, ``detect_gridlocks``, ``incident_windows``):
 
 - A crash is the frame at which highway-env's ``crashed`` flag (its polygon collision test) turns on for a
-  vehicle; vehicles whose flag turns on in the same frame, or that hit an already crashed vehicle, form one crash.
-  Crashed vehicles brake to a stop and stay on the road (highway-env never removes them).
+  vehicle; each such vehicle is linked to the nearest other crashed vehicle at that frame (its partner, or the
+  wreck it hit), and each linked group is one crash. Crashed vehicles brake to a stop and stay on the road (highway-env never removes them).
 - A gridlock is a run of at least ``gridlock_s`` (5 s) during which the intersection core (vehicles within
   ``gridlock_radius_m`` = 20 m of the centre: the conflict zone plus the first queued vehicle of each approach)
   is occupied and every vehicle in it moves slower than ``gridlock_speed_mps`` (0.5 m/s), i.e. nothing crosses.
@@ -56,6 +58,8 @@ Incidents (see ``detect_crashes``, ``detect_gridlocks``, ``incident_windows``):
   future length, so with ``drop_incidents`` every frame kept has no incident frame in its 3 s history or 3 s
   future. Dropping removes all rows of a window (every vehicle); frame ids are kept, so tracks that span a
   window have a gap, which the reader's gap policy treats as unobserved steps.
+
+Figures of a recording and the commands: ``docs/highway.md``.
 """
 
 from __future__ import annotations

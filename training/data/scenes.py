@@ -267,6 +267,10 @@ def build_scene_set(
         skipped["isolated_frame"] = n_isolated
         examples["isolated_frame"] = [f"{table.files[table.row_source[r]]}:{table.line[r]}"
                                       for r in np.flatnonzero(~has_control)[:10]]
+    rows_read = summary.rows_read
+    row_skips = sum(count for reason, count in skipped.items() if reason != "blank_line")  # blank lines hold no row
+    if rows_read != int(has_control.sum()) + row_skips:
+        raise RuntimeError(f"row accounting broken: read {rows_read}, used {int(has_control.sum())}, skipped {skipped}")
     table = select_rows(table, has_control)
     controls = controls[has_control]
     radius = agent_radius(table, config)
@@ -289,6 +293,7 @@ def build_scene_set(
         "skipped_examples": examples,
         "skipped_scenes": {"split_boundary": int((~kept).sum())},
         "rows_used": int(table.n_rows),
+        "rows_read": int(rows_read),
         "scenes": counts | {"total": int(kept.sum())},
         "dt": DT,
     }

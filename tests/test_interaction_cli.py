@@ -1,0 +1,46 @@
+"""`resp data interaction` and `resp data stats` end to end on an exported fixture."""
+
+import json
+
+import numpy as np
+
+from training.cli import main
+from training.data.cache import read_metadata
+from training.data.export import export_rollout
+
+
+def test_cli_builds_a_cache_and_plots_its_stats(tmp_path, capsys):
+    n_steps = 70
+    t = np.arange(n_steps)[:, None]
+    states = np.zeros((n_steps, 3, 4))
+    states[..., 2] = np.array([4.0, -3.0, 1.0]) + 0.05 * t  # gently accelerating along x, 6 m apart in y
+    states[..., 0] = np.cumsum(states[..., 2], axis=0) * 0.1
+    states[..., 1] = np.array([0.0, 6.0, 12.0])
+    present = np.ones((n_steps, 3), bool)
+    present[:3, 1] = False
+    present[5, 2] = False
+    export_rollout(tmp_path / "data", "s", states, present, [1, 2, 3], np.full(3, 4.5), np.full(3, 1.8),
+                   np.array([0, 0, 1]))
+    out = tmp_path / "cache.npz"
+    code = main(["data", "interaction", "--root", str(tmp_path / "data"), "--scenario", "s", "--out", str(out),
+                 "--desired", "constant_acceleration", "--history", "5", "--horizon", "5", "--block-frames", "12"])
+    assert code == 0
+    text = capsys.readouterr().out
+    meta = read_metadata(out)
+    assert meta["desired"]["policy"] == "constant_acceleration" and meta["config"]["history"] == 5
+    assert meta["rows_read"] == present.sum() and meta["read"]["gaps"] == 1
+    assert f"scenes: {meta['scenes']['total']} (train {meta['split']['n_train']}" in text
+    assert main(["data", "stats", str(out), "--plots", str(tmp_path / "plots")]) == 0
+    names = sorted(p.name for p in (tmp_path / "plots").iterdir())
+    assert names == ["acceleration.png", "agents_per_frame.png", "speed.png", "stats.json"]
+    stats = json.loads((tmp_path / "plots" / "stats.json").read_text())
+    assert abs(stats["accel_longitudinal"]["p50"] - 0.5) < 1e-3  # dv = 0.05 per 0.1 s
+
+
+def test_cli_reports_bad_input_without_traceback(tmp_path, capsys):
+    bad = tmp_path / "recorded_trackfiles" / "s" / "vehicle_tracks_000.csv"
+    bad.parent.mkdir(parents=True)
+    bad.write_text("track_id,frame_id,timestamp_ms,x,y,vx,vy,psi_rad,length\n")
+    assert main(["data", "interaction", "--root", str(tmp_path), "--scenario", "s", "--out", str(tmp_path / "c.npz")]) == 2
+    assert "vehicle_tracks_000.csv:1: missing column(s) width" in capsys.readouterr().err
+    assert not (tmp_path / "c.npz").exists()

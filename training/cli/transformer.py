@@ -1,0 +1,76 @@
+"""``resp train transformer`` and ``resp eval transformer``: the sequence responsibility CVAE (Table I)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from resp_env.activations import ACTIVATIONS
+from resp_env.desired import DESIRED_POLICIES
+
+
+def register(cli) -> None:
+    p = cli.command("train", "transformer", "Train the transformer responsibility CVAE on a scene cache.")
+    p.add_argument("--data", required=True, help="scene cache (.npz from `resp data interaction`)")
+    p.add_argument("--activation", default="tanh", choices=ACTIVATIONS, help="gamma output activation")
+    p.add_argument("--desired", default=None, choices=DESIRED_POLICIES, help="desired policy (default: the cache's)")
+    p.add_argument("--direct-u", action="store_true", help="baseline: predict u directly (no filter)")
+    p.add_argument("--quick", action="store_true", help="small CPU configuration (minutes)")
+    p.add_argument("--epochs", type=int, default=None, help="override the configuration's epochs")
+    p.add_argument("--max-steps", type=int, default=None, help="cap on optimisation steps (0: none)")
+    p.add_argument("--max-scenes", type=int, default=0, help="train on a random subset of this many scenes (0: all)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="run folder to write")
+    p.set_defaults(func=_train)
+
+    p = cli.command("eval", "transformer", "Roll out transformer runs and the baselines on the test split (Table I).")
+    p.add_argument("--run", required=True, help="a run folder, or a folder of run folders")
+    p.add_argument("--data", required=True, help="scene cache (.npz)")
+    p.add_argument("--table", action="store_true", help="write results.csv and results.md (Table I)")
+    p.add_argument("--samples", type=int, default=8, help="z samples K per scene")
+    p.add_argument("--max-scenes", type=int, default=0, help="evaluate a random subset of test scenes (0: all)")
+    p.add_argument("--no-baselines", action="store_true", help="skip the u_des and kinematic baselines")
+    p.add_argument("--plot", action="store_true", help="also draw the gamma-density figure for one test scene")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=_eval)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from agents.transformer_cvae import TransformerCVAEConfig
+    from training.eval_transformer import load_split
+    from training.train import describe
+    from training.train_transformer import train_transformer
+    from training.data.cache import read_metadata
+
+    metadata = read_metadata(args.data)
+    desired = args.desired or metadata.get("config", {}).get("desired_policy", "linear_feedback")
+    overrides = dict(activation=args.activation, desired=desired, direct_u=args.direct_u, seed=args.seed)
+    if args.epochs is not None:
+        overrides["epochs"] = args.epochs
+    if args.max_steps is not None:
+        overrides["max_steps"] = args.max_steps
+    config = TransformerCVAEConfig.quick(**overrides) if args.quick else TransformerCVAEConfig(**overrides)
+    samples, settings = load_split(args.data, "train", desired, args.max_scenes, args.seed)
+    result = train_transformer(
+        config, samples, args.out,
+        run_info={"data": str(Path(args.data).resolve()), "data_settings": settings, "quick": args.quick},
+    )
+    print(describe(result))
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from training.eval_transformer import evaluate, find_runs, markdown_table
+
+    if not args.table:
+        raise ValueError("nothing to do: pass --table to write results.csv / results.md")
+    runs = find_runs(args.run)
+    rows = evaluate(runs, args.data, args.out, args.samples, args.max_scenes, args.seed, not args.no_baselines)
+    print(markdown_table(rows))
+    if args.plot:
+        from training.plots_transformer import plot_first_run
+
+        print(json.dumps({"figure": str(plot_first_run(runs[0], args.data, args.out, args.seed))}))
+    return 0

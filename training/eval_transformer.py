@@ -1,0 +1,209 @@
+"""Trajectory evaluation of transformer CVAE runs and the baselines (the paper's Table I, at 1 s and 3 s).
+
+For every test scene: K autoregressive rollouts of each trained model (``training.rollout``), the "following
+u_des" rollout for each desired policy, and the kinematic extrapolations (``training.baselines``); metrics from
+``training.metrics``. Output: ``results.csv`` with columns exactly
+
+    method, activation, desired, horizon_s, ade, ade_se, miss_rate, miss_rate_se, collision_rate, k
+
+(rates are fractions in [0, 1]; ``k = 1`` rows are the metric of one draw averaged over the K draws, ``k = K``
+rows are best-of-K; empty ``activation`` / ``desired`` where not applicable), ``results.md`` (a table like
+Table I) and ``eval.json`` (settings, seeds, scene counts).
+
+Data: ``load_split`` reads a scene cache (``training.data.cache``) split and, when a run uses a desired policy
+other than the cache's, recomputes ``u_des`` from the stored desired context (``resp_env.desired``).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from agents.transformer_cvae import TransformerCVAE
+from resp_env.desired import DESIRED_POLICIES, desired_control
+from resp_env.sample import SceneSample
+from training.baselines import KINEMATIC_BASELINES, kinematic_prediction
+from training.metrics import trajectory_metrics
+from training.rollout import RolloutConfig, follow_desired, model_policy, rollout_batch
+from training.run_folder import atomic_write_bytes, write_json
+
+CSV_COLUMNS = ("method", "activation", "desired", "horizon_s", "ade", "ade_se", "miss_rate", "miss_rate_se", "collision_rate", "k")
+HORIZONS_S = (1.0, 3.0)
+
+
+def cache_settings(metadata: dict) -> dict:
+    """Desired policy, gain, recent-window and desired-speed mode the cache was built with."""
+    config = metadata.get("config", {})
+    return {
+        "desired": config.get("desired_policy", "linear_feedback"),
+        "desired_gain": float(config.get("desired_gain", 0.5)),
+        "recent_window": int(config.get("recent_window", 3)),
+        "desired_speed": config.get("desired_speed"),
+    }
+
+
+def with_desired(samples: SceneSample, desired: str, gain: float) -> SceneSample:
+    """The same samples with ``u_des`` recomputed for the desired policy ``desired`` (NumPy arrays)."""
+    u_des = np.asarray(desired_control(desired, jnp.asarray(samples.states), jax.tree_util.tree_map(jnp.asarray, samples.desired), gain))
+    u_des = np.where(np.asarray(samples.present)[..., None], u_des, 0.0).astype(samples.u_des.dtype)
+    return eqx_replace(samples, u_des=u_des)
+
+
+def eqx_replace(samples: SceneSample, **fields) -> SceneSample:
+    """A copy of ``samples`` with the named fields replaced."""
+    return eqx.tree_at(lambda s: tuple(getattr(s, k) for k in fields), samples, tuple(fields.values()))
+
+
+def load_split(
+    cache: str | Path, split: str, desired: str | None = None, max_scenes: int = 0, seed: int = 0
+) -> tuple[SceneSample, dict]:
+    """Scenes of ``split`` (``"train"``/``"test"``) from a cache, optionally a random subset of ``max_scenes``,
+    with ``u_des`` for ``desired`` (default: the cache's). Returns ``(samples, settings)``."""
+    from training.data.cache import load_scene_set
+
+    cache = Path(cache)
+    if not cache.exists():
+        raise FileNotFoundError(f"scene cache {cache} not found (build one with `resp data interaction`)")
+    scene_set = load_scene_set(cache)
+    settings = cache_settings(scene_set.metadata)
+    indices = scene_set.indices(split)
+    if indices.size == 0:
+        raise ValueError(f"{cache} has no {split} scenes")
+    if max_scenes and indices.size > max_scenes:
+        indices = np.sort(np.random.default_rng(seed).choice(indices, max_scenes, replace=False))
+    samples = scene_set.samples(indices=indices)
+    if desired is not None and desired != settings["desired"]:
+        samples = with_desired(samples, desired, settings["desired_gain"])
+    settings = dict(settings, split=split, n_scenes=int(indices.size), scene_indices_seed=seed)
+    return samples, settings
+
+
+def rollout_config(settings: dict, desired: str) -> RolloutConfig:
+    return RolloutConfig(desired=desired, desired_gain=settings["desired_gain"], recent_window=settings["recent_window"])
+
+
+def _rows_for(method: str, activation: str, desired: str, pred: np.ndarray, samples: SceneSample) -> list[dict]:
+    rows = []
+    k_total = pred.shape[1]
+    for horizon_s in HORIZONS_S:
+        steps = int(round(horizon_s / 0.1))
+        reductions = ("mean", "best") if k_total > 1 else ("mean",)
+        for reduction in reductions:
+            m = trajectory_metrics(
+                pred, samples.future, samples.future_mask, samples.present, samples.radii, samples.states[..., :2],
+                steps, reduction,
+            )
+            rows.append(dict(method=method, activation=activation, desired=desired, horizon_s=horizon_s, ade=m.ade,
+                             ade_se=m.ade_se, miss_rate=m.miss_rate, miss_rate_se=m.miss_rate_se,
+                             collision_rate=m.collision_rate, k=m.k))
+    return rows
+
+
+def find_runs(run: str | Path) -> list[Path]:
+    """``run`` itself if it holds ``model.json``, else its subfolders that do (sorted)."""
+    run = Path(run)
+    if (run / "model.json").exists():
+        return [run]
+    runs = sorted(p for p in run.iterdir() if (p / "model.json").exists()) if run.is_dir() else []
+    if not runs:
+        raise FileNotFoundError(f"no trained transformer run (model.json) in {run} or its subfolders")
+    return runs
+
+
+def evaluate(
+    runs: list[Path],
+    cache: str | Path,
+    out: str | Path,
+    n_samples: int = 8,
+    max_scenes: int = 0,
+    seed: int = 0,
+    baselines: bool = True,
+    progress: bool = True,
+) -> list[dict]:
+    """Evaluate models and baselines on the cache's test split; write ``results.csv``, ``results.md``, ``eval.json``."""
+    from training.train_transformer import load_transformer
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    horizon = int(round(max(HORIZONS_S) / 0.1))
+    base_samples, settings = load_split(cache, "test", None, max_scenes, seed)
+    rows: list[dict] = []
+    timings: dict[str, float] = {}
+    for run in runs:
+        model: TransformerCVAE = load_transformer(run)
+        c = model.config
+        samples = base_samples if c.desired == settings["desired"] else with_desired(base_samples, c.desired, settings["desired_gain"])
+        started = time.perf_counter()
+        pred, _ = rollout_batch(
+            model_policy(model), samples, jax.random.PRNGKey(seed), horizon, n_samples,
+            rollout_config(settings, c.desired), progress=progress,
+        )
+        timings[str(run)] = time.perf_counter() - started
+        method = "direct_u" if c.direct_u else "responsibility"
+        rows += _rows_for(method, "" if c.direct_u else c.activation, c.desired, pred, samples)
+    if baselines:
+        for desired in DESIRED_POLICIES:
+            samples = base_samples if desired == settings["desired"] else with_desired(base_samples, desired, settings["desired_gain"])
+            pred = follow_desired(samples, horizon, rollout_config(settings, desired))
+            rows += _rows_for("u_des", "", desired, pred, samples)
+        for name in KINEMATIC_BASELINES:
+            rows += _rows_for(name, "", "", kinematic_prediction(name, base_samples, horizon), base_samples)
+    write_results(rows, out)
+    write_json(out / "eval.json", {
+        "runs": [str(r) for r in runs], "cache": str(cache), "n_samples": n_samples, "max_scenes": max_scenes,
+        "seed": seed, "settings": settings, "rollout_seconds": timings,
+        "miss_definition": "max displacement over the horizon > 1 m (the paper's; not INTERPRET's)",
+    })
+    return rows
+
+
+def write_results(rows: list[dict], out: Path) -> None:
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=CSV_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: (f"{row[k]:.6g}" if isinstance(row[k], float) else row[k]) for k in CSV_COLUMNS})
+    atomic_write_bytes(out / "results.csv", buffer.getvalue().encode())
+    atomic_write_bytes(out / "results.md", markdown_table(rows).encode())
+
+
+def _label(row: dict) -> str:
+    if row["method"] == "responsibility":
+        return f"responsibility, {row['activation']} (u_des: {row['desired']})"
+    if row["method"] == "direct_u":
+        return "Direct u prediction"
+    if row["method"] == "u_des":
+        return f"Following u_des ({row['desired']})"
+    return row["method"].replace("_", " ")
+
+
+def markdown_table(rows: list[dict]) -> str:
+    """One table per horizon: method, ADE (m) +- SE, miss rate (%) +- SE, collision rate (%), k."""
+    lines = []
+    for horizon_s in sorted({r["horizon_s"] for r in rows}):
+        lines += [f"### Horizon {horizon_s:g} s", "",
+                  "| Method | k | ADE (m) | Miss rate (%) | Collision rate (%) |", "|---|---|---|---|---|"]
+        for r in (r for r in rows if r["horizon_s"] == horizon_s):
+            lines.append(
+                f"| {_label(r)} | {r['k']} | {r['ade']:.3f} ± {r['ade_se']:.2e} | "
+                f"{100 * r['miss_rate']:.2f} ± {100 * r['miss_rate_se']:.2f} | {100 * r['collision_rate']:.2f} |"
+            )
+        lines.append("")
+    lines.append("k = 1: one draw, averaged over the K draws; k = K: best-of-K. Miss: max displacement > 1 m "
+                 "(the paper's definition, not INTERPRET's).")
+    return "\n".join(lines) + "\n"
+
+
+def read_results(path: str | Path) -> list[dict]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+__all__ = ["CSV_COLUMNS", "evaluate", "find_runs", "load_split", "markdown_table", "read_results", "with_desired"]
