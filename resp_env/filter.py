@@ -44,7 +44,7 @@ class FilterParams(eqx.Module):
     gamma_margin: float = eqx.field(static=True, default=1e-2)
     u_max: float = eqx.field(static=True, default=5.0)
     cbf: CBFParams = eqx.field(static=True, default=CBFParams())
-    solver: str = eqx.field(static=True, default="qpax")
+    solver: str = eqx.field(static=True, default="structured")
     iterations: int | None = eqx.field(static=True, default=None)
     tol: float = eqx.field(static=True, default=1e-3)
 
@@ -197,6 +197,36 @@ def solve(qp: FilterQP, params: FilterParams) -> tuple[Array, Array, Array]:
     raise ValueError(f"unknown filter solver {params.solver!r}; choose one of {', '.join(SOLVERS)}")
 
 
+def _result(
+    qp: FilterQP, clamped: Array, x: Array, duals: Array, iters: Array, present: Array, params: FilterParams
+) -> FilterResult:
+    """Controls, slack and diagnostics of one solved scene."""
+    from resp_env.structured_qp import structured_kkt_residual
+
+    n_agents = present.shape[0]
+    u = x[: 2 * n_agents].reshape(n_agents, 2)
+    u = jnp.where(present[:, None], u, 0.0)
+    slack = x[-1]
+    rows = qp.rows
+    x_ng = jax.lax.stop_gradient(x)
+    u_ng = x_ng[: 2 * n_agents].reshape(n_agents, 2)
+    ii, jj = pair_indices(n_agents)
+    constraint = jnp.sum(rows.normal * (u_ng[ii] - u_ng[jj]), -1) + rows.h
+    active = rows.present & (constraint + x_ng[-1] <= 1e-3)
+    residual = structured_kkt_residual(jax.lax.stop_gradient(qp), x_ng, jax.lax.stop_gradient(duals))
+    big = jnp.asarray(NO_PAIR_VALUE, x.dtype)
+    diagnostics = FilterDiagnostics(
+        iterations=jnp.asarray(iters, jnp.int32),
+        converged=residual <= params.tol,
+        kkt_residual=residual,
+        active_pairs=active,
+        min_b=jnp.min(jnp.where(rows.present, rows.b, big), initial=NO_PAIR_VALUE),
+        min_distance=jnp.min(jnp.where(rows.present, rows.distance, big), initial=NO_PAIR_VALUE),
+        gamma_clamped=clamped,
+    )
+    return FilterResult(u=u, slack=slack, diagnostics=diagnostics)
+
+
 def responsibility_filter(
     u_des: Float[Array, "N 2"],
     states: Float[Array, "N 4"],
@@ -211,33 +241,36 @@ def responsibility_filter(
 
     Shapes: ``u_des (N, 2)``, ``states (N, 4)`` rows ``[px, py, vx, vy]``, ``gamma (N,)``, ``present (N,)``,
     ``radii (N,)`` (disc radius per agent, m), optional per-agent boxes ``lower, upper (N, 2)``.
-    For a batch of scenes use ``jax.vmap`` (or ``batched_filter``).
+    For a batch of scenes use ``batched_filter`` (faster than ``jax.vmap`` of this function with the structured
+    solver) or ``jax.vmap``.
     """
     qp, clamped = build_qp(u_des, states, gamma, present, radii, params, lower, upper)
     x, duals, iters = solve(qp, params)
-    n_agents = states.shape[0]
-    u = x[: 2 * n_agents].reshape(n_agents, 2)
-    u = jnp.where(present[:, None], u, 0.0)
-    slack = x[-1]
-    rows = qp.rows
-    x_ng = jax.lax.stop_gradient(x)
-    u_ng = x_ng[: 2 * n_agents].reshape(n_agents, 2)
-    ii, jj = pair_indices(n_agents)
-    constraint = jnp.sum(rows.normal * (u_ng[ii] - u_ng[jj]), -1) + rows.h
-    active = rows.present & (constraint + x_ng[-1] <= 1e-3)
-    residual = kkt_residual(jax.lax.stop_gradient(qp), x_ng, jax.lax.stop_gradient(duals))
-    big = jnp.asarray(NO_PAIR_VALUE, states.dtype)
-    diagnostics = FilterDiagnostics(
-        iterations=jnp.asarray(iters, jnp.int32),
-        converged=residual <= params.tol,
-        kkt_residual=residual,
-        active_pairs=active,
-        min_b=jnp.min(jnp.where(rows.present, rows.b, big), initial=NO_PAIR_VALUE),
-        min_distance=jnp.min(jnp.where(rows.present, rows.distance, big), initial=NO_PAIR_VALUE),
-        gamma_clamped=clamped,
-    )
-    return FilterResult(u=u, slack=slack, diagnostics=diagnostics)
+    return _result(qp, clamped, x, duals, iters, present, params)
 
 
-batched_filter = jax.vmap(responsibility_filter, in_axes=(0, 0, 0, 0, 0, None, 0, 0))
-"""``responsibility_filter`` over a leading batch axis of scenes (bounds batched too; pass arrays, not None)."""
+def batched_filter(
+    u_des: Float[Array, "B N 2"],
+    states: Float[Array, "B N 4"],
+    gamma: Float[Array, "B N"],
+    present: Bool[Array, "B N"],
+    radii: Float[Array, "B N"],
+    params: FilterParams = FilterParams(),
+    lower: Float[Array, "B N 2"] | None = None,
+    upper: Float[Array, "B N 2"] | None = None,
+) -> FilterResult:
+    """``responsibility_filter`` over a leading batch axis of scenes (every output gains a leading ``B``).
+
+    With the structured solver the whole batch is solved by one batch-last interior point
+    (``structured_qp.solve_structured_batch``) instead of a vmap; with ``solver="qpax"`` it is a vmap.
+    """
+    if params.solver != "structured":
+        return jax.vmap(responsibility_filter, in_axes=(0, 0, 0, 0, 0, None, 0, 0))(
+            u_des, states, gamma, present, radii, params, lower, upper
+        )
+    from resp_env.structured_qp import solve_structured_batch
+
+    build = lambda u, s, g, p, r, lo, up: build_qp(u, s, g, p, r, params, lo, up)  # noqa: E731
+    qp, clamped = jax.vmap(build)(u_des, states, gamma, present, radii, lower, upper)
+    x, duals, iters = solve_structured_batch(qp, params)
+    return jax.vmap(lambda q, c, xx, d, p: _result(q, c, xx, d, iters, p, params))(qp, clamped, x, duals, present)

@@ -229,31 +229,19 @@ def _weights(s: jax.Array, z: jax.Array) -> jax.Array:
 
 
 def _initial_point(prob: _Problem) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """CVXOPT-style start: least squares with unit weights, then shift slacks and multipliers positive."""
-    m = prob.c.shape[0]
-    ones = jnp.ones((m,) + prob.c.shape[1:], prob.c.dtype)
-    factor = _cholesky(_entry_table(prob, ones), prob.hd)
-    x = _chol_solve(factor, -prob.f + _apply_at(prob, prob.c))
-    z = _apply_a(prob, x) - prob.c
-    s = -z
-    shift_s = -jnp.min(s, axis=0)
-    s = jnp.where(shift_s < 0, s, s + 1.0 + shift_s)
-    shift_z = -jnp.min(z, axis=0)
-    z = jnp.where(shift_z < 0, z, z + 1.0 + shift_z)
+    """Start at the unconstrained optimum clipped into the box (eps = 0), slacks ``max(c - A x, 1)``, unit
+    multipliers: no factorisation needed, and the infeasible-start Newton steps absorb the rest."""
+    _, up, lo, _ = _split(prob, prob.c)
+    u0 = jnp.clip(-prob.f[:-1] / prob.hd[:-1], -lo, up)
+    x = jnp.concatenate([u0, jnp.zeros_like(u0[:1])], axis=0)
+    s = jnp.maximum(prob.c - _apply_a(prob, x), 1.0)
+    z = jnp.ones_like(s)
     return x, s, z
 
 
 def _iterate(prob: _Problem, n_iterations: int) -> tuple[jax.Array, jax.Array, jax.Array]:
     tiny = _TINY[np.dtype(prob.hd.dtype)]
     m = prob.c.shape[0]
-
-    def newton(factor, w, s, r_d, r_p, r_c):
-        rhs = -r_d - _apply_at(prob, w * r_p - r_c / s)
-        dx = _chol_solve(factor, rhs)
-        a_dx = _apply_a(prob, dx)
-        ds = -r_p - a_dx
-        dz = w * (a_dx + r_p) - r_c / s
-        return dx, ds, dz
 
     def body(_, carry):
         x, s, z = carry
@@ -263,15 +251,26 @@ def _iterate(prob: _Problem, n_iterations: int) -> tuple[jax.Array, jax.Array, j
         r_p = _apply_a(prob, x) + s - prob.c
         sz = s * z
         mu = jnp.sum(sz, axis=0) / m
-        # Predictor (affine scaling) direction.
-        dx_a, ds_a, dz_a = newton(factor, w, s, r_d, r_p, sz)
-        alpha_a = jnp.minimum(_max_step(s, ds_a), _max_step(z, dz_a))
-        mu_a = jnp.sum((s + alpha_a * ds_a) * (z + alpha_a * dz_a), axis=0) / m
-        sigma = jnp.clip(mu_a / jnp.maximum(mu, tiny), 0.0, 1.0) ** 3
-        # Corrector with centring.
-        r_c = sz + ds_a * dz_a - sigma * mu
-        dx, ds, dz = newton(factor, w, s, r_d, r_p, r_c)
-        alpha = _STEP_FRACTION * jnp.minimum(_max_step(s, ds), _max_step(z, dz))
+
+        def newton(_, state):
+            # Pass 0 is the predictor (affine scaling, the carried ds, dz and sigma are 0); pass 1 the corrector
+            # with centring sigma * mu and the second-order term of the predictor. One traced copy of the solve.
+            _, _, ds_prev, dz_prev, sigma = state
+            r_c = sz + ds_prev * dz_prev - sigma * mu
+            rhs = -r_d - _apply_at(prob, w * r_p - r_c / s)
+            dx = _chol_solve(factor, rhs)
+            a_dx = _apply_a(prob, dx)
+            ds = -r_p - a_dx
+            dz = w * (a_dx + r_p) - r_c / s
+            alpha = jnp.minimum(_max_step(s, ds), _max_step(z, dz))
+            mu_a = jnp.sum((s + alpha * ds) * (z + alpha * dz), axis=0) / m
+            sigma = jnp.clip(mu_a / jnp.maximum(mu, tiny), 0.0, 1.0) ** 3
+            return dx, alpha, ds, dz, sigma
+
+        zeros_m = jnp.zeros_like(s)
+        init = (jnp.zeros_like(x), jnp.zeros_like(mu), zeros_m, zeros_m, jnp.zeros_like(mu))
+        dx, alpha, ds, dz, _ = jax.lax.fori_loop(0, 2, newton, init)
+        alpha = _STEP_FRACTION * alpha
         x = x + alpha * dx
         s = jnp.maximum(s + alpha * ds, tiny)
         z = jnp.maximum(z + alpha * dz, tiny)

@@ -124,7 +124,8 @@ def intersection_scene(key: jax.Array, config: IntersectionConfig = Intersection
     arms = jnp.arange(n0) % N_ARMS
     queue = jnp.arange(n0) // N_ARMS
     lo, hi = config.initial_distance
-    distance = jax.random.uniform(k_d, (n0,), minval=lo, maxval=hi) + queue * config.spawn_clearance
+    # Queued agents sit exactly spawn_clearance behind the first agent of their arm (slot = arm for the first four).
+    distance = jax.random.uniform(k_d, (n0,), minval=lo, maxval=hi)[arms] + queue * config.spawn_clearance
     initial = _agents_on_arms(k_agents, config, arms, distance)
     extra = config.max_agents - n0
     w = initial.route.shape[1]

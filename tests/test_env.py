@@ -33,7 +33,7 @@ def intersection_rollout():
 
 
 def test_reset_shapes_and_observation_layout():
-    state, obs = reset(jax.random.PRNGKey(1), INTERSECTION_PARAMS, INTERSECTION)
+    state, obs = jax.jit(reset, static_argnums=(1, 2))(jax.random.PRNGKey(1), INTERSECTION_PARAMS, INTERSECTION)
     n = INTERSECTION_PARAMS.max_agents
     assert obs.shape == (n, observation_size(INTERSECTION_PARAMS)) == (n, OBS_OWN + OBS_NEIGHBOUR * 4)
     assert obs.dtype == jnp.float32
@@ -133,7 +133,7 @@ def test_intersection_arrivals_reuse_slots_with_fresh_ids(intersection_rollout):
 
 def test_periodic_arrivals_and_spawn_clearance():
     scenario = make_scenario("intersection", max_agents=8, n_initial=0, arrival_process="periodic", arrival_period=2.0)
-    params = scenario.default_params(horizon=30)
+    params = scenario.default_params(horizon=30, use_filter=False)  # arrivals only: spare the filter's compile
     state, _ = reset(jax.random.PRNGKey(0), params, scenario)
     assert not np.asarray(state.present).any()
     spawned_at = []
@@ -151,15 +151,19 @@ def test_periodic_arrivals_and_spawn_clearance():
 
 
 def test_step_jit_vmap_and_control_mode_matches_responsibility_mode():
+    # Filter off to keep compile time low: this checks the action plumbing of the two modes (the filter's
+    # equivalence follows since it receives identical inputs, checked through u_des and gamma).
     scenario = make_scenario("corridor", n_agents=2)
-    resp_params = scenario.default_params(gamma=GammaSampler(kind="uniform"))
-    ctrl_params = scenario.default_params(gamma=GammaSampler(kind="uniform"), action_mode="control")
+    resp_params = scenario.default_params(gamma=GammaSampler(kind="uniform"), use_filter=False)
+    ctrl_params = scenario.default_params(gamma=GammaSampler(kind="uniform"), action_mode="control", use_filter=False)
     keys = jax.random.split(jax.random.PRNGKey(3), 4)
     state, _ = jax.vmap(lambda k: reset(k, resp_params, scenario))(keys)
     vstep = jax.jit(jax.vmap(step, in_axes=(0, 0, 0, None)), static_argnums=(3,))
     s1, o1, r1, *_ , i1 = vstep(keys, state, state.gamma, resp_params)
     s2, o2, r2, *_ , i2 = vstep(keys, state, state.u_des, ctrl_params)  # corridor u_des is the constant accel
     np.testing.assert_allclose(np.asarray(i1.u_safe), np.asarray(i2.u_safe), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(i1.u_des), np.asarray(i2.u_des), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(i1.gamma), np.asarray(i2.gamma), atol=1e-6)
     np.testing.assert_allclose(np.asarray(o1), np.asarray(o2), atol=1e-5)
     assert o1.shape == (4, 2, observation_size(resp_params))
 
@@ -206,7 +210,7 @@ def test_export_tracks_and_gif(corridor_rollout, tmp_path):
     import imageio.v2 as imageio
 
     frames = imageio.mimread(gif)
-    assert len(frames) == 5 and frames[0].shape[-1] in (3, 4)
+    assert len(frames) == short.states.shape[0] == 4 and frames[0].shape[-1] in (3, 4)
 
 
 @pytest.mark.slow

@@ -26,7 +26,8 @@ import numpy as np
 from resp_env.filter import FilterParams, batched_filter, default_bounds
 from resp_env.gamma_laws import CorridorBimodalLaw, corridor_bimodal_density, corridor_relative_x, sample_corridor_bimodal
 from resp_env.sample import SceneSample
-from training.train import dataset_size, take
+from training.data.batching import num_scenes as dataset_size
+from training.data.batching import take
 
 GAMMA_GRID = np.linspace(-0.5, 1.5, 4001)
 

@@ -21,30 +21,36 @@ from training.eval_synthetic import EvalResult  # noqa: E402
 from training.run_folder import save_figure  # noqa: E402
 
 GAMMA_RANGE = (0.0, 1.0)
-N_DX, N_GAMMA = 40, 60
+N_DX, N_GAMMA = 24, 50
 
 
 def _dx_edges(dx: np.ndarray) -> np.ndarray:
     return np.linspace(float(dx.min()), float(dx.max()), N_DX + 1)
 
 
-def _true_density_panel(ax, dx: np.ndarray, law: CorridorBimodalLaw) -> None:
+def _true_density(dx_mid: np.ndarray, g_mid: np.ndarray, law: CorridorBimodalLaw) -> np.ndarray:
+    return np.asarray(jax.vmap(lambda d: corridor_bimodal_density(jnp.asarray(g_mid), d, law))(jnp.asarray(dx_mid)))
+
+
+def _true_density_panel(ax, dx: np.ndarray, law: CorridorBimodalLaw) -> float:
     dx_edges = _dx_edges(dx)
     gamma_edges = np.linspace(*GAMMA_RANGE, N_GAMMA + 1)
     dx_mid, g_mid = 0.5 * (dx_edges[1:] + dx_edges[:-1]), 0.5 * (gamma_edges[1:] + gamma_edges[:-1])
-    dens = np.asarray(jax.vmap(lambda d: corridor_bimodal_density(jnp.asarray(g_mid), d, law))(jnp.asarray(dx_mid)))
-    ax.pcolormesh(dx_edges, gamma_edges, dens.T, shading="flat", cmap="viridis")
+    dens = _true_density(dx_mid, g_mid, law)
+    ax.pcolormesh(dx_edges, gamma_edges, dens.T, shading="flat", cmap="viridis", vmin=0.0, vmax=dens.max())
     ax.set_title("(a) true p($\\gamma_1$ | relative x)")
+    return float(dens.max())
 
 
-def _estimated_density_panel(ax, dx: np.ndarray, gamma1: np.ndarray) -> None:
+def _estimated_density_panel(ax, dx: np.ndarray, gamma1: np.ndarray, vmax: float) -> None:
+    """Per-dx-column density of the samples, on the true panel's colour scale (so (a) and (b) compare)."""
     dx_edges = _dx_edges(dx)
     gamma_edges = np.linspace(*GAMMA_RANGE, N_GAMMA + 1)
     k = gamma1.shape[1]
     hist, _, _ = np.histogram2d(np.repeat(dx, k), gamma1.reshape(-1), bins=[dx_edges, gamma_edges])
     width = gamma_edges[1] - gamma_edges[0]
     dens = hist / np.maximum(hist.sum(axis=1, keepdims=True), 1) / width
-    ax.pcolormesh(dx_edges, gamma_edges, dens.T, shading="flat", cmap="viridis")
+    ax.pcolormesh(dx_edges, gamma_edges, dens.T, shading="flat", cmap="viridis", vmin=0.0, vmax=vmax)
     ax.set_title("(b) estimated p($\\gamma_1$ | relative x)")
 
 
@@ -71,9 +77,12 @@ def write_figures(result: EvalResult, out_dir: str | Path, law: CorridorBimodalL
     gamma1 = result.gamma_model[..., 0]
     u_true, u_model = result.u_true[..., 0, 0], result.u_model[..., 0, 0]
     files = {}
+    _, scratch = plt.subplots()
+    vmax = _true_density_panel(scratch, result.dx, law)
+    plt.close(scratch.figure)
     for name, draw in (
         ("fig3a_true_gamma", lambda ax: (_true_density_panel(ax, result.dx, law), _label(ax))),
-        ("fig3b_estimated_gamma", lambda ax: (_estimated_density_panel(ax, result.dx, gamma1), _label(ax))),
+        ("fig3b_estimated_gamma", lambda ax: (_estimated_density_panel(ax, result.dx, gamma1, vmax), _label(ax))),
         ("fig3c_u_x1", lambda ax: _controls_panel(ax, u_true, u_model)),
     ):
         fig, ax = plt.subplots(figsize=(5, 3.6))
@@ -84,7 +93,7 @@ def write_figures(result: EvalResult, out_dir: str | Path, law: CorridorBimodalL
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
     _true_density_panel(axes[0], result.dx, law)
     _label(axes[0])
-    _estimated_density_panel(axes[1], result.dx, gamma1)
+    _estimated_density_panel(axes[1], result.dx, gamma1, vmax)
     _label(axes[1])
     _controls_panel(axes[2], u_true, u_model)
     fig.tight_layout()

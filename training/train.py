@@ -7,14 +7,14 @@ Protocol (nothing model-specific in here):
 - ``loss_fn(model, batch, key, step) -> (loss (), aux: dict[str, scalar])``: ``batch`` is a ``SceneSample``
   with a leading batch axis, ``key`` a fresh PRNG key per step, ``step`` the global step (an int32 array, for
   schedules). ``training.losses.make_elbo_loss`` makes one.
-- ``data``: a batched ``SceneSample`` of host (numpy) arrays; each epoch is cut into ``len // batch_size`` full
-  batches (the remainder is dropped, so every step has the compiled shape) by ``batches`` (default
-  ``shuffled_batches``; any ``(data, batch_size, key) -> Iterable[SceneSample]`` works).
+- ``data``: a batched ``SceneSample`` of host (numpy) arrays. ``batches(epoch) -> Iterable[SceneSample]`` cuts an
+  epoch into batches of one fixed shape (default ``epoch_batches``: ``training.data.batching.SceneBatches``,
+  shuffled by ``(seed, epoch)``, ``len // batch_size`` full batches, so the jitted step compiles once).
 
 Behaviour: optax Adam (``learning_rate``, optional global-norm clipping); a tqdm bar with the running loss terms;
 a NaN guard (a step whose loss or gradient is not finite is skipped; after ``max_bad_steps`` such steps training
-stops with ``TrainingDiverged``); deterministic keys (shuffling from ``fold_in(seed, epoch)``, step keys from
-``fold_in(seed, step)``, so a resumed run repeats an uninterrupted one); a resumable checkpoint after every
+stops with ``TrainingDiverged``); deterministic randomness (shuffling from ``(seed, epoch)``, step keys from ``fold_in(seed, step)``,
+so a resumed run repeats an uninterrupted one); a resumable checkpoint after every
 ``checkpoint_every`` epochs; the run folder's ``config.json``, ``metrics.jsonl`` and ``loss.png``.
 """
 
@@ -36,6 +36,7 @@ from tqdm.auto import tqdm
 
 from agents.checkpoint import save_model
 from resp_env.sample import SceneSample
+from training.data.batching import SceneBatches, num_scenes
 from training.run_folder import atomic_write_bytes, plot_loss_curves, read_json, write_json, write_jsonl
 
 STATE_FORMAT_VERSION = 1
@@ -79,21 +80,11 @@ class TrainResult:
     run_dir: Path
 
 
-def dataset_size(data: SceneSample) -> int:
-    return int(data.states.shape[0])
-
-
-def take(data: SceneSample, index: np.ndarray) -> SceneSample:
-    """Rows ``index`` of a batched SceneSample (host arrays stay on the host)."""
-    return jax.tree.map(lambda a: a[index], data)
-
-
-def shuffled_batches(data: SceneSample, batch_size: int, key: jax.Array) -> Iterator[SceneSample]:
-    """Full batches of a random permutation (drawn from ``key``); the last partial batch is dropped."""
-    n = dataset_size(data)
-    order = np.asarray(jax.random.permutation(key, n))
-    for start in range(0, n - batch_size + 1, batch_size):
-        yield take(data, order[start : start + batch_size])
+def epoch_batches(data: SceneSample, batch_size: int, seed: int) -> Callable[[int], Iterator[SceneSample]]:
+    """The default ``batches``: ``training.data.batching.SceneBatches`` with shuffling seeded by ``(seed, epoch)``
+    and the partial last batch dropped (every step has the compiled shape)."""
+    scene_batches = SceneBatches(data, batch_size, shuffle=True, seed=seed, drop_last=True)
+    return lambda epoch: (batch.sample for batch in scene_batches.epoch(epoch))
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
@@ -165,7 +156,7 @@ def train(
     config: TrainConfig,
     run_dir: str | Path,
     *,
-    batches: Callable[[SceneSample, int, jax.Array], Iterable[SceneSample]] = shuffled_batches,
+    batches: Callable[[int], Iterable[SceneSample]] | None = None,
     run_info: dict | None = None,
     resume: bool = False,
     on_epoch_end: Callable[[int, Any], dict] | None = None,
@@ -178,10 +169,12 @@ def train(
     """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    n = dataset_size(data)
+    n = num_scenes(data)
     if n < config.batch_size:
         raise ValueError(f"{n} training examples are fewer than one batch of {config.batch_size}")
     steps_per_epoch = n // config.batch_size
+    if batches is None:
+        batches = epoch_batches(data, config.batch_size, config.seed)
     # Weakly typed leaves (arrays built from Python scalars) would come back strongly typed after one step and
     # make the jitted step compile twice.
     model = jax.tree.map(lambda x: jnp.array(x, dtype=x.dtype) if eqx.is_array(x) else x, model)
@@ -201,14 +194,14 @@ def train(
     )
     train_step = make_train_step(loss_fn, optimizer)
     root = jax.random.PRNGKey(config.seed)
-    shuffle_root, step_root = jax.random.fold_in(root, 0), jax.random.fold_in(root, 1)
+    step_root = jax.random.fold_in(root, 1)
     started = time.perf_counter()
     total_steps = config.epochs * steps_per_epoch
     with tqdm(total=total_steps, initial=step, desc="train", unit="step", disable=not config.progress) as bar:
         for epoch in range(start_epoch, config.epochs):
             sums: dict[str, float] = {}
             good = 0
-            for batch in batches(data, config.batch_size, jax.random.fold_in(shuffle_root, epoch)):
+            for batch in batches(epoch):
                 key = jax.random.fold_in(step_root, step)
                 model, opt_state, loss, aux, finite = train_step(model, opt_state, batch, key, jnp.int32(step))
                 step += 1

@@ -24,7 +24,7 @@ from resp_env.dynamics import DEFAULT_DT
 from resp_env.sample import SceneSample
 from training.losses import KLSchedule, make_elbo_loss
 from training.sharding import data_mesh, replicate, shard_batch
-from training.train import TrainConfig, TrainResult, shuffled_batches, train
+from training.train import TrainConfig, TrainResult, epoch_batches, train
 
 def kl_schedule(config: TransformerCVAEConfig) -> KLSchedule:
     return KLSchedule(kind=config.beta_schedule, beta_max=config.beta_max, start=config.beta_start, length=config.beta_length)
@@ -37,13 +37,16 @@ def train_config(config: TransformerCVAEConfig, progress: bool = True) -> TrainC
     )
 
 
-def sharded_batches(mesh, max_steps_per_epoch: int = 0) -> Callable:
-    """A ``training.train`` batch source: shuffled full batches, each sharded over ``mesh`` along the batch axis;
-    at most ``max_steps_per_epoch`` batches per epoch when > 0."""
+def sharded_batches(data: SceneSample, config: TransformerCVAEConfig, mesh) -> Callable[[int], Iterator[SceneSample]]:
+    """A ``training.train`` batch source: the shared shuffled full batches (``training.train.epoch_batches``), each
+    sharded over ``mesh`` along the batch axis; at most ``ceil(max_steps / epochs)`` per epoch when
+    ``config.max_steps > 0``."""
+    per_epoch = -(-config.max_steps // config.epochs) if config.max_steps > 0 else 0
+    source = epoch_batches(data, config.batch_size, config.seed)
 
-    def batches(data: SceneSample, batch_size: int, key: jax.Array) -> Iterator[SceneSample]:
-        for i, batch in enumerate(shuffled_batches(data, batch_size, key)):
-            if max_steps_per_epoch and i >= max_steps_per_epoch:
+    def batches(epoch: int) -> Iterator[SceneSample]:
+        for i, batch in enumerate(source(epoch)):
+            if per_epoch and i >= per_epoch:
                 return
             yield shard_batch(batch, mesh)
 
@@ -71,11 +74,10 @@ def train_transformer(
         raise ValueError(f"batch size {config.batch_size} is not a multiple of the {n_devices} devices")
     model = TransformerCVAE(config, jax.random.PRNGKey(config.seed))
     model = replicate(model, mesh)
-    per_epoch = -(-config.max_steps // config.epochs) if config.max_steps > 0 else 0
     info = {"n_devices": n_devices, **(run_info or {})}
     return train(
         model, make_elbo_loss(kl_schedule(config)), data, train_config(config, progress), run_dir,
-        batches=sharded_batches(mesh, per_epoch), run_info=info,
+        batches=sharded_batches(data, config, mesh), run_info=info,
     )
 
 

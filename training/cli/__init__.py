@@ -17,6 +17,7 @@ COMMAND_MODULES: list[str] = [
     "training.cli.highway",
     "training.cli.data",
     "training.cli.transformer",
+    "training.cli.synthetic",
 ]
 
 

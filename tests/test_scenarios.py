@@ -1,0 +1,107 @@
+"""Scenario generators: registry, corridor (backward compatible, k agents from both ends), intersection routes."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from resp_env.env_routes import advance_waypoints
+from scenarios import SCENARIOS, CorridorConfig, corridor_scene, make_scenario
+from scenarios.intersection import ROUTES, IntersectionConfig, intersection_scene, route_table
+
+
+def test_registry():
+    assert set(SCENARIOS) == {"corridor", "intersection"}
+    scenario = make_scenario("corridor", n_agents=4)
+    assert scenario.name == "corridor" and scenario.max_agents == 4
+    scene = scenario(jax.random.PRNGKey(0))
+    assert scene.states.shape == (4, 4)
+    with pytest.raises(ValueError, match="unknown scenario"):
+        make_scenario("roundabout")
+    with pytest.raises(TypeError):
+        make_scenario("corridor", wheels=3)
+
+
+def test_two_agent_corridor_matches_the_original_sampler():
+    config = CorridorConfig()
+    key = jax.random.PRNGKey(7)
+    scene = corridor_scene(key, config)
+    # Independent re-derivation of the original two-agent draw (synthetic data depends on it).
+    k_x, k_y, k_v, k_a = jax.random.split(key, 4)
+    start = jax.random.uniform(k_x, (2,), minval=2.0, maxval=8.0)
+    py = jax.random.uniform(k_y, (2,), minval=-0.3, maxval=0.3)
+    speed = jax.random.uniform(k_v, (2,), minval=0.5, maxval=2.0)
+    accel = jax.random.uniform(k_a, (2,), minval=0.0, maxval=1.0)
+    np.testing.assert_allclose(scene.states[:, 0], [-start[0], start[1]])
+    np.testing.assert_allclose(scene.states[:, 1], py)
+    np.testing.assert_allclose(scene.states[:, 2], [speed[0], -speed[1]])
+    np.testing.assert_allclose(scene.u_des[:, 0], [accel[0], -accel[1]])
+    np.testing.assert_allclose(scene.route[:, 1], [[-(-12.0), py[0]], [-12.0, py[1]]])
+
+
+@pytest.mark.parametrize("n_left", [None, 1, 4])
+def test_k_agent_corridor_queues_from_both_ends(n_left):
+    config = CorridorConfig(n_agents=5, n_left=n_left)
+    for seed in range(5):
+        scene = corridor_scene(jax.random.PRNGKey(seed), config)
+        x, vx = np.asarray(scene.states[:, 0]), np.asarray(scene.states[:, 2])
+        left = x < 0
+        expected_left = np.arange(5) % 2 == 0 if n_left is None else np.arange(5) < n_left
+        np.testing.assert_array_equal(left, expected_left)
+        assert np.all(vx[left] > 0) and np.all(vx[~left] < 0)
+        for side in (left, ~left):
+            xs = np.sort(x[side])
+            assert np.all(np.diff(xs) >= config.spacing - 1e-5)  # queued agents never start overlapping
+        np.testing.assert_array_equal(scene.agent_id, np.arange(5))
+    with pytest.raises(ValueError, match="n_left"):
+        CorridorConfig(n_agents=2, n_left=3)
+
+
+def test_intersection_routes_are_right_hand_and_end_at_exits():
+    config = IntersectionConfig()
+    table = route_table(config)
+    assert table.shape == (4, 3, config.n_arc + 2, 2)
+    length, offset = config.arm_length, config.lane_offset
+    entry_dirs = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]], float)
+    for arm in range(4):
+        d = entry_dirs[arm]
+        right_of_d = np.array([d[1], -d[0]])
+        for r, name in enumerate(ROUTES):
+            route = table[arm, r]
+            np.testing.assert_allclose(route[0], -length * d + offset * right_of_d, atol=1e-4)
+            exit_dir = {"straight": d, "left": np.array([-d[1], d[0]]), "right": right_of_d}[name]
+            exit_right = np.array([exit_dir[1], -exit_dir[0]])
+            np.testing.assert_allclose(route[-1], length * exit_dir + offset * exit_right, atol=1e-4)
+            seg = np.linalg.norm(np.diff(route, axis=0), axis=1)
+            assert seg.max() < 2 * length  # a connected polyline, no jumps
+
+
+def test_route_following_reaches_the_exit_along_a_turn():
+    table = jnp.asarray(route_table(IntersectionConfig()))
+    route = table[0, 1][None]  # west arm, left turn
+    index = jnp.ones(1, jnp.int32)
+    exited = False
+    for point in np.linspace(0, 1, 200):
+        # Walk along the polyline: the target index must advance monotonically and the exit be flagged at the end.
+        seg = point * (route.shape[1] - 1)
+        k = int(min(seg, route.shape[1] - 2))
+        pos = route[0, k] + (seg - k) * (route[0, k + 1] - route[0, k])
+        new_index, exited = advance_waypoints(pos[None], route, index, 2.0)
+        assert int(new_index[0]) >= int(index[0])
+        index = new_index
+    assert bool(exited[0]) and int(index[0]) == route.shape[1] - 1
+
+
+def test_intersection_initial_scene_and_config_errors():
+    scene = intersection_scene(jax.random.PRNGKey(0), IntersectionConfig(max_agents=6, n_initial=5))
+    assert scene.states.shape == (6, 4)
+    np.testing.assert_array_equal(scene.present, [True] * 5 + [False])
+    np.testing.assert_array_equal(scene.agent_id, [0, 1, 2, 3, 4, -1])
+    speed = np.linalg.norm(np.asarray(scene.states[:5, 2:]), axis=1)
+    assert np.all((speed >= 3.0) & (speed <= 5.0))
+    # Slot 4 queues behind slot 0 on the west arm, at least the spawn clearance further out.
+    assert float(scene.states[0, 0] - scene.states[4, 0]) >= IntersectionConfig().spawn_clearance - 1e-4
+    with pytest.raises(ValueError, match="arrival_process"):
+        IntersectionConfig(arrival_process="burst")
+    with pytest.raises(ValueError, match="n_initial"):
+        IntersectionConfig(max_agents=2, n_initial=3)
