@@ -115,8 +115,10 @@ class ArrivalProcess(eqx.Module):
 
 
 def _default_filter() -> FilterParams:
-    # A 0.2 m radius margin absorbs the zero-order-hold discretisation of the continuous-time CBF at dt = 0.1.
-    return FilterParams(cbf=CBFParams(margin=0.2))
+    # A 0.2 m radius margin absorbs the zero-order-hold discretisation at dt = 0.1. Gains 2 (not 1): the HOCBF
+    # needs bd + a1 b >= 0 at the start, which head-on corridor agents closing at ~4 m/s from ~5 m violate with
+    # a1 = 1 (2 of 1,000 seeded episodes then collided); with a1 = a2 = 2 none did, in either scene.
+    return FilterParams(cbf=CBFParams(a1=2.0, a2=2.0, margin=0.2))
 
 
 class EnvParams(eqx.Module):

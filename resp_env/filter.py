@@ -34,8 +34,8 @@ class FilterParams(eqx.Module):
     """Static settings of the filter.
 
     ``u_max`` is the default symmetric box ``|u_c| <= u_max`` used when no per-agent bounds are passed.
-    ``iterations`` is the fixed interior-point iteration count of the structured solver (``None``: 12 in float32,
-    25 in float64, see ``resp_env.structured_qp``) and qpax's cap (at least 50);
+    ``iterations`` is the fixed interior-point iteration count of the structured solver (``None``: 10 in float32,
+    20 in float64, see ``resp_env.structured_qp``) and qpax's cap (at least 50);
     ``tol`` is the KKT residual under which ``diagnostics.converged`` is set.
     """
 

@@ -44,6 +44,7 @@ from resp_env.rollout import default_policy, step_key_stream
 from resp_env.types import Scene
 
 _reset_jit = jax.jit(core_reset, static_argnums=(1, 2))
+_reset_scene_jit = jax.jit(lambda key, scene, params: core_reset(key, params, scene), static_argnums=(2,))
 _step_jit = jax.jit(core_step, static_argnums=(3,))
 _default_actions_jit = jax.jit(lambda state, params: default_policy(params)(None, None, state, params), static_argnums=(1,))
 
@@ -128,7 +129,10 @@ class RespParallelEnv(ParallelEnv):
         scene = (options or {}).get("scene")
         if scene is not None and not isinstance(scene, Scene):
             raise TypeError(f"options['scene'] must be a resp_env.types.Scene, got {type(scene).__name__}")
-        self.state, obs = _reset_jit(k_reset, self.params, scene if scene is not None else self.scenario)
+        if scene is not None:
+            self.state, obs = _reset_scene_jit(k_reset, scene, self.params)
+        else:
+            self.state, obs = _reset_jit(k_reset, self.params, self.scenario)
         obs = np.asarray(obs)
         present = np.asarray(self.state.present)
         ids = np.asarray(self.state.agent_id)

@@ -22,10 +22,11 @@ float32 safeguards: the barrier weights ``z / s`` are clamped to ``[0, w_max]`` 
 float64) and each Cholesky pivot is floored at its Hessian diagonal entry, which is a proven lower bound
 (``K >= diag(hess_diag)``), so the factor never sees a zero or negative pivot from round-off.
 
-Iterations (``FilterParams.iterations`` overrides): 12 in float32, 25 in float64. Supported accuracy, measured on
-random 2..12-agent scenes with active constraints (``tests/test_filter.py``): float64 agrees with OSQP/scipy to
-1e-6 with KKT residual below 1e-6; float32 controls agree with the float64 solution to 2e-2 (worst case; typically
-1e-4) with constraint violation below 1e-3.
+Iterations (``FilterParams.iterations`` overrides): 10 in float32, 20 in float64 (float64 reaches KKT residuals
+~1e-8 by 15). Supported accuracy, measured on random 2..12-agent scenes with active constraints
+(``tests/test_filter.py``): float64 agrees with OSQP to 1e-5 (tested at 1e-4) with KKT residual below 1e-6;
+float32 controls agree with the float64 solution to 2e-2 in the worst case (p99 2e-3, median 2e-5, in m/s^2)
+with KKT residual below 5e-2. More float32 iterations do not help: the floor is float32 round-off in K.
 
 Gradients: ``jax.custom_vjp`` differentiates the KKT conditions implicitly at the returned point (one extra
 reduced solve with the factor of the final iterate), never through the unrolled loop. Gradients reach
@@ -44,15 +45,15 @@ import numpy as np
 
 from resp_env.cbf import PairRows, pair_indices
 
-ITERATIONS_FLOAT32 = 12
-ITERATIONS_FLOAT64 = 25
+ITERATIONS_FLOAT32 = 10
+ITERATIONS_FLOAT64 = 20
 _W_MAX = {np.dtype(np.float32): 1e6, np.dtype(np.float64): 1e12}
-_TINY = {np.dtype(np.float32): 1e-30, np.dtype(np.float64): 1e-200}
+_TINY = {np.dtype(np.float32): 1e-20, np.dtype(np.float64): 1e-200}
 _STEP_FRACTION = 0.99
 
 
 def default_iterations(dtype) -> int:
-    """Fixed iteration count for a dtype (float32: 12, float64: 25)."""
+    """Fixed iteration count for a dtype (float32: 10, float64: 20)."""
     return ITERATIONS_FLOAT64 if jnp.dtype(dtype) == jnp.float64 else ITERATIONS_FLOAT32
 
 

@@ -101,11 +101,11 @@ def test_absent_agents_and_unobserved_steps_give_finite_outputs_and_gradients(mo
         u_hat, gamma, kl = m.reconstruct(jax.random.PRNGKey(0), sample)
         return jnp.sum(u_hat**2) + jnp.sum(gamma) + kl
 
-    value, grads = eqx.filter_value_and_grad(loss)(model)
+    value, grads = eqx.filter_jit(eqx.filter_value_and_grad(loss))(model)
     assert np.isfinite(float(value))
     leaves = jax.tree_util.tree_leaves(eqx.filter(grads, eqx.is_inexact_array))
     assert all(np.all(np.isfinite(np.asarray(g))) for g in leaves)
-    u, gamma = model.sample_controls(sample, jax.random.PRNGKey(1), 3)
+    u, gamma = eqx.filter_jit(lambda m, s, k: m.sample_controls(s, k, 3))(model, sample, jax.random.PRNGKey(1))
     assert u.shape == (3, 4, 2) and gamma.shape == (3, 4)
     assert np.all(np.isfinite(np.asarray(u))) and np.all(np.asarray(u)[:, 2:] == 0.0)
 
@@ -130,7 +130,7 @@ def test_config_validation_and_checkpoint_roundtrip(tmp_path, model):
 
 def test_tiny_dataset_is_overfitted_through_the_filter(tmp_path):
     data = synthetic_scene_samples(3, 8, n_agents=3, history=4, horizon=4)
-    config = dataclasses.replace(TINY, batch_size=8, learning_rate=1e-2, epochs=120, beta_max=0.0, sigma=0.1)
+    config = dataclasses.replace(TINY, batch_size=8, learning_rate=1e-2, epochs=80, beta_max=0.0, sigma=0.1)
     result = train_transformer(config, data, tmp_path / "run", progress=False)
     first, last = result.history[0]["mse"], result.history[-1]["mse"]
     u_var = float(np.mean(data.u**2))

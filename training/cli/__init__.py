@@ -18,6 +18,7 @@ COMMAND_MODULES: list[str] = [
     "training.cli.data",
     "training.cli.transformer",
     "training.cli.synthetic",
+    "training.cli.agents",
 ]
 
 

@@ -1,0 +1,436 @@
+"""Policies that act in the simulator (``resp_env.env``), and the closed-loop rollout that carries their state.
+
+One protocol (``Policy``): a policy is an Equinox module with
+
+- ``action_mode``: the ``EnvParams.action_mode`` its actions are for (``"responsibility"``: gammas ``(N,)``;
+  ``"control"``: world-frame accelerations ``(N, 2)``);
+- ``init(state, params, recorded=None) -> carry``: its initial state (a pytree; ``()`` for memoryless policies).
+  ``recorded`` is an optional ``History`` of the steps *before* the episode's first state (a recorded scene);
+- ``__call__(key, state, carry, params) -> (actions, carry)``: a pure, jit- and vmap-able function of ONE
+  environment's ``EnvState`` and a PRNG key.
+
+Policies here:
+
+- ``DesiredControlPolicy`` (control mode): every agent requests its desired control; the env filters it with the
+  sampled gamma (``EnvState.gamma``).
+- ``FixedGammaPolicy`` (responsibility mode): every agent acts with the same gamma.
+- ``ResponsibilityCVAEPolicy`` (responsibility mode): a trained responsibility CVAE (``agents.mlp_cvae`` or
+  ``agents.transformer_cvae``). Every agent runs the model on what it sees: itself in slot 0 and its
+  ``n_slots - 1`` nearest neighbours, over the last ``history_steps`` steps kept in the carry (a ``History``).
+  Each step z is drawn from the prior, decoded to gamma, and the agent uses its own (slot 0) gamma. The scene
+  sample is built with ``resp_env.features.observe_scene`` (the data pipeline's function), with ``u_des``
+  replaced by the env's desired control rotated into the ego frame, since that is what the filter projects.
+- ``DirectControlPolicy`` (control mode): the direct-u transformer baseline; each agent's slot-0 control from a
+  prior draw, rotated back to the world frame.
+- ``GammaOverride``: a responsibility policy with some agents' gamma replaced (counterfactuals).
+
+``load_policy("desired" | "fixed:VALUE" | CHECKPOINT)`` builds one by name. Memoryless policies also run in the
+env core's ``resp_env.rollout`` through ``env_policy``. The core rollout has no place for a policy carry, so
+``rollout_policy`` / ``rollout_episodes`` are the same loop (same key scheme, same ``Trajectory``) with the carry
+threaded through; for a memoryless policy both give identical trajectories.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar, Protocol
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+import agents.transformer_cvae  # noqa: F401  (registers the transformer checkpoint kind)
+from agents.checkpoint import load_model
+from agents.mlp_cvae import MLPCVAE
+from agents.transformer_cvae import TransformerCVAE
+from resp_env.activations import apply_activation
+from resp_env.env import ScenarioLike, desired_controls, reset, step
+from resp_env.env_routes import target_heading
+from resp_env.env_types import EnvParams, EnvState
+from resp_env.features import HEADING_MIN_SPEED, nearest_slots, observe_scene, rotate
+from resp_env.rollout import Trajectory, step_key_stream
+from resp_env.sample import SceneSample
+
+DEFAULT_SLOTS = 6  # agents per ego scene for the transformer (the data pipeline's default n_max)
+MLP_HISTORY_STEPS = 2  # the MLP CVAE sees only the current state; two steps give observe_scene a velocity history
+
+
+class Policy(Protocol):
+    """See the module docstring."""
+
+    action_mode: str
+
+    def init(self, state: EnvState, params: EnvParams, recorded: "History | None" = None) -> Any: ...
+
+    def __call__(self, key: jax.Array, state: EnvState, carry: Any, params: EnvParams) -> tuple[Array, Any]: ...
+
+
+class History(eqx.Module):
+    """A window of world-frame observations per env slot (what a sequence model conditions on).
+
+    - ``states (T, N, 4)``: ``[px, py, vx, vy]``; ``heading (T, N)``: yaw (rad); ``mask (T, N)``: observed.
+    - ``agent_type (N,)``: 0 vehicle, 1 pedestrian/bicycle; ``agent_id (N,)``: whose history each slot holds
+      (a slot reused by a new agent forgets the previous agent's past).
+    """
+
+    states: Float[Array, "T N 4"]
+    heading: Float[Array, "T N"]
+    mask: Bool[Array, "T N"]
+    agent_type: Int[Array, "N"]
+    agent_id: Int[Array, "N"]
+
+    @property
+    def n_steps(self) -> int:
+        return self.mask.shape[-2]
+
+
+def empty_history(state: EnvState, n_steps: int) -> History:
+    """A window of ``n_steps`` unobserved steps for the agents of ``state``."""
+    n = state.states.shape[0]
+    return History(
+        states=jnp.zeros((n_steps, n, 4), state.states.dtype),
+        heading=jnp.zeros((n_steps, n), state.states.dtype),
+        mask=jnp.zeros((n_steps, n), bool),
+        agent_type=jnp.zeros(n, jnp.int32),
+        agent_id=state.agent_id,
+    )
+
+
+def fit_history(recorded: History, n_steps: int) -> History:
+    """The last ``n_steps`` steps of ``recorded`` (padded at the front with unobserved steps if shorter)."""
+    have = recorded.n_steps
+    if have >= n_steps:
+        take = lambda x: x[have - n_steps :]  # noqa: E731
+    else:
+        pad = n_steps - have
+        take = lambda x: jnp.concatenate([jnp.zeros((pad,) + x.shape[1:], x.dtype), x])  # noqa: E731
+    return History(
+        states=take(jnp.asarray(recorded.states)),
+        heading=take(jnp.asarray(recorded.heading)),
+        mask=take(jnp.asarray(recorded.mask, bool)),
+        agent_type=jnp.asarray(recorded.agent_type, jnp.int32),
+        agent_id=jnp.asarray(recorded.agent_id, jnp.int32),
+    )
+
+
+def push_history(history: History, state: EnvState) -> History:
+    """Shift the window by one step and append ``state``. The heading follows the velocity, held below
+    ``HEADING_MIN_SPEED``; an agent with no held heading (new, or slow since it appeared) faces along its route."""
+    same = history.agent_id == state.agent_id
+    mask = history.mask & same[None, :]
+    vel = state.states[:, 2:]
+    speed = jnp.linalg.norm(vel, axis=-1)
+    route_heading = target_heading(state.states[:, :2], state.route, state.target_index)
+    held = jnp.where(mask[-1], history.heading[-1], route_heading)
+    heading = jnp.where(speed >= HEADING_MIN_SPEED, jnp.arctan2(vel[:, 1], vel[:, 0]), held)
+    return History(
+        states=jnp.concatenate([history.states[1:], state.states[None]], axis=0),
+        heading=jnp.concatenate([history.heading[1:], heading[None].astype(history.heading.dtype)], axis=0),
+        mask=jnp.concatenate([mask[1:], state.present[None]], axis=0),
+        agent_type=jnp.where(same, history.agent_type, 0),
+        agent_id=state.agent_id,
+    )
+
+
+def ego_samples(history: History, state: EnvState, params: EnvParams, n_slots: int) -> SceneSample:
+    """Every agent's own scene: a ``SceneSample`` with a leading ego axis ``(N, ...)`` of ``n_slots`` slots each
+    (the ego in slot 0, its nearest present agents after it), from a window that already ends at ``state``.
+
+    ``u_des`` is the env's desired control in each ego frame (``desired_controls``); rows of absent egos are junk
+    and must be masked by the caller with ``state.present``.
+    """
+    n = state.states.shape[0]
+    slots = nearest_slots(state.states[:, :2], state.present, jnp.arange(n), n_slots)  # (N, M)
+    valid = slots >= 0
+    idx = jnp.maximum(slots, 0)
+    states = jnp.moveaxis(history.states[:, idx], 1, 0)  # (N, T, M, 4)
+    heading = jnp.moveaxis(history.heading[:, idx], 1, 0)
+    mask = jnp.moveaxis(history.mask[:, idx], 1, 0) & valid[:, None, :]
+    sample = observe_scene(
+        states,
+        heading,
+        mask,
+        jnp.where(valid, history.agent_type[idx], 0),
+        jnp.where(valid, state.radii[idx], 0.0),
+        desired_policy=params.desired_policy,
+        desired_speed=state.desired_speed,
+        desired_gain=params.desired_gain,
+        dt=params.dt,
+    )
+    u_des_world = desired_controls(state, params)[idx]  # (N, M, 2)
+    u_des = rotate(u_des_world, -sample.ego_yaw[:, None])
+    return dataclasses.replace(sample, u_des=jnp.where(sample.present[..., None], u_des, 0.0))
+
+
+# -- memoryless policies -----------------------------------------------------------------------------------------
+class DesiredControlPolicy(eqx.Module):
+    """Control mode: every agent requests its desired control (filtered with the env's sampled gamma)."""
+
+    action_mode: ClassVar[str] = "control"
+
+    def init(self, state: EnvState, params: EnvParams, recorded: History | None = None) -> tuple:
+        return ()
+
+    def __call__(self, key: jax.Array, state: EnvState, carry: tuple, params: EnvParams) -> tuple[Array, tuple]:
+        return desired_controls(state, params), carry
+
+
+class FixedGammaPolicy(eqx.Module):
+    """Responsibility mode: every agent acts with ``gamma``."""
+
+    gamma: float = eqx.field(static=True, default=1.0)
+    action_mode: ClassVar[str] = "responsibility"
+
+    def init(self, state: EnvState, params: EnvParams, recorded: History | None = None) -> tuple:
+        return ()
+
+    def __call__(self, key: jax.Array, state: EnvState, carry: tuple, params: EnvParams) -> tuple[Array, tuple]:
+        return jnp.full(state.present.shape, self.gamma, state.states.dtype), carry
+
+
+# -- learned policies ------------------------------------------------------------------------------------------
+def _transformer_raw(model: TransformerCVAE, sample: SceneSample, key: jax.Array, posterior: bool) -> Array:
+    """Decoder head output ``(M, out)`` of one ego scene for one z from the prior (or the posterior)."""
+    ctx = model.encode_context(sample)
+    mean, log_var = model.posterior(ctx, sample) if posterior else model.prior(ctx)
+    z = mean + jnp.exp(0.5 * log_var) * jax.random.normal(key, mean.shape, mean.dtype)
+    return model.raw_output(ctx, sample, z)
+
+
+def _ego_gamma(model: MLPCVAE | TransformerCVAE, sample: SceneSample, key: jax.Array, posterior: bool) -> Array:
+    """The ego's (slot 0) gamma ``()`` from one latent draw; the filter is not solved (only gamma is needed)."""
+    if isinstance(model, MLPCVAE):
+        if not posterior:
+            return model.sample_gamma(key, sample)[0]
+        k_z, k_gamma = jax.random.split(key)
+        z = model.sample_latent(model.posterior_params(sample), k_z, relaxed=False)
+        return model.decode_gamma(z, sample, k_gamma)[0]
+    c = model.config
+    filter_params = c.filter_params()
+    raw = _transformer_raw(model, sample, key, posterior)
+    return apply_activation(c.activation, raw[:, 0], sample.present, filter_params.beta1, filter_params.gamma_margin)[0]
+
+
+class _SequencePolicy(eqx.Module):
+    """Shared carry handling of the learned policies: a ``History`` window of ``history_steps``."""
+
+    def history_steps(self) -> int:
+        raise NotImplementedError
+
+    def init(self, state: EnvState, params: EnvParams, recorded: History | None = None) -> History:
+        if recorded is None:
+            return empty_history(state, self.history_steps())
+        return fit_history(recorded, self.history_steps())
+
+    def samples(self, state: EnvState, carry: History, params: EnvParams) -> tuple[SceneSample, History]:
+        window = push_history(carry, state)
+        return ego_samples(window, state, params, self.n_slots), window
+
+
+class ResponsibilityCVAEPolicy(_SequencePolicy):
+    """Responsibility mode: each agent's gamma from its own scene through a responsibility CVAE (prior draw)."""
+
+    model: MLPCVAE | TransformerCVAE
+    n_slots: int = eqx.field(static=True, default=DEFAULT_SLOTS)
+    action_mode: ClassVar[str] = "responsibility"
+
+    def __check_init__(self):
+        if isinstance(self.model, TransformerCVAE) and self.model.config.direct_u:
+            raise ValueError("a direct-u transformer predicts controls, not gamma: use DirectControlPolicy")
+        if isinstance(self.model, MLPCVAE) and self.n_slots != self.model.config.n_agents:
+            raise ValueError(f"the MLP CVAE has {self.model.config.n_agents} agent slots; n_slots is {self.n_slots}")
+
+    def history_steps(self) -> int:
+        return self.model.config.history_steps if isinstance(self.model, TransformerCVAE) else MLP_HISTORY_STEPS
+
+    def __call__(self, key: jax.Array, state: EnvState, carry: History, params: EnvParams) -> tuple[Array, History]:
+        samples, window = self.samples(state, carry, params)
+        keys = jax.random.split(key, state.present.shape[0])
+        gamma = jax.vmap(lambda s, k: _ego_gamma(self.model, s, k, False))(samples, keys)
+        return jnp.where(state.present, gamma, 1.0).astype(state.states.dtype), window
+
+    def posterior_gamma(
+        self, key: jax.Array, state: EnvState, carry: History, params: EnvParams, control: Float[Array, "N 2"]
+    ) -> Float[Array, "N"]:
+        """Each agent's gamma drawn from the posterior q(z | s, u) given the observed world-frame ``control``
+        of every slot at ``state`` (what the agents really did)."""
+        samples, _ = self.samples(state, carry, params)
+        n = state.present.shape[0]
+        slots = nearest_slots(state.states[:, :2], state.present, jnp.arange(n), self.n_slots)
+        observed = rotate(control[jnp.maximum(slots, 0)], -samples.ego_yaw[:, None])
+        samples = dataclasses.replace(samples, u=jnp.where(samples.present[..., None], observed, 0.0))
+        keys = jax.random.split(key, n)
+        gamma = jax.vmap(lambda s, k: _ego_gamma(self.model, s, k, True))(samples, keys)
+        return jnp.where(state.present, gamma, 1.0).astype(state.states.dtype)
+
+
+class DirectControlPolicy(_SequencePolicy):
+    """Control mode: the direct-u transformer baseline (each agent's slot-0 control of a prior draw)."""
+
+    model: TransformerCVAE
+    n_slots: int = eqx.field(static=True, default=DEFAULT_SLOTS)
+    action_mode: ClassVar[str] = "control"
+
+    def __check_init__(self):
+        if not (isinstance(self.model, TransformerCVAE) and self.model.config.direct_u):
+            raise ValueError("DirectControlPolicy needs a transformer checkpoint trained with direct_u")
+
+    def history_steps(self) -> int:
+        return self.model.config.history_steps
+
+    def __call__(self, key: jax.Array, state: EnvState, carry: History, params: EnvParams) -> tuple[Array, History]:
+        samples, window = self.samples(state, carry, params)
+        keys = jax.random.split(key, state.present.shape[0])
+        scale = self.model.config.control_scale
+        u_local = jax.vmap(lambda s, k: _transformer_raw(self.model, s, k, False)[0] * scale)(samples, keys)
+        u_world = rotate(u_local, samples.ego_yaw)
+        return jnp.where(state.present[:, None], u_world, 0.0).astype(state.states.dtype), window
+
+
+class GammaOverride(eqx.Module):
+    """``base`` (a responsibility policy) with the gamma of slots ``mask (N,)`` replaced by ``value (N,)``.
+
+    The base policy still runs for every agent with the same keys, so an all-False mask reproduces it exactly.
+    """
+
+    base: Any
+    mask: Bool[Array, "N"]
+    value: Float[Array, "N"]
+
+    def __check_init__(self):
+        if self.base.action_mode != "responsibility":
+            raise ValueError(f"gamma can only be overridden for a responsibility policy, not {type(self.base).__name__}")
+
+    @property
+    def action_mode(self) -> str:
+        return "responsibility"
+
+    def init(self, state: EnvState, params: EnvParams, recorded: History | None = None) -> Any:
+        return self.base.init(state, params, recorded)
+
+    def __call__(self, key: jax.Array, state: EnvState, carry: Any, params: EnvParams) -> tuple[Array, Any]:
+        gamma, carry = self.base(key, state, carry, params)
+        return jnp.where(self.mask, self.value.astype(gamma.dtype), gamma), carry
+
+
+# -- construction ----------------------------------------------------------------------------------------------
+def policy_from_model(model: Any, n_slots: int = DEFAULT_SLOTS) -> Policy:
+    """The policy a loaded model defines: direct-u transformer -> ``DirectControlPolicy``, else responsibility."""
+    if isinstance(model, TransformerCVAE) and model.config.direct_u:
+        return DirectControlPolicy(model, n_slots)
+    if isinstance(model, MLPCVAE):
+        return ResponsibilityCVAEPolicy(model, model.config.n_agents)
+    if isinstance(model, TransformerCVAE):
+        return ResponsibilityCVAEPolicy(model, n_slots)
+    raise ValueError(f"no policy for a model of type {type(model).__name__}")
+
+
+def load_policy(spec: str, n_slots: int = DEFAULT_SLOTS) -> Policy:
+    """``"desired"``, ``"fixed:VALUE"`` or a checkpoint stem written by ``agents.checkpoint.save_model``."""
+    if spec == "desired":
+        return DesiredControlPolicy()
+    if spec.startswith("fixed:"):
+        text = spec.partition(":")[2]
+        try:
+            value = float(text)
+        except ValueError:
+            raise ValueError(f"--policy fixed:VALUE needs a number, got {text!r}") from None
+        if not jnp.isfinite(value):
+            raise ValueError(f"--policy fixed:VALUE needs a finite number, got {text!r}")
+        return FixedGammaPolicy(value)
+    return policy_from_model(load_model(spec), n_slots)
+
+
+def policy_filter_params(policy: Any, default):
+    """The env filter settings that give the policy's gamma the meaning it was trained with: the model's
+    ``beta1``/``beta2`` (gamma's convexity floor and scale), the env's CBF geometry and solver otherwise."""
+    base = policy.base if isinstance(policy, GammaOverride) else policy
+    model = getattr(base, "model", None)
+    if isinstance(model, MLPCVAE):
+        beta1, beta2 = model.config.beta1, model.config.beta2
+    elif isinstance(model, TransformerCVAE):
+        beta1, beta2 = model.config.filter_beta1, model.config.filter_beta2
+    else:
+        return default
+    return dataclasses.replace(default, beta1=beta1, beta2=beta2)
+
+
+def env_policy(policy: Policy):
+    """A memoryless policy as the env core's ``resp_env.rollout`` policy ``(key, obs, state, params) -> actions``."""
+    if not isinstance(policy, (DesiredControlPolicy, FixedGammaPolicy)):
+        raise ValueError(f"{type(policy).__name__} carries state: run it with agents.policies.rollout_policy")
+    return lambda key, obs, state, params: policy(key, state, (), params)[0]
+
+
+# -- closed loop -----------------------------------------------------------------------------------------------
+def episode(
+    env_key: jax.Array,
+    params: EnvParams,
+    scenario: ScenarioLike,
+    policy: Policy,
+    n_steps: int,
+    recorded: History | None = None,
+) -> tuple[EnvState, Trajectory]:
+    """One episode of ``n_steps`` from ``reset(env_key, params, scenario)``; returns the final state and a
+    ``Trajectory`` with the batch axis of size 1 removed (``(T, N, ...)``). Keys as ``resp_env.rollout``."""
+    if params.action_mode != policy.action_mode:
+        raise ValueError(f"{type(policy).__name__} acts in {policy.action_mode!r} mode; params.action_mode is "
+                         f"{params.action_mode!r}")
+    state, _ = reset(env_key, params, scenario)
+    carry = policy.init(state, params, recorded)
+    stream = step_key_stream(env_key)
+
+    def body(loop, t):
+        s, c = loop
+        k_policy, k_step = jax.random.split(jax.random.fold_in(stream, t))
+        actions, c = policy(k_policy, s, c, params)
+        s_next, _, rewards, terminated, truncated, info = step(k_step, s, actions, params)
+        after = jnp.where(info.acted[:, None], s_next.states, s.states)
+        record = (s.states, s.present, s.agent_id, s.radii, s.route, info.u_des, info.u_safe, info.gamma, info.slack,
+                  info.min_distance, rewards, terminated, truncated, info.collided, info.arrived, info.acted,
+                  info.episode_done, after)
+        return (s_next, c), record
+
+    (final, _), out = jax.lax.scan(body, (state, carry), jnp.arange(n_steps))
+    (states, present, agent_id, radii, route, *infos) = out
+
+    def append(history, last):
+        return jnp.concatenate([history, last[None]], axis=0)
+
+    trajectory = Trajectory(
+        append(states, final.states), append(present, final.present), append(agent_id, final.agent_id),
+        append(radii, final.radii), append(route, final.route), *infos,
+    )
+    return final, trajectory
+
+
+def batch_major_to_time_major(trajectory: Trajectory) -> Trajectory:
+    """``(B, T, ...)`` leaves (a vmap of ``episode``) to the core's ``(T, B, ...)`` layout."""
+    return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), trajectory)
+
+
+def rollout_episodes(
+    env_keys: jax.Array, params: EnvParams, scenario: ScenarioLike, policy: Policy, n_steps: int
+) -> tuple[EnvState, Trajectory]:
+    """``episode`` for each of ``env_keys (B,)``, vmapped: final states ``(B, ...)`` and a ``(T, B, ...)``
+    ``Trajectory``. Jit with ``eqx.filter_jit`` (params, scenario, n_steps static; the policy's arrays traced)."""
+    final, traj = jax.vmap(lambda k: episode(k, params, scenario, policy, n_steps))(env_keys)
+    return final, batch_major_to_time_major(traj)
+
+
+def rollout_policy(
+    key: jax.Array, params: EnvParams, scenario: ScenarioLike, policy: Policy, n_envs: int, n_steps: int
+) -> tuple[EnvState, Trajectory]:
+    """``resp_env.rollout.rollout`` with a policy carry: environment b's key is ``split(key, n_envs)[b]``."""
+    if n_envs < 1 or n_steps < 1:
+        raise ValueError(f"n_envs and n_steps must be >= 1, got {n_envs}, {n_steps}")
+    return rollout_episodes(jax.random.split(key, n_envs), params, scenario, policy, n_steps)
+
+
+__all__ = [
+    "Policy", "History", "empty_history", "fit_history", "push_history", "ego_samples",
+    "DesiredControlPolicy", "FixedGammaPolicy", "ResponsibilityCVAEPolicy", "DirectControlPolicy", "GammaOverride",
+    "policy_from_model", "load_policy", "policy_filter_params", "env_policy",
+    "episode", "rollout_episodes", "rollout_policy", "batch_major_to_time_major", "DEFAULT_SLOTS",
+]

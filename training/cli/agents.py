@@ -1,0 +1,61 @@
+"""`resp simulate` (closed-loop policies on a scenario) and `resp counterfactual` (altered responsibility)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(cli) -> None:
+    sim = cli.command(None, "simulate", "Run a policy in closed loop on a scenario: safety, efficiency, gamma.")
+    sim.add_argument("--scenario", default="intersection", help="registered scenario (default intersection)")
+    sim.add_argument("--policy", required=True,
+                     help="a model checkpoint stem (responsibility CVAE or direct-u transformer), 'desired' or 'fixed:VALUE'")
+    sim.add_argument("--episodes", type=int, default=8, help="episodes (default 8)")
+    sim.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
+    sim.add_argument("--steps", type=int, default=300, help="steps per episode (default 300 = 30 s)")
+    sim.add_argument("--batch", type=int, default=8, help="episodes per jitted chunk (default 8)")
+    sim.add_argument("--slots", type=int, default=6, help="agents per ego scene of a transformer policy (default 6)")
+    sim.add_argument("--out", required=True, help="output folder (metrics.json, summary.png, episode.gif)")
+    sim.set_defaults(func=_simulate)
+
+    cf = cli.command(None, "counterfactual", "Replay a recorded scene with some agents' responsibility altered.")
+    cf.add_argument("--scene", required=True, help="CACHE:INDEX (a `resp data interaction` cache) or a scene .npz file")
+    cf.add_argument("--agent", action="append", required=True,
+                    help="agent to alter (recorded track id, or agent id for scene files); repeat for several")
+    cf.add_argument("--gamma", type=float, default=None,
+                    help="gamma of the altered agents (default: 10 for selfish, the convexity floor for yielding)")
+    cf.add_argument("--mode", choices=("selfish", "yielding", "posterior"), default="selfish",
+                    help="selfish: high gamma; yielding: the convexity floor; posterior: gamma from q(z | s, u)")
+    cf.add_argument("--policy", default="fixed:1.0",
+                    help="responsibility checkpoint or fixed:VALUE giving the factual gamma (default fixed:1.0)")
+    cf.add_argument("--steps", type=int, default=30, help="replay steps (default 30 = 3 s)")
+    cf.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
+    cf.add_argument("--slots", type=int, default=6, help="agents per ego scene of a transformer policy (default 6)")
+    cf.add_argument("--time", action="store_true", help="run the compiled replay a second time and report its time")
+    cf.add_argument("--out", required=True, help="output folder (summary.json, comparison.png, counterfactual.gif)")
+    cf.set_defaults(func=_counterfactual)
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from training.simulate import format_metrics, simulate
+
+    result = simulate(args.scenario, args.policy, args.episodes, args.seed, args.steps, args.out, batch=args.batch,
+                      n_slots=args.slots)
+    print(format_metrics(result))
+    print(f"wrote {args.out}/metrics.json, summary.png, episode.gif")
+    return 0
+
+
+def _counterfactual(args: argparse.Namespace) -> int:
+    from training.counterfactual import counterfactual_command
+
+    summary = counterfactual_command(args.scene, args.agent, args.gamma, args.mode, args.policy, args.steps, args.seed,
+                                     args.out, n_slots=args.slots, time_warm=args.time)
+    for name, agent in summary["agents"].items():
+        f, c = agent["factual"], agent["counterfactual"]
+        mark = "*" if agent["altered"] else " "
+        print(f"{mark} {name:>8}: min distance {f['min_distance']} -> {c['min_distance']}, deviation "
+              f"{f['deviation']:.3f} -> {c['deviation']:.3f}, delay {agent['delay_s']:+.2f} s")
+    print("timing: " + ", ".join(f"{k} {v:.3f}" for k, v in summary["timing"].items()))
+    print(f"wrote {args.out}/summary.json, comparison.png, counterfactual.gif")
+    return 0
