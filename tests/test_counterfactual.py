@@ -23,7 +23,7 @@ from training.counterfactual import (
 from training.data.cache import load_scene_set
 from training.data.export import export_rollout
 
-N_FRAMES = 60
+N_FRAMES = 100
 STEPS = 30
 
 
@@ -48,7 +48,7 @@ def fixture_cache(tmp_path_factory):
                    np.zeros(6, int))
     cache = root / "cache.npz"
     assert main(["data", "interaction", "--root", str(root / "data"), "--scenario", "crossing", "--out", str(cache),
-                 "--history", "10", "--horizon", str(STEPS), "--block-frames", "10"]) == 0
+                 "--history", "10", "--horizon", str(STEPS), "--block-frames", "50"]) == 0
     scene_set = load_scene_set(cache)
     ego_track = scene_set.table.track_id[scene_set.table.track[scene_set.scene_rows[:, 0]]]
     frames = scene_set.scene_frame()

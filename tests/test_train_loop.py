@@ -122,12 +122,12 @@ def test_wasserstein_helpers():
 
 
 def test_short_cvae_training_lowers_the_loss_and_keeps_both_modes(tmp_path):
-    train_set = to_scene_samples(generate_corridor(768, seed=0, progress=False))
+    train_set = to_scene_samples(generate_corridor(1024, seed=0, progress=False))
     test_set = to_scene_samples(generate_corridor(192, seed=1, progress=False))
     model = MLPCVAE(MLPCVAEConfig(), jax.random.PRNGKey(0))
-    config = TrainConfig(epochs=6, batch_size=64, progress=False)
-    result = train(model, make_elbo_loss(KLSchedule("linear", length=20)), train_set, config, tmp_path)
+    config = TrainConfig(epochs=8, batch_size=32, progress=False)
+    result = train(model, make_elbo_loss(KLSchedule("linear", length=64)), train_set, config, tmp_path)
     assert result.history[-1]["loss"] < result.history[0]["loss"] - 1.0
     metrics = evaluate_synthetic(result.model, test_set, config=EvalConfig(n_bins=3, samples_per_scene=4)).metrics
-    assert all(0.3 <= m <= 0.7 for m in metrics["mode_mass"])
+    assert all(0.3 <= m <= 0.7 for m in metrics["mode_mass"]), metrics["mode_mass"]
     assert (tmp_path / "model.eqx").exists() and (tmp_path / "model.json").exists()

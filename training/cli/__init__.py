@@ -14,10 +14,10 @@ from typing import Callable, Sequence
 
 # Modules that register commands, in --help order.
 COMMAND_MODULES: list[str] = [
-    "training.cli.highway",
     "training.cli.data",
-    "training.cli.transformer",
     "training.cli.synthetic",
+    "training.cli.transformer",
+    "training.cli.highway",
     "training.cli.agents",
 ]
 
