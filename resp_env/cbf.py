@@ -18,7 +18,9 @@ It is affine in ``(u_i, u_j)``. We divide the row by ``2 |dp|`` so the solver se
 
 so that ``G u + h >= -eps`` row by row, and the slack ``eps`` is measured in m/s^2 along the line of centres.
 Assumptions: ``b >= 0`` and ``bd + a1 b >= 0`` at the start (then the set is forward invariant in continuous
-time); with a zero-order hold at ``dt`` the guarantee is approximate, which the radius ``margin`` absorbs.
+time); with a zero-order hold at ``dt`` the guarantee is approximate, which the radius ``margin`` absorbs
+(default 0.05 m: without it the closed-loop tests at dt = 0.1 s graze r_ij by ~1e-4 m). Default gains
+``a1 = a2 = 1`` (1/s): both poles of the distance dynamics at -1.
 Recorded states that violate it are absorbed by the slack. ``|dp|`` is floored at ``min_distance`` so coincident
 agents give finite rows.
 
@@ -41,7 +43,7 @@ class CBFParams(eqx.Module):
 
     a1: float = eqx.field(static=True, default=1.0)
     a2: float = eqx.field(static=True, default=1.0)
-    margin: float = eqx.field(static=True, default=0.0)
+    margin: float = eqx.field(static=True, default=0.05)
     min_distance: float = eqx.field(static=True, default=1e-3)
     inert_h: float = eqx.field(static=True, default=1.0)
 

@@ -31,7 +31,8 @@ with KKT residual below 5e-2. More float32 iterations do not help: the floor is 
 Gradients: ``jax.custom_vjp`` differentiates the KKT conditions implicitly at the returned point (one extra
 reduced solve with the factor of the final iterate), never through the unrolled loop. Gradients reach
 ``hess_diag, linear, rows.normal, rows.h, lower, upper`` (hence gamma, u_des and the states through ``build_qp``).
-Near an active-set switch the clamped barrier weights make the gradient a smooth interpolation (finite, bounded).
+The adjoint uses the active set of the solution (rows with ``z > s`` as equalities, weight ``w_max``), so near an
+active-set switch the gradient jumps between the two one-sided values (finite and bounded).
 """
 
 from __future__ import annotations
@@ -289,7 +290,9 @@ def _solve_batch_last(hd, f, normal, c, n_iterations):
 def _solve_fwd(hd, f, normal, c, n_iterations):
     prob = _Problem(hd, f, normal, c)
     x, s, z = _iterate(prob, n_iterations)
-    w = _weights(s, z)
+    # Active-set weights for the adjoint: binding rows (z > s) act as equalities, the rest drop out. This is
+    # the exact gradient away from switches (the clamped barrier weights z / s would blur it by ~H / w).
+    w = jnp.where(z > s, _W_MAX[np.dtype(s.dtype)], 0.0)
     factor = _cholesky(_entry_table(prob, w), prob.hd)
     return (x, z), _Residuals(prob, x, z, w, factor)
 

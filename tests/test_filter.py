@@ -139,7 +139,7 @@ def test_raising_gamma_lowers_share():
     assert np.all(np.diff(shares) < 0)
 
 
-def _fd_check(scene, weights, fd_step=1e-6, rtol=1e-4, atol=1e-6):
+def _fd_check(scene, weights, fd_step=1e-5, rtol=1e-4, atol=1e-6):
     u_des, states, gamma, present, radii = scene
 
     def loss(u_des, states, gamma):
@@ -214,7 +214,8 @@ def test_padding_invariance():
 def test_infeasible_box_gives_positive_slack(dtype):
     params = FilterParams(u_max=0.05)
     scene = head_on([0.5, 0.5], dtype)
-    states = jnp.array([[0.0, 0.0, 3.0, 0.0], [1.6, 0.1, -3.0, 0.0]], dtype)
+    # Closing at 2 m/s 0.2 m outside r: the row needs ~0.5 m/s^2 of braking, the box allows 0.05.
+    states = jnp.array([[0.0, 0.0, 1.0, 0.0], [1.3, 0.05, -1.0, 0.0]], dtype)
     res = jax.jit(responsibility_filter, static_argnums=5)(scene[0], states, *scene[2:], params)
     assert np.all(np.isfinite(np.asarray(res.u))) and np.isfinite(float(res.slack))
     assert float(res.slack) > 1e-2

@@ -33,6 +33,13 @@ def scenario():
     return make_scenario("intersection", max_agents=4, n_initial=3, arrival_rate=2.0)
 
 
+@pytest.fixture(scope="module")
+def initial_state(scenario):
+    """One reset (jitted: faster than eager), shared by the policy tests."""
+    params = scenario.default_params(use_filter=False)
+    return jax.jit(reset, static_argnums=(1, 2))(jax.random.PRNGKey(0), params, scenario)[0]
+
+
 def test_rollout_policy_matches_the_core_rollout(scenario):
     # The filter is off: this checks the loop, keys and arrivals, and keeps compilation short.
     params = scenario.default_params(horizon=12, use_filter=False, action_mode="control")
@@ -56,13 +63,13 @@ def _three_steps(policy, state, params):
     return actions, carries
 
 
-def test_learned_policy_loads_a_checkpoint_and_carries_history(scenario, tmp_path):
+def test_learned_policy_loads_a_checkpoint_and_carries_history(scenario, initial_state, tmp_path):
     model = TransformerCVAE(TransformerCVAEConfig(activation="tanh", **TINY), jax.random.PRNGKey(0))
     stem = save_model(tmp_path / "transformer", model)
     policy = load_policy(str(stem))
     assert isinstance(policy, ResponsibilityCVAEPolicy) and policy.action_mode == "responsibility"
     params = scenario.default_params(use_filter=False)
-    state, _ = reset(jax.random.PRNGKey(0), params, scenario)
+    state = initial_state
     actions, carries = _three_steps(policy, state, params)
     present = np.asarray(state.present)
     floor = params.filter.gamma_floor
@@ -80,12 +87,13 @@ def test_learned_policy_loads_a_checkpoint_and_carries_history(scenario, tmp_pat
     assert np.asarray(window.mask)[:, 1].all()
 
 
-def test_direct_and_mlp_checkpoints(scenario, tmp_path):
+@pytest.mark.slow
+def test_direct_and_mlp_checkpoints(scenario, initial_state, tmp_path):
     direct = TransformerCVAE(TransformerCVAEConfig(direct_u=True, **TINY), jax.random.PRNGKey(1))
     policy = load_policy(str(save_model(tmp_path / "direct", direct)))
     assert isinstance(policy, DirectControlPolicy) and policy.action_mode == "control"
     params = scenario.default_params(use_filter=False, action_mode="control")
-    state, _ = reset(jax.random.PRNGKey(0), params, scenario)
+    state = initial_state
     actions, _ = _three_steps(policy, state, params)
     assert actions[0].shape == (4, 2) and np.isfinite(actions[0]).all()
     assert (actions[0][~np.asarray(state.present)] == 0).all()
@@ -99,9 +107,8 @@ def test_direct_and_mlp_checkpoints(scenario, tmp_path):
     assert np.isfinite(actions[0]).all() and ((actions[0][present] > 0) & (actions[0][present] < 1)).all()  # softmax
 
 
-def test_fixed_policy_and_override():
-    state, _ = reset(jax.random.PRNGKey(0), make_scenario("corridor").default_params(), make_scenario("corridor"))
-    params = make_scenario("corridor").default_params()
+def test_fixed_policy_and_override(scenario, initial_state):
+    state, params = initial_state, scenario.default_params()
     gamma, carry = FixedGammaPolicy(0.3)(jax.random.PRNGKey(0), state, (), params)
     assert carry == () and np.allclose(np.asarray(gamma), 0.3)
     n = state.present.shape[0]

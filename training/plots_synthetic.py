@@ -21,7 +21,7 @@ from training.eval_synthetic import EvalResult  # noqa: E402
 from training.run_folder import save_figure  # noqa: E402
 
 GAMMA_RANGE = (0.0, 1.0)
-N_DX, N_GAMMA = 24, 50
+N_DX, N_GAMMA = 12, 50
 
 
 def _dx_edges(dx: np.ndarray) -> np.ndarray:

@@ -85,7 +85,7 @@ def _positive_int(text: str) -> int:
 
 
 def register(cli) -> None:
-    from training.synthetic_experiment import DemoConfig
+    from training.synthetic_experiment import DEFAULT_BATCH_SIZE, DEFAULT_BETA_MAX, DEFAULT_KL_WARMUP, DemoConfig
 
     p = cli.command("data", "corridor", "generate the synthetic corridor dataset with ground-truth gamma")
     p.add_argument("--n", type=_positive_int, required=True, help="number of scenes")
@@ -100,7 +100,7 @@ def register(cli) -> None:
     p.add_argument("--out", type=Path, required=True, help="run folder")
     p.add_argument("--latent", choices=("continuous", "discrete"), default="continuous")
     p.add_argument("--epochs", type=_positive_int, default=None, help="default: 40 continuous, 20 discrete")
-    p.add_argument("--batch-size", type=_positive_int, default=64)
+    p.add_argument("--batch-size", type=_positive_int, default=DEFAULT_BATCH_SIZE)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--activation", choices=ACTIVATIONS, default="softmax", help="gamma output activation")
@@ -110,8 +110,8 @@ def register(cli) -> None:
     p.add_argument("--hidden-width", type=_positive_int, default=16)
     p.add_argument("--hidden-layers", type=_positive_int, default=3)
     p.add_argument("--kl-schedule", choices=("linear", "sigmoid", "constant"), default="linear")
-    p.add_argument("--kl-warmup", type=float, default=0.25, help="fraction of steps to anneal beta over")
-    p.add_argument("--beta-max", type=float, default=1.0)
+    p.add_argument("--kl-warmup", type=float, default=DEFAULT_KL_WARMUP, help="fraction of steps to anneal beta over")
+    p.add_argument("--beta-max", type=float, default=DEFAULT_BETA_MAX, help="final KL weight")
     p.add_argument("--max-bad-steps", type=_positive_int, default=20, help="abort after this many non-finite steps")
     p.add_argument("--resume", action="store_true", help="continue from the run folder's checkpoint")
     p.add_argument("--eval-data", type=Path, default=None, help="held-out corridor .npz to evaluate on afterwards")
