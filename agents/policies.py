@@ -17,7 +17,8 @@ Policies here:
 - ``ResponsibilityCVAEPolicy`` (responsibility mode): a trained responsibility CVAE (``agents.mlp_cvae`` or
   ``agents.transformer_cvae``). Every agent runs the model on what it sees: itself in slot 0 and its
   ``n_slots - 1`` nearest neighbours, over the last ``history_steps`` steps kept in the carry (a ``History``).
-  Each step z is drawn from the prior, decoded to gamma, and the agent uses its own (slot 0) gamma. The scene
+  Each step z is drawn from the prior, decoded to gamma, and the agent uses its own (slot 0) gamma (or, with
+  ``joint=True``, one scene of all agents gives everyone's gamma: counterfactuals of recorded scenes). The scene
   sample is built with ``resp_env.features.observe_scene`` (the data pipeline's function), with ``u_des``
   replaced by the env's desired control rotated into the ego frame, since that is what the filter projects.
 - ``DirectControlPolicy`` (control mode): the direct-u transformer baseline; each agent's slot-0 control from a
@@ -133,18 +134,22 @@ def push_history(history: History, state: EnvState) -> History:
     )
 
 
-def ego_samples(history: History, state: EnvState, params: EnvParams, n_slots: int) -> SceneSample:
-    """Every agent's own scene: a ``SceneSample`` with a leading ego axis ``(N, ...)`` of ``n_slots`` slots each
-    (the ego in slot 0, its nearest present agents after it), from a window that already ends at ``state``.
+def ego_samples(
+    history: History, state: EnvState, params: EnvParams, n_slots: int, egos: Int[Array, "E"] | None = None
+) -> tuple[SceneSample, Int[Array, "E M"]]:
+    """Scenes seen by ``egos (E,)`` (default: every slot): a ``SceneSample`` with a leading ego axis ``(E, ...)`` of
+    ``n_slots`` slots each (the ego in slot 0, its nearest present agents after it), from a window that already
+    ends at ``state``; also the env slot of each sample slot ``(E, M)`` (-1 empty).
 
     ``u_des`` is the env's desired control in each ego frame (``desired_controls``); rows of absent egos are junk
     and must be masked by the caller with ``state.present``.
     """
     n = state.states.shape[0]
-    slots = nearest_slots(state.states[:, :2], state.present, jnp.arange(n), n_slots)  # (N, M)
+    egos = jnp.arange(n) if egos is None else egos
+    slots = nearest_slots(state.states[:, :2], state.present, egos, n_slots)  # (E, M)
     valid = slots >= 0
     idx = jnp.maximum(slots, 0)
-    states = jnp.moveaxis(history.states[:, idx], 1, 0)  # (N, T, M, 4)
+    states = jnp.moveaxis(history.states[:, idx], 1, 0)  # (E, T, M, 4)
     heading = jnp.moveaxis(history.heading[:, idx], 1, 0)
     mask = jnp.moveaxis(history.mask[:, idx], 1, 0) & valid[:, None, :]
     sample = observe_scene(
@@ -154,13 +159,13 @@ def ego_samples(history: History, state: EnvState, params: EnvParams, n_slots: i
         jnp.where(valid, history.agent_type[idx], 0),
         jnp.where(valid, state.radii[idx], 0.0),
         desired_policy=params.desired_policy,
-        desired_speed=state.desired_speed,
+        desired_speed=state.desired_speed[egos],
         desired_gain=params.desired_gain,
         dt=params.dt,
     )
-    u_des_world = desired_controls(state, params)[idx]  # (N, M, 2)
+    u_des_world = desired_controls(state, params)[idx]  # (E, M, 2)
     u_des = rotate(u_des_world, -sample.ego_yaw[:, None])
-    return dataclasses.replace(sample, u_des=jnp.where(sample.present[..., None], u_des, 0.0))
+    return dataclasses.replace(sample, u_des=jnp.where(sample.present[..., None], u_des, 0.0)), slots
 
 
 # -- memoryless policies -----------------------------------------------------------------------------------------
@@ -198,18 +203,19 @@ def _transformer_raw(model: TransformerCVAE, sample: SceneSample, key: jax.Array
     return model.raw_output(ctx, sample, z)
 
 
-def _ego_gamma(model: MLPCVAE | TransformerCVAE, sample: SceneSample, key: jax.Array, posterior: bool) -> Array:
-    """The ego's (slot 0) gamma ``()`` from one latent draw; the filter is not solved (only gamma is needed)."""
+def _scene_gamma(model: MLPCVAE | TransformerCVAE, sample: SceneSample, key: jax.Array, posterior: bool) -> Array:
+    """Gamma ``(M,)`` of every slot of one scene from one latent draw (the filter is not solved: only gamma is
+    needed)."""
     if isinstance(model, MLPCVAE):
         if not posterior:
-            return model.sample_gamma(key, sample)[0]
+            return model.sample_gamma(key, sample)
         k_z, k_gamma = jax.random.split(key)
         z = model.sample_latent(model.posterior_params(sample), k_z, relaxed=False)
-        return model.decode_gamma(z, sample, k_gamma)[0]
+        return model.decode_gamma(z, sample, k_gamma)
     c = model.config
     filter_params = c.filter_params()
     raw = _transformer_raw(model, sample, key, posterior)
-    return apply_activation(c.activation, raw[:, 0], sample.present, filter_params.beta1, filter_params.gamma_margin)[0]
+    return apply_activation(c.activation, raw[:, 0], sample.present, filter_params.beta1, filter_params.gamma_margin)
 
 
 class _SequencePolicy(eqx.Module):
@@ -223,16 +229,26 @@ class _SequencePolicy(eqx.Module):
             return empty_history(state, self.history_steps())
         return fit_history(recorded, self.history_steps())
 
-    def samples(self, state: EnvState, carry: History, params: EnvParams) -> tuple[SceneSample, History]:
+    def samples(self, state: EnvState, carry: History, params: EnvParams, egos=None):
+        """``(samples (E, ...), slots (E, M), window)``: the ego scenes after appending ``state`` to the carry."""
         window = push_history(carry, state)
-        return ego_samples(window, state, params, self.n_slots), window
+        n_slots = state.states.shape[0] if egos is not None else self.n_slots
+        samples, slots = ego_samples(window, state, params, n_slots, egos)
+        return samples, slots, window
 
 
 class ResponsibilityCVAEPolicy(_SequencePolicy):
-    """Responsibility mode: each agent's gamma from its own scene through a responsibility CVAE (prior draw)."""
+    """Responsibility mode: gamma from a responsibility CVAE (one prior draw per step).
+
+    ``joint=False`` (decentralised): every agent runs the model on its own scene (``n_slots`` slots) and uses its
+    slot-0 gamma. ``joint=True``: one scene of all env slots seen from the first present slot, and one draw gives
+    every agent's gamma, as the model was trained on recorded scenes (a replayed recorded scene *is* such a
+    sample; N times cheaper). For the MLP CVAE in joint mode the env must have its ``n_agents`` slots.
+    """
 
     model: MLPCVAE | TransformerCVAE
     n_slots: int = eqx.field(static=True, default=DEFAULT_SLOTS)
+    joint: bool = eqx.field(static=True, default=False)
     action_mode: ClassVar[str] = "responsibility"
 
     def __check_init__(self):
@@ -244,25 +260,31 @@ class ResponsibilityCVAEPolicy(_SequencePolicy):
     def history_steps(self) -> int:
         return self.model.config.history_steps if isinstance(self.model, TransformerCVAE) else MLP_HISTORY_STEPS
 
-    def __call__(self, key: jax.Array, state: EnvState, carry: History, params: EnvParams) -> tuple[Array, History]:
-        samples, window = self.samples(state, carry, params)
-        keys = jax.random.split(key, state.present.shape[0])
-        gamma = jax.vmap(lambda s, k: _ego_gamma(self.model, s, k, False))(samples, keys)
+    def _gamma(self, key, state, carry, params, control, posterior):
+        n = state.present.shape[0]
+        egos = jnp.argmax(state.present)[None] if self.joint else None
+        samples, slots, window = self.samples(state, carry, params, egos)
+        if control is not None:
+            observed = rotate(control[jnp.maximum(slots, 0)], -samples.ego_yaw[:, None])
+            samples = dataclasses.replace(samples, u=jnp.where(samples.present[..., None], observed, 0.0))
+        if self.joint:
+            scene_gamma = _scene_gamma(self.model, jax.tree_util.tree_map(lambda x: x[0], samples), key, posterior)
+            target = jnp.where(slots[0] >= 0, slots[0], n)  # empty sample slots are dropped
+            gamma = jnp.ones(n, scene_gamma.dtype).at[target].set(scene_gamma, mode="drop")
+        else:
+            keys = jax.random.split(key, n)
+            gamma = jax.vmap(lambda s, k: _scene_gamma(self.model, s, k, posterior)[0])(samples, keys)
         return jnp.where(state.present, gamma, 1.0).astype(state.states.dtype), window
+
+    def __call__(self, key: jax.Array, state: EnvState, carry: History, params: EnvParams) -> tuple[Array, History]:
+        return self._gamma(key, state, carry, params, None, posterior=False)
 
     def posterior_gamma(
         self, key: jax.Array, state: EnvState, carry: History, params: EnvParams, control: Float[Array, "N 2"]
     ) -> Float[Array, "N"]:
         """Each agent's gamma drawn from the posterior q(z | s, u) given the observed world-frame ``control``
         of every slot at ``state`` (what the agents really did)."""
-        samples, _ = self.samples(state, carry, params)
-        n = state.present.shape[0]
-        slots = nearest_slots(state.states[:, :2], state.present, jnp.arange(n), self.n_slots)
-        observed = rotate(control[jnp.maximum(slots, 0)], -samples.ego_yaw[:, None])
-        samples = dataclasses.replace(samples, u=jnp.where(samples.present[..., None], observed, 0.0))
-        keys = jax.random.split(key, n)
-        gamma = jax.vmap(lambda s, k: _ego_gamma(self.model, s, k, True))(samples, keys)
-        return jnp.where(state.present, gamma, 1.0).astype(state.states.dtype)
+        return self._gamma(key, state, carry, params, control, posterior=True)[0]
 
 
 class DirectControlPolicy(_SequencePolicy):
@@ -280,7 +302,7 @@ class DirectControlPolicy(_SequencePolicy):
         return self.model.config.history_steps
 
     def __call__(self, key: jax.Array, state: EnvState, carry: History, params: EnvParams) -> tuple[Array, History]:
-        samples, window = self.samples(state, carry, params)
+        samples, _, window = self.samples(state, carry, params)
         keys = jax.random.split(key, state.present.shape[0])
         scale = self.model.config.control_scale
         u_local = jax.vmap(lambda s, k: _transformer_raw(self.model, s, k, False)[0] * scale)(samples, keys)
@@ -315,18 +337,19 @@ class GammaOverride(eqx.Module):
 
 
 # -- construction ----------------------------------------------------------------------------------------------
-def policy_from_model(model: Any, n_slots: int = DEFAULT_SLOTS) -> Policy:
-    """The policy a loaded model defines: direct-u transformer -> ``DirectControlPolicy``, else responsibility."""
+def policy_from_model(model: Any, n_slots: int = DEFAULT_SLOTS, joint: bool = False) -> Policy:
+    """The policy a loaded model defines: direct-u transformer -> ``DirectControlPolicy``, else responsibility
+    (``joint`` as in ``ResponsibilityCVAEPolicy``)."""
     if isinstance(model, TransformerCVAE) and model.config.direct_u:
         return DirectControlPolicy(model, n_slots)
     if isinstance(model, MLPCVAE):
-        return ResponsibilityCVAEPolicy(model, model.config.n_agents)
+        return ResponsibilityCVAEPolicy(model, model.config.n_agents, joint)
     if isinstance(model, TransformerCVAE):
-        return ResponsibilityCVAEPolicy(model, n_slots)
+        return ResponsibilityCVAEPolicy(model, n_slots, joint)
     raise ValueError(f"no policy for a model of type {type(model).__name__}")
 
 
-def load_policy(spec: str, n_slots: int = DEFAULT_SLOTS) -> Policy:
+def load_policy(spec: str, n_slots: int = DEFAULT_SLOTS, joint: bool = False) -> Policy:
     """``"desired"``, ``"fixed:VALUE"`` or a checkpoint stem written by ``agents.checkpoint.save_model``."""
     if spec == "desired":
         return DesiredControlPolicy()
@@ -339,7 +362,7 @@ def load_policy(spec: str, n_slots: int = DEFAULT_SLOTS) -> Policy:
         if not jnp.isfinite(value):
             raise ValueError(f"--policy fixed:VALUE needs a finite number, got {text!r}")
         return FixedGammaPolicy(value)
-    return policy_from_model(load_model(spec), n_slots)
+    return policy_from_model(load_model(spec), n_slots, joint)
 
 
 def policy_filter_params(policy: Any, default):

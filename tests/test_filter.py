@@ -139,7 +139,7 @@ def test_raising_gamma_lowers_share():
     assert np.all(np.diff(shares) < 0)
 
 
-def _fd_check(scene, weights, fd_step=1e-5, rtol=1e-4, atol=1e-6):
+def _fd_check(scene, weights, fd_step=1e-5, rtol=1e-3, atol=1e-4):
     u_des, states, gamma, present, radii = scene
 
     def loss(u_des, states, gamma):

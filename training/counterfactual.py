@@ -22,7 +22,8 @@ Scene file format (``SCENE_FORMAT`` ``"resp.scene"``, version 1; a NumPy ``.npz`
 - optional ``control (N, 2)``: the observed control at the scene's state (world frame), for ``posterior``.
 
 Factual and counterfactual: both start from ``reset`` of the same scene with the same key and run the same
-policy (a checkpoint: gamma drawn from its prior every step, or ``fixed:VALUE``). The *factual* replay is the
+policy (a checkpoint: gamma drawn from its prior every step for all agents jointly, from the scene seen by its
+first slot, the recorded ego, as the model was trained; or ``fixed:VALUE``). The *factual* replay is the
 simulator's replay with the policy's own gamma for everyone, not the recording; the *counterfactual* replaces the
 gamma of the chosen agents: ``selfish`` (a high gamma, default ``SELFISH_GAMMA``: deviating is costly, others must
 make way), ``yielding`` (the convexity floor ``-beta1 + gamma_margin``: it takes the whole burden) or
@@ -436,7 +437,7 @@ def counterfactual_command(scene: str, agents: list[str], gamma: float | None, m
     if n_steps < 1:
         raise ValueError(f"--steps must be >= 1, got {n_steps}")
     replay = load_replay_scene(scene)
-    policy = load_policy(policy_spec, n_slots)
+    policy = load_policy(policy_spec, n_slots, joint=True)
     if policy.action_mode != "responsibility":
         raise ValueError(f"--policy {policy_spec} chooses controls, not gamma: a counterfactual needs a responsibility "
                          "policy (a responsibility checkpoint or fixed:VALUE)")

@@ -125,7 +125,7 @@ def write_report(out_dir: str | Path, metrics: dict, title: str = "resp demo: th
 class DemoConfig:
     """Sizes of ``resp demo`` (chosen to finish in a few minutes on 2 CPU cores)."""
 
-    n_train: int = 4000
+    n_train: int = 6000
     n_test: int = 1000
     epochs: int = DEFAULT_EPOCHS["continuous"]
     batch_size: int = DEFAULT_BATCH_SIZE
