@@ -15,6 +15,7 @@ Arrays of a dataset of ``n`` scenes (world frame): ``states (n, N, 4)``, ``prese
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import tempfile
@@ -126,6 +127,12 @@ def _generate_chunk(keys: jax.Array, corridor: CorridorConfig, law: CorridorBimo
     }
 
 
+@functools.lru_cache(maxsize=8)
+def _compiled_chunk(corridor: CorridorConfig, law: CorridorBimodalLaw, params: FilterParams):
+    """One jitted chunk generator per configuration, shared by every call (compiling dominates small datasets)."""
+    return jax.jit(lambda keys: _generate_chunk(keys, corridor, law, params))
+
+
 def generate_corridor(
     n: int, seed: int, config: CorridorDataConfig = CorridorDataConfig(), progress: bool = True
 ) -> CorridorDataset:
@@ -136,14 +143,14 @@ def generate_corridor(
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
     corridor, law, params = config.corridor_config(), config.law_config(), config.filter_params()
-    chunk_fn = jax.jit(lambda keys: _generate_chunk(keys, corridor, law, params))
+    chunk_fn = _compiled_chunk(corridor, law, params)
     root = jax.random.PRNGKey(seed)
-    chunk = min(config.chunk, n)
+    chunk = config.chunk
     parts: list[dict] = []
     with tqdm(total=n, desc="corridor scenes", unit="scene", disable=not progress) as bar:
         for start in range(0, n, chunk):
             count = min(chunk, n - start)
-            # Pad the last chunk to the compiled size instead of compiling a second shape.
+            # Every chunk has the compiled size (the last one is padded with extra scenes, then trimmed).
             index = jnp.arange(start, start + chunk)
             keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(index)
             out = jax.device_get(chunk_fn(keys))
