@@ -40,6 +40,7 @@ from resp_env.cbf import CBFParams
 from resp_env.filter import FilterParams, FilterResult, responsibility_filter
 from resp_env.sample import SceneSample
 
+SIGMA_FLOOR = 0.02  # m/s^2: a learned decoder std below this would let the NLL diverge on exact fits
 TOKEN_FEATURES = 7  # type, x, y, vx, vy, cos psi, sin psi
 AGENT_FEATURES = 8  # px, py, vx, vy, u_des x, u_des y, radius, type
 
@@ -54,6 +55,16 @@ class TransformerCVAEConfig:
     (``training.losses.KLSchedule``: kind, maximum, start and length in steps); ``kl_free_nats`` is a per-agent
     floor on the KL (AgentFormer uses 2.0). ``max_steps > 0`` caps the optimisation steps per epoch at
     ``ceil(max_steps / epochs)`` (quick runs on large caches).
+
+    ``learn_sigma``: learn the decoder std per axis (initialised at ``sigma``, floored at ``SIGMA_FLOOR``) instead
+    of keeping it fixed. ``output_bias``: initial bias of the gamma head. With ``none``/``clip*`` activations and
+    ``desired="constant_acceleration"`` a large initial gamma starts the model at ``u ~= u_des`` (gamma 10:
+    ``u = 0.99 u_des``) instead of at constant velocity (gamma 0).
+
+    CBF gains: ``cbf_a1 = cbf_a2 = 4`` (1/s). Measured on the INTERACTION roundabout cache: with gains 1 the
+    recorded states violate the CBF in 39% of scenes and the filter changes 14% of recorded controls even at
+    gamma = 1000 (u MSE 0.097 vs 0.019 for u_des itself); with gains 4 it changes 0.1% (MSE 0.019), so the
+    filter binds only on genuinely closing pairs.
     """
 
     n_layers: int = 4
@@ -81,11 +92,13 @@ class TransformerCVAEConfig:
     seed: int = 0
     filter_beta1: float = 0.1
     filter_beta2: float = 1000.0
-    filter_solver: str = "qpax"
-    filter_iterations: int = 20
-    cbf_a1: float = 1.0
-    cbf_a2: float = 1.0
+    filter_solver: str = "structured"
+    filter_iterations: int = 12
+    cbf_a1: float = 4.0
+    cbf_a2: float = 4.0
     cbf_margin: float = 0.0
+    learn_sigma: bool = False
+    output_bias: float = 0.0
 
     def __post_init__(self) -> None:
         if self.activation not in ACTIVATIONS:
@@ -98,7 +111,7 @@ class TransformerCVAEConfig:
         """A configuration that trains in minutes on 2 CPU cores."""
         base = dict(
             n_layers=2, n_heads=4, embed=32, hidden=64, latent=8, history_steps=10, epochs=4, max_steps=800,
-            beta_length=400,
+            beta_length=400, learn_sigma=True, kl_free_nats=0.5,
         )
         base.update(overrides)
         return TransformerCVAEConfig(**base)
@@ -192,6 +205,7 @@ class TransformerCVAE(eqx.Module):
     decoder_layers: tuple[DecoderLayer, ...]
     decoder_norm: eqx.nn.LayerNorm
     output_head: _MLP
+    log_sigma: Float[Array, "2"]
     config: TransformerCVAEConfig = eqx.field(static=True)
 
     KIND: ClassVar[str] = "transformer_cvae"
@@ -211,7 +225,11 @@ class TransformerCVAE(eqx.Module):
         self.decoder_embed = _MLP([c.latent + AGENT_FEATURES + d, c.hidden, d], key=next(keys))
         self.decoder_layers = tuple(DecoderLayer(d, c.n_heads, c.hidden, key=next(keys)) for _ in range(c.n_layers))
         self.decoder_norm = eqx.nn.LayerNorm(d)
-        self.output_head = _MLP([d, c.hidden, 2 if c.direct_u else 1], key=next(keys))
+        head = _MLP([d, c.hidden, 2 if c.direct_u else 1], key=next(keys))
+        if not c.direct_u and c.output_bias:
+            head = eqx.tree_at(lambda m: m.layers[-1].bias, head, jnp.full((1,), c.output_bias, jnp.float32))
+        self.output_head = head
+        self.log_sigma = jnp.full((2,), np.log(max(c.sigma - SIGMA_FLOOR, 1e-3)), jnp.float32)
         self.config = config
 
     @classmethod
@@ -345,7 +363,10 @@ class TransformerCVAE(eqx.Module):
         return self.decode(ctx, sample, mean)
 
     def sigma(self) -> Float[Array, "1 2"]:
-        """Fixed std of ``p(u | s, z)`` (m/s^2), shape ``(1, 2)``: broadcasts over any number of agent slots."""
+        """Std of ``p(u | s, z)`` (m/s^2), shape ``(1, 2)`` (broadcasts over agent slots): learned per axis when
+        ``config.learn_sigma``, else the fixed ``config.sigma``."""
+        if self.config.learn_sigma:
+            return (SIGMA_FLOOR + jnp.exp(self.log_sigma))[None, :]
         return jnp.full((1, 2), self.config.sigma)
 
     def reconstruct(self, key: PRNGKeyArray, sample: SceneSample) -> tuple[Array, Array, Array]:

@@ -131,3 +131,13 @@ def test_short_cvae_training_lowers_the_loss_and_keeps_both_modes(tmp_path):
     metrics = evaluate_synthetic(result.model, test_set, config=EvalConfig(n_bins=3, samples_per_scene=4)).metrics
     assert all(0.3 <= m <= 0.7 for m in metrics["mode_mass"]), metrics["mode_mass"]
     assert (tmp_path / "model.eqx").exists() and (tmp_path / "model.json").exists()
+
+
+@pytest.mark.slow
+def test_default_demo_meets_the_synthetic_targets(tmp_path):
+    from training.synthetic_experiment import DemoConfig, run_demo
+
+    metrics = run_demo(tmp_path, DemoConfig(progress=False))
+    assert metrics["gamma_w1_mean"] <= 0.05, metrics["per_bin"]
+    assert all(0.45 <= m <= 0.55 for m in metrics["mode_mass"]), metrics["mode_mass"]
+    assert metrics["u_w1"] < 0.05

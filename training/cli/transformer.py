@@ -20,6 +20,9 @@ def register(cli) -> None:
     p.add_argument("--epochs", type=int, default=None, help="override the configuration's epochs")
     p.add_argument("--max-steps", type=int, default=None, help="cap on optimisation steps (0: none)")
     p.add_argument("--max-scenes", type=int, default=0, help="train on a random subset of this many scenes (0: all)")
+    p.add_argument("--output-bias", type=float, default=None,
+                   help="initial bias of the gamma head (e.g. 10 with --activation none and constant_acceleration)")
+    p.add_argument("--free-nats", type=float, default=None, help="per-agent KL floor (free bits), nats")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run folder to write")
     p.set_defaults(func=_train)
@@ -51,6 +54,10 @@ def _train(args: argparse.Namespace) -> int:
         overrides["epochs"] = args.epochs
     if args.max_steps is not None:
         overrides["max_steps"] = args.max_steps
+    if args.output_bias is not None:
+        overrides["output_bias"] = args.output_bias
+    if args.free_nats is not None:
+        overrides["kl_free_nats"] = args.free_nats
     config = TransformerCVAEConfig.quick(**overrides) if args.quick else TransformerCVAEConfig(**overrides)
     samples, settings = load_split(args.data, "train", desired, args.max_scenes, args.seed)
     result = train_transformer(
