@@ -12,7 +12,7 @@ from __future__ import annotations
 import importlib
 import json
 import os
-import tempfile
+from resp_env.atomic import atomic_open
 from pathlib import Path
 from typing import Any
 
@@ -38,16 +38,8 @@ def checkpoint_paths(path: str | os.PathLike) -> tuple[Path, Path]:
 
 
 def _atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            write(handle)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path, "wb") as handle:
+        write(handle)
 
 
 def save_model(path: str | os.PathLike, model: Any, metadata: dict | None = None) -> Path:

@@ -51,6 +51,12 @@ ITERATIONS_FLOAT64 = 20
 _W_MAX = {np.dtype(np.float32): 1e6, np.dtype(np.float64): 1e12}
 _TINY = {np.dtype(np.float32): 1e-20, np.dtype(np.float64): 1e-200}
 _STEP_FRACTION = 0.99
+# Adjoint: active rows are equalities, imposed by a regularised (penalty) factor of moderate weight plus iterative
+# refinement on the exact equality-constrained system. A huge penalty (1e12) instead would make K so ill-conditioned
+# that float64 round-off alone gave ~1e-4 relative gradient errors. Each refinement step contracts the error by
+# about max(|A H^-1 A'| / w, cond(K) eps_mach): ~1e-6 (float64), ~1e-2 (float32).
+_W_ADJOINT = {np.dtype(np.float32): 1e4, np.dtype(np.float64): 1e8}
+_ADJOINT_REFINEMENTS = 3
 
 
 def default_iterations(dtype) -> int:
@@ -292,7 +298,7 @@ def _solve_fwd(hd, f, normal, c, n_iterations):
     x, s, z = _iterate(prob, n_iterations)
     # Active-set weights for the adjoint: binding rows (z > s) act as equalities, the rest drop out. This is
     # the exact gradient away from switches (the clamped barrier weights z / s would blur it by ~H / w).
-    w = jnp.where(z > s, _W_MAX[np.dtype(s.dtype)], 0.0)
+    w = jnp.where(z > s, _W_ADJOINT[np.dtype(s.dtype)], 0.0)
     factor = _cholesky(_entry_table(prob, w), prob.hd)
     return (x, z), _Residuals(prob, x, z, w, factor)
 
@@ -302,8 +308,21 @@ def _solve_bwd(n_iterations, res: _Residuals, cotangents):
     x_bar, z_bar = cotangents
     prob, x, z, w = res.prob, res.x, res.z, res.w
     n_agents, n_pairs = _sizes(prob)
-    lam_x = _chol_solve(res.factor, x_bar + _apply_at(prob, w * z_bar))
-    lam_c = w * (_apply_a(prob, lam_x) - z_bar)  # multiplier of the primal-feasibility rows
+    active = w > 0
+    z_bar = jnp.where(active, z_bar, 0.0)  # inactive duals are identically zero at the solution
+
+    def regularised_solve(r_x, r_c):
+        """``[[H, A_a'], [A_a, -1/w]] [dx; dc] = [r_x; r_c]`` through the factor of ``H + A' diag(w) A``."""
+        d_x = _chol_solve(res.factor, r_x + _apply_at(prob, w * r_c))
+        return d_x, w * (_apply_a(prob, d_x) - r_c)
+
+    # Refine towards the exact system [[H, A_a'], [A_a, 0]] [lam_x; lam_c] = [x_bar; z_bar_a].
+    lam_x, lam_c = regularised_solve(x_bar, z_bar)
+    for _ in range(_ADJOINT_REFINEMENTS):
+        r_x = x_bar - prob.hd * lam_x - _apply_at(prob, lam_c)
+        r_c = jnp.where(active, z_bar - _apply_a(prob, lam_x), 0.0)
+        d_x, d_c = regularised_solve(r_x, r_c)
+        lam_x, lam_c = lam_x + d_x, lam_c + d_c
     hd_bar = -lam_x * x
     f_bar = -lam_x
     c_bar = lam_c

@@ -19,7 +19,7 @@ from __future__ import annotations
 import datetime
 import json
 import os
-import tempfile
+from resp_env.atomic import atomic_open
 from pathlib import Path
 
 import numpy as np
@@ -49,22 +49,9 @@ def save_scene_set(scene_set: SceneSet, path: str | Path) -> Path:
         "scene_rows": scene_set.scene_rows,
         "split": scene_set.split,
     }
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            np.savez_compressed(handle, **arrays)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600; give the cache ordinary file permissions
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(path, "wb") as handle:
+        np.savez_compressed(handle, **arrays)
     return path
-
-
-def _umask() -> int:
-    current = os.umask(0)
-    os.umask(current)
-    return current
 
 
 def read_metadata(path: str | Path) -> dict:

@@ -18,7 +18,7 @@ import dataclasses
 import functools
 import json
 import os
-import tempfile
+from resp_env.atomic import atomic_open
 import zipfile
 from pathlib import Path
 
@@ -176,15 +176,8 @@ def save_corridor(path: str | os.PathLike, dataset: CorridorDataset) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     header = np.frombuffer(json.dumps(_header(dataset)).encode(), dtype=np.uint8)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            np.savez(handle, header=header, **dataset.arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path, "wb") as handle:
+        np.savez(handle, header=header, **dataset.arrays)
     return path
 
 

@@ -11,7 +11,7 @@ Rows are grouped by track, frames increasing, like the dataset. Files are writte
 from __future__ import annotations
 
 import os
-import tempfile
+from resp_env.atomic import atomic_open
 from pathlib import Path
 from typing import Sequence
 
@@ -26,16 +26,8 @@ PEDESTRIAN_TYPE_NAME = "pedestrian/bicycle"
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="") as handle:
-            handle.write(text)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(path, "w", newline="") as handle:
+        handle.write(text)
 
 
 def export_rollout(
