@@ -1,4 +1,4 @@
-"""Policies that act in the simulator (``resp_env.env``), and the closed-loop rollout that carries their state.
+"""Policies that act in the simulator (``resp_env.env``; closed loop through ``resp_env.rollout``).
 
 One protocol (``Policy``): a policy is an Equinox module with
 
@@ -25,10 +25,10 @@ Policies here:
   prior draw, rotated back to the world frame.
 - ``GammaOverride``: a responsibility policy with some agents' gamma replaced (counterfactuals).
 
-``load_policy("desired" | "fixed:VALUE" | CHECKPOINT)`` builds one by name. Memoryless policies also run in the
-env core's ``resp_env.rollout`` through ``env_policy``. The core rollout has no place for a policy carry, so
-``rollout_policy`` / ``rollout_episodes`` are the same loop (same key scheme, same ``Trajectory``) with the carry
-threaded through; for a memoryless policy both give identical trajectories.
+``load_policy("desired" | "fixed:VALUE" | CHECKPOINT)`` builds one by name. Every policy here is a
+``resp_env.rollout.StatefulPolicy``: run it closed loop with ``resp_env.rollout`` (``rollout``,
+``rollout_episodes``, ``episode``), the env's one rollout loop, which threads the carry. ``env_policy`` turns a
+memoryless one into the core's plain ``(key, obs, state, params) -> actions`` function.
 """
 
 from __future__ import annotations
@@ -46,19 +46,19 @@ from agents.checkpoint import load_model
 from agents.mlp_cvae import MLPCVAE
 from agents.transformer_cvae import TransformerCVAE
 from resp_env.activations import apply_activation
-from resp_env.env import ScenarioLike, desired_controls, reset, step
+from resp_env.env import desired_controls
 from resp_env.env_routes import target_heading
 from resp_env.env_types import EnvParams, EnvState
 from resp_env.features import HEADING_MIN_SPEED, nearest_slots, observe_scene, rotate
-from resp_env.rollout import Trajectory, step_key_stream
+from resp_env.rollout import StatefulPolicy
 from resp_env.sample import SceneSample
 
 DEFAULT_SLOTS = 6  # agents per ego scene for the transformer (the data pipeline's default n_max)
 MLP_HISTORY_STEPS = 2  # the MLP CVAE sees only the current state; two steps give observe_scene a velocity history
 
 
-class Policy(Protocol):
-    """See the module docstring."""
+class Policy(StatefulPolicy, Protocol):
+    """See the module docstring (a ``resp_env.rollout.StatefulPolicy`` that names its action mode)."""
 
     action_mode: str
 
@@ -382,78 +382,12 @@ def policy_filter_params(policy: Any, default):
 def env_policy(policy: Policy):
     """A memoryless policy as the env core's ``resp_env.rollout`` policy ``(key, obs, state, params) -> actions``."""
     if not isinstance(policy, (DesiredControlPolicy, FixedGammaPolicy)):
-        raise ValueError(f"{type(policy).__name__} carries state: run it with agents.policies.rollout_policy")
+        raise ValueError(f"{type(policy).__name__} carries state: pass it to resp_env.rollout.rollout as it is")
     return lambda key, obs, state, params: policy(key, state, (), params)[0]
-
-
-# -- closed loop -----------------------------------------------------------------------------------------------
-def episode(
-    env_key: jax.Array,
-    params: EnvParams,
-    scenario: ScenarioLike,
-    policy: Policy,
-    n_steps: int,
-    recorded: History | None = None,
-) -> tuple[EnvState, Trajectory]:
-    """One episode of ``n_steps`` from ``reset(env_key, params, scenario)``; returns the final state and a
-    ``Trajectory`` with the batch axis of size 1 removed (``(T, N, ...)``). Keys as ``resp_env.rollout``."""
-    if params.action_mode != policy.action_mode:
-        raise ValueError(f"{type(policy).__name__} acts in {policy.action_mode!r} mode; params.action_mode is "
-                         f"{params.action_mode!r}")
-    state, _ = reset(env_key, params, scenario)
-    carry = policy.init(state, params, recorded)
-    stream = step_key_stream(env_key)
-
-    def body(loop, t):
-        s, c = loop
-        k_policy, k_step = jax.random.split(jax.random.fold_in(stream, t))
-        actions, c = policy(k_policy, s, c, params)
-        s_next, _, rewards, terminated, truncated, info = step(k_step, s, actions, params)
-        after = jnp.where(info.acted[:, None], s_next.states, s.states)
-        record = (s.states, s.present, s.agent_id, s.radii, s.route, info.u_des, info.u_safe, info.gamma, info.slack,
-                  info.min_distance, rewards, terminated, truncated, info.collided, info.arrived, info.acted,
-                  info.episode_done, after)
-        return (s_next, c), record
-
-    (final, _), out = jax.lax.scan(body, (state, carry), jnp.arange(n_steps))
-    (states, present, agent_id, radii, route, *infos) = out
-
-    def append(history, last):
-        return jnp.concatenate([history, last[None]], axis=0)
-
-    trajectory = Trajectory(
-        append(states, final.states), append(present, final.present), append(agent_id, final.agent_id),
-        append(radii, final.radii), append(route, final.route), *infos,
-    )
-    return final, trajectory
-
-
-def batch_major_to_time_major(trajectory: Trajectory) -> Trajectory:
-    """``(B, T, ...)`` leaves (a vmap of ``episode``) to the core's ``(T, B, ...)`` layout."""
-    return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), trajectory)
-
-
-def rollout_episodes(
-    env_keys: jax.Array, params: EnvParams, scenario: ScenarioLike, policy: Policy, n_steps: int
-) -> tuple[EnvState, Trajectory]:
-    """``episode`` for each of ``env_keys (B,)``, vmapped: final states ``(B, ...)`` and a ``(T, B, ...)``
-    ``Trajectory``. Jit with ``eqx.filter_jit`` (params, scenario, n_steps static; the policy's arrays traced)."""
-    final, traj = jax.vmap(lambda k: episode(k, params, scenario, policy, n_steps))(env_keys)
-    return final, batch_major_to_time_major(traj)
-
-
-def rollout_policy(
-    key: jax.Array, params: EnvParams, scenario: ScenarioLike, policy: Policy, n_envs: int, n_steps: int
-) -> tuple[EnvState, Trajectory]:
-    """``resp_env.rollout.rollout`` with a policy carry: environment b's key is ``split(key, n_envs)[b]``."""
-    if n_envs < 1 or n_steps < 1:
-        raise ValueError(f"n_envs and n_steps must be >= 1, got {n_envs}, {n_steps}")
-    return rollout_episodes(jax.random.split(key, n_envs), params, scenario, policy, n_steps)
 
 
 __all__ = [
     "Policy", "History", "empty_history", "fit_history", "push_history", "ego_samples",
     "DesiredControlPolicy", "FixedGammaPolicy", "ResponsibilityCVAEPolicy", "DirectControlPolicy", "GammaOverride",
-    "policy_from_model", "load_policy", "policy_filter_params", "env_policy",
-    "episode", "rollout_episodes", "rollout_policy", "batch_major_to_time_major", "DEFAULT_SLOTS",
+    "policy_from_model", "load_policy", "policy_filter_params", "env_policy", "DEFAULT_SLOTS",
 ]

@@ -18,6 +18,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from resp_env.atomic import atomic_write_bytes
 from resp_env.pettingzoo_env import RespParallelEnv
 from resp_env.rollout import rollout_jit
 from scenarios import make_scenario
@@ -113,10 +114,7 @@ def main() -> None:
         print(f"{what:8s} n_envs={n_envs:5d}: {rate:12,.0f} agent-steps/s  x{rate / highway:7.1f} highway  "
               f"x{rate / mpe:6.1f} MPE")
         records.append(record)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(records, indent=2))
-    os.replace(tmp, args.out)
+    atomic_write_bytes(args.out, json.dumps(records, indent=2).encode())
     print(f"wrote {args.out}")
 
 

@@ -21,13 +21,24 @@ from resp_env.env import step as env_step
 from resp_env.env_types import ArrivalProcess, EnvParams, EnvState, RewardWeights, StepInfo
 from resp_env.gamma_sampler import GammaSampler
 from resp_env.observation import observation_size, observe
-from resp_env.rollout import Trajectory, default_policy, desired_control_policy, rollout, rollout_jit, sampled_gamma_policy
+from resp_env.rollout import (
+    StatefulPolicy,
+    Trajectory,
+    default_policy,
+    desired_control_policy,
+    episode,
+    rollout,
+    rollout_episodes,
+    rollout_jit,
+    sampled_gamma_policy,
+)
 
 __all__ = [
     "desired_controls", "pad_scene", "pairwise_clearance", "reset", "scene_of", "env_step",
     "ArrivalProcess", "EnvParams", "EnvState", "RewardWeights", "StepInfo", "GammaSampler",
     "observation_size", "observe",
-    "Trajectory", "default_policy", "desired_control_policy", "rollout", "rollout_jit", "sampled_gamma_policy",
+    "StatefulPolicy", "Trajectory", "default_policy", "desired_control_policy", "episode", "rollout",
+    "rollout_episodes", "rollout_jit", "sampled_gamma_policy",
     "ACTIVATIONS", "apply_activation", "convexity_floor",
     "CBFParams", "PairRows", "dense_constraint_matrix", "pair_indices", "pair_rows",
     "DESIRED_POLICIES", "DesiredContext", "desired_control",

@@ -1,16 +1,25 @@
-"""Batched rollouts of the simulator with ``jax.lax.scan`` over time and ``jax.vmap`` over environments.
+"""Batched rollouts of the simulator: one ``jax.lax.scan`` over time per episode, ``jax.vmap`` over environments.
 
 Used to make synthetic datasets with ground-truth gamma (sampled gammas are recorded) and by closed-loop
-simulation. Rollouts do not auto-reset: run ``n_steps <= params.horizon`` for one episode per environment (after
-the time limit every remaining agent reports ``truncated`` and no new agent arrives).
+simulation (``agents.policies``, ``training.simulate``, ``training.counterfactual``): this is the only rollout
+loop of the env. Rollouts do not auto-reset: run ``n_steps <= params.horizon`` for one episode per environment
+(after the time limit every remaining agent reports ``truncated`` and no new agent arrives).
 
-A policy is a pure function ``policy(key, obs (N, D), state: EnvState, params) -> actions`` for one environment
-(``(N,)`` gammas or ``(N, 2)`` accelerations, by ``params.action_mode``); it is vmapped with the step.
+Two kinds of policy act for ONE environment (the loop vmaps them with the step); the actions are ``(N,)`` gammas
+or ``(N, 2)`` accelerations, by ``params.action_mode``:
+
+- a memoryless ``Policy``: a pure function ``policy(key, obs (N, D), state: EnvState, params) -> actions``;
+- a ``StatefulPolicy``: an object (an Equinox module, so it can hold model weights) with
+  ``init(state, params, recorded=None) -> carry`` and ``__call__(key, state, carry, params) -> (actions, carry)``;
+  the loop threads the carry (any pytree) through the episode. One with an ``action_mode`` attribute is checked
+  against ``params.action_mode``. ``recorded`` is passed through untouched (``agents.policies.History``).
+
+A memoryless policy runs as a stateful one with the carry ``()``, so both kinds share the loop and the keys.
 """
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Any, Callable, Protocol, runtime_checkable
 
 import equinox as eqx
 import jax
@@ -21,6 +30,15 @@ from resp_env.env import ScenarioLike, desired_controls, reset, step
 from resp_env.env_types import EnvParams, EnvState
 
 Policy = Callable[[jax.Array, Array, EnvState, EnvParams], Array]
+
+
+@runtime_checkable
+class StatefulPolicy(Protocol):
+    """See the module docstring."""
+
+    def init(self, state: EnvState, params: EnvParams, recorded: Any = None) -> Any: ...
+
+    def __call__(self, key: jax.Array, state: EnvState, carry: Any, params: EnvParams) -> tuple[Array, Any]: ...
 
 
 def sampled_gamma_policy(key: jax.Array, obs: Array, state: EnvState, params: EnvParams) -> Array:
@@ -48,6 +66,8 @@ class Trajectory(eqx.Module):
     - ``rewards (T, B, N)``, ``terminated, truncated, collided, arrived, acted (T, B, N)``, ``episode_done (T, B)``.
     - ``final_states (T, B, N, 4)``: positions after each step including agents that terminated in it (the
       next ``states`` entry has already freed their slots).
+
+    ``episode`` returns one environment's trajectory without the ``B`` axis.
     """
 
     states: Float[Array, "T1 B N 4"]
@@ -85,80 +105,115 @@ def step_key_stream(episode_key: jax.Array) -> jax.Array:
     return jax.random.fold_in(episode_key, 1)
 
 
+def _check_steps(n_steps: int, n_envs: int = 1) -> None:
+    if n_envs < 1 or n_steps < 1:
+        raise ValueError(f"n_envs and n_steps must be >= 1, got {n_envs}, {n_steps}")
+
+
+def _act_and_init(policy: Policy | StatefulPolicy, params: EnvParams):
+    """``(init(state, recorded) -> carry, act(key, obs, state, carry) -> (actions, carry))`` of either kind."""
+    if not isinstance(policy, StatefulPolicy):
+        return (lambda state, recorded: ()), (lambda k, obs, state, carry: (policy(k, obs, state, params), carry))
+    mode = getattr(policy, "action_mode", None)
+    if mode is not None and mode != params.action_mode:
+        raise ValueError(f"{type(policy).__name__} acts in {mode!r} mode; params.action_mode is "
+                         f"{params.action_mode!r}")
+    return (lambda state, recorded: policy.init(state, params, recorded)), \
+        (lambda k, obs, state, carry: policy(k, state, carry, params))
+
+
+def _start(env_key: jax.Array, params: EnvParams, scenario: ScenarioLike, init, recorded: Any):
+    """The loop's initial ``(state, obs, carry)`` of one episode and its step-key stream."""
+    state, obs = reset(env_key, params, scenario)
+    return (state, obs, init(state, recorded)), step_key_stream(env_key)
+
+
+def _advance(loop, stream: jax.Array, t: Array, params: EnvParams, act):
+    """One step of one environment: ``(loop, record)``, the record in ``Trajectory`` field order (minus the last
+    states, which ``_scan`` appends)."""
+    s, o, c = loop
+    k_policy, k_step = jax.random.split(jax.random.fold_in(stream, t))
+    actions, c = act(k_policy, o, s, c)
+    s_next, o_next, rewards, terminated, truncated, info = step(k_step, s, actions, params)
+    record = (s.states, s.present, s.agent_id, s.radii, s.route, info.u_des, info.u_safe, info.gamma, info.slack,
+              info.min_distance, rewards, terminated, truncated, info.collided, info.arrived, info.acted,
+              info.episode_done, _positions_after(s, info, s_next))
+    return (s_next, o_next, c), record
+
+
+def _positions_after(before: EnvState, info, after: EnvState) -> Array:
+    """States right after the move: the next state's rows for slots that acted (spawned slots keep the old)."""
+    return jnp.where(info.acted[..., None], after.states, before.states)
+
+
+def _scan(advance, loop, streams, n_steps: int) -> tuple[EnvState, Trajectory]:
+    """THE rollout loop: ``advance`` (one environment's step, or a vmap of it over a batch) scanned over time."""
+    (final, _, _), out = jax.lax.scan(lambda carry, t: advance(carry, streams, t), loop, jnp.arange(n_steps))
+    states, present, agent_id, radii, route, *per_step = out
+
+    def append(history, last):
+        return jnp.concatenate([history, last[None]], axis=0)
+
+    trajectory = Trajectory(
+        append(states, final.states), append(present, final.present), append(agent_id, final.agent_id),
+        append(radii, final.radii), append(route, final.route), *per_step,
+    )
+    return final, trajectory
+
+
+def episode(
+    env_key: jax.Array,
+    params: EnvParams,
+    scenario: ScenarioLike,
+    policy: Policy | StatefulPolicy | None,
+    n_steps: int,
+    recorded: Any = None,
+) -> tuple[EnvState, Trajectory]:
+    """One episode of ``n_steps`` from ``reset(env_key, params, scenario)``: the final state and a ``Trajectory``
+    without the batch axis (``(T+1, N, ...)`` / ``(T, N, ...)``). Step keys follow ``step_key_stream``.
+
+    ``policy=None`` uses ``default_policy(params)``; ``recorded`` goes to a stateful policy's ``init``.
+    """
+    _check_steps(n_steps)
+    init, act = _act_and_init(default_policy(params) if policy is None else policy, params)
+    loop, stream = _start(env_key, params, scenario, init, recorded)
+    return _scan(lambda c, k, t: _advance(c, k, t, params, act), loop, stream, n_steps)
+
+
+def rollout_episodes(
+    env_keys: jax.Array,
+    params: EnvParams,
+    scenario: ScenarioLike,
+    policy: Policy | StatefulPolicy | None,
+    n_steps: int,
+) -> tuple[EnvState, Trajectory]:
+    """``episode`` for each of ``env_keys (B,)`` (the step vmapped inside one scan over time): final states
+    ``(B, ...)`` and a time-major ``(T, B, ...)`` ``Trajectory``. Jit with params, scenario, n_steps static
+    (``eqx.filter_jit`` for a policy holding arrays)."""
+    _check_steps(n_steps)
+    init, act = _act_and_init(default_policy(params) if policy is None else policy, params)
+    loop, streams = jax.vmap(lambda k: _start(k, params, scenario, init, None))(env_keys)
+    batched = jax.vmap(lambda c, k, t: _advance(c, k, t, params, act), in_axes=(0, 0, None))
+    return _scan(batched, loop, streams, n_steps)
+
+
 def rollout(
     key: jax.Array,
     params: EnvParams,
     scenario: ScenarioLike,
-    policy: Policy | None,
+    policy: Policy | StatefulPolicy | None,
     n_envs: int,
     n_steps: int,
 ) -> tuple[EnvState, Trajectory]:
     """Roll out ``n_envs`` independent episodes for ``n_steps``; returns ``(final_state, trajectory)``.
 
     Environment b's episode key is ``jax.random.split(key, n_envs)[b]`` (see ``step_key_stream``), so a given
-    key always gives the same batch.
-    ``policy=None`` uses ``default_policy(params)``. ``scenario`` may also be one ``Scene`` (shared by all).
+    key always gives the same batch. ``policy`` is memoryless or stateful (module docstring); ``None`` uses
+    ``default_policy(params)``. ``scenario`` may also be one ``Scene`` (shared by all).
     Jit with ``params``, ``scenario``, ``policy``, ``n_envs``, ``n_steps`` static (``rollout_jit``).
     """
-    if n_envs < 1 or n_steps < 1:
-        raise ValueError(f"n_envs and n_steps must be >= 1, got {n_envs}, {n_steps}")
-    policy = default_policy(params) if policy is None else policy
-    env_keys = jax.random.split(key, n_envs)
-    state, obs = jax.vmap(lambda k: reset(k, params, scenario))(env_keys)
-    stream = jax.vmap(step_key_stream)(env_keys)
-
-    def one_env_step(k, s, o):
-        k_policy, k_step = jax.random.split(k)
-        actions = policy(k_policy, o, s, params)
-        return step(k_step, s, actions, params)
-
-    batched_step = jax.vmap(one_env_step)
-
-    def body(carry, t):
-        s, o = carry
-        keys_t = jax.vmap(lambda k: jax.random.fold_in(k, t))(stream)
-        record = (s.states, s.present, s.agent_id, s.radii, s.route)
-        s_next, o_next, rewards, terminated, truncated, info = batched_step(keys_t, s, o)
-        out = record + (
-            info.u_des, info.u_safe, info.gamma, info.slack, info.min_distance, rewards, terminated, truncated,
-            info.collided, info.arrived, info.acted, info.episode_done,
-            _positions_after(s, info, s_next),
-        )
-        return (s_next, o_next), out
-
-    (final, _), out = jax.lax.scan(body, (state, obs), jnp.arange(n_steps))
-    (states, present, agent_id, radii, route, u_des, u_safe, gamma, slack, min_distance, rewards, terminated,
-     truncated, collided, arrived, acted, episode_done, final_states) = out
-
-    def append(history, last):
-        return jnp.concatenate([history, last[None]], axis=0)
-
-    trajectory = Trajectory(
-        states=append(states, final.states),
-        present=append(present, final.present),
-        agent_id=append(agent_id, final.agent_id),
-        radii=append(radii, final.radii),
-        route=append(route, final.route),
-        u_des=u_des,
-        u_safe=u_safe,
-        gamma=gamma,
-        slack=slack,
-        min_distance=min_distance,
-        rewards=rewards,
-        terminated=terminated,
-        truncated=truncated,
-        collided=collided,
-        arrived=arrived,
-        acted=acted,
-        episode_done=episode_done,
-        final_states=final_states,
-    )
-    return final, trajectory
-
-
-def _positions_after(before: EnvState, info, after: EnvState) -> Array:
-    """States right after the move: the next state's rows for slots that acted (spawned slots keep the old)."""
-    return jnp.where(info.acted[..., None], after.states, before.states)
+    _check_steps(n_steps, n_envs)
+    return rollout_episodes(jax.random.split(key, n_envs), params, scenario, policy, n_steps)
 
 
 rollout_jit = jax.jit(rollout, static_argnames=("params", "scenario", "policy", "n_envs", "n_steps"))

@@ -149,8 +149,8 @@ def _apply_at(prob: _Problem, t: jax.Array) -> jax.Array:
 
 
 @lru_cache(maxsize=None)
-def _column_index(n_agents: int) -> tuple[np.ndarray, ...]:
-    """For each column j of K, the rows of ``_entry_table`` that hold ``K[j:, j]`` (static gather indices).
+def _entry_matrix(n_agents: int) -> np.ndarray:
+    """``(n, n)`` static gather index: ``K[r, c] = table[index[r, c]]`` for the rows of ``_entry_table``.
 
     Table rows: ``-w n_x n_x, -w n_x n_y, -w n_y n_y`` per pair (3P), the same three of every agent's diagonal
     block (3N), the (eps, u) entries (2N), ``K[eps, eps]`` (1).
@@ -169,7 +169,7 @@ def _column_index(n_agents: int) -> tuple[np.ndarray, ...]:
                     entry[2 * k + a, 2 * i + b] = entry[2 * i + b, 2 * k + a] = 3 * p + sym[a][b]
             entry[n_u, 2 * i + a] = entry[2 * i + a, n_u] = eps0 + 2 * i + a
     entry[n_u, n_u] = ee
-    return tuple(entry[j:, j].copy() for j in range(n_u + 1))
+    return entry
 
 
 def _entry_table(prob: _Problem, w: jax.Array) -> jax.Array:
@@ -192,23 +192,23 @@ def _entry_table(prob: _Problem, w: jax.Array) -> jax.Array:
 
 
 def _cholesky(table: jax.Array, pivot_floor: jax.Array) -> _Factor:
-    """Left-looking Cholesky of K (given by its entry table), unrolled over columns and vectorised over the
-    batch; each pivot is floored at ``pivot_floor (n, B)``."""
+    """Right-looking Cholesky of K (given by its entry table), unrolled over columns and vectorised over the
+    batch; each pivot is floored at ``pivot_floor (n, B)``. One rank-1 update of the dense trailing block per
+    column keeps the traced graph O(n) ops (the left-looking form was O(n^2) and dominated compile time)."""
     n = pivot_floor.shape[0]
-    columns = _column_index((n - 1) // 2)
+    trailing = table[_entry_matrix((n - 1) // 2)]  # (n, n, B)
     diag, sub = [], []
     for j in range(n):
-        col = table[columns[j]]
-        for c in range(j):
-            col = col - sub[c][j - c - 1 :] * sub[c][j - c - 1]
-        pivot = jnp.sqrt(jnp.maximum(col[0], pivot_floor[j]))
+        pivot = jnp.sqrt(jnp.maximum(trailing[0, 0], pivot_floor[j]))
+        column = trailing[1:, 0] / pivot
         diag.append(pivot)
-        sub.append(col[1:] / pivot)
+        sub.append(column)
+        trailing = trailing[1:, 1:] - column[:, None] * column[None, :]
     return _Factor(tuple(diag), tuple(sub))
 
 
 def _chol_solve(factor: _Factor, rhs: jax.Array) -> jax.Array:
-    """Solve ``L L' x = rhs`` for ``rhs (n, B)``."""
+    """Solve ``L L' x = rhs`` for ``rhs (n, B)`` (forward then backward substitution, O(n) traced ops)."""
     n = rhs.shape[0]
     ys = []
     rest = rhs
@@ -216,13 +216,11 @@ def _chol_solve(factor: _Factor, rhs: jax.Array) -> jax.Array:
         y_j = rest[0] / factor.diag[j]
         ys.append(y_j)
         rest = rest[1:] - factor.sub[j] * y_j
-    xs = [None] * n
-    for j in range(n - 1, -1, -1):
-        acc = ys[j]
-        for k in range(j + 1, n):
-            acc = acc - factor.sub[j][k - j - 1] * xs[k]
-        xs[j] = acc / factor.diag[j]
-    return jnp.stack(xs, axis=0)
+    tail = ((ys[-1] / factor.diag[-1]))[None]
+    for j in range(n - 2, -1, -1):
+        x_j = (ys[j] - jnp.sum(factor.sub[j] * tail, axis=0)) / factor.diag[j]
+        tail = jnp.concatenate([x_j[None], tail], axis=0)
+    return tail
 
 
 def _max_step(v: jax.Array, dv: jax.Array) -> jax.Array:
@@ -251,13 +249,27 @@ def _iterate(prob: _Problem, n_iterations: int) -> tuple[jax.Array, jax.Array, j
     tiny = _TINY[np.dtype(prob.hd.dtype)]
     m = prob.c.shape[0]
 
-    def body(_, carry):
-        x, s, z = carry
-        w = _weights(s, z)
-        factor = _cholesky(_entry_table(prob, w), prob.hd)
+    def residuals(x, s, z):
         r_d = prob.hd * x + prob.f + _apply_at(prob, z)
         r_p = _apply_a(prob, x) + s - prob.c
         sz = s * z
+        merit = jnp.maximum(jnp.max(jnp.abs(r_d), axis=0), jnp.max(jnp.maximum(jnp.abs(r_p), sz), axis=0))
+        return r_d, r_p, sz, merit
+
+    def keep_best(best, x, s, z, merit):
+        """Per scene, the iterate with the smallest KKT merit so far. In float32 a scene whose slack reaches the
+        round-off floor while its multiplier is large (clamped barrier weight) can take a bad step after it has
+        converged; without this the returned point was up to 1e3x worse than the best one visited."""
+        better = merit < best[3]
+        pick = lambda new, old: jnp.where(better, new, old)  # noqa: E731
+        return pick(x, best[0]), pick(s, best[1]), pick(z, best[2]), jnp.minimum(merit, best[3])
+
+    def body(_, carry):
+        x, s, z, best = carry
+        w = _weights(s, z)
+        factor = _cholesky(_entry_table(prob, w), prob.hd)
+        r_d, r_p, sz, merit = residuals(x, s, z)
+        best = keep_best(best, x, s, z, merit)
         mu = jnp.sum(sz, axis=0) / m
 
         def newton(_, state):
@@ -282,9 +294,13 @@ def _iterate(prob: _Problem, n_iterations: int) -> tuple[jax.Array, jax.Array, j
         x = x + alpha * dx
         s = jnp.maximum(s + alpha * ds, tiny)
         z = jnp.maximum(z + alpha * dz, tiny)
-        return x, s, z
+        return x, s, z, best
 
-    return jax.lax.fori_loop(0, n_iterations, body, _initial_point(prob))
+    x0, s0, z0 = _initial_point(prob)
+    never = jnp.full(x0.shape[1:], jnp.inf, x0.dtype)
+    x, s, z, best = jax.lax.fori_loop(0, n_iterations, body, (x0, s0, z0, (x0, s0, z0, never)))
+    best = keep_best(best, x, s, z, residuals(x, s, z)[3])
+    return best[0], best[1], best[2]
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(4,))
@@ -317,12 +333,14 @@ def _solve_bwd(n_iterations, res: _Residuals, cotangents):
         return d_x, w * (_apply_a(prob, d_x) - r_c)
 
     # Refine towards the exact system [[H, A_a'], [A_a, 0]] [lam_x; lam_c] = [x_bar; z_bar_a].
-    lam_x, lam_c = regularised_solve(x_bar, z_bar)
-    for _ in range(_ADJOINT_REFINEMENTS):
+    def refine(_, lam):
+        lam_x, lam_c = lam
         r_x = x_bar - prob.hd * lam_x - _apply_at(prob, lam_c)
         r_c = jnp.where(active, z_bar - _apply_a(prob, lam_x), 0.0)
         d_x, d_c = regularised_solve(r_x, r_c)
-        lam_x, lam_c = lam_x + d_x, lam_c + d_c
+        return lam_x + d_x, lam_c + d_c
+
+    lam_x, lam_c = jax.lax.fori_loop(0, _ADJOINT_REFINEMENTS, refine, regularised_solve(x_bar, z_bar))
     hd_bar = -lam_x * x
     f_bar = -lam_x
     c_bar = lam_c

@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 
 from resp_env.env import pad_scene, reset, step
-from resp_env.env_export import TRACK_COLUMNS, export_gif, export_interaction_tracks
+from resp_env.env_export import export_gif
 from resp_env.gamma_sampler import GammaSampler
 from resp_env.observation import OBS_NEIGHBOUR, OBS_OWN, observation_size
 from resp_env.rollout import rollout_jit
 from scenarios import make_scenario
+from training.data.export import TRACK_COLUMNS, export_trajectory
 
 # Shared with tests/test_pettingzoo_env.py: equal params hash equal, so compiled functions are reused.
 CORRIDOR = make_scenario("corridor", n_agents=3)
@@ -192,7 +193,7 @@ def test_bad_input_errors():
 def test_export_tracks_and_gif(corridor_rollout, tmp_path):
     _, traj = corridor_rollout
     small = jax.tree_util.tree_map(lambda x: x[:, :2], traj)
-    paths = export_interaction_tracks(small, tmp_path, "sim_corridor", CORRIDOR_PARAMS.dt)
+    paths = export_trajectory(small, tmp_path, "sim_corridor", CORRIDOR_PARAMS.dt)
     assert [p.name for p in paths] == ["vehicle_tracks_000.csv", "vehicle_tracks_001.csv"]
     assert paths[0].parent == tmp_path / "recorded_trackfiles" / "sim_corridor"
     with open(paths[0]) as handle:
@@ -204,7 +205,7 @@ def test_export_tracks_and_gif(corridor_rollout, tmp_path):
     n_present = int(np.asarray(traj.present[:, 0]).sum())
     assert len(rows) == n_present
     with pytest.raises(ValueError, match="10 Hz"):
-        export_interaction_tracks(small, tmp_path, "x", 0.03)
+        export_trajectory(small, tmp_path, "x", 0.03)
     short = jax.tree_util.tree_map(lambda x: x[:4], small)
     gif = export_gif(short, tmp_path / "clip.gif", extent=CORRIDOR.extent)
     import imageio.v2 as imageio

@@ -1,4 +1,5 @@
-"""Policies: the carry-threading rollout matches the core rollout; learned policies load checkpoints and keep history."""
+"""Policies: a stateful policy and its memoryless function roll out alike; learned policies load checkpoints and keep
+history."""
 
 import dataclasses
 
@@ -18,7 +19,6 @@ from agents.policies import (
     env_policy,
     load_policy,
     push_history,
-    rollout_policy,
 )
 from agents.transformer_cvae import TransformerCVAE, TransformerCVAEConfig
 from resp_env.env import reset
@@ -40,15 +40,19 @@ def initial_state(scenario):
     return jax.jit(reset, static_argnums=(1, 2))(jax.random.PRNGKey(0), params, scenario)[0]
 
 
-def test_rollout_policy_matches_the_core_rollout(scenario):
-    # The filter is off: this checks the loop, keys and arrivals, and keeps compilation short.
+def test_stateful_policy_matches_its_memoryless_function(scenario):
+    # The core rollout threads a stateful policy's carry; the same policy as a plain function (no carry) must give
+    # the same trajectory. The filter is off: this checks the loop, keys and arrivals, and keeps compilation short.
     params = scenario.default_params(horizon=12, use_filter=False, action_mode="control")
     policy = DesiredControlPolicy()
-    _, mine = jax.jit(rollout_policy, static_argnums=(1, 2, 3, 4, 5))(jax.random.PRNGKey(3), params, scenario, policy, 2, 12)
-    _, core = jax.jit(rollout, static_argnums=(1, 2, 3, 4, 5))(jax.random.PRNGKey(3), params, scenario, env_policy(policy), 2, 12)
+    run = jax.jit(rollout, static_argnums=(1, 2, 3, 4, 5))
+    _, mine = run(jax.random.PRNGKey(3), params, scenario, policy, 2, 12)
+    _, core = run(jax.random.PRNGKey(3), params, scenario, env_policy(policy), 2, 12)
     assert np.asarray(mine.acted).sum() > 0
     for a, b in zip(jax.tree_util.tree_leaves(mine), jax.tree_util.tree_leaves(core)):
         np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="acts in 'control' mode"):
+        rollout(jax.random.PRNGKey(3), scenario.default_params(use_filter=False), scenario, policy, 1, 2)
 
 
 def _three_steps(policy, state, params):

@@ -49,13 +49,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from agents.policies import History, ResponsibilityCVAEPolicy, GammaOverride, episode, policy_filter_params
+from agents.policies import History, ResponsibilityCVAEPolicy, GammaOverride, policy_filter_params
+from resp_env.atomic import atomic_path
 from resp_env.env import reset
 from resp_env.env_types import EnvParams
 from resp_env.filter import FilterParams
 from resp_env.cbf import CBFParams
 from resp_env.gamma_sampler import GammaSampler
-from resp_env.rollout import Trajectory
+from resp_env.rollout import Trajectory, episode
 from resp_env.types import Scene
 from training.run_folder import atomic_write_bytes, save_figure, write_json
 
@@ -412,9 +413,8 @@ def animate_side_by_side(path: Path, replay: ReplayScene, factual: Trajectory, c
                           np.asarray(traj.gamma)[t], np.asarray(traj.route)[t], title=f"{name}  t={(t + 1) * replay.dt:.1f}s")
             images.append(renderer.rgb())
         frames.append(np.concatenate(images, axis=1))
-    tmp = path.with_name(f".{path.name}.tmp.gif")
-    imageio.mimsave(tmp, frames, duration=replay.dt * stride * 1000, loop=0)
-    tmp.replace(path)
+    with atomic_path(path, suffix=".gif") as tmp:
+        imageio.mimsave(tmp, frames, duration=replay.dt * stride * 1000, loop=0)
 
 
 # -- the command -------------------------------------------------------------------------------------------------

@@ -30,8 +30,9 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from agents.policies import DirectControlPolicy, load_policy, policy_filter_params, rollout_episodes
-from resp_env.rollout import Trajectory
+from agents.policies import DirectControlPolicy, load_policy, policy_filter_params
+from resp_env.atomic import atomic_path
+from resp_env.rollout import Trajectory, rollout_episodes
 from scenarios.registry import make_scenario
 from training.run_folder import save_figure, write_json
 
@@ -167,9 +168,8 @@ def animate_episode(path: Path, traj: Trajectory, episode_index: int, extent, dt
         renderer.draw(np.asarray(traj.states)[t, episode_index], acted[t], np.asarray(traj.radii)[t, episode_index],
                       gamma[t], np.asarray(traj.route)[t, episode_index], title=f"t={t * dt:.1f}s")
         frames.append(renderer.rgb())
-    tmp = path.with_name(f".{path.name}.tmp.gif")
-    imageio.mimsave(tmp, frames, duration=dt * stride * 1000, loop=0)
-    tmp.replace(path)
+    with atomic_path(path, suffix=".gif") as tmp:
+        imageio.mimsave(tmp, frames, duration=dt * stride * 1000, loop=0)
 
 
 def simulate(scenario_name: str, policy_spec: str, episodes: int, seed: int, steps: int, out: str | Path,

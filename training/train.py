@@ -186,6 +186,11 @@ def train(
         model, opt_state, info = _load_state(run_dir, model, opt_state, config)
         history, start_epoch = info["history"], info["epochs_done"]
         step, bad_steps, elapsed_before = info["step"], info["bad_steps"], info.get("wall_time_s", 0.0)
+    # Commit the optimiser state to the model's placement: an uncommitted leaf (Adam's step count) comes back
+    # committed from the first step, which would make the jitted step compile a second time.
+    model_leaves = jax.tree.leaves(eqx.filter(model, eqx.is_array))
+    if model_leaves:
+        opt_state = jax.device_put(opt_state, model_leaves[0].sharding)
     model_config = model.config.to_dict() if hasattr(getattr(model, "config", None), "to_dict") else None
     write_json(
         run_dir / "config.json",

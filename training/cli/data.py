@@ -88,8 +88,10 @@ def run_stats(args: argparse.Namespace) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from training.data.cache import load_scene_set
+    from resp_env.atomic import atomic_write_bytes
     from resp_env.features import rotate
+    from training.data.cache import load_scene_set
+    from training.run_folder import save_figure
 
     cache = Path(args.cache)
     scene_set = load_scene_set(cache)
@@ -121,8 +123,7 @@ def run_stats(args: argparse.Namespace) -> int:
 
     def save(fig, name):
         fig.tight_layout()
-        fig.savefig(plots / name, dpi=120)
-        plt.close(fig)
+        save_figure(fig, plots / name, dpi=120)
 
     fig, ax = plt.subplots(figsize=(6, 4))
     bins = np.linspace(-4, 4, 161)
@@ -139,8 +140,6 @@ def run_stats(args: argparse.Namespace) -> int:
     ax.hist(agents_per_frame, bins=np.arange(agents_per_frame.max() + 2) - 0.5)
     ax.set(xlabel="agents in the frame", ylabel="frames", title="Agents per frame")
     save(fig, "agents_per_frame.png")
-    tmp = plots / "stats.json.tmp"
-    tmp.write_text(json.dumps(stats, indent=2))
-    os.replace(tmp, plots / "stats.json")
+    atomic_write_bytes(plots / "stats.json", json.dumps(stats, indent=2).encode())
     print(f"wrote {plots}/acceleration.png, speed.png, agents_per_frame.png, stats.json")
     return 0

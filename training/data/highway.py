@@ -75,17 +75,18 @@ from typing import Callable
 
 import numpy as np
 
+from resp_env.sample import AGENT_TYPE_VEHICLE
+from training.data.export import TRACK_COLUMNS, export_rollout
+from training.data.interaction import FRAME_MS
 from training.run_folder import atomic_write_bytes
 
-FRAME_MS = 100
 FRAME_S = FRAME_MS / 1000.0
 SIMULATION_HZ = 10
 ENV_ID = "intersection-v0"
-AGENT_TYPE = "car"
 SUMMARY_NAME = "highway_summary.json"
 PLOT_NAME = "highway_summary.png"
 TRACK_TAG = "_resp_track_id"  # attribute set on each highway-env vehicle object: its track id in the file
-CSV_HEADER = "track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,psi_rad,length,width"
+CSV_HEADER = ",".join(TRACK_COLUMNS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -324,19 +325,24 @@ def frames_outside(frame_id: np.ndarray, windows: list[dict]) -> np.ndarray:
     return keep
 
 
-def _clean(values: np.ndarray, decimals: int) -> np.ndarray:
-    return np.round(values, decimals) + 0.0  # + 0.0 turns -0.0 into 0.0, so equal states print equally
-
-
-def tracks_csv(rec: EpisodeRecording) -> str:
-    """The track file text (INTERACTION v1.2 columns; mm, mm/s and mrad resolution, as the dataset)."""
-    lines = [CSV_HEADER]
-    columns = zip(rec.track_id, rec.frame_id, _clean(rec.x, 3), _clean(rec.y, 3), _clean(rec.vx, 3),
-                  _clean(rec.vy, 3), _clean(rec.psi, 3), _clean(rec.length, 2), _clean(rec.width, 2))
-    for track, frame, x, y, vx, vy, psi, length, width in columns:
-        lines.append(f"{track},{frame},{frame * FRAME_MS},{AGENT_TYPE},{x:.3f},{y:.3f},{vx:.3f},{vy:.3f},{psi:.3f},"
-                     f"{length:.2f},{width:.2f}")
-    return "\n".join(lines) + "\n"
+def write_tracks(root: str | Path, scenario: str, rec: EpisodeRecording, file_number: int,
+                 file_digits: int = 3) -> Path:
+    """Write ``rec`` as ``vehicle_tracks_{file_number}.csv`` (INTERACTION v1.2 columns; mm, mm/s and mrad
+    resolution, lengths and widths in cm, as the dataset) with the project's one track writer; psi is the body
+    heading. Returns the file."""
+    tracks, column = np.unique(rec.track_id, return_inverse=True)
+    step = rec.frame_id - 1
+    shape = (rec.n_frames, tracks.size)
+    states = np.zeros(shape + (4,))
+    states[step, column] = np.column_stack([rec.x, rec.y, rec.vx, rec.vy])
+    psi = np.zeros(shape)
+    psi[step, column] = rec.psi
+    present = np.zeros(shape, bool)
+    present[step, column] = True
+    _, first = np.unique(column, return_index=True)
+    return export_rollout(root, scenario, states, present, tracks.tolist(), rec.length[first], rec.width[first],
+                          np.full(tracks.size, AGENT_TYPE_VEHICLE), psi=psi, file_number=file_number,
+                          file_digits=file_digits, decimals=3, size_decimals=2)[0]
 
 
 def scenario_dir(root: str | Path, scenario: str) -> Path:
@@ -413,8 +419,7 @@ def record_dataset(root: str | Path, episodes: int, seed: int, config: HighwayCo
             gridlocks = detect_gridlocks(rec.track_id, rec.frame_id, rec.x, rec.y, rec.vx, rec.vy, rec.n_frames, config)
             windows = incident_windows(crashes, gridlocks, rec.n_frames, config)
             written = rec.select(frames_outside(rec.frame_id, windows)) if config.drop_incidents else rec
-            name = f"vehicle_tracks_{episode:0{width}d}.csv"
-            atomic_write_bytes(out_dir / name, tracks_csv(written).encode())
+            name = write_tracks(root, config.scenario, written, episode, width).name
             results.append({
                 "file": name, "episode": episode, "seed": episode_seed,
                 "vehicles": int(np.unique(rec.track_id).size), "frames": rec.n_frames, "rows": int(rec.track_id.size),
