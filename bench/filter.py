@@ -1,6 +1,6 @@
 """Benchmark of the responsibility filter: scenes/s, latency and compile time against qpax and OSQP in one run.
 
-    python bench/filter.py [--quick]
+    python bench/filter.py [--quick] [--sizes 6 --batches 1024 --dtypes float32 --update]
 
 For N = 2, 6, 12 agents, batch 1, 32, 1024, float32 and float64, "forward" and "forward_backward" (gradient of a
 scalar loss of the safe controls w.r.t. gamma, u_des and states), it times ``batched_filter`` (structured solver)
@@ -37,6 +37,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 SEED = 0
 MIN_TIME_S = 0.5
 ROUNDS = 3
+PEER_ROUNDS = 2  # the slower peers get fewer rounds so the full grid finishes in minutes
 
 
 def scenes(seed: int, batch: int, n_agents: int, dtype):
@@ -54,10 +55,10 @@ def scenes(seed: int, batch: int, n_agents: int, dtype):
     )
 
 
-def rate(fn, args) -> float:
-    """Best seconds per call over ROUNDS rounds of at least MIN_TIME_S each (other processes share the CPUs)."""
+def rate(fn, args, rounds: int = ROUNDS) -> float:
+    """Best seconds per call over ``rounds`` rounds of at least MIN_TIME_S each (other processes share the CPUs)."""
     best = np.inf
-    for _ in range(ROUNDS):
+    for _ in range(rounds):
         calls, start = 0, time.perf_counter()
         while True:
             jax.block_until_ready(fn(*args))
@@ -134,11 +135,8 @@ def osqp_rate(qps_np) -> float:
     return done / (time.perf_counter() - start)
 
 
-def run(quick: bool) -> list[dict]:
-    sizes = [6] if quick else [2, 6, 12]
-    batches = [32, 1024] if quick else [1, 32, 1024]
-    combos = [(n, b, d, m) for n in sizes for b in batches for d in ("float32", "float64")
-              for m in ("forward", "forward_backward")]
+def run(sizes, batches, dtypes) -> list[dict]:
+    combos = [(n, b, d, m) for n in sizes for b in batches for d in dtypes for m in ("forward", "forward_backward")]
     records = []
     osqp_cache: dict = {}
     for n_agents, batch, dtype_name, mode in tqdm(combos, desc="filter bench", file=sys.stderr):
@@ -149,7 +147,7 @@ def run(quick: bool) -> list[dict]:
         compile_s = compile_time(ours, args)
         peer = make_qpax(params, mode)
         compile_time(peer, args)
-        ours_s, peer_s = rate(ours, args), rate(peer, args)
+        ours_s, peer_s = rate(ours, args), rate(peer, args, rounds=PEER_ROUNDS)
         res = jax.jit(lambda *a: batched_filter(*a, params))(*args)
         qps, _ = jax.vmap(lambda u, s, g, p, r: build_qp(u, s, g, p, r, params))(*args)
         if (n_agents, dtype_name) not in osqp_cache:
@@ -173,10 +171,10 @@ def run(quick: bool) -> list[dict]:
     return records
 
 
-def markdown(records: list[dict], command: str) -> str:
+def markdown(records: list[dict], command: str, note: str = "") -> str:
     lines = [
         f"Measured by `{command}` on {platform.machine()} with {os.cpu_count()} CPU cores (shared with other "
-        "processes: absolute rates are noisy, ratios within a row are from the same run).",
+        "processes: absolute rates are noisy, ratios within a row are from the same run)." + note,
         "",
         "| N | batch | dtype | mode | scenes/s | latency (ms) | compile (s) | qpax scenes/s | OSQP scenes/s "
         "| x qpax | x OSQP | max KKT residual |",
@@ -198,15 +196,38 @@ def write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def merge(old: list[dict], new: list[dict]) -> list[dict]:
+    """``old`` with every row that ``new`` re-measured replaced (same n_agents, batch, dtype, mode), in order."""
+    key = lambda r: (r["n_agents"], r["batch"], r["dtype"], r["mode"])  # noqa: E731
+    fresh = {key(r): r for r in new}
+    merged = [fresh.pop(key(r), r) for r in old]
+    return merged + list(fresh.values())
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="only N = 6 at batch 32 and 1024")
+    parser.add_argument("--sizes", type=int, nargs="+", help="agent counts (default 2 6 12)")
+    parser.add_argument("--batches", type=int, nargs="+", help="batch sizes (default 1 32 1024)")
+    parser.add_argument("--dtypes", nargs="+", choices=("float32", "float64"), default=["float32", "float64"])
+    parser.add_argument(
+        "--update", action="store_true", help="re-measure only these rows and replace them in the existing results"
+    )
     args = parser.parse_args()
-    command = "python bench/filter.py" + (" --quick" if args.quick else "")
-    records = run(args.quick)
+    sizes = args.sizes or ([6] if args.quick else [2, 6, 12])
+    batches = args.batches or ([32, 1024] if args.quick else [1, 32, 1024])
+    command = "python " + " ".join(["bench/filter.py"] + sys.argv[1:])
+    records = run(sizes, batches, args.dtypes)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    write_atomic(RESULTS / "filter.json", json.dumps(records, indent=2) + "\n")
-    table = markdown(records, command)
+    json_path = RESULTS / "filter.json"
+    if args.update and json_path.exists():
+        note = f" Rows {sizes} x {batches} x {args.dtypes} re-measured later by `{command}`."
+        records = merge(json.loads(json_path.read_text()), records)
+        command = "python bench/filter.py"
+    else:
+        note = ""
+    write_atomic(json_path, json.dumps(records, indent=2) + "\n")
+    table = markdown(records, command, note)
     write_atomic(RESULTS / "filter.md", table)
     print(table)
 

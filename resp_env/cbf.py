@@ -91,7 +91,10 @@ def pair_rows(
     pair_present = present[..., ii] & present[..., jj]
     normal = jnp.where(pair_present[..., None], dp / dist[..., None], 0.0)
     h = jnp.where(pair_present, drift / (2.0 * dist), params.inert_h)
-    return PairRows(normal=normal, h=h, b=b, distance=jnp.sqrt(dist_sq) - r, present=pair_present)
+    # sqrt only of positive values: coincident (e.g. padded) agents would otherwise give an infinite derivative
+    # and NaN gradients through min_distance.
+    distance = jnp.where(dist_sq > 0, jnp.sqrt(jnp.where(dist_sq > 0, dist_sq, 1.0)), 0.0) - r
+    return PairRows(normal=normal, h=h, b=b, distance=distance, present=pair_present)
 
 
 def dense_constraint_matrix(rows: PairRows) -> Float[Array, "... P 2N"]:

@@ -20,19 +20,27 @@ wide elementwise loop over scenes; small constant incidence matrices replace sca
 
 float32 safeguards: the barrier weights ``z / s`` are clamped to ``[0, w_max]`` (``1e6`` in float32, ``1e12`` in
 float64) and each Cholesky pivot is floored at its Hessian diagonal entry, which is a proven lower bound
-(``K >= diag(hess_diag)``), so the factor never sees a zero or negative pivot from round-off.
+(``K >= diag(hess_diag)``), so the factor never sees a zero or negative pivot from round-off. Each scene returns
+the iterate with the smallest KKT merit ``max(|r_dual|, |r_primal|, max s z)`` visited: once a slack reaches the
+float32 floor while its multiplier is large, the clamped weight makes the Newton step inconsistent and a
+converged scene could jump away again (that, not slow convergence, was the 0.04-0.3 worst-case float32 residual
+at batch 1024; more iterations made it worse).
 
-Iterations (``FilterParams.iterations`` overrides): 10 in float32, 20 in float64 (float64 reaches KKT residuals
-~1e-8 by 15). Supported accuracy, measured on random 2..12-agent scenes with active constraints
-(``tests/test_filter.py``): float64 agrees with OSQP to 1e-5 (tested at 1e-4) with KKT residual below 1e-6;
-float32 controls agree with the float64 solution to 2e-2 in the worst case (p99 2e-3, median 2e-5, in m/s^2)
-with KKT residual below 5e-2. More float32 iterations do not help: the floor is float32 round-off in K.
+Iterations (``FilterParams.iterations`` overrides): 10 in float32, 20 in float64. Supported accuracy, measured
+on 1024 random scenes per N with several binding pairs (``bench/filter.py``, ``tests/test_filter.py``):
+float64 KKT residual below 1e-6 (typically 1e-11) and agreement with OSQP to 1e-5 (tested); float32 KKT
+residual at most 1e-3 (measured max 2.6e-4 at N = 6, 5e-4 at N = 12; p99 7e-5 / 2e-4), controls within 2e-2
+m/s^2 of the float64 solution (measured max 2.5e-3 at N = 6, 1.3e-2 at N = 12 in near-degenerate scenes; p99
+8e-4 / 7e-3), tested at 2e-2 against OSQP.
 
-Gradients: ``jax.custom_vjp`` differentiates the KKT conditions implicitly at the returned point (one extra
-reduced solve with the factor of the final iterate), never through the unrolled loop. Gradients reach
-``hess_diag, linear, rows.normal, rows.h, lower, upper`` (hence gamma, u_des and the states through ``build_qp``).
-The adjoint uses the active set of the solution (rows with ``z > s`` as equalities, weight ``w_max``), so near an
-active-set switch the gradient jumps between the two one-sided values (finite and bounded).
+Gradients: ``jax.custom_vjp`` differentiates the KKT conditions implicitly at the returned point, never through
+the unrolled loop. Gradients reach ``hess_diag, linear, rows.normal, rows.h, lower, upper`` (hence gamma, u_des
+and the states through ``build_qp``). The adjoint treats the active set of the solution (rows with ``z > s``) as
+equalities and solves ``[[H, A_a'], [A_a, 0]]`` exactly: a regularised factor ``H + w A_a' A_a`` with moderate
+``w`` (1e8 float64, 1e4 float32) preconditions a few steps of iterative refinement. (A single solve with
+``w = 1e12`` was ill-conditioned enough to leave ~1e-4 relative gradient errors in float64.) Away from
+active-set switches the gradient matches the closed form to 1e-8 and central differences to 1e-5 (tested); at
+a switch it is one of the two one-sided values (finite and bounded).
 """
 
 from __future__ import annotations
@@ -314,7 +322,7 @@ def _solve_fwd(hd, f, normal, c, n_iterations):
     x, s, z = _iterate(prob, n_iterations)
     # Active-set weights for the adjoint: binding rows (z > s) act as equalities, the rest drop out. This is
     # the exact gradient away from switches (the clamped barrier weights z / s would blur it by ~H / w).
-    w = jnp.where(z > s, _W_ADJOINT[np.dtype(s.dtype)], 0.0)
+    w = jnp.where(z > s, jnp.asarray(_W_ADJOINT[np.dtype(s.dtype)], s.dtype), jnp.zeros((), s.dtype))
     factor = _cholesky(_entry_table(prob, w), prob.hd)
     return (x, z), _Residuals(prob, x, z, w, factor)
 

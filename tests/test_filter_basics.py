@@ -1,22 +1,28 @@
-"""Smoke checks of the filter's conventions (the full filter suite lives in test_filter.py)."""
+"""The dense qpax reference solver on the two-agent, one-active-pair closed form (test_filter.py covers the
+structured default)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from resp_env import FilterParams, responsibility_filter
 
 jax.config.update("jax_enable_x64", True)
 
 
-@pytest.mark.parametrize("solver", ["qpax"])
-def test_share_of_deviation_follows_inverse_weight(solver):
-    params = FilterParams(solver=solver)
-    states = jnp.array([[0.0, 0.0, 2.0, 0.0], [5.0, 0.1, -2.0, 0.0]])
-    gamma = jnp.array([0.8, 0.2])
-    res = responsibility_filter(jnp.zeros((2, 2)), states, gamma, jnp.array([True, True]), jnp.array([0.5, 0.5]), params)
-    w = gamma + params.beta1
-    # Each agent's correction is proportional to 1 / w_k (closed form of one active pair row).
-    ratio = np.linalg.norm(res.u[0]) / np.linalg.norm(res.u[1])
+def test_qpax_reference_matches_closed_form_and_inverse_weight_shares():
+    params = FilterParams(solver="qpax")
+    states = jnp.array([[0.0, 0.0, 2.0, 0.0], [4.0, 0.3, -2.0, 0.0]])
+    gamma = jnp.array([0.8, 0.3])
+    u_des = jnp.array([[0.5, 0.2], [-0.3, 0.1]])
+    present, radii = jnp.ones(2, bool), jnp.full(2, 0.5)
+    solve = jax.jit(responsibility_filter, static_argnums=5)
+    res = solve(u_des, states, gamma, present, radii, params)
+    structured = solve(u_des, states, gamma, present, radii, FilterParams())
+    np.testing.assert_allclose(np.asarray(res.u), np.asarray(structured.u), atol=1e-6)
+    assert bool(res.diagnostics.active_pairs[0]) and float(res.slack) > 0.0
+    # Each agent's correction from the unconstrained optimum is proportional to 1 / w_k (NOTES closed form).
+    w = np.asarray(gamma) + params.beta1
+    correction = np.asarray(res.u) - np.asarray(gamma)[:, None] / w[:, None] * np.asarray(u_des)
+    ratio = np.linalg.norm(correction[0]) / np.linalg.norm(correction[1])
     np.testing.assert_allclose(ratio, w[1] / w[0], rtol=1e-5)

@@ -73,3 +73,36 @@ def test_bad_inputs_and_se_edge_cases():
         trajectory_metrics(pred[0], future, mask, present, radii, start, horizon=3)
     assert mean_and_se(np.array([2.0])) == (2.0, 0.0)
     assert all(np.isnan(mean_and_se(np.array([]))))
+
+
+def test_results_csv_columns_and_markdown(tmp_path):
+    from training.eval_transformer import CSV_COLUMNS, read_results, write_results
+
+    row = dict(method="responsibility", activation="none", desired="constant_acceleration", horizon_s=1.0, ade=0.1,
+               ade_se=0.01, miss_rate=0.02, miss_rate_se=0.005, collision_rate=0.0, k=4)
+    write_results([row, dict(row, method="constant_velocity", activation="", desired="", k=1)], tmp_path)
+    header = (tmp_path / "results.csv").read_text().splitlines()[0]
+    assert header == "method,activation,desired,horizon_s,ade,ade_se,miss_rate,miss_rate_se,collision_rate,k"
+    assert tuple(header.split(",")) == CSV_COLUMNS
+    rows = read_results(tmp_path / "results.csv")
+    assert rows[0]["method"] == "responsibility" and float(rows[0]["miss_rate"]) == 0.02 and rows[1]["k"] == "1"
+    md = (tmp_path / "results.md").read_text()
+    assert "| responsibility, none (u_des: constant_acceleration) | 4 | 0.100" in md and "2.00 ± 0.50" in md
+
+
+def test_gamma_density_plot_picks_interacting_agents(tmp_path):
+    import jax
+
+    from training.plots_transformer import interacting_agents, plot_gamma_density
+    from training.train_transformer import synthetic_scene_samples
+
+    # 4 agents on a line at x = 0, 30, 60, 62.5 (radius 1): only agents 2 and 3 come close.
+    positions = np.zeros((5, 6, 4, 2))
+    positions[..., 0] = np.array([0.0, 30.0, 60.0, 62.5])
+    radii = np.ones(4)
+    assert interacting_agents(positions, np.ones(4, bool), radii, count=2) == [2, 3]
+    assert interacting_agents(positions, np.array([True, False, False, False]), radii) == [0]
+    sample = jax.tree_util.tree_map(lambda x: x[0], synthetic_scene_samples(0, 1, n_agents=4, history=4, horizon=6))
+    gammas = np.random.default_rng(0).normal(size=(5, 6, 4))
+    path = plot_gamma_density(sample, positions, gammas, tmp_path / "g.png", title="t")
+    assert path.exists() and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -92,22 +92,66 @@ def test_padded_agents_do_not_change_present_agents(model, predict):
         np.testing.assert_allclose(np.asarray(out_small[key]), np.asarray(out[key])[:3], atol=2e-5, err_msg=key)
 
 
-def test_absent_agents_and_unobserved_steps_give_finite_outputs_and_gradients(model):
+def _overfit_data():
+    """8 scenes, 3 of 4 slots present, agent 1 unobserved for the first two history steps in half the scenes."""
+    data = synthetic_scene_samples(3, 8, n_agents=4, history=4, horizon=4, n_present=3)
+    mask = data.history_mask.copy()
+    mask[:4, :2, 1] = False
+    return eqx.tree_at(lambda s: s.history_mask, data, mask)
+
+
+def _overfit(tmp_path, epochs):
+    data = _overfit_data()
+    config = dataclasses.replace(TINY, batch_size=8, learning_rate=1e-2, epochs=epochs, beta_max=0.0, sigma=0.1)
+    return data, train_transformer(config, data, tmp_path / "run", progress=False)
+
+
+@pytest.fixture(scope="module")
+def overfitted(tmp_path_factory):
+    return _overfit(tmp_path_factory.mktemp("overfit"), epochs=12)
+
+
+def test_tiny_dataset_is_overfitted_through_the_filter(overfitted):
+    data, result = overfitted
+    first, last = result.history[0]["mse"], result.history[-1]["mse"]
+    u_var = float(np.mean(data.u[data.present] ** 2))
+    # Initial gammas (~0) leave u near 0, far from u_des; the fit must reach a small fraction of the control
+    # energy. Padded slots and late-entering agents must not give a single non-finite loss or gradient.
+    assert result.bad_steps == 0
+    assert last < 0.05 * u_var, (first, last, u_var)
+    assert last < 0.2 * first
+    leaves = jax.tree_util.tree_leaves(eqx.filter(result.model, eqx.is_inexact_array))
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
+    assert (result.run_dir / "model.json").exists()
+
+
+@pytest.mark.slow
+def test_long_overfit_reaches_the_noise_floor(tmp_path):
+    data, result = _overfit(tmp_path, epochs=80)
+    u_var = float(np.mean(data.u[data.present] ** 2))
+    assert result.bad_steps == 0
+    assert result.history[-1]["mse"] < 0.005 * u_var, (result.history[-1]["mse"], u_var)
+
+
+def test_absent_agents_and_unobserved_steps_give_finite_samples(model):
     sample = _scene(2, n_agents=4, n_present=2)
     # Agent 1 enters late: unobserved for the first three steps (its query rows only see themselves).
     sample = eqx.tree_at(lambda s: s.history_mask, sample, sample.history_mask.at[:3, 1].set(False))
-
-    def loss(m):
-        u_hat, gamma, kl = m.reconstruct(jax.random.PRNGKey(0), sample)
-        return jnp.sum(u_hat**2) + jnp.sum(gamma) + kl
-
-    value, grads = eqx.filter_jit(eqx.filter_value_and_grad(loss))(model)
-    assert np.isfinite(float(value))
-    leaves = jax.tree_util.tree_leaves(eqx.filter(grads, eqx.is_inexact_array))
-    assert all(np.all(np.isfinite(np.asarray(g))) for g in leaves)
     u, gamma = eqx.filter_jit(lambda m, s, k: m.sample_controls(s, k, 3))(model, sample, jax.random.PRNGKey(1))
     assert u.shape == (3, 4, 2) and gamma.shape == (3, 4)
-    assert np.all(np.isfinite(np.asarray(u))) and np.all(np.asarray(u)[:, 2:] == 0.0)
+    assert np.all(np.isfinite(np.asarray(u))) and np.all(np.isfinite(np.asarray(gamma)))
+    assert np.all(np.asarray(u)[:, 2:] == 0.0)
+
+
+def test_learned_sigma_and_output_bias(model):
+    config = dataclasses.replace(TINY, learn_sigma=True, sigma=0.3, output_bias=10.0)
+    m = TransformerCVAE(config, jax.random.PRNGKey(0))
+    np.testing.assert_allclose(np.asarray(m.sigma()), 0.3, rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(m.output_head.layers[-1].bias), 10.0)
+    shifted = eqx.tree_at(lambda x: x.log_sigma, model, model.log_sigma + 1.0)
+    np.testing.assert_allclose(np.asarray(shifted.sigma()), TINY.sigma)  # fixed sigma ignores the parameter
+    learned = eqx.tree_at(lambda x: x.log_sigma, m, m.log_sigma - 50.0)
+    assert float(learned.sigma().min()) > 0.0  # floored, never 0
 
 
 def test_config_validation_and_checkpoint_roundtrip(tmp_path, model):
@@ -126,15 +170,3 @@ def test_config_validation_and_checkpoint_roundtrip(tmp_path, model):
     assert loaded.config == model.config
     for a, b in zip(jax.tree_util.tree_leaves(model), jax.tree_util.tree_leaves(loaded)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-
-
-def test_tiny_dataset_is_overfitted_through_the_filter(tmp_path):
-    data = synthetic_scene_samples(3, 8, n_agents=3, history=4, horizon=4)
-    config = dataclasses.replace(TINY, batch_size=8, learning_rate=1e-2, epochs=80, beta_max=0.0, sigma=0.1)
-    result = train_transformer(config, data, tmp_path / "run", progress=False)
-    first, last = result.history[0]["mse"], result.history[-1]["mse"]
-    u_var = float(np.mean(data.u**2))
-    # Initial gammas leave u far from u_des; the fit must reach a small fraction of the control energy.
-    assert last < 0.05 * u_var, (first, last, u_var)
-    assert last < 0.2 * first
-    assert (tmp_path / "run" / "model.json").exists()

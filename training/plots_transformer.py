@@ -20,41 +20,77 @@ import numpy as np  # noqa: E402
 from resp_env.sample import SceneSample  # noqa: E402
 from training.run_folder import save_figure  # noqa: E402
 
-COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown")
+COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive")
+
+
+def interacting_agents(positions: np.ndarray, present: np.ndarray, radii: np.ndarray, count: int = 3) -> list[int]:
+    """The ``count`` present agents that come closest to another present agent (gap between discs, over all
+    samples and steps of ``positions (K, H, N, 2)``): where constraints bind, gamma matters (Fig. 4's choice)."""
+    idx = np.flatnonzero(present)
+    if idx.size <= 1:
+        return [int(i) for i in idx]
+    pos = positions[:, :, idx]
+    dist = np.linalg.norm(pos[:, :, :, None] - pos[:, :, None, :], axis=-1)
+    gap = dist - (radii[idx][:, None] + radii[idx][None, :])
+    gap = np.where(np.eye(idx.size, dtype=bool), np.inf, gap).min(axis=(0, 1, 3))
+    return [int(i) for i in idx[np.argsort(gap, kind="stable")[:count]]]
 
 
 def plot_gamma_density(
     sample: SceneSample, positions: np.ndarray, gammas: np.ndarray, path: str | Path, agents: list[int] | None = None,
-    dt: float = 0.1, title: str = "",
+    dt: float = 0.1, title: str = "", bins: int = 24,
 ) -> Path:
-    """``sample``: one scene (NumPy, no batch axis); ``positions (K, H, N, 2)``, ``gammas (K, H, N)``."""
+    """``sample``: one scene (NumPy, no batch axis); ``positions (K, H, N, 2)``, ``gammas (K, H, N)``.
+
+    ``agents``: slots to draw densities for (default: the three most interacting, ``interacting_agents``).
+    Each density column is the histogram of the K gammas at that step (fraction of samples per bin); the white
+    line is the sample mean.
+    """
     present = np.asarray(sample.present)
-    agents = [int(i) for i in np.flatnonzero(present)[:3]] if agents is None else agents
-    fig, axes = plt.subplots(1, 1 + len(agents), figsize=(4.2 * (1 + len(agents)), 3.8))
+    radii = np.asarray(sample.radii)
+    agents = interacting_agents(positions, present, radii) if agents is None else list(agents)
+    fig, axes = plt.subplots(1, 1 + len(agents), figsize=(4.4 * (1 + len(agents)), 4.0), squeeze=False,
+                             layout="constrained")
+    axes = axes[0]
     ax = axes[0]
     hist, mask = np.asarray(sample.history), np.asarray(sample.history_mask)
+    states, future, future_mask = np.asarray(sample.states), np.asarray(sample.future), np.asarray(sample.future_mask)
     for i in np.flatnonzero(present):
         c = COLOURS[i % len(COLOURS)]
-        ax.plot(hist[mask[:, i], i, 1], hist[mask[:, i], i, 2], color=c, lw=2)
-        fut_ok = np.asarray(sample.future_mask)[:, i]
-        ax.plot(np.asarray(sample.future)[fut_ok, i, 0], np.asarray(sample.future)[fut_ok, i, 1], "--", color=c, lw=1.5)
         for k in range(positions.shape[0]):
-            ax.plot(positions[k, :, i, 0], positions[k, :, i, 1], color=c, lw=0.4, alpha=0.4)
-        ax.add_patch(plt.Circle(np.asarray(sample.states)[i, :2], float(sample.radii[i]), color=c, alpha=0.3))
-        ax.annotate(str(i), np.asarray(sample.states)[i, :2])
-    ax.set_aspect("equal")
-    ax.set_title("scene (ego frame): history, truth --, samples")
-    lo, hi = float(np.min(gammas[..., agents])), float(np.max(gammas[..., agents]))
-    bins = np.linspace(lo - 1e-3, hi + 1e-3, 40)
-    for ax, i in zip(axes[1:], agents):
-        h = np.stack([np.histogram(gammas[:, t, i], bins=bins)[0] for t in range(gammas.shape[1])], axis=1)
-        ax.imshow(h / max(1, gammas.shape[0]), origin="lower", aspect="auto", cmap="viridis",
-                  extent=(dt, dt * gammas.shape[1], bins[0], bins[-1]))
+            ax.plot(positions[k, :, i, 0], positions[k, :, i, 1], color=c, lw=0.5, alpha=0.25, zorder=1)
+        ax.plot(hist[mask[:, i], i, 1], hist[mask[:, i], i, 2], color=c, lw=2.5, zorder=2)
+        ax.plot(future[future_mask[:, i], i, 0], future[future_mask[:, i], i, 1], "--", color="k", lw=1.2, zorder=3)
+        ax.add_patch(plt.Circle(states[i, :2], float(radii[i]), facecolor=c, edgecolor="k", zorder=4))
+        ax.annotate(str(i), states[i, :2], xytext=(4, 4), textcoords="offset points", fontsize=9,
+                    weight="bold" if i in agents else "normal", zorder=5)
+    handles = [plt.Line2D([], [], color="grey", lw=2.5, label="history"),
+               plt.Line2D([], [], color="k", ls="--", lw=1.2, label="ground truth"),
+               plt.Line2D([], [], color="grey", lw=0.5, label=f"{positions.shape[0]} rollouts")]
+    ax.legend(handles=handles, loc="best", fontsize=8)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m, ego frame)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("scene at T")
+    chosen = gammas[..., agents]
+    lo, hi = float(np.min(chosen)), float(np.max(chosen))
+    pad = max(1e-3, 0.05 * (hi - lo))
+    edges = np.linspace(lo - pad, hi + pad, bins + 1)
+    n_steps = gammas.shape[1]
+    densities = [np.stack([np.histogram(gammas[:, t, i], bins=edges)[0] for t in range(n_steps)], axis=1)
+                 / max(1, gammas.shape[0]) for i in agents]
+    top = max([float(d.max()) for d in densities], default=1.0)
+    image = None
+    for ax, i, h in zip(axes[1:], agents, densities):
+        image = ax.imshow(h, origin="lower", aspect="auto", cmap="viridis", vmin=0, vmax=top,
+                          extent=(0.5 * dt, dt * (n_steps + 0.5), edges[0], edges[-1]), interpolation="nearest")
+        ax.plot(dt * np.arange(1, n_steps + 1), gammas[:, :, i].mean(0), color="w", lw=1.2)
         ax.set_xlabel("time after T (s)")
-        ax.set_ylabel(f"gamma of agent {i}")
-        ax.set_title(f"p(gamma_{i} | s)", color=COLOURS[i % len(COLOURS)])
+        ax.set_ylabel("gamma")
+        ax.set_title(f"p(gamma | s), agent {i}", color=COLOURS[i % len(COLOURS)])
+    if image is not None:
+        fig.colorbar(image, ax=list(axes[1:]), fraction=0.02, pad=0.01, label="fraction of samples")
     fig.suptitle(title)
-    fig.tight_layout()
     return save_figure(fig, path)
 
 
