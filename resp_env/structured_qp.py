@@ -181,7 +181,7 @@ def _entry_matrix(n_agents: int) -> np.ndarray:
 
 
 def _entry_table(prob: _Problem, w: jax.Array) -> jax.Array:
-    """The distinct entries of ``K = H + A' diag(w) A`` as ``(3P + 5N + 1, B)`` (see ``_column_index``)."""
+    """The distinct entries of ``K = H + A' diag(w) A`` as ``(3P + 5N + 1, B)`` (see ``_entry_matrix``)."""
     n_agents, _ = _sizes(prob)
     w_pair, w_up, w_lo, w_eps = _split(prob, w)
     nx, ny = prob.normal[:, 0], prob.normal[:, 1]

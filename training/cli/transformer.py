@@ -22,6 +22,7 @@ def register(cli) -> None:
     p.add_argument("--max-scenes", type=int, default=0, help="train on a random subset of this many scenes (0: all)")
     p.add_argument("--output-bias", type=float, default=None,
                    help="initial bias of the gamma head (e.g. 10 with --activation none and constant_acceleration)")
+    p.add_argument("--learning-rate", type=float, default=None, help="override the configuration's Adam step size")
     p.add_argument("--free-nats", type=float, default=None, help="per-agent KL floor (free bits), nats")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run folder to write")
@@ -56,6 +57,8 @@ def _train(args: argparse.Namespace) -> int:
         overrides["max_steps"] = args.max_steps
     if args.output_bias is not None:
         overrides["output_bias"] = args.output_bias
+    if args.learning_rate is not None:
+        overrides["learning_rate"] = args.learning_rate
     if args.free_nats is not None:
         overrides["kl_free_nats"] = args.free_nats
     config = TransformerCVAEConfig.quick(**overrides) if args.quick else TransformerCVAEConfig(**overrides)
