@@ -83,3 +83,47 @@ def make_elbo_loss(schedule: KLSchedule = KLSchedule()) -> LossFn:
         return loss, {"nll": jnp.mean(nll), "kl": jnp.mean(kl), "beta": beta, "mse": mse}
 
     return loss_fn
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# multi-step rollout loss (additive to the ELBO)
+DISPLACEMENT_EPS = 1e-3  # m: keeps the gradient of the Euclidean distance finite at an exact fit
+
+RolloutFn = Callable[[object, SceneSample, jax.Array], Array]
+
+
+def masked_displacement(
+    positions: Float[Array, "H N 2"], future: Float[Array, "H N 2"], mask: Bool[Array, "H N"]
+) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """Sum of Euclidean displacements over the masked (step, agent) pairs and their count: ``(sum (), count ())``."""
+    sq = jnp.sum((positions - future) ** 2, axis=-1)
+    dist = jnp.sqrt(jnp.where(mask, sq, 0.0) + DISPLACEMENT_EPS**2)
+    return jnp.sum(jnp.where(mask, dist, 0.0)), jnp.sum(mask).astype(dist.dtype)
+
+
+def with_rollout_loss(base: LossFn, rollout: RolloutFn, weight: float, horizon: int) -> LossFn:
+    """``base`` plus ``weight`` times the average displacement (m) of a ``horizon``-step rollout against the
+    ground-truth future.
+
+    ``rollout(model, sample, key) -> positions (horizon, N, 2)`` rolls ONE scene forward in its ego frame (the
+    frame of ``sample.future``); the displacement counts agents present at T over the steps where
+    ``sample.future_mask`` holds, pooled over the batch. Adds ``rollout_ade`` to the aux terms.
+    """
+    if weight < 0:
+        raise ValueError(f"rollout loss weight must be >= 0; got {weight}")
+    if horizon < 1:
+        raise ValueError(f"rollout horizon must be >= 1; got {horizon}")
+
+    def loss_fn(model, batch: SceneSample, key: jax.Array, step: Array):
+        base_key, rollout_key = jax.random.split(key)
+        loss, aux = base(model, batch, base_key, step)
+        if batch.future.shape[1] < horizon:
+            raise ValueError(f"rollout horizon {horizon} exceeds the samples' future of {batch.future.shape[1]} steps")
+        keys = jax.random.split(rollout_key, batch.states.shape[0])
+        positions = jax.vmap(lambda s, k: rollout(model, s, k))(batch, keys)
+        mask = batch.future_mask[:, :horizon] & batch.present[:, None, :]
+        total, count = jax.vmap(masked_displacement)(positions, batch.future[:, :horizon], mask)
+        ade = jnp.sum(total) / jnp.maximum(jnp.sum(count), 1.0)
+        return loss + weight * ade, {**aux, "rollout_ade": ade}
+
+    return loss_fn

@@ -66,8 +66,12 @@ def desired_policy(sample: SceneSample, key: jax.Array):
     return sample.u_des, jnp.zeros(sample.present.shape, sample.u_des.dtype)
 
 
-def rollout_scene(policy: Policy, sample: SceneSample, key: jax.Array, horizon: int, config: RolloutConfig) -> RolloutResult:
-    """Roll one scene forward ``horizon`` steps (jit-able, vmap-able)."""
+def rollout_scene(
+    policy: Policy, sample: SceneSample, key: jax.Array, horizon: int, config: RolloutConfig, remat: bool = False
+) -> RolloutResult:
+    """Roll one scene forward ``horizon`` steps (jit-able, vmap-able, differentiable in the policy's parameters:
+    the training rollout loss backpropagates through it). ``remat``: recompute each step in the backward pass
+    (``jax.checkpoint``) instead of storing its activations, for long horizons under ``jax.grad``."""
     hist = sample.history
     states_w = hist[..., 1:5]
     heading_w = hist[..., 5]
@@ -88,15 +92,19 @@ def rollout_scene(policy: Policy, sample: SceneSample, key: jax.Array, horizon: 
         u_world = rotate(jnp.where(present[:, None], u_local, 0.0), current.ego_yaw)
         new_state = dynamics_step(states_w[-1], u_world, config.dt)
         new_state = jnp.where(present[:, None], new_state, 0.0)
-        speed_now = jnp.linalg.norm(new_state[:, 2:], axis=-1)
-        new_heading = jnp.where(
-            speed_now >= HEADING_MIN_SPEED, jnp.arctan2(new_state[:, 3], new_state[:, 2]), heading_w[-1]
-        )
+        # Squared speed and a dummy velocity for slow/absent agents keep the gradient finite: the gradients of
+        # norm and arctan2 at 0 are NaN, and jnp.where would multiply them by 0 rather than drop them.
+        moving = jnp.sum(new_state[:, 2:] ** 2, axis=-1) >= HEADING_MIN_SPEED**2
+        vx = jnp.where(moving, new_state[:, 2], 1.0)
+        vy = jnp.where(moving, new_state[:, 3], 0.0)
+        new_heading = jnp.where(moving, jnp.arctan2(vy, vx), heading_w[-1])
         states_w = jnp.concatenate([states_w[1:], new_state[None]], axis=0)
         heading_w = jnp.concatenate([heading_w[1:], new_heading[None]], axis=0)
         mask_w = jnp.concatenate([mask_w[1:], present[None]], axis=0)
         return (states_w, heading_w, mask_w), (new_state[:, :2], gamma, u_world)
 
+    if remat:
+        body = jax.checkpoint(body)
     keys = jax.random.split(key, horizon)
     _, (positions, gammas, controls) = jax.lax.scan(body, (states_w, heading_w, mask_w), keys)
     return RolloutResult(positions=positions, gamma=gammas, u=controls)

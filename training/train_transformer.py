@@ -11,6 +11,7 @@ agents, desired policy = constant acceleration) for tests and benchmarks without
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -22,9 +23,72 @@ from agents.transformer_cvae import TransformerCVAE, TransformerCVAEConfig
 from resp_env.desired import DesiredContext
 from resp_env.dynamics import DEFAULT_DT
 from resp_env.sample import SceneSample
-from training.losses import KLSchedule, make_elbo_loss
+from training.losses import KLSchedule, RolloutFn, make_elbo_loss, with_rollout_loss
+from training.rollout import RolloutConfig, model_policy, rollout_scene
 from training.sharding import data_mesh, replicate, shard_batch
 from training.train import TrainConfig, TrainResult, epoch_batches, train
+
+# Config fields that only steer optimisation (or the initial gamma bias): a run initialised from another
+# (``init_from``) may change them; every other field fixes the architecture, filter or inputs and must match.
+TRAINING_ONLY_FIELDS = frozenset({
+    "epochs", "max_steps", "learning_rate", "batch_size", "seed", "beta_schedule", "beta_max", "beta_start",
+    "beta_length", "kl_free_nats", "output_bias",
+})
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutLoss:
+    """The optional multi-step training term: ``weight`` (per metre of average displacement) times the ADE of a
+    ``horizon``-step autoregressive rollout (z from the prior at every step, as in evaluation; filter and
+    dynamics in the loop, differentiated through the filter's implicit gradient) against ``sample.future``.
+    ``rollout`` must use the model's desired policy; ``remat`` recomputes each step in the backward pass."""
+
+    weight: float
+    horizon: int
+    rollout: RolloutConfig
+    remat: bool = True
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def rollout_positions(settings: RolloutLoss) -> RolloutFn:
+    """``(model, sample, key) -> positions (horizon, N, 2)`` for ``training.losses.with_rollout_loss``."""
+
+    def rollout(model: TransformerCVAE, sample: SceneSample, key: jax.Array) -> jax.Array:
+        result = rollout_scene(model_policy(model), sample, key, settings.horizon, settings.rollout, settings.remat)
+        return result.positions
+
+    return rollout
+
+
+def make_transformer_loss(config: TransformerCVAEConfig, rollout_loss: RolloutLoss | None = None):
+    """The ELBO with ``config``'s KL schedule, plus the rollout term when ``rollout_loss`` is given."""
+    loss = make_elbo_loss(kl_schedule(config))
+    if rollout_loss is None:
+        return loss
+    if rollout_loss.rollout.desired != config.desired:
+        raise ValueError(
+            f"rollout loss desired policy {rollout_loss.rollout.desired!r} differs from the model's {config.desired!r}"
+        )
+    return with_rollout_loss(loss, rollout_positions(rollout_loss), rollout_loss.weight, rollout_loss.horizon)
+
+
+def initial_model(config: TransformerCVAEConfig, init_from: str | Path | None) -> TransformerCVAE:
+    """A fresh model from ``config``, or the parameters of the run ``init_from`` carried into ``config`` (which
+    may differ from that run's only in ``TRAINING_ONLY_FIELDS``)."""
+    fresh = TransformerCVAE(config, jax.random.PRNGKey(config.seed))
+    if init_from is None:
+        return fresh
+    loaded = load_transformer(init_from)
+    old, new = loaded.config.to_dict(), config.to_dict()
+    differ = sorted(k for k in new if k not in TRAINING_ONLY_FIELDS and old.get(k) != new[k])
+    if differ:
+        raise ValueError(
+            f"cannot initialise from {init_from}: its model differs in {', '.join(f'{k} ({old.get(k)!r} vs {new[k]!r})' for k in differ)}"
+        )
+    return jax.tree.unflatten(jax.tree.structure(fresh), jax.tree.leaves(loaded))
+
 
 def kl_schedule(config: TransformerCVAEConfig) -> KLSchedule:
     return KLSchedule(kind=config.beta_schedule, beta_max=config.beta_max, start=config.beta_start, length=config.beta_length)
@@ -61,22 +125,30 @@ def train_transformer(
     devices: list | None = None,
     progress: bool = True,
     run_info: dict | None = None,
+    rollout_loss: RolloutLoss | None = None,
+    init_from: str | Path | None = None,
 ) -> TrainResult:
     """Train a ``TransformerCVAE`` on a batched host ``SceneSample`` with the shared loop (``training.train``) and
     ELBO (``training.losses``), data-parallel over ``devices`` (default: all visible). Writes the run folder
     (``config.json``, ``metrics.jsonl``, ``loss.png``, ``model.eqx`` + ``model.json``) and returns the result.
 
-    ``config.batch_size`` must be a multiple of the device count.
+    ``config.batch_size`` must be a multiple of the device count. ``rollout_loss``: add the multi-step rollout
+    term (``RolloutLoss``; default: the ELBO alone). ``init_from``: start from that run's parameters
+    (``initial_model``). Both are recorded in ``config.json``'s run info.
     """
     mesh = data_mesh(devices)
     n_devices = mesh.devices.size
     if config.batch_size % n_devices:
         raise ValueError(f"batch size {config.batch_size} is not a multiple of the {n_devices} devices")
-    model = TransformerCVAE(config, jax.random.PRNGKey(config.seed))
-    model = replicate(model, mesh)
+    loss = make_transformer_loss(config, rollout_loss)
+    model = replicate(initial_model(config, init_from), mesh)
     info = {"n_devices": n_devices, **(run_info or {})}
+    if rollout_loss is not None:
+        info["rollout_loss"] = rollout_loss.to_dict()
+    if init_from is not None:
+        info["init_from"] = str(Path(init_from).resolve())
     return train(
-        model, make_elbo_loss(kl_schedule(config)), data, train_config(config, progress), run_dir,
+        model, loss, data, train_config(config, progress), run_dir,
         batches=sharded_batches(data, config, mesh), run_info=info,
     )
 

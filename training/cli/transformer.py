@@ -24,6 +24,11 @@ def register(cli) -> None:
                    help="initial bias of the gamma head (e.g. 10 with --activation none and constant_acceleration)")
     p.add_argument("--learning-rate", type=float, default=None, help="override the configuration's Adam step size")
     p.add_argument("--free-nats", type=float, default=None, help="per-agent KL floor (free bits), nats")
+    p.add_argument("--rollout-loss-weight", type=float, default=0.0,
+                   help="weight (per metre) of a multi-step rollout displacement loss added to the ELBO (0: off)")
+    p.add_argument("--rollout-horizon", type=int, default=10, help="steps of the training rollout (with the weight)")
+    p.add_argument("--init-from", default=None,
+                   help="start from this run's parameters (same architecture, activation, desired and filter)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run folder to write")
     p.set_defaults(func=_train)
@@ -43,9 +48,9 @@ def register(cli) -> None:
 
 def _train(args: argparse.Namespace) -> int:
     from agents.transformer_cvae import TransformerCVAEConfig
-    from training.eval_transformer import load_split
+    from training.eval_transformer import load_split, rollout_config
     from training.train import describe
-    from training.train_transformer import train_transformer
+    from training.train_transformer import RolloutLoss, train_transformer
     from training.data.cache import read_metadata
 
     metadata = read_metadata(args.data)
@@ -62,10 +67,16 @@ def _train(args: argparse.Namespace) -> int:
     if args.free_nats is not None:
         overrides["kl_free_nats"] = args.free_nats
     config = TransformerCVAEConfig.quick(**overrides) if args.quick else TransformerCVAEConfig(**overrides)
+    if args.rollout_loss_weight < 0 or args.rollout_horizon < 1:
+        raise ValueError("--rollout-loss-weight must be >= 0 and --rollout-horizon >= 1")
     samples, settings = load_split(args.data, "train", desired, args.max_scenes, args.seed)
+    rollout_loss = None
+    if args.rollout_loss_weight > 0:
+        rollout_loss = RolloutLoss(args.rollout_loss_weight, args.rollout_horizon, rollout_config(settings, desired))
     result = train_transformer(
         config, samples, args.out,
         run_info={"data": str(Path(args.data).resolve()), "data_settings": settings, "quick": args.quick},
+        rollout_loss=rollout_loss, init_from=args.init_from,
     )
     print(describe(result))
     return 0
