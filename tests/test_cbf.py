@@ -6,7 +6,7 @@ import numpy as np
 
 from resp_env.cbf import CBFParams, dense_constraint_matrix, pair_indices, pair_rows
 
-jax.config.update("jax_enable_x64", True)
+X64 = True  # float64 for this module (tests/conftest.py)
 
 
 def _scene(n_agents, seed=0):

@@ -6,7 +6,7 @@ import numpy as np
 
 from resp_env.dynamics import DEFAULT_DT, clip_control, control_from_states, rollout, step
 
-jax.config.update("jax_enable_x64", True)
+X64 = True  # float64 for this module (tests/conftest.py)
 
 
 def test_step_control_round_trip_and_batching():

@@ -17,7 +17,7 @@ from resp_env.cbf import pair_indices
 from resp_env.desired import DesiredContext, linear_feedback
 from resp_env.dynamics import step
 
-jax.config.update("jax_enable_x64", True)
+X64 = True  # float64 for this module (tests/conftest.py)
 
 PARAMS = FilterParams()
 BATCH = 8
@@ -199,7 +199,7 @@ def test_closed_form_shares_clamp_and_infeasible_box():
     assert np.all(np.abs(u[7]) <= 0.05 + 1e-7)
 
 
-GRAD_WEIGHTS = jnp.asarray(np.random.default_rng(4).normal(size=(BATCH, SMALL, 2)))
+GRAD_WEIGHTS = np.random.default_rng(4).normal(size=(BATCH, SMALL, 2))
 
 
 def gradient_batch():
@@ -216,7 +216,7 @@ def gradient_batch():
     return stack_scenes(scenes)
 
 
-BOX = jnp.full((BATCH, SMALL, 2), PARAMS.u_max)
+BOX = np.full((BATCH, SMALL, 2), PARAMS.u_max)
 
 
 def batch_loss(u_des, states, gamma, present, radii):

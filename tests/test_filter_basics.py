@@ -7,7 +7,7 @@ import numpy as np
 
 from resp_env import FilterParams, responsibility_filter
 
-jax.config.update("jax_enable_x64", True)
+X64 = True  # float64 for this module (tests/conftest.py)
 
 
 def test_qpax_reference_matches_closed_form_and_inverse_weight_shares():

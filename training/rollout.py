@@ -98,8 +98,9 @@ def rollout_scene(
         vx = jnp.where(moving, new_state[:, 2], 1.0)
         vy = jnp.where(moving, new_state[:, 3], 0.0)
         new_heading = jnp.where(moving, jnp.arctan2(vy, vx), heading_w[-1])
-        states_w = jnp.concatenate([states_w[1:], new_state[None]], axis=0)
-        heading_w = jnp.concatenate([heading_w[1:], new_heading[None]], axis=0)
+        # The model may compute in another precision than the recorded history (e.g. x64 on): keep the carry's.
+        states_w = jnp.concatenate([states_w[1:], new_state[None].astype(states_w.dtype)], axis=0)
+        heading_w = jnp.concatenate([heading_w[1:], new_heading[None].astype(heading_w.dtype)], axis=0)
         mask_w = jnp.concatenate([mask_w[1:], present[None]], axis=0)
         return (states_w, heading_w, mask_w), (new_state[:, :2], gamma, u_world)
 
