@@ -311,25 +311,50 @@ def _iterate(prob: _Problem, n_iterations: int) -> tuple[jax.Array, jax.Array, j
     return best[0], best[1], best[2]
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(4,))
-def _solve_batch_last(hd, f, normal, c, n_iterations):
-    x, _, z = _iterate(_Problem(hd, f, normal, c), n_iterations)
-    return x, z
+def _batch_last_vmap(kernel):
+    """Make ``jax.vmap`` of a batch-last kernel fold the mapped axis into the kernel's own batch axis.
+
+    ``kernel`` takes and returns pytrees of arrays that all end in the same batch axis ``B``. Plain vmap would add
+    the mapped axis in front and run the kernel's small per-scene loops once per scene; the rule instead merges it
+    into the trailing axis, ``(V, ..., B) -> (..., B * V)``, so ``vmap(solve_structured)`` runs the same wide
+    elementwise loops as ``solve_structured_batch`` (nested vmaps fold in one after another).
+    """
+    wrapped = jax.custom_batching.custom_vmap(kernel)
+
+    @wrapped.def_vmap
+    def rule(axis_size, in_batched, *args):
+        def merge(a, batched):
+            if not batched:
+                a = jnp.broadcast_to(a, (axis_size, *a.shape))
+            a = jnp.moveaxis(a, 0, -1)
+            return a.reshape(*a.shape[:-2], a.shape[-2] * axis_size)
+
+        def split(a):
+            a = a.reshape(*a.shape[:-1], a.shape[-1] // axis_size, axis_size)
+            return jnp.moveaxis(a, -1, 0)
+
+        out = wrapped(*jax.tree_util.tree_map(merge, list(args), in_batched))
+        out = jax.tree_util.tree_map(split, out)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return wrapped
 
 
-def _solve_fwd(hd, f, normal, c, n_iterations):
-    prob = _Problem(hd, f, normal, c)
-    x, s, z = _iterate(prob, n_iterations)
+@lru_cache(maxsize=None)
+def _iterate_kernel(n_iterations: int):
+    """``(hd, f, normal, c) -> (x, s, z)``, batch-last, with the batch-folding vmap rule."""
+    return _batch_last_vmap(lambda hd, f, normal, c: _iterate(_Problem(hd, f, normal, c), n_iterations))
+
+
+def _adjoint_factor(prob: _Problem, s: jax.Array, z: jax.Array) -> tuple[jax.Array, _Factor]:
     # Active-set weights for the adjoint: binding rows (z > s) act as equalities, the rest drop out. This is
     # the exact gradient away from switches (the clamped barrier weights z / s would blur it by ~H / w).
     w = jnp.where(z > s, jnp.asarray(_W_ADJOINT[np.dtype(s.dtype)], s.dtype), jnp.zeros((), s.dtype))
-    factor = _cholesky(_entry_table(prob, w), prob.hd)
-    return (x, z), _Residuals(prob, x, z, w, factor)
+    return w, _cholesky(_entry_table(prob, w), prob.hd)
 
 
-def _solve_bwd(n_iterations, res: _Residuals, cotangents):
+def _adjoint(res: _Residuals, x_bar: jax.Array, z_bar: jax.Array):
     """Adjoint of the KKT system [[H, 0, A'], [A, I, 0], [0, Z, S]] at the solution, reduced to one K solve."""
-    x_bar, z_bar = cotangents
     prob, x, z, w = res.prob, res.x, res.z, res.w
     n_agents, n_pairs = _sizes(prob)
     active = w > 0
@@ -356,6 +381,27 @@ def _solve_bwd(n_iterations, res: _Residuals, cotangents):
     x_diff = _pair_difference(x[:-1].reshape(n_agents, 2, -1))
     normal_bar = z[:n_pairs, None] * lam_diff + lam_c[:n_pairs, None] * x_diff
     return hd_bar, f_bar, normal_bar, c_bar
+
+
+_adjoint_factor_kernel = _batch_last_vmap(_adjoint_factor)
+_adjoint_kernel = _batch_last_vmap(_adjoint)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(4,))
+def _solve_batch_last(hd, f, normal, c, n_iterations):
+    x, _, z = _iterate_kernel(n_iterations)(hd, f, normal, c)
+    return x, z
+
+
+def _solve_fwd(hd, f, normal, c, n_iterations):
+    prob = _Problem(hd, f, normal, c)
+    x, s, z = _iterate_kernel(n_iterations)(hd, f, normal, c)
+    w, factor = _adjoint_factor_kernel(prob, s, z)
+    return (x, z), _Residuals(prob, x, z, w, factor)
+
+
+def _solve_bwd(n_iterations, res: _Residuals, cotangents):
+    return _adjoint_kernel(res, *cotangents)
 
 
 _solve_batch_last.defvjp(_solve_fwd, _solve_bwd)
@@ -390,7 +436,8 @@ def solve_structured_batch(qp, params) -> tuple[jax.Array, jax.Array, jax.Array]
 def solve_structured(qp, params) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Solve one filter QP: ``x (n,)``, duals ``(m,)`` (``dense_inequalities`` order), iterations ``()``.
 
-    Works under ``jax.vmap``; for large batches ``solve_structured_batch`` is faster (batch-last kernels).
+    Under ``jax.vmap`` (nested or not) the kernels fold the mapped axes into their batch-last axis, so a vmap of
+    this function runs the same batched interior point (and adjoint) as ``solve_structured_batch``.
     """
     batched = jax.tree_util.tree_map(lambda a: a[None], qp)
     x, z, iters = solve_structured_batch(batched, params)
