@@ -33,6 +33,8 @@ memoryless one into the core's plain ``(key, obs, state, params) -> actions`` fu
 
 from __future__ import annotations
 
+import abc
+
 import dataclasses
 from typing import Any, ClassVar, Protocol
 
@@ -221,8 +223,9 @@ def _scene_gamma(model: MLPCVAE | TransformerCVAE, sample: SceneSample, key: jax
 class _SequencePolicy(eqx.Module):
     """Shared carry handling of the learned policies: a ``History`` window of ``history_steps``."""
 
+    @abc.abstractmethod
     def history_steps(self) -> int:
-        raise NotImplementedError
+        """Steps of history the wrapped model conditions on."""
 
     def init(self, state: EnvState, params: EnvParams, recorded: History | None = None) -> History:
         if recorded is None:

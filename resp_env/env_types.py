@@ -7,6 +7,8 @@ Shapes use ``N`` = ``EnvParams.max_agents`` agent slots and ``W`` = waypoints pe
 
 from __future__ import annotations
 
+import abc
+
 import equinox as eqx
 import jax
 from jaxtyping import Array, Bool, Float, Int
@@ -110,8 +112,9 @@ class ArrivalProcess(eqx.Module):
 
     max_per_step: int = eqx.field(static=True, default=0)
 
+    @abc.abstractmethod
     def __call__(self, key: jax.Array, state: EnvState, params: "EnvParams") -> Scene:
-        raise NotImplementedError(f"{type(self).__name__} must implement __call__(key, state, params) -> Scene")
+        """Candidate arrivals of this step (see the class docstring)."""
 
 
 def _default_filter() -> FilterParams:
