@@ -23,7 +23,7 @@ Simulation (highway-env 1.12.2, read from ``envs/intersection_env.py``, ``vehicl
 
 What is recorded, and what highway-env itself logs:
 
-- highway-env's ``Vehicle.velocity`` is ``speed * (cos psi, sin psi)``: it ignores the slip angle (its own TODO in
+- highway-env's ``Vehicle.velocity`` is ``speed * (cos psi, sin psi)``: it ignores the slip angle (a known gap noted in
   ``kinematics.py``), while positions move with ``speed * (cos(psi + beta), sin(psi + beta))``,
   ``beta = arctan(tan(steering) / 2)``; in the turns beta reaches ~16 deg (p99). The files carry the *realised*
   velocity instead (with slip, from the steering that the step from this frame to the next applies), so that
