@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from agents.config import DictConfig
 from resp_env.activations import ACTIVATIONS, apply_activation
 from resp_env.filter import SOLVERS, FilterParams, FilterResult, responsibility_filter
 from resp_env.sample import SceneSample
@@ -35,7 +36,7 @@ LOG_SIGMA_RANGE = (-9.0, 2.0)  # learned sigma is clipped to [1e-4, 7.4]: keeps 
 
 
 @dataclasses.dataclass(frozen=True)
-class MLPCVAEConfig:
+class MLPCVAEConfig(DictConfig):
     """Architecture and filter settings of an ``MLPCVAE`` (JSON-serialisable; validated on construction).
 
     Defaults are the paper's: three hidden layers of width 16 with tanh, latent size 2 (2 x 2 categories for the
@@ -83,17 +84,6 @@ class MLPCVAEConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and value > 0):
                 raise ValueError(f"{name} must be a positive number; got {value!r}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> "MLPCVAEConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(values) - known
-        if unknown:
-            raise ValueError(f"unknown MLPCVAEConfig option(s) {sorted(unknown)}; known: {sorted(known)}")
-        return cls(**values)
 
     def filter_params(self) -> FilterParams:
         return FilterParams(beta1=self.beta1, beta2=self.beta2, u_max=self.u_max, solver=self.solver)

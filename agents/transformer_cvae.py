@@ -35,6 +35,7 @@ from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from agents.attention import DecoderLayer, EncoderLayer, _dense
 from agents.checkpoint import register_model_kind
+from agents.config import DictConfig
 from resp_env.activations import ACTIVATIONS, apply_activation
 from resp_env.cbf import CBFParams
 from resp_env.filter import FilterParams, FilterResult, responsibility_filter
@@ -46,7 +47,7 @@ AGENT_FEATURES = 8  # px, py, vx, vy, u_des x, u_des y, radius, type
 
 
 @dataclasses.dataclass(frozen=True)
-class TransformerCVAEConfig:
+class TransformerCVAEConfig(DictConfig):
     """Architecture, filter and training hyper-parameters (JSON round-trippable; recorded with every run).
 
     Paper defaults (Sec. V-B): 4 layers, 8 heads, embedding 64, hidden 256, latent 32, batch 32, lr 1e-3,
@@ -90,8 +91,8 @@ class TransformerCVAEConfig:
     epochs: int = 100
     max_steps: int = 0  # 0: no cap beyond epochs
     seed: int = 0
-    filter_beta1: float = 0.1
-    filter_beta2: float = 1000.0
+    filter_beta1: float = FilterParams().beta1
+    filter_beta2: float = FilterParams().beta2
     filter_solver: str = "structured"
     filter_iterations: int = 12
     cbf_a1: float = 4.0
@@ -124,17 +125,6 @@ class TransformerCVAEConfig:
             iterations=self.filter_iterations,
             cbf=CBFParams(a1=self.cbf_a1, a2=self.cbf_a2, margin=self.cbf_margin),
         )
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @staticmethod
-    def from_dict(data: dict[str, Any]) -> "TransformerCVAEConfig":
-        known = {f.name for f in dataclasses.fields(TransformerCVAEConfig)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown TransformerCVAEConfig keys: {sorted(unknown)}")
-        return TransformerCVAEConfig(**data)
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
