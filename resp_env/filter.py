@@ -241,8 +241,7 @@ def responsibility_filter(
 
     Shapes: ``u_des (N, 2)``, ``states (N, 4)`` rows ``[px, py, vx, vy]``, ``gamma (N,)``, ``present (N,)``,
     ``radii (N,)`` (disc radius per agent, m), optional per-agent boxes ``lower, upper (N, 2)``.
-    For a batch of scenes use ``batched_filter`` (faster than ``jax.vmap`` of this function with the structured
-    solver) or ``jax.vmap``.
+    For a batch of scenes use ``batched_filter`` or ``jax.vmap`` (the same computation).
     """
     qp, clamped = build_qp(u_des, states, gamma, present, radii, params, lower, upper)
     x, duals, iters = solve(qp, params)
@@ -261,16 +260,9 @@ def batched_filter(
 ) -> FilterResult:
     """``responsibility_filter`` over a leading batch axis of scenes (every output gains a leading ``B``).
 
-    With the structured solver the whole batch is solved by one batch-last interior point
-    (``structured_qp.solve_structured_batch``) instead of a vmap; with ``solver="qpax"`` it is a vmap.
+    It is a plain ``jax.vmap``: under vmap the structured solver folds the mapped axis into its batch-last kernel
+    (``structured_qp``'s ``custom_vmap``), so nested or outer vmaps (e.g. over environments) run it too.
     """
-    if params.solver != "structured":
-        return jax.vmap(responsibility_filter, in_axes=(0, 0, 0, 0, 0, None, 0, 0))(
-            u_des, states, gamma, present, radii, params, lower, upper
-        )
-    from resp_env.structured_qp import solve_structured_batch
-
-    build = lambda u, s, g, p, r, lo, up: build_qp(u, s, g, p, r, params, lo, up)  # noqa: E731
-    qp, clamped = jax.vmap(build)(u_des, states, gamma, present, radii, lower, upper)
-    x, duals, iters = solve_structured_batch(qp, params)
-    return jax.vmap(lambda q, c, xx, d, p: _result(q, c, xx, d, iters, p, params))(qp, clamped, x, duals, present)
+    return jax.vmap(responsibility_filter, in_axes=(0, 0, 0, 0, 0, None, 0, 0))(
+        u_des, states, gamma, present, radii, params, lower, upper
+    )
