@@ -179,23 +179,28 @@ def step(
     if params.gamma.resample == "step":
         state = eqx_replace(state, gamma=params.gamma.sample(k_gamma, state.states, present))
     heading = target_heading(state.states[:, :2], state.route, state.target_index)
+    # Actions are clipped into their spaces: gammas into gamma_action_range, accelerations into |u_c| <= u_max.
     if params.action_mode == "responsibility":
-        gamma = _gamma_from_actions(jnp.asarray(actions, state.states.dtype), n)
+        gamma = jnp.clip(_gamma_from_actions(jnp.asarray(actions, state.states.dtype), n), *params.gamma_action_range)
         u_des = desired_controls(state, params)
     else:
         gamma = state.gamma
         u_des = jnp.where(present[:, None], jnp.reshape(jnp.asarray(actions, state.states.dtype), (n, 2)), 0.0)
+        u_des = jnp.clip(u_des, -params.filter.u_max, params.filter.u_max)
     gamma = jnp.where(present, gamma, state.gamma)
     u_clipped = jnp.clip(u_des, -params.filter.u_max, params.filter.u_max)
+    no_flag = jnp.zeros((), bool)
     if params.use_filter:
+        # The filter never returns an unconverged solve: it re-solves, then falls back (resp_env.filter).
         result = responsibility_filter(u_des, state.states, gamma, present, state.radii, params.filter)
-        filter_ok = jnp.all(jnp.isfinite(result.u)) & jnp.isfinite(result.slack)
-        u_safe = jnp.where(filter_ok, result.u, u_clipped)
-        slack = jnp.where(filter_ok, result.slack, 0.0)
+        u_safe, slack = result.u, result.slack
+        filter_ok = result.diagnostics.converged
+        filter_resolved, filter_fallback = result.diagnostics.resolved, result.diagnostics.fallback
     else:
         u_safe = u_clipped
         slack = jnp.zeros((), state.states.dtype)
         filter_ok = jnp.ones((), bool)
+        filter_resolved = filter_fallback = no_flag
     u_safe = jnp.where(present[:, None], u_safe, 0.0)
 
     moved = jnp.where(present[:, None], integrate(state.states, u_safe, params.dt), state.states)
@@ -224,6 +229,8 @@ def step(
         u_safe=u_safe,
         gamma=gamma,
         slack=slack,
+        filter_resolved=filter_resolved,
+        filter_fallback=filter_fallback,
         min_distance=min_distance,
         collided=collided,
         arrived=arrived,

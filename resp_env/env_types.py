@@ -14,11 +14,14 @@ import jax
 from jaxtyping import Array, Bool, Float, Int
 
 from resp_env.cbf import CBFParams
-from resp_env.filter import FilterParams
+from resp_env.filter import GAMMA_MAX, FilterParams
 from resp_env.gamma_sampler import GammaSampler
 from resp_env.types import Scene
 
 ACTION_MODES = ("responsibility", "control")
+GAMMA_RANGE = (FilterParams().gamma_floor, GAMMA_MAX)
+"""The gamma the filter supports with its default settings, ``[-beta1 + gamma_margin, gamma_max] = [-0.09, 1e4]``:
+the responsibility action space. ``step`` clips gamma actions into ``EnvParams.gamma_action_range``."""
 
 
 class RewardWeights(eqx.Module):
@@ -76,6 +79,9 @@ class StepInfo(eqx.Module):
     - ``u_safe (N, 2)``: applied control (filter output, or the clipped desired control with the filter off).
     - ``gamma (N,)``: gamma used by the filter (the action in ``responsibility`` mode, else the sampled gamma).
     - ``slack ()``: the filter's slack eps (0 with the filter off).
+    - ``filter_resolved ()``: the filter's first pass missed its tolerance and the scene was re-solved.
+    - ``filter_fallback ()``: the solve still failed and the filter's safe fallback was applied
+      (``resp_env.filter``); never an unconverged solve.
     - ``min_distance ()``: smallest clearance ``|p_i - p_j| - r_i - r_j`` over present pairs after the move
       (m; ``NO_PAIR_DISTANCE`` when fewer than two agents); negative means a collision.
     - ``collided (N,)``: the agent overlaps another after the move.
@@ -83,7 +89,7 @@ class StepInfo(eqx.Module):
     - ``acted (N,)``: slot held an agent at the start of the step.
     - ``spawned (N,)``: an agent arrived into this slot during the step.
     - ``agent_id (N,)``: agent each slot's outputs belong to (-1 when neither acted nor spawned).
-    - ``filter_ok ()``: the filter returned finite controls (else the clipped desired control was applied).
+    - ``filter_ok ()``: the filter's solve converged (``diagnostics.converged``; True with the filter off).
     - ``episode_done ()``: nothing more can happen: time limit reached, or no agent left and no arrival process.
     """
 
@@ -91,6 +97,8 @@ class StepInfo(eqx.Module):
     u_safe: Float[Array, "N 2"]
     gamma: Float[Array, "N"]
     slack: Float[Array, ""]
+    filter_resolved: Bool[Array, ""]
+    filter_fallback: Bool[Array, ""]
     min_distance: Float[Array, ""]
     collided: Bool[Array, "N"]
     arrived: Bool[Array, "N"]
@@ -134,7 +142,8 @@ class EnvParams(eqx.Module):
       sampled gamma).
     - ``desired_policy``, ``desired_gain``: name and gain of the ``resp_env.desired`` policy giving u_des.
     - ``gamma``: the gamma sampler (fixed / uniform / corridor_bimodal; per episode or per step).
-    - ``gamma_action_range``: bounds of the responsibility action space.
+    - ``gamma_action_range``: bounds of the responsibility action space (default ``GAMMA_RANGE``); ``step`` clips
+      gamma actions into it, and ``control`` actions into ``|u_c| <= filter.u_max``.
     - ``rewards``: reward weights; ``n_neighbours``: neighbours in the observation.
     - ``waypoint_lookahead``: distance (m, along the segment) before a route waypoint at which the agent turns to
       the next one; the exit itself must be passed.
@@ -151,7 +160,7 @@ class EnvParams(eqx.Module):
     desired_policy: str = eqx.field(static=True, default="linear_feedback")
     desired_gain: float = eqx.field(static=True, default=0.5)
     gamma: GammaSampler = eqx.field(static=True, default=GammaSampler())
-    gamma_action_range: tuple[float, float] = eqx.field(static=True, default=(0.0, 1.0))
+    gamma_action_range: tuple[float, float] = eqx.field(static=True, default=GAMMA_RANGE)
     rewards: RewardWeights = eqx.field(static=True, default=RewardWeights())
     n_neighbours: int = eqx.field(static=True, default=4)
     waypoint_lookahead: float = eqx.field(static=True, default=2.0)
@@ -167,3 +176,8 @@ class EnvParams(eqx.Module):
             raise ValueError(f"horizon must be >= 1, got {self.horizon}")
         if self.dt <= 0:
             raise ValueError(f"dt must be > 0, got {self.dt}")
+        lo, hi = self.gamma_action_range
+        floor, ceiling = self.filter.gamma_range
+        if not floor <= lo <= hi <= ceiling:
+            raise ValueError(f"gamma_action_range {self.gamma_action_range} must lie within the filter's gamma range "
+                             f"[{floor}, {ceiling}]")

@@ -1,15 +1,32 @@
 """The N-agent responsibility safety filter (the paper's Problem 2).
 
-    min_{u, eps}  sum_i gamma_i |u_i - udes_i|^2 + beta1 |u_i|^2 + beta2 eps^2
+    min_{u, eps}  (1 / W) sum_i [gamma_i |u_i - udes_i|^2 + beta1 |u_i|^2] + beta2 eps^2
     s.t.          G u + h >= -eps 1          (pairwise CBF rows, ``resp_env.cbf``)
                   lower_i <= u_i <= upper_i  (per-component box U_i)
                   eps >= 0
 
-A high gamma_i makes agent i's deviation costly: it is *less* responsible.
+with ``W = max_i (gamma_i + beta1)`` over present agents. A high gamma_i makes agent i's deviation costly: it
+is *less* responsible. Dividing the agents' terms by ``W`` changes nothing about how the deviation is shared
+(only ratios of weights matter) but makes the problem scale-free: the least responsible agent's weight is 1, so
+``beta2`` is the price of the slack *relative to the costliest deviation*, and the slack stays a last resort
+for every gamma (with the paper's unnormalised objective a fixed beta2 = 1000 became cheaper than deviating once
+gamma >~ 100, and agents collided). It also keeps the Hessian in ``[2 (gamma_floor + beta1) / W, 2]``, which
+is what lets float32 solve scenes with large gamma.
 
-Convexity: agent i's Hessian block is ``2 (gamma_i + beta1) I``. Gammas below ``-beta1 + gamma_margin`` are
-clamped to that floor before solving, and ``diagnostics.gamma_clamped`` says which were. Absent agents are inert:
-their pair rows have ``G = 0, h > 0``, their weight is 1 and their desired control 0, so they output ``u = 0``.
+Gamma range: ``[gamma_floor, gamma_max]`` (``gamma_range``; defaults ``[-0.09, 1e4]``). Convexity needs
+``gamma_i > -beta1`` (agent i's Hessian block is ``2 (gamma_i + beta1) I / W``); gammas outside the range are
+clipped into it before solving, and ``diagnostics.gamma_clamped`` says which were. The env's action space is
+this range (``resp_env.env_types.GAMMA_RANGE``). Absent agents are inert: their pair rows have ``G = 0,
+h > 0``, their weight is 1 and their desired control 0, so they output ``u = 0``. Without pair rows (N = 1, or
+fewer than two agents present) the solution is the closed form ``clip(gamma_i / (gamma_i + beta1) udes_i)``.
+
+No unconverged solve is returned silently. ``diagnostics.converged`` is a scale-relative KKT test
+(``resp_env.structured_qp.scaled_residual`` below a per-dtype tolerance, finite outputs). The structured solver
+re-solves a batch's failures with more iterations (in float64 when JAX has it enabled) and reports
+``diagnostics.resolved``; a scene that still fails gets the safe fallback (``safe_fallback``): the clipped
+desired control when it satisfies every CBF row, else for every agent the control in its box that maximises
+the violation-weighted sum of its violated rows (maximal braking along the lines of centres of the pairs in
+conflict; agents in no conflict coast, ``u = 0`` clipped into the box). ``diagnostics.fallback`` says so.
 
 Two solvers share this problem statement: ``"structured"`` (default; a batched primal-dual interior point that
 uses the diagonal Hessian and the two-agent pair rows, ``resp_env.structured_qp``) and ``"qpax"`` (the dense
@@ -28,36 +45,49 @@ from jaxtyping import Array, Bool, Float, Int
 from resp_env.cbf import CBFParams, PairRows, dense_constraint_matrix, pair_indices, pair_rows
 
 SOLVERS = ("structured", "qpax")
+GAMMA_MAX = 1e4
 
 
 class FilterParams(eqx.Module):
     """Static settings of the filter.
 
+    ``beta2`` is the slack's weight relative to the largest agent weight (the objective is normalised, see the
+    module docstring). ``gamma_margin`` keeps gamma above the convexity limit ``-beta1``; ``gamma_max`` caps it.
     ``u_max`` is the default symmetric box ``|u_c| <= u_max`` used when no per-agent bounds are passed.
     ``iterations`` is the fixed interior-point iteration count of the structured solver (``None``: 10 in float32,
     20 in float64, see ``resp_env.structured_qp``) and qpax's cap (at least 50);
-    ``tol`` is the KKT residual under which ``diagnostics.converged`` is set.
+    ``tol`` is the scale-relative KKT residual under which ``diagnostics.converged`` is set (``None``: 3e-4 in
+    float32, 1e-8 in float64, ``resp_env.structured_qp.default_tolerance``). ``resolve``: re-solve failures
+    (structured solver); ``safe_fallback``: replace a solve that still fails by the safe fallback.
     """
 
     beta1: float = eqx.field(static=True, default=0.1)
     beta2: float = eqx.field(static=True, default=1000.0)
     gamma_margin: float = eqx.field(static=True, default=1e-2)
+    gamma_max: float = eqx.field(static=True, default=GAMMA_MAX)
     u_max: float = eqx.field(static=True, default=5.0)
     cbf: CBFParams = eqx.field(static=True, default=CBFParams())
     solver: str = eqx.field(static=True, default="structured")
     iterations: int | None = eqx.field(static=True, default=None)
-    tol: float = eqx.field(static=True, default=1e-3)
+    tol: float | None = eqx.field(static=True, default=None)
+    resolve: bool = eqx.field(static=True, default=True)
+    safe_fallback: bool = eqx.field(static=True, default=True)
 
     @property
     def gamma_floor(self) -> float:
-        return -self.beta1 + self.gamma_margin
+        return round(-self.beta1 + self.gamma_margin, 12)  # -0.09, not -0.09000000000000001
+
+    @property
+    def gamma_range(self) -> tuple[float, float]:
+        """``(gamma_floor, gamma_max)``: gammas are clipped into it before solving."""
+        return (self.gamma_floor, self.gamma_max)
 
 
 class FilterQP(eqx.Module):
     """Problem 2 in structured form for one scene (or a batch, on leading axes).
 
     Variables ``x = [u_1x, u_1y, ..., u_Nx, u_Ny, eps]`` (n = 2N + 1). Objective ``0.5 x'Hx + f'x`` with diagonal
-    ``H = hess_diag (n,)``; pair constraints ``normal_p.(u_i - u_j) + h_p + eps >= 0``; ``lower <= u <= upper``
+    ``H = hess_diag (n,)`` (agents' entries normalised by ``W``, module docstring); pair constraints ``normal_p.(u_i - u_j) + h_p + eps >= 0``; ``lower <= u <= upper``
     (``(N, 2)`` each); ``eps >= 0``.
     """
 
@@ -71,9 +101,14 @@ class FilterQP(eqx.Module):
 class FilterDiagnostics(eqx.Module):
     """Per-scene solver report (shapes for one scene; batched calls add leading axes).
 
-    - ``iterations ()``: interior-point iterations run.
-    - ``converged ()``: ``kkt_residual <= tol`` (computed here, not trusted from the solver).
-    - ``kkt_residual ()``: max of stationarity, primal infeasibility, complementarity and dual infeasibility.
+    - ``iterations ()``: interior-point iterations of the first pass (0 without pair rows).
+    - ``converged ()``: finite and ``relative_residual <= tol`` (computed here, not trusted from the solver).
+    - ``kkt_residual ()``: max of stationarity, primal infeasibility, complementarity and dual infeasibility of
+      the solver's point (absolute, in the normalised problem; ``inf`` if not finite).
+    - ``relative_residual ()``: the same conditions, each relative to its own scale
+      (``resp_env.structured_qp.scaled_residual``; ``inf`` if not finite).
+    - ``resolved ()``: the first pass missed ``tol`` and the scene was re-solved.
+    - ``fallback ()``: the solve did not converge and ``u`` is the safe fallback (module docstring).
     - ``active_pairs (P,)``: present pairs whose constraint binds (within 1e-3, or positive slack needed).
     - ``min_b ()``: smallest barrier value ``|dp|^2 - r^2`` over present pairs (+inf-free: a large number if none).
     - ``min_distance ()``: smallest ``|dp| - r`` over present pairs.
@@ -83,6 +118,9 @@ class FilterDiagnostics(eqx.Module):
     iterations: Int[Array, ""]
     converged: Bool[Array, ""]
     kkt_residual: Float[Array, ""]
+    relative_residual: Float[Array, ""]
+    resolved: Bool[Array, ""]
+    fallback: Bool[Array, ""]
     active_pairs: Bool[Array, "P"]
     min_b: Float[Array, ""]
     min_distance: Float[Array, ""]
@@ -115,22 +153,25 @@ def build_qp(
     lower: Float[Array, "N 2"] | None = None,
     upper: Float[Array, "N 2"] | None = None,
 ) -> tuple[FilterQP, Bool[Array, "N"]]:
-    """Assemble the structured QP of one scene; also returns which gammas hit the convexity floor."""
+    """Assemble the structured QP of one scene (weights normalised by ``W``, module docstring); also returns
+    which gammas were clipped into ``params.gamma_range``."""
     n_agents = states.shape[0]
     dtype = states.dtype
     if lower is None or upper is None:
         lower, upper = default_bounds(n_agents, params, dtype)
-    floor = params.gamma_floor
-    clamped = present & (gamma < floor)
-    gamma_eff = jnp.where(present, jnp.maximum(gamma, floor), 1.0)
+    floor, ceiling = params.gamma_range
+    clamped = present & ((gamma < floor) | (gamma > ceiling))
+    gamma_eff = jnp.clip(gamma, floor, ceiling)
+    weight = gamma_eff + params.beta1
+    scale = jnp.max(jnp.where(present, weight, 0.0), initial=0.0)
+    scale = jnp.where(scale > 0, scale, 1.0)
     u_des = jnp.where(present[:, None], u_des, 0.0)
     # Absent agents get a box that always contains 0, so they are feasible and inert.
     lower = jnp.where(present[:, None], lower, -1.0).astype(dtype)
     upper = jnp.where(present[:, None], upper, 1.0).astype(dtype)
-    weight = 2.0 * (gamma_eff + params.beta1)
-    hess_u = jnp.repeat(weight, 2)
+    hess_u = jnp.repeat(jnp.where(present, 2.0 * weight / scale, 2.0), 2)
     hess = jnp.concatenate([hess_u, jnp.full((1,), 2.0 * params.beta2, dtype)])
-    lin_u = (-2.0 * gamma_eff[:, None] * u_des).reshape(-1)
+    lin_u = (-2.0 * jnp.where(present, gamma_eff / scale, 0.0)[:, None] * u_des).reshape(-1)
     lin = jnp.concatenate([lin_u, jnp.zeros((1,), dtype)])
     rows = pair_rows(states, radii, present, params.cbf)
     return FilterQP(hess_diag=hess.astype(dtype), linear=lin.astype(dtype), rows=rows, lower=lower, upper=upper), clamped
@@ -171,7 +212,7 @@ def kkt_residual(qp: FilterQP, x: Float[Array, "n"], duals: Float[Array, "m"]) -
     )
 
 
-def _solve_qpax(qp: FilterQP, params: FilterParams) -> tuple[Array, Array, Array]:
+def _solve_qpax(qp: FilterQP, params: FilterParams) -> tuple[Array, Array, Array, Array]:
     a, c = dense_inequalities(qp)
     n = qp.hess_diag.shape[0]
     dtype = qp.hess_diag.dtype
@@ -183,11 +224,12 @@ def _solve_qpax(qp: FilterQP, params: FilterParams) -> tuple[Array, Array, Array
     _, _, z, _, _, iters = qpax.solve_qp(
         *jax.lax.stop_gradient((q_mat, qp.linear, a_eq, b_eq, a, c)), solver_tol=1e-8, max_iter=max(params.iterations or 0, 50)
     )
-    return x, z, iters
+    return x, z, iters, jnp.zeros((), bool)
 
 
-def solve(qp: FilterQP, params: FilterParams) -> tuple[Array, Array, Array]:
-    """Solve one structured QP; returns primal ``x (n,)``, duals ``(m,)`` (dense ordering) and iterations."""
+def solve(qp: FilterQP, params: FilterParams) -> tuple[Array, Array, Array, Array]:
+    """Solve one structured QP; returns primal ``x (n,)``, duals ``(m,)`` (dense ordering), iterations and
+    ``resolved ()`` (the structured solver re-solved it, see ``resp_env.structured_qp``)."""
     if params.solver == "qpax":
         return _solve_qpax(qp, params)
     if params.solver == "structured":
@@ -197,34 +239,98 @@ def solve(qp: FilterQP, params: FilterParams) -> tuple[Array, Array, Array]:
     raise ValueError(f"unknown filter solver {params.solver!r}; choose one of {', '.join(SOLVERS)}")
 
 
-def _result(
-    qp: FilterQP, clamped: Array, x: Array, duals: Array, iters: Array, present: Array, params: FilterParams
-) -> FilterResult:
-    """Controls, slack and diagnostics of one solved scene."""
-    from resp_env.structured_qp import structured_kkt_residual
+def _check_solver(params: FilterParams) -> None:
+    if params.solver not in SOLVERS:
+        raise ValueError(f"unknown filter solver {params.solver!r}; choose one of {', '.join(SOLVERS)}")
 
-    n_agents = present.shape[0]
-    u = x[: 2 * n_agents].reshape(n_agents, 2)
-    u = jnp.where(present[:, None], u, 0.0)
-    slack = x[-1]
+
+def pair_values(qp: FilterQP, u: Float[Array, "N 2"]) -> Float[Array, "P"]:
+    """``G u + h`` row by row (``>= -eps`` is the constraint)."""
+    ii, jj = pair_indices(u.shape[0])
+    return jnp.sum(qp.rows.normal * (u[ii] - u[jj]), -1) + qp.rows.h
+
+
+def safe_fallback_control(qp: FilterQP, u_des: Float[Array, "N 2"], present: Bool[Array, "N"]) -> Float[Array, "N 2"]:
+    """The fallback for a scene whose solve failed (module docstring), always finite for finite boxes.
+
+    ``u_c = clip(u_des)`` when it satisfies every present CBF row. Otherwise, with ``omega_p`` the violation of
+    row p at ``u_c``, agent i takes the box corner that maximises ``sum_p omega_p n_p . (u_i - u_j)`` over its
+    box: per component the upper bound where ``d_i = sum_p +-omega_p n_p`` is positive, the lower where it is
+    negative, and ``clip(0)`` where it is 0 (agents in no violated pair). Non-finite inputs count as 0.
+    """
+    n_agents = u_des.shape[0]
+    lower = jnp.nan_to_num(qp.lower, nan=0.0)
+    upper = jnp.maximum(jnp.nan_to_num(qp.upper, nan=0.0), lower)
+    u_clip = jnp.clip(jnp.where(jnp.isfinite(u_des), u_des, 0.0), lower, upper)
+    u_clip = jnp.where(present[:, None], u_clip, 0.0)
+    if n_agents < 2:
+        return u_clip
+    rows = qp.rows
+    values = pair_values(qp, u_clip)
+    violation = jnp.where(rows.present & jnp.isfinite(values), jnp.maximum(-values, 0.0), 0.0)
+    push = jnp.where(jnp.isfinite(rows.normal), rows.normal, 0.0) * violation[:, None]
+    ii, jj = pair_indices(n_agents)
+    direction = jnp.zeros((n_agents, 2), u_des.dtype).at[ii].add(push).at[jj].add(-push)
+    coast = jnp.clip(jnp.zeros_like(u_clip), lower, upper)
+    brake = jnp.where(direction > 0, upper, jnp.where(direction < 0, lower, coast))
+    brake = jnp.where(present[:, None], brake, 0.0)
+    return jnp.where(jnp.any(violation > 0), brake, u_clip)
+
+
+def _diagnostics(qp, clamped, x, duals, iters, resolved, params, fallback) -> FilterDiagnostics:
+    from resp_env.structured_qp import default_tolerance, structured_kkt_residual
+
+    n_agents = qp.lower.shape[0]
     rows = qp.rows
     x_ng = jax.lax.stop_gradient(x)
     u_ng = x_ng[: 2 * n_agents].reshape(n_agents, 2)
-    ii, jj = pair_indices(n_agents)
-    constraint = jnp.sum(rows.normal * (u_ng[ii] - u_ng[jj]), -1) + rows.h
-    active = rows.present & (constraint + x_ng[-1] <= 1e-3)
-    residual = structured_kkt_residual(jax.lax.stop_gradient(qp), x_ng, jax.lax.stop_gradient(duals))
+    active = rows.present & (pair_values(jax.lax.stop_gradient(qp), u_ng) + x_ng[-1] <= 1e-3)
+    residual, relative = structured_kkt_residual(jax.lax.stop_gradient(qp), x_ng, jax.lax.stop_gradient(duals))
+    tol = default_tolerance(x.dtype) if params.tol is None else params.tol
+    converged = relative <= tol
     big = jnp.asarray(NO_PAIR_VALUE, x.dtype)
-    diagnostics = FilterDiagnostics(
+    return FilterDiagnostics(
         iterations=jnp.asarray(iters, jnp.int32),
-        converged=residual <= params.tol,
+        converged=converged,
         kkt_residual=residual,
+        relative_residual=relative,
+        resolved=jnp.asarray(resolved, bool),
+        fallback=fallback & ~converged,
         active_pairs=active,
         min_b=jnp.min(jnp.where(rows.present, rows.b, big), initial=NO_PAIR_VALUE),
         min_distance=jnp.min(jnp.where(rows.present, rows.distance, big), initial=NO_PAIR_VALUE),
         gamma_clamped=clamped,
     )
+
+
+def _result(
+    qp: FilterQP, clamped: Array, x: Array, duals: Array, iters: Array, resolved: Array, present: Array,
+    u_des: Array, params: FilterParams,
+) -> FilterResult:
+    """Controls, slack and diagnostics of one solved scene (the safe fallback where it did not converge)."""
+    n_agents = present.shape[0]
+    diagnostics = _diagnostics(qp, clamped, x, duals, iters, resolved, params, jnp.asarray(params.safe_fallback))
+    u = x[: 2 * n_agents].reshape(n_agents, 2)
+    u = jnp.where(present[:, None], u, 0.0)
+    slack = x[-1]
+    if params.safe_fallback:
+        u_safe = safe_fallback_control(qp, u_des, present)
+        slack_safe = jnp.maximum(-jnp.min(jnp.where(qp.rows.present, pair_values(qp, u_safe), jnp.inf),
+                                          initial=jnp.inf), 0.0) if n_agents > 1 else jnp.zeros((), x.dtype)
+        u = jnp.where(diagnostics.fallback, u_safe, u)
+        slack = jnp.where(diagnostics.fallback, jnp.nan_to_num(slack_safe, posinf=0.0), slack)
     return FilterResult(u=u, slack=slack, diagnostics=diagnostics)
+
+
+def _unconstrained(qp: FilterQP, clamped: Array, present: Array, u_des: Array, params: FilterParams) -> FilterResult:
+    """Exact solution without pair rows (N = 1): the unconstrained optimum clipped into the box, eps = 0."""
+    n_agents = present.shape[0]
+    u = jnp.clip(-qp.linear[:-1] / qp.hess_diag[:-1], qp.lower.reshape(-1), qp.upper.reshape(-1))
+    x = jnp.concatenate([u, jnp.zeros((1,), u.dtype)])
+    # Box multipliers from stationarity (H u + f + z_up - z_lo = 0).
+    push = qp.hess_diag[:-1] * u + qp.linear[:-1]
+    duals = jnp.concatenate([jnp.maximum(-push, 0.0), jnp.maximum(push, 0.0), jnp.zeros((1,), u.dtype)])
+    return _result(qp, clamped, x, duals, jnp.zeros((), jnp.int32), jnp.zeros((), bool), present, u_des, params)
 
 
 def responsibility_filter(
@@ -243,9 +349,12 @@ def responsibility_filter(
     ``radii (N,)`` (disc radius per agent, m), optional per-agent boxes ``lower, upper (N, 2)``.
     For a batch of scenes use ``batched_filter`` or ``jax.vmap`` (the same computation).
     """
+    _check_solver(params)
     qp, clamped = build_qp(u_des, states, gamma, present, radii, params, lower, upper)
-    x, duals, iters = solve(qp, params)
-    return _result(qp, clamped, x, duals, iters, present, params)
+    if states.shape[0] < 2:
+        return _unconstrained(qp, clamped, present, u_des, params)
+    x, duals, iters, resolved = solve(qp, params)
+    return _result(qp, clamped, x, duals, iters, resolved, present, u_des, params)
 
 
 def batched_filter(

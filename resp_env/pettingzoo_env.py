@@ -18,7 +18,9 @@ sampled gamma (or its desired control).
 
 Reward: ``resp_env.rewards`` (progress along the route, minus filter deviation and collision penalties, plus an
 arrival bonus). Infos per agent: ``u_des (2,)``, ``u_safe (2,)``, ``gamma``, ``slack``, ``min_distance`` (scene's
-smallest pairwise clearance, m), ``collision``, ``arrived``, ``active``, ``slot``, ``agent_id``.
+smallest pairwise clearance, m), ``collision``, ``arrived``, ``active``, ``slot``, ``agent_id``,
+``filter_resolved`` and ``filter_fallback`` (this step's filter solve was re-solved / replaced by the safe
+fallback, ``resp_env.filter``). Gamma actions are clipped into the action space ``GAMMA_RANGE`` by the env.
 
 ``reset(seed, options={"scene": Scene})`` starts from the given scene (replays, counterfactuals);
 ``options={"key": k}`` uses ``k`` as the episode key, so the episode replays environment b of
@@ -170,6 +172,8 @@ class RespParallelEnv(ParallelEnv):
             "active": bool(active),
             "slot": int(slot),
             "agent_id": int(agent_id),
+            "filter_resolved": False,
+            "filter_fallback": False,
         }
 
     def _action_array(self, actions: dict[str, Any]) -> jnp.ndarray:
@@ -228,6 +232,8 @@ class RespParallelEnv(ParallelEnv):
             )
             for s in slots
         }
+        for agent_info in infos.values():  # the scene's filter report
+            agent_info.update(filter_resolved=bool(info.filter_resolved), filter_fallback=bool(info.filter_fallback))
         self._slot_of = {names[s]: s for s in slots if not (terminations[names[s]] or truncations[names[s]])}
         self.agents = list(self._slot_of)
         if self.render_mode == "human":

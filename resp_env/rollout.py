@@ -62,7 +62,8 @@ class Trajectory(eqx.Module):
     - ``states (T+1, B, N, 4)``, ``present (T+1, B, N)``, ``agent_id (T+1, B, N)``, ``radii (T+1, B, N)``,
       ``route (T+1, B, N, W, 2)``: the state before each step and after the last one (index 0 = reset).
     - ``u_des, u_safe (T, B, N, 2)``, ``gamma (T, B, N)``, ``slack (T, B)``, ``min_distance (T, B)``: the filter's
-      inputs and outputs at each step (``StepInfo``).
+      inputs and outputs at each step (``StepInfo``); ``filter_resolved, filter_fallback (T, B)``: the step's
+      solve was re-solved / replaced by the filter's safe fallback.
     - ``rewards (T, B, N)``, ``terminated, truncated, collided, arrived, acted (T, B, N)``, ``episode_done (T, B)``.
     - ``final_states (T, B, N, 4)``: positions after each step including agents that terminated in it (the
       next ``states`` entry has already freed their slots).
@@ -79,6 +80,8 @@ class Trajectory(eqx.Module):
     u_safe: Float[Array, "T B N 2"]
     gamma: Float[Array, "T B N"]
     slack: Float[Array, "T B"]
+    filter_resolved: Bool[Array, "T B"]
+    filter_fallback: Bool[Array, "T B"]
     min_distance: Float[Array, "T B"]
     rewards: Float[Array, "T B N"]
     terminated: Bool[Array, "T B N"]
@@ -136,7 +139,7 @@ def _advance(loop, stream: jax.Array, t: Array, params: EnvParams, act):
     actions, c = act(k_policy, o, s, c)
     s_next, o_next, rewards, terminated, truncated, info = step(k_step, s, actions, params)
     record = (s.states, s.present, s.agent_id, s.radii, s.route, info.u_des, info.u_safe, info.gamma, info.slack,
-              info.min_distance, rewards, terminated, truncated, info.collided, info.arrived, info.acted,
+              info.filter_resolved, info.filter_fallback, info.min_distance, rewards, terminated, truncated, info.collided, info.arrived, info.acted,
               info.episode_done, _positions_after(s, info, s_next))
     return (s_next, o_next, c), record
 

@@ -65,6 +65,12 @@ _STEP_FRACTION = 0.99
 # about max(|A H^-1 A'| / w, cond(K) eps_mach): ~1e-6 (float64), ~1e-2 (float32).
 _W_ADJOINT = {np.dtype(np.float32): 1e4, np.dtype(np.float64): 1e8}
 _ADJOINT_REFINEMENTS = 3
+TOL_FLOAT32 = 3e-4
+TOL_FLOAT64 = 1e-8
+RESOLVE_FACTOR = 4
+RESOLVE_CHUNK = 16
+POLISH_REFINEMENTS = 6
+RESOLVE_REFINEMENTS = 2
 
 
 def default_iterations(dtype) -> int:
@@ -116,6 +122,8 @@ def _sizes(prob: _Problem) -> tuple[int, int]:
 def _pair_difference(v_u: jax.Array) -> jax.Array:
     """``v_i - v_j`` for every pair, ``v_u (N, ..., B) -> (P, ..., B)`` (static slices, one fused loop)."""
     n_agents = v_u.shape[0]
+    if n_agents < 2:
+        return jnp.zeros((0, *v_u.shape[1:]), v_u.dtype)
     return jnp.concatenate([v_u[i : i + 1] - v_u[i + 1 :] for i in range(n_agents - 1)], axis=0)
 
 
@@ -253,7 +261,10 @@ def _initial_point(prob: _Problem) -> tuple[jax.Array, jax.Array, jax.Array]:
     return x, s, z
 
 
-def _iterate(prob: _Problem, n_iterations: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+def _iterate(prob: _Problem, n_iterations: int, refinements: int = 0) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``n_iterations`` Mehrotra steps from ``_initial_point``; ``refinements`` steps of iterative refinement of
+    each Newton solve against ``K = H + A' diag(w) A`` (the re-solve uses them: the floored pivots and float32
+    round-off otherwise limit the accuracy of scenes with tiny weights)."""
     tiny = _TINY[np.dtype(prob.hd.dtype)]
     m = prob.c.shape[0]
 
@@ -287,6 +298,8 @@ def _iterate(prob: _Problem, n_iterations: int) -> tuple[jax.Array, jax.Array, j
             r_c = sz + ds_prev * dz_prev - sigma * mu
             rhs = -r_d - _apply_at(prob, w * r_p - r_c / s)
             dx = _chol_solve(factor, rhs)
+            for _ in range(refinements):
+                dx = dx + _chol_solve(factor, rhs - prob.hd * dx - _apply_at(prob, w * _apply_a(prob, dx)))
             a_dx = _apply_a(prob, dx)
             ds = -r_p - a_dx
             dz = w * (a_dx + r_p) - r_c / s
@@ -340,10 +353,132 @@ def _batch_last_vmap(kernel):
     return wrapped
 
 
+def _row_curvature(prob: _Problem) -> jax.Array:
+    """Per inequality row ``(m, B)``, the smallest Hessian entry among the variables it touches (pairs: the two
+    agents' weights; boxes: the component's; slack row: the slack's). A multiplier error ``dz`` on row r moves
+    ``x`` by at most about ``dz / curvature_r``."""
+    n_agents, _ = _sizes(prob)
+    agent = prob.hd[:-1:2]  # (N, B): x and y share the agent's weight
+    if n_agents > 1:
+        pair = jnp.concatenate([jnp.minimum(agent[i : i + 1], agent[i + 1 :]) for i in range(n_agents - 1)], axis=0)
+    else:
+        pair = jnp.zeros((0, *agent.shape[1:]), agent.dtype)
+    return jnp.concatenate([pair, prob.hd[:-1], prob.hd[:-1], prob.hd[-1:]], axis=0)
+
+
+def scaled_residual(prob: _Problem, x: jax.Array, z: jax.Array) -> jax.Array:
+    """Scale-relative KKT residual per scene ``(B,)`` (``inf`` where ``x`` or ``z`` is not finite).
+
+    Every condition is measured in units of ``x`` relative to ``1 + |x|`` (``x_u``: the controls), so the figure
+    bounds the error the residual can cause, at any size of the data and for tiny weights alike:
+    stationarity row by row, ``|r_k| / (H_k (1 + |x_k|) + |f_k| + |A' z|_k)`` (in an unconstrained direction the
+    error of ``x_k`` is ``r_k / H_k``); each inequality's violation against ``1 + |c_r|``; complementarity as
+    ``min(z_r / (kappa_r (1 + max |x_u|)), gap_r / (1 + |c_r|))`` with ``kappa_r`` the row's smallest Hessian
+    entry (a row is either slack with a multiplier too small to move ``x``, or tight); negative multipliers
+    on the same scale.
+    """
+    hx = prob.hd * x
+    at_z = _apply_at(prob, z)
+    r_d = hx + prob.f + at_z
+    row_scale = prob.hd * (1.0 + jnp.abs(x)) + jnp.abs(prob.f) + jnp.abs(at_z)
+    stationarity = jnp.max(jnp.abs(r_d) / row_scale, axis=0)
+    dual_scale = _row_curvature(prob) * (1.0 + jnp.max(jnp.abs(x[:-1]), axis=0))
+    rel_gap = (prob.c - _apply_a(prob, x)) / (1.0 + jnp.abs(prob.c))
+    primal = jnp.max(jnp.maximum(-rel_gap, 0.0), axis=0)
+    complementarity = jnp.max(jnp.minimum(jnp.abs(z) / dual_scale, jnp.abs(rel_gap)), axis=0)
+    dual = jnp.max(jnp.maximum(-z, 0.0) / dual_scale, axis=0)
+    residual = jnp.maximum(jnp.maximum(stationarity, primal), jnp.maximum(complementarity, dual))
+    finite = jnp.all(jnp.isfinite(x), axis=0) & jnp.all(jnp.isfinite(z), axis=0)
+    return jnp.where(finite & jnp.isfinite(residual), residual, jnp.inf)
+
+
+def default_tolerance(dtype) -> float:
+    """``scaled_residual`` under which a solve counts as converged (float32: ``TOL_FLOAT32``, float64:
+    ``TOL_FLOAT64``); see the module docstring for the accuracy they imply."""
+    return TOL_FLOAT64 if jnp.dtype(dtype) == jnp.float64 else TOL_FLOAT32
+
+
+def _x64_enabled() -> bool:
+    return jax.dtypes.canonicalize_dtype(jnp.float64) == jnp.float64
+
+
+def _resolve_chunk(sub: _Problem, start, residual_start, n_iterations: int):
+    """Best of the first-pass point, a longer cold solve and the polish of both, in float64: ``(x, s, z,
+    residual)`` in the input dtype."""
+    dtype = sub.hd.dtype
+    with jax.enable_x64(True):
+        # float64 even when JAX runs in float32 (the switch only affects the types traced here; every value is
+        # cast back before it leaves): float32's round-off floor, not the iteration count, is what fails there.
+        wide = _Problem(*(a.astype(jnp.float64) for a in sub))
+        start = tuple(a.astype(jnp.float64) for a in start)
+        fresh = _iterate(wide, RESOLVE_FACTOR * max(n_iterations, ITERATIONS_FLOAT64), RESOLVE_REFINEMENTS)
+        x2, s2, z2 = start
+        best = residual_start.astype(jnp.float64)
+        for cand in (fresh, _polish(wide, *start), _polish(wide, *fresh)):
+            # Judged in the problem's own dtype: that is the point the caller receives.
+            res_c = scaled_residual(sub, cand[0].astype(dtype), cand[2].astype(dtype)).astype(jnp.float64)
+            take = res_c < best
+            x2, s2, z2 = (jnp.where(take, new, old) for new, old in zip(cand, (x2, s2, z2)))
+            best = jnp.minimum(best, res_c)
+        return x2.astype(dtype), s2.astype(dtype), z2.astype(dtype), best.astype(dtype)
+
+
+def _resolve_failures(prob: _Problem, x, s, z, ok, n_iterations):
+    """Re-solve the scenes that failed (``~ok``) in float64: from a cold start with ``RESOLVE_FACTOR`` times
+    the iterations, and an exact active-set polish (``_polish``) of both that point and the first pass's;
+    ``RESOLVE_CHUNK`` failing scenes at a time (gathered, so the cost is that of the failures, not of the
+    batch). A scene keeps whichever point has the smallest ``scaled_residual``.
+    Returns ``(x, s, z, resolved (B,))``."""
+    batch = ok.shape[0]
+    chunk = min(batch, RESOLVE_CHUNK)
+    residual0 = scaled_residual(prob, x, z)
+
+    def cond(carry):
+        return jnp.any(carry[4])
+
+    def body(carry):
+        x, s, z, resolved, todo = carry
+        (index,) = jnp.nonzero(todo, size=chunk, fill_value=0)
+        valid = jnp.arange(chunk) < jnp.sum(todo)
+        sub = _Problem(*(a[..., index] for a in prob))
+        start = tuple(a[..., index] for a in (x, s, z))
+        x2, s2, z2, best = _resolve_chunk(sub, start, residual0[index], n_iterations)
+        better = valid & (best < residual0[index])
+        target = jnp.where(better, index, batch)  # out of range: dropped
+        put = lambda old, new: old.at[..., target].set(new, mode="drop")  # noqa: E731
+        todo = todo.at[jnp.where(valid, index, batch)].set(False, mode="drop")
+        resolved = resolved.at[jnp.where(valid, index, batch)].set(True, mode="drop")
+        return put(x, x2), put(s, s2), put(z, z2), resolved, todo
+
+    x, s, z, resolved, _ = jax.lax.while_loop(cond, body, (x, s, z, jnp.zeros_like(ok), ~ok))
+    return x, s, z, resolved
+
+
+def _solve_with_fallback(prob: _Problem, n_iterations: int, tol: float):
+    """The fixed-count interior point, then (only if some scene missed ``tol``) ``_resolve_failures``.
+    Returns ``(x, s, z, resolved)``; ``resolved (B,)`` is float (1.0: the scene was re-solved)."""
+    x, s, z = _iterate(prob, n_iterations)
+    ok = scaled_residual(prob, x, z) <= tol
+    x, s, z, resolved = jax.lax.cond(
+        jnp.all(ok),
+        lambda: (x, s, z, jnp.zeros_like(ok)),
+        lambda: _resolve_failures(prob, x, s, z, ok, n_iterations),
+    )
+    return x, s, z, resolved.astype(x.dtype)
+
+
 @lru_cache(maxsize=None)
-def _iterate_kernel(n_iterations: int):
-    """``(hd, f, normal, c) -> (x, s, z)``, batch-last, with the batch-folding vmap rule."""
-    return _batch_last_vmap(lambda hd, f, normal, c: _iterate(_Problem(hd, f, normal, c), n_iterations))
+def _iterate_kernel(n_iterations: int, tol: float | None, resolve: bool):
+    """``(hd, f, normal, c) -> (x, s, z, resolved)``, batch-last, with the batch-folding vmap rule."""
+
+    def kernel(hd, f, normal, c):
+        prob = _Problem(hd, f, normal, c)
+        if not resolve:
+            x, s, z = _iterate(prob, n_iterations)
+            return x, s, z, jnp.zeros_like(x[0])
+        return _solve_with_fallback(prob, n_iterations, default_tolerance(hd.dtype) if tol is None else tol)
+
+    return _batch_last_vmap(kernel)
 
 
 def _adjoint_factor(prob: _Problem, s: jax.Array, z: jax.Array) -> tuple[jax.Array, _Factor]:
@@ -353,27 +488,34 @@ def _adjoint_factor(prob: _Problem, s: jax.Array, z: jax.Array) -> tuple[jax.Arr
     return w, _cholesky(_entry_table(prob, w), prob.hd)
 
 
+def _active_set_solve(prob: _Problem, w: jax.Array, factor: _Factor, r_x: jax.Array, r_c: jax.Array,
+                      refinements: int = _ADJOINT_REFINEMENTS) -> tuple[jax.Array, jax.Array]:
+    """Solve ``[[H, A_a'], [A_a, 0]] [l_x; l_c] = [r_x; r_c_a]`` (active rows ``w > 0``; ``l_c = 0`` elsewhere)
+    by the regularised factor of ``H + A' diag(w) A`` plus iterative refinement."""
+    active = w > 0
+    r_c = jnp.where(active, r_c, 0.0)
+
+    def regularised_solve(e_x, e_c):
+        """``[[H, A_a'], [A_a, -1/w]] [dx; dc] = [e_x; e_c]`` through the factor of ``H + A' diag(w) A``."""
+        d_x = _chol_solve(factor, e_x + _apply_at(prob, w * e_c))
+        return d_x, w * (_apply_a(prob, d_x) - e_c)
+
+    def refine(_, lam):
+        lam_x, lam_c = lam
+        e_x = r_x - prob.hd * lam_x - _apply_at(prob, lam_c)
+        e_c = jnp.where(active, r_c - _apply_a(prob, lam_x), 0.0)
+        d_x, d_c = regularised_solve(e_x, e_c)
+        return lam_x + d_x, lam_c + d_c
+
+    return jax.lax.fori_loop(0, refinements, refine, regularised_solve(r_x, r_c))
+
+
 def _adjoint(res: _Residuals, x_bar: jax.Array, z_bar: jax.Array):
     """Adjoint of the KKT system [[H, 0, A'], [A, I, 0], [0, Z, S]] at the solution, reduced to one K solve."""
     prob, x, z, w = res.prob, res.x, res.z, res.w
     n_agents, n_pairs = _sizes(prob)
-    active = w > 0
-    z_bar = jnp.where(active, z_bar, 0.0)  # inactive duals are identically zero at the solution
-
-    def regularised_solve(r_x, r_c):
-        """``[[H, A_a'], [A_a, -1/w]] [dx; dc] = [r_x; r_c]`` through the factor of ``H + A' diag(w) A``."""
-        d_x = _chol_solve(res.factor, r_x + _apply_at(prob, w * r_c))
-        return d_x, w * (_apply_a(prob, d_x) - r_c)
-
-    # Refine towards the exact system [[H, A_a'], [A_a, 0]] [lam_x; lam_c] = [x_bar; z_bar_a].
-    def refine(_, lam):
-        lam_x, lam_c = lam
-        r_x = x_bar - prob.hd * lam_x - _apply_at(prob, lam_c)
-        r_c = jnp.where(active, z_bar - _apply_a(prob, lam_x), 0.0)
-        d_x, d_c = regularised_solve(r_x, r_c)
-        return lam_x + d_x, lam_c + d_c
-
-    lam_x, lam_c = jax.lax.fori_loop(0, _ADJOINT_REFINEMENTS, refine, regularised_solve(x_bar, z_bar))
+    # Inactive duals are identically zero at the solution, so only the active rows' cotangents matter.
+    lam_x, lam_c = _active_set_solve(prob, w, res.factor, x_bar, z_bar)
     hd_bar = -lam_x * x
     f_bar = -lam_x
     c_bar = lam_c
@@ -383,25 +525,36 @@ def _adjoint(res: _Residuals, x_bar: jax.Array, z_bar: jax.Array):
     return hd_bar, f_bar, normal_bar, c_bar
 
 
+def _polish(prob: _Problem, x, s, z):
+    """Exact solve on the interior point's active set (rows with ``z > s``): ``H x + A_a' z_a = -f``,
+    ``A_a x = c_a``, with ``POLISH_REFINEMENTS`` refinement steps. The caller keeps it only where it lowers the
+    residual (a wrong active set gives negative multipliers or violated rows, hence a larger residual)."""
+    w, factor = _adjoint_factor(prob, s, z)
+    x_p, z_p = _active_set_solve(prob, w, factor, -prob.f, prob.c, POLISH_REFINEMENTS)
+    s_p = jnp.maximum(prob.c - _apply_a(prob, x_p), 0.0)
+    return x_p, s_p, z_p
+
+
 _adjoint_factor_kernel = _batch_last_vmap(_adjoint_factor)
 _adjoint_kernel = _batch_last_vmap(_adjoint)
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(4,))
-def _solve_batch_last(hd, f, normal, c, n_iterations):
-    x, _, z = _iterate_kernel(n_iterations)(hd, f, normal, c)
-    return x, z
+@partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6))
+def _solve_batch_last(hd, f, normal, c, n_iterations, tol, resolve):
+    x, _, z, resolved = _iterate_kernel(n_iterations, tol, resolve)(hd, f, normal, c)
+    return x, z, resolved
 
 
-def _solve_fwd(hd, f, normal, c, n_iterations):
+def _solve_fwd(hd, f, normal, c, n_iterations, tol, resolve):
     prob = _Problem(hd, f, normal, c)
-    x, s, z = _iterate_kernel(n_iterations)(hd, f, normal, c)
+    x, s, z, resolved = _iterate_kernel(n_iterations, tol, resolve)(hd, f, normal, c)
     w, factor = _adjoint_factor_kernel(prob, s, z)
-    return (x, z), _Residuals(prob, x, z, w, factor)
+    return (x, z, resolved), _Residuals(prob, x, z, w, factor)
 
 
-def _solve_bwd(n_iterations, res: _Residuals, cotangents):
-    return _adjoint_kernel(res, *cotangents)
+def _solve_bwd(n_iterations, tol, resolve, res: _Residuals, cotangents):
+    x_bar, z_bar, _ = cotangents
+    return _adjoint_kernel(res, x_bar, z_bar)
 
 
 _solve_batch_last.defvjp(_solve_fwd, _solve_bwd)
@@ -414,45 +567,51 @@ def _constraint_rhs(rows: PairRows, lower: jax.Array, upper: jax.Array) -> jax.A
     return jnp.concatenate([rows.h, upper.reshape(batch, -1), -lower.reshape(batch, -1), zeros], axis=1)
 
 
-def solve_structured_batch(qp, params) -> tuple[jax.Array, jax.Array, jax.Array]:
+def solve_structured_batch(qp, params) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """Solve a batch of filter QPs stacked on a leading axis (``FilterQP`` with ``hess_diag (B, n)`` etc.).
 
-    Returns ``x (B, n)``, duals ``(B, m)`` in the ``dense_inequalities`` ordering and the iteration count ``()``.
+    Returns ``x (B, n)``, duals ``(B, m)`` in the ``dense_inequalities`` ordering, the iteration count ``()``
+    and ``resolved (B,)`` (the scene missed the tolerance and was re-solved, see ``_resolve_failures``).
     Differentiable (implicitly, see the module docstring).
     """
     dtype = qp.hess_diag.dtype
     n_iterations = params.iterations if params.iterations is not None else default_iterations(dtype)
     c = _constraint_rhs(qp.rows, qp.lower.astype(dtype), qp.upper.astype(dtype))
-    x, z = _solve_batch_last(
+    x, z, resolved = _solve_batch_last(
         qp.hess_diag.T,
         qp.linear.T,
         jnp.transpose(qp.rows.normal.astype(dtype), (1, 2, 0)),
         c.T,
         int(n_iterations),
+        params.tol,
+        bool(params.resolve),
     )
-    return x.T, z.T, jnp.asarray(n_iterations, jnp.int32)
+    return x.T, z.T, jnp.asarray(n_iterations, jnp.int32), resolved > 0
 
 
-def solve_structured(qp, params) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Solve one filter QP: ``x (n,)``, duals ``(m,)`` (``dense_inequalities`` order), iterations ``()``.
+def solve_structured(qp, params) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Solve one filter QP: ``x (n,)``, duals ``(m,)`` (``dense_inequalities`` order), iterations ``()``,
+    ``resolved ()``.
 
     Under ``jax.vmap`` (nested or not) the kernels fold the mapped axes into their batch-last axis, so a vmap of
     this function runs the same batched interior point (and adjoint) as ``solve_structured_batch``.
     """
     batched = jax.tree_util.tree_map(lambda a: a[None], qp)
-    x, z, iters = solve_structured_batch(batched, params)
-    return x[0], z[0], iters
+    x, z, iters, resolved = solve_structured_batch(batched, params)
+    return x[0], z[0], iters, resolved[0]
 
 
-def structured_kkt_residual(qp, x: jax.Array, duals: jax.Array) -> jax.Array:
-    """Same quantity as ``filter.kkt_residual`` for one scene, computed from the pair structure (no dense A)."""
+def structured_kkt_residual(qp, x: jax.Array, duals: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """For one scene: the absolute max-norm KKT residual (same quantity as ``filter.kkt_residual``, computed from
+    the pair structure, no dense A; ``inf`` when not finite) and the scale-relative ``scaled_residual``."""
     dtype = qp.hess_diag.dtype
     c = _constraint_rhs(jax.tree_util.tree_map(lambda a: a[None], qp.rows), qp.lower[None], qp.upper[None])[0]
     prob = _Problem(qp.hess_diag[:, None], qp.linear[:, None], qp.rows.normal.astype(dtype)[:, :, None], c[:, None])
     z = duals[:, None]
-    stationarity = prob.hd * x[:, None] + prob.f + _apply_at(prob, z)
-    gap = prob.c - _apply_a(prob, x[:, None])
-    return jnp.max(
+    x = x[:, None]
+    stationarity = prob.hd * x + prob.f + _apply_at(prob, z)
+    gap = prob.c - _apply_a(prob, x)
+    absolute = jnp.max(
         jnp.stack(
             [
                 jnp.max(jnp.abs(stationarity)),
@@ -462,3 +621,5 @@ def structured_kkt_residual(qp, x: jax.Array, duals: jax.Array) -> jax.Array:
             ]
         )
     )
+    scaled = scaled_residual(prob, x, z)[0]
+    return jnp.where(jnp.isfinite(scaled), absolute, jnp.inf), scaled

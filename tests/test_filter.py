@@ -144,11 +144,13 @@ def three_agents(spread):
 
 def closed_form(u_des, states, gamma, params=PARAMS):
     """NOTES' one-active-pair closed form for the first two agents, with the slack as one more "agent" of weight
-    beta2 and coefficient 1 (its quadratic cost makes eps = mu / beta2 > 0 whenever the constraint binds).
+    beta2 and coefficient 1 (its quadratic cost makes eps = mu / beta2 > 0 whenever the constraint binds), the
+    agents' weights normalised by their largest (resp_env.filter's scale-free objective).
     Written in jnp so that jax.grad gives the exact derivative."""
     qp, _ = build_qp(u_des, states, gamma, jnp.array([True, True, False]), jnp.full(SMALL, 0.5), params)
-    w = gamma[:2] + params.beta1
-    u0 = gamma[:2, None] / w[:, None] * u_des[:2]
+    weight = gamma[:2] + params.beta1
+    w = weight / jnp.max(weight)
+    u0 = gamma[:2, None] / weight[:, None] * u_des[:2]
     n = qp.rows.normal[0]
     a = jnp.stack([n, -n])  # row n.(u_1 - u_2) + h >= -eps, i.e. a . u + eps >= -h
     mu = (-qp.rows.h[0] - jnp.sum(a * u0)) / (jnp.sum(jnp.sum(a**2, 1) / w) + 1.0 / params.beta2)

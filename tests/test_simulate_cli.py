@@ -43,7 +43,8 @@ def test_agent_episodes_follow_agents_across_reused_slots():
     traj = Trajectory(
         states=np.zeros((t + 1, b, n, 4)), present=np.ones((t + 1, b, n), bool), agent_id=ids,
         radii=np.ones((t + 1, b, n)), route=np.zeros((t + 1, b, n, 2, 2)), u_des=np.zeros((t, b, n, 2)),
-        u_safe=np.zeros((t, b, n, 2)), gamma=np.zeros((t, b, n)), slack=np.zeros((t, b)), min_distance=np.zeros((t, b)),
+        u_safe=np.zeros((t, b, n, 2)), gamma=np.zeros((t, b, n)), slack=np.zeros((t, b)),
+        filter_resolved=np.zeros((t, b), bool), filter_fallback=np.zeros((t, b), bool), min_distance=np.zeros((t, b)),
         rewards=np.zeros((t, b, n)), terminated=arrived, truncated=zeros, collided=zeros, arrived=arrived, acted=acted,
         episode_done=np.zeros((t, b), bool), final_states=np.zeros((t, b, n, 4)),
     )

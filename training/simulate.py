@@ -108,6 +108,9 @@ def compute_metrics(traj: Trajectory, dt: float, responsibility: bool) -> dict:
         "min_distance_overall": float(episode_min.min()) if np.isfinite(episode_min).any() else None,
         "slack": _stats(slack),
         "slack_steps_fraction": float((slack > 1e-6).mean()),
+        # Environment steps whose filter solve was re-solved / replaced by the safe fallback (resp_env.filter).
+        "filter_resolved_steps": int(np.asarray(traj.filter_resolved).sum()),
+        "filter_fallback_steps": int(np.asarray(traj.filter_fallback).sum()),
     }
     efficiency = {
         "agents_exited": int(exited.sum()),

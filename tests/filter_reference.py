@@ -1,0 +1,67 @@
+"""An independent float64 reference for the filter QP, and the scene generators of the property suite.
+
+The reference rebuilds the dense problem from ``build_qp`` (whose rows ``tests/test_cbf.py`` checks against the
+formulas) and solves it with Clarabel at 1e-12, then polishes it on Clarabel's active set (an exact
+equality-constrained KKT solve, kept only if it is feasible with non-negative multipliers).
+"""
+
+import clarabel
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse as sp
+
+from resp_env import FilterParams, build_qp, dense_inequalities
+
+
+def _polish(hess, lin, a, c, x):
+    gap = c - a @ x
+    active = gap < 1e-7 * (1.0 + np.abs(c))
+    a_act = a[active]
+    n, k = hess.shape[0], a_act.shape[0]
+    kkt = np.block([[np.diag(hess), a_act.T], [a_act, np.zeros((k, k))]])
+    sol = np.linalg.lstsq(kkt, np.concatenate([-lin, c[active]]), rcond=None)[0]
+    x_p, multipliers = sol[:n], sol[n:]
+    feasible = np.all(c - a @ x_p >= -1e-9 * (1.0 + np.abs(c))) and np.all(multipliers >= -1e-9)
+    return x_p if feasible else x
+
+
+def reference_solution(u_des, states, gamma, present, radii, params=FilterParams(), lower=None, upper=None):
+    """``(u (N, 2), slack)`` of one scene in float64, or ``None`` when Clarabel finds the QP infeasible."""
+    with jax.enable_x64(True):
+        f64 = lambda v: None if v is None else jnp.asarray(np.asarray(v, np.float64))  # noqa: E731
+        qp, _ = build_qp(f64(u_des), f64(states), f64(gamma), jnp.asarray(present), f64(radii), params, f64(lower),
+                         f64(upper))
+        a, c = (np.asarray(v, np.float64) for v in dense_inequalities(qp))
+        hess, lin = np.asarray(qp.hess_diag, np.float64), np.asarray(qp.linear, np.float64)
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-12
+    settings.max_iter = 500
+    solver = clarabel.DefaultSolver(sp.csc_matrix(np.diag(hess)), lin, sp.csc_matrix(a), c,
+                                    [clarabel.NonnegativeConeT(a.shape[0])], settings)
+    solution = solver.solve()
+    if "Infeasible" in str(solution.status):
+        return None
+    x = _polish(hess, lin, a, c, np.asarray(solution.x))
+    n = len(present)
+    return x[: 2 * n].reshape(n, 2), float(x[-1])
+
+
+def hard_scene(rng, n_agents, n_slots):
+    """The issue's hard distribution: converging agents, gamma log-uniform in [1e-2, 1e2], radii 0.1-0.6,
+    padded to ``n_slots`` with absent agents. Returns ``(u_des, states, gamma, present, radii)``."""
+    spread = 1.5 * np.sqrt(n_agents)
+    pos, vel = np.zeros((n_slots, 2)), np.zeros((n_slots, 2))
+    u_des, gamma, radii = np.zeros((n_slots, 2)), np.ones(n_slots), np.full(n_slots, 0.3)
+    pos[:n_agents] = rng.uniform(-spread, spread, (n_agents, 2))
+    vel[:n_agents] = -0.5 * pos[:n_agents] + rng.normal(0.0, 0.5, (n_agents, 2))
+    u_des[:n_agents] = rng.normal(0.0, 1.5, (n_agents, 2))
+    gamma[:n_agents] = np.exp(rng.uniform(np.log(1e-2), np.log(1e2), n_agents))
+    radii[:n_agents] = rng.uniform(0.1, 0.6, n_agents)
+    return u_des, np.concatenate([pos, vel], -1), gamma, np.arange(n_slots) < n_agents, radii
+
+
+def stack(scenes, dtype):
+    parts = [np.stack(p) for p in zip(*scenes)]
+    return [jnp.asarray(p) if p.dtype == bool else jnp.asarray(p, dtype) for p in parts]
