@@ -1,28 +1,63 @@
-"""Pairwise control barrier function rows for double integrators (the paper's G and h).
+"""Pairwise control barrier function rows for double integrators (the paper's G and h), in three families.
 
-Choice (the paper leaves the CBF for double integrators open). For each unordered pair i < j, with
-``dp = p_i - p_j``, ``dv = v_i - v_j`` and safety radius ``r_ij = radius_i + radius_j + margin``:
+Every family gives, for each unordered pair i < j, ONE row that is affine in the relative control
+``u_i - u_j`` with a unit-norm coefficient (so the structured solver, its box/slack handling and its implicit
+gradients are the same for all of them):
 
-    b   = |dp|^2 - r_ij^2                               (safe set b >= 0)
-    bd  = 2 dp.dv
-    bdd = 2 |dv|^2 + 2 dp.(u_i - u_j)
+    n_p . (u_i - u_j) + h_p >= -eps,      |n_p| = 1,
 
-and the high-order CBF condition (relative degree 2, gains ``a1, a2 > 0``)
+and the slack ``eps`` is in m/s^2 along ``n_p``. Notation: ``dp = p_i - p_j``, ``dv = v_i - v_j``,
+``da = u_i - u_j``, ``D = |dp|``, safety radius ``r_ij = radius_i + radius_j + margin``. The family is chosen by
+``CBFParams.kind``:
 
-    bdd + (a1 + a2) bd + a1 a2 b >= -eps.
+``"distance"`` (default; the synthetic corridor and the demo use it). High-order CBF on ``b = D^2 - r^2``:
 
-It is affine in ``(u_i, u_j)``. We divide the row by ``2 |dp|`` so the solver sees unit-norm coefficients:
+    bd  = 2 dp.dv,   bdd = 2 |dv|^2 + 2 dp.da,     bdd + (a1 + a2) bd + a1 a2 b >= -eps,
 
-    n_ij = dp / |dp|,     g_ij^(i) = n_ij,   g_ij^(j) = -n_ij,
-    h_ij = (2 |dv|^2 + 2 (a1 + a2) dp.dv + a1 a2 b) / (2 |dp|),
+divided by ``2 D``: ``n = dp / D``, ``h = (2 |dv|^2 + 2 (a1 + a2) dp.dv + a1 a2 b) / (2 D)``. It needs
+``b >= 0`` and ``bd + a1 b >= 0`` at the start; with a zero-order hold at ``dt`` the guarantee is approximate,
+which the radius ``margin`` absorbs. It binds only when a pair is already close (on recorded traffic with gains
+4: 0.2-0.3% of pairs), which makes gamma a per-agent gain on u_des rather than a responsibility.
 
-so that ``G u + h >= -eps`` row by row, and the slack ``eps`` is measured in m/s^2 along the line of centres.
-Assumptions: ``b >= 0`` and ``bd + a1 b >= 0`` at the start (then the set is forward invariant in continuous
-time); with a zero-order hold at ``dt`` the guarantee is approximate, which the radius ``margin`` absorbs
-(default 0.05 m: without it the closed-loop tests at dt = 0.1 s graze r_ij by ~1e-4 m). Default gains
-``a1 = a2 = 1`` (1/s): both poles of the distance dynamics at -1.
-Recorded states that violate it are absorbed by the slack. ``|dp|`` is floored at ``min_distance`` so coincident
-agents give finite rows.
+``"collision_cone"`` (C3BF family). With ``s = sqrt(D^2 - r^2)`` the pair is safe while its relative velocity
+points outside the cone of half-angle ``asin(r / D)`` around ``-dp``:
+
+    h = dp.dv + V s,    V = |dv|,     condition  hdot + alpha h >= -eps,
+    hdot = |dv|^2 + dp.da + (dv.da / V) s + V (dp.dv) / s,
+
+relative degree one, affine in ``da`` with coefficient ``c = dp + (s / V) dv``; the row is divided by ``|c|``.
+Finite rows everywhere (documented regularisations, both exact CBFs of the regularised ``h``):
+
+- ``V -> 0``: ``V`` is replaced by ``V_q = sqrt(V^2 + v0^2) - v0`` (``v0 = cone_speed_floor``) and ``s / V`` by
+  ``s / sqrt(V^2 + v0^2)``, i.e. the row of ``h_q = dp.dv + V_q s``. ``h_q <= h``, so ``h_q >= 0`` still implies
+  safety (conservative), and at ``dv = 0`` the row reads ``dp.da + ... >= 0``: a pair at rest relative to
+  each other may not start closing.
+- ``D <= r`` (already overlapping, e.g. recorded states): ``s = sqrt(max(D^2 - r^2, 0) + s0^2)``
+  (``s0 = cone_distance_floor``), with ``ds/dt = dp.dv / s`` outside and 0 inside; inside, the row is that of
+  ``h = dp.dv + V_q s0`` (overlapping pairs count as closing while ``dp.dv < -V_q s0``). ``|c| >= D - s V_q / sqrt(V^2 + v0^2) > 0`` for
+  ``D > 0``; ``D`` and ``|c|`` are floored at ``min_distance`` (coincident agents).
+
+It fires for pairs whose relative velocity points at each other at any distance (10-15% of recorded pairs within
+30 m), which is exactly the situation in which somebody must yield.
+
+``"collision_cone_horizon"``: the cone rows with far-future conflicts relaxed. The constant-velocity time at
+which the discs would first touch, ``t_c = s^2 / (-dp.dv + sqrt((dp.dv)^2 - V^2 s^2))`` (the smaller root of
+``|dp + dv t| = r``, written without cancellation), is regularised as ``t_c = s^2 / (max(0, -dp.dv) +
+sqrt(max(0, (dp.dv)^2 - V^2 s^2) + (v0 s0)^2))``: exact for pairs inside the cone, ``s / V`` on its boundary,
+large for pairs that are separating or closing slowly. With ``q = max(0, t_c - tau) / horizon_width``, ``h`` gains
+``horizon_relax * q^2 / (1 + q^2)`` (m/s^2; C^1 at ``t_c = tau``, ``tau = horizon_s``; saturating, because rows
+with ``h`` in the thousands wreck the interior point's scaling: an unbounded ``q^2`` left slacks of 40-90 m/s^2
+and 1 collision in 64 intersection episodes), so pairs that would touch only beyond
+``tau`` seconds do not dominate the filter, while pairs on a collision course within ``tau`` keep the exact cone
+row. (The time of closest approach ``-dp.dv / |dv|^2`` would be the wrong clock here: a follower closing at
+0.3 m/s on a queue 5 m ahead reaches it long before its closest approach, and relaxing it collided in 10 of 64
+corridor episodes.)
+
+Geometry: ``radii (N,)`` are disc radii. Vehicles may be covered by several discs along their heading
+(``resp_env.geometry``): pass ``offsets (N, K, 2)`` (world-frame disc centres relative to the agent's centre);
+each pair's row is then taken between its two closest discs (the choice is piecewise constant, so gradients
+flow through the chosen discs' positions), with the discs moving at the agent's velocity (rotation within a step
+neglected).
 
 Absent (padded) agents make their pairs inert: ``G = 0`` and ``h = inert_h > 0`` (never ``inf``, which turns
 interior-point solvers to NaN), so they cannot bind and cannot change the solution of present agents.
@@ -33,19 +68,38 @@ from __future__ import annotations
 from functools import lru_cache
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
+CBF_KINDS = ("distance", "collision_cone", "collision_cone_horizon")
+
 
 class CBFParams(eqx.Module):
-    """Gains and geometry of the pairwise high-order CBF (all static floats)."""
+    """Family, gains and geometry of the pairwise CBF (all static).
+
+    ``kind``: one of ``CBF_KINDS``. ``a1, a2`` (1/s): distance HOCBF gains. ``alpha`` (1/s): collision-cone gain.
+    ``cone_speed_floor`` (m/s) and ``cone_distance_floor`` (m): the regularisations of the cone rows (module
+    docstring). ``horizon_s``, ``horizon_width_s`` (s) and ``horizon_relax`` (m/s^2): the horizon relaxation.
+    """
 
     a1: float = eqx.field(static=True, default=1.0)
     a2: float = eqx.field(static=True, default=1.0)
     margin: float = eqx.field(static=True, default=0.05)
     min_distance: float = eqx.field(static=True, default=1e-3)
     inert_h: float = eqx.field(static=True, default=1.0)
+    kind: str = eqx.field(static=True, default="distance")
+    alpha: float = eqx.field(static=True, default=1.0)
+    cone_speed_floor: float = eqx.field(static=True, default=0.1)
+    cone_distance_floor: float = eqx.field(static=True, default=0.1)
+    horizon_s: float = eqx.field(static=True, default=3.0)
+    horizon_width_s: float = eqx.field(static=True, default=1.0)
+    horizon_relax: float = eqx.field(static=True, default=20.0)
+
+    def __check_init__(self) -> None:
+        if self.kind not in CBF_KINDS:
+            raise ValueError(f"unknown CBF kind {self.kind!r}; choose one of {', '.join(CBF_KINDS)}")
 
 
 class PairRows(eqx.Module):
@@ -53,8 +107,9 @@ class PairRows(eqx.Module):
 
     Row p couples agents ``i = pair_i[p]`` and ``j = pair_j[p]`` as ``normal[p].u_i - normal[p].u_j + h[p] >= -eps``.
 
-    Shapes (P = N (N - 1) / 2): ``normal (..., P, 2)``, ``h (..., P)``, ``b (..., P)`` (barrier value, m^2),
-    ``distance (..., P)`` (centre distance minus r_ij, m), ``present (..., P)`` (both agents present).
+    Shapes (P = N (N - 1) / 2): ``normal (..., P, 2)``, ``h (..., P)``, ``b (..., P)`` (barrier value
+    ``|dp|^2 - r^2``, m^2, for every kind), ``distance (..., P)`` (centre distance minus r_ij, m, between the
+    closest discs), ``present (..., P)`` (both agents present).
     """
 
     normal: Float[Array, "... P 2"]
@@ -71,30 +126,95 @@ def pair_indices(n_agents: int) -> tuple[np.ndarray, np.ndarray]:
     return i.astype(np.int32), j.astype(np.int32)
 
 
+def _safe_norm(x: Array, floor: float) -> Array:
+    """``max(|x|, floor)`` over the last axis with a finite gradient at ``x = 0``."""
+    sq = jnp.sum(x**2, axis=-1)
+    return jnp.sqrt(jnp.maximum(sq, floor**2))
+
+
+def _closest_disc_offsets(
+    dp: Array, offsets: Float[Array, "... N K 2"], ii: np.ndarray, jj: np.ndarray
+) -> Array:
+    """``o_i[k*] - o_j[l*]`` of the closest disc pair of every agent pair: ``(..., P, 2)``."""
+    rel = offsets[..., ii, :, None, :] - offsets[..., jj, None, :, :]  # (..., P, K, K, 2)
+    gap = jnp.sum((dp[..., None, None, :] + rel) ** 2, axis=-1)  # (..., P, K, K)
+    k = offsets.shape[-2]
+    best = jnp.argmin(jax.lax.stop_gradient(gap).reshape(*gap.shape[:-2], k * k), axis=-1)
+    flat = rel.reshape(*rel.shape[:-3], k * k, 2)
+    return jnp.take_along_axis(flat, best[..., None, None], axis=-2)[..., 0, :]
+
+
+def _distance_rows(dp, dv, r, dist, params: CBFParams):
+    b = jnp.sum(dp**2, axis=-1) - r**2
+    bd = 2.0 * jnp.sum(dp * dv, axis=-1)
+    drift = 2.0 * jnp.sum(dv**2, axis=-1) + (params.a1 + params.a2) * bd + params.a1 * params.a2 * b
+    return dp / dist[..., None], drift / (2.0 * dist)
+
+
+def _cone_rows(dp, dv, r, dist, params: CBFParams):
+    v0 = params.cone_speed_floor
+    dist_sq = jnp.sum(dp**2, axis=-1)
+    outside = dist_sq > r**2
+    s = jnp.sqrt(jnp.maximum(dist_sq - r**2, 0.0) + params.cone_distance_floor**2)
+    speed_reg = jnp.sqrt(jnp.sum(dv**2, axis=-1) + v0**2)  # sqrt(V^2 + v0^2)
+    speed_q = speed_reg - v0  # V_q
+    closing = jnp.sum(dp * dv, axis=-1)
+    h = closing + speed_q * s
+    coefficient = dp + (s / speed_reg)[..., None] * dv
+    ds_dt = jnp.where(outside, closing / s, 0.0)
+    drift = jnp.sum(dv**2, axis=-1) + speed_q * ds_dt + params.alpha * h
+    if params.kind == "collision_cone_horizon":
+        floor = v0 * params.cone_distance_floor
+        root = jnp.sqrt(jnp.maximum(closing**2 - jnp.sum(dv**2, axis=-1) * s**2, 0.0) + floor**2)
+        t_contact = s**2 / (jnp.maximum(-closing, 0.0) + root)
+        excess = jnp.maximum(t_contact - params.horizon_s, 0.0) / params.horizon_width_s
+        relax = params.horizon_relax * excess**2 / (1.0 + excess**2)
+    else:
+        relax = 0.0
+    scale = _safe_norm(coefficient, params.min_distance)
+    return coefficient / scale[..., None], drift / scale + relax
+
+
 def pair_rows(
     states: Float[Array, "... N 4"],
     radii: Float[Array, "... N"],
     present: Bool[Array, "... N"],
     params: CBFParams = CBFParams(),
+    offsets: Float[Array, "... N K 2"] | None = None,
 ) -> PairRows:
-    """Normalised HOCBF rows for every pair; broadcasts over leading batch axes."""
+    """Normalised CBF rows of ``params.kind`` for every pair; broadcasts over leading batch axes.
+
+    ``offsets``: optional disc centres per agent relative to its centre (world frame); the row of a pair is taken
+    between its closest discs (``radii`` is then the radius of each disc).
+    """
     n_agents = states.shape[-2]
     ii, jj = pair_indices(n_agents)
     dp = states[..., ii, :2] - states[..., jj, :2]
+    if offsets is not None:
+        dp = dp + _closest_disc_offsets(dp, offsets, ii, jj)
     dv = states[..., ii, 2:] - states[..., jj, 2:]
     r = radii[..., ii] + radii[..., jj] + params.margin
     dist_sq = jnp.sum(dp**2, axis=-1)
     dist = jnp.sqrt(jnp.maximum(dist_sq, params.min_distance**2))
-    b = dist_sq - r**2
-    bd = 2.0 * jnp.sum(dp * dv, axis=-1)
-    drift = 2.0 * jnp.sum(dv**2, axis=-1) + (params.a1 + params.a2) * bd + params.a1 * params.a2 * b
+    if params.kind == "distance":
+        normal, h = _distance_rows(dp, dv, r, dist, params)
+    else:
+        normal, h = _cone_rows(dp, dv, r, dist, params)
     pair_present = present[..., ii] & present[..., jj]
-    normal = jnp.where(pair_present[..., None], dp / dist[..., None], 0.0)
-    h = jnp.where(pair_present, drift / (2.0 * dist), params.inert_h)
+    normal = jnp.where(pair_present[..., None], normal, 0.0)
+    h = jnp.where(pair_present, h, params.inert_h)
     # sqrt only of positive values: coincident (e.g. padded) agents would otherwise give an infinite derivative
     # and NaN gradients through min_distance.
     distance = jnp.where(dist_sq > 0, jnp.sqrt(jnp.where(dist_sq > 0, dist_sq, 1.0)), 0.0) - r
-    return PairRows(normal=normal, h=h, b=b, distance=distance, present=pair_present)
+    return PairRows(normal=normal, h=h, b=dist_sq - r**2, distance=distance, present=pair_present)
+
+
+def pair_condition(
+    rows: PairRows, u: Float[Array, "... N 2"]
+) -> Float[Array, "... P"]:
+    """Row values ``n_p.(u_i - u_j) + h_p`` of controls ``u`` (negative: the condition is violated)."""
+    ii, jj = pair_indices(u.shape[-2])
+    return jnp.sum(rows.normal * (u[..., ii, :] - u[..., jj, :]), axis=-1) + rows.h
 
 
 def dense_constraint_matrix(rows: PairRows) -> Float[Array, "... P 2N"]:

@@ -30,11 +30,20 @@ def test_cli_builds_a_cache_and_plots_its_stats(tmp_path, capsys):
     assert meta["desired"]["policy"] == "constant_acceleration" and meta["config"]["history"] == 5
     assert meta["rows_read"] == present.sum() and meta["read"]["gaps"] == 1
     assert f"scenes: {meta['scenes']['total']} (train {meta['split']['n_train']}" in text
-    assert main(["data", "stats", str(out), "--plots", str(tmp_path / "plots")]) == 0
+    assert main(["data", "stats", str(out), "--plots", str(tmp_path / "plots"), "--activity-split", "train",
+                 "--families", "distance@4,collision_cone@1", "--geometry", "discs2"]) == 0
     names = sorted(p.name for p in (tmp_path / "plots").iterdir())
     assert names == ["acceleration.png", "agents_per_frame.png", "speed.png", "stats.json"]
     stats = json.loads((tmp_path / "plots" / "stats.json").read_text())
     assert abs(stats["accel_longitudinal"]["p50"] - 0.5) < 1e-3  # dv = 0.05 per 0.1 s
+    activity = stats["constraint_activity"]
+    # Parallel lanes 6 m apart: the distance HOCBF never binds; every share is a fraction of counted pairs.
+    for key in ("distance@4", "collision_cone@1"):
+        entry = activity[key]
+        assert entry["pairs"] > 0 and 0.0 <= entry["scene_violation"] <= 1.0 and 0.0 <= entry["changed_controls"] <= 1.0
+    assert activity["distance@4"]["pair_violation"] == 0.0 and activity["distance@4"]["changed_controls"] == 0.0
+    assert "| collision_cone | 1 |" in capsys.readouterr().out
+    assert main(["data", "stats", str(out), "--families", "cone@1"]) == 2
 
 
 def test_cli_reports_bad_input_without_traceback(tmp_path, capsys):

@@ -25,7 +25,8 @@ def register(cli) -> None:
     p.add_argument("--history", type=int, default=30, help="history steps (10 Hz)")
     p.add_argument("--horizon", type=int, default=30, help="ground-truth future steps (10 Hz)")
     p.add_argument("--accel-window", type=int, default=1, help="odd moving-average window of the control (frames)")
-    p.add_argument("--radius-mode", default="half_width", choices=("half_width", "covering"))
+    p.add_argument("--radius-mode", default="half_width", choices=("half_width", "equal_area", "covering"),
+                   help="disc radius from length and width (resp_env.geometry)")
     p.add_argument("--test-fraction", type=float, default=0.2)
     p.add_argument("--block-frames", type=int, default=300, help="split block length (frames)")
     p.add_argument("--seed", type=int, default=0, help="seed of the split")
@@ -34,6 +35,14 @@ def register(cli) -> None:
     s = cli.command("data", "stats", "Print and plot the distributions of a scene cache.")
     s.add_argument("cache", help="cache written by `resp data interaction`")
     s.add_argument("--plots", default=None, help="directory for the PNGs and stats.json (default: CACHE_stats/)")
+    s.add_argument("--activity-split", default="test", choices=("train", "test", "none"),
+                   help="split on which constraint activity per CBF kind and gain is measured ('none': skip)")
+    s.add_argument("--geometry", default="half_width", help="disc geometry for the activity (resp_env.geometry)")
+    s.add_argument("--pair-range", type=float, default=30.0, help="pairs counted for the activity are within this (m)")
+    s.add_argument("--max-scenes", type=int, default=0, help="activity on a random subset of scenes (0: all)")
+    s.add_argument("--families", default=None,
+                   help="comma-separated KIND@GAIN to measure (default: distance@1,2,4, collision_cone@1,2,4, "
+                        "collision_cone_horizon@1,2)")
     s.set_defaults(func=run_stats)
 
 
@@ -140,6 +149,16 @@ def run_stats(args: argparse.Namespace) -> int:
     ax.hist(agents_per_frame, bins=np.arange(agents_per_frame.max() + 2) - 0.5)
     ax.set(xlabel="agents in the frame", ylabel="frames", title="Agents per frame")
     save(fig, "agents_per_frame.png")
+    if args.activity_split != "none":
+        from resp_env.geometry import check_geometry
+        from training.data.constraint_stats import ActivityConfig, format_activity, measure, parse_families
+
+        check_geometry(args.geometry)
+        families = parse_families(args.families) if args.families else ActivityConfig().families
+        config = ActivityConfig(families=families, geometry=args.geometry, pair_range=args.pair_range)
+        activity = measure(scene_set, args.activity_split, config, args.max_scenes)
+        stats["constraint_activity"] = activity
+        print(format_activity(activity))
     atomic_write_bytes(plots / "stats.json", json.dumps(stats, indent=2).encode())
     print(f"wrote {plots}/acceleration.png, speed.png, agents_per_frame.png, stats.json")
     return 0

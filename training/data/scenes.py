@@ -18,7 +18,8 @@ Radii (``agent_radius``): vehicles get half their width (``radius_mode="half_wid
 disc inside the footprint. Queued cars are a few metres apart centre to centre, and the CBF needs
 ``b = |dp|^2 - (r_i + r_j)^2 >= 0`` at recorded states: on the sample recording the closest vehicle centres are
 3.3 m apart, so half-width discs (sum ~1.8 m) never violate it, while covering discs (``"covering"``, half the
-diagonal, sum ~4.9 m) violate it in about 0.1% of pairs (the slack absorbs those). Pedestrians/bicycles (and
+diagonal, sum ~4.9 m) violate it in about 0.1% of pairs (the slack absorbs those). ``"equal_area"`` is the
+inflated disc of the footprint's area (1.6 m for a 4.5 m x 1.8 m car; ``resp_env.geometry``). Pedestrians/bicycles (and
 vehicles without a size) get ``pedestrian_radius`` (default 0.5 m).
 """
 
@@ -31,11 +32,12 @@ from tqdm.auto import tqdm
 
 from resp_env.desired import DESIRED_POLICIES
 from resp_env.features import nearest_slots, observe_scene
+from resp_env.geometry import disc_radius
 from resp_env.sample import AGENT_TYPE_PEDESTRIAN, SceneSample
 from training.data.interaction import FRAME_MS, ReadSummary, TrackTable, recording_of_file
 from training.data.split import SPLIT_NAMES, SplitConfig, split_scenes
 
-RADIUS_MODES = ("half_width", "covering")
+RADIUS_MODES = ("half_width", "equal_area", "covering")  # single-disc kinds of resp_env.geometry
 DT = FRAME_MS / 1000.0
 
 
@@ -99,11 +101,8 @@ def row_controls(table: TrackTable, accel_window: int = 1) -> tuple[np.ndarray, 
 
 
 def agent_radius(table: TrackTable, config: SceneConfig) -> np.ndarray:
-    """Disc radius per row ``(R,)`` (m), see the module docstring."""
-    if config.radius_mode == "half_width":
-        radius = 0.5 * table.width
-    else:
-        radius = 0.5 * np.hypot(table.length, table.width)
+    """Disc radius per row ``(R,)`` (m), see the module docstring and ``resp_env.geometry``."""
+    radius = disc_radius(table.length, table.width, config.radius_mode, config.pedestrian_radius)
     use_default = (table.row_agent_type == AGENT_TYPE_PEDESTRIAN) | ~np.isfinite(radius)
     return np.where(use_default, config.pedestrian_radius, radius)
 

@@ -1,0 +1,159 @@
+"""Constraint activity of recorded traffic: does a CBF family bind on the controls people actually used?
+
+For every scene of a split (the ego and its ``n_max - 1`` nearest agents at T, world frame, recorded velocities
+and recorded controls ``u`` = ``SceneSet.control``), for each CBF family and gain (``resp_env.cbf``):
+
+- ``pair_violation``: share of present pairs within ``pair_range`` (m) whose row is violated by the recorded
+  controls, ``n_p.(u_i - u_j) + h_p < -tolerance``;
+- ``scene_violation``: share of scenes with at least one such pair ("constraints bind in X% of scenes");
+- ``changed_controls``: share of present agents' controls that the filter moves by more than ``change_tol``
+  (m/s^2) when every gamma is 1000 and u_des is the recorded control (the filter's own verdict: what it would
+  have to change even for maximally unresponsive agents); ``changed_mse`` is the mean squared change.
+
+Geometry (``resp_env.geometry``): the single-disc kinds use one radius per agent; ``discs2``/``discs3`` put 2-3
+discs along the recorded heading and take each pair's row between its closest discs (the filter solve then uses
+the same multi-disc rows, assembled here around ``resp_env.filter.build_qp``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from resp_env.cbf import CBFParams, pair_condition, pair_indices, pair_rows
+from resp_env.filter import FilterParams, _result, build_qp, solve
+from resp_env.geometry import disc_offsets, disc_radius
+
+DEFAULT_FAMILIES = (
+    ("distance", 1.0), ("distance", 2.0), ("distance", 4.0),
+    ("collision_cone", 1.0), ("collision_cone", 2.0), ("collision_cone", 4.0),
+    ("collision_cone_horizon", 1.0), ("collision_cone_horizon", 2.0),
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class ActivityConfig:
+    """What is measured (recorded in stats.json). ``families``: ``(kind, gain)`` with gain = ``a1 = a2`` for
+    ``distance`` and ``alpha`` for the cone kinds; ``horizon_s`` for the horizon kind."""
+
+    families: tuple[tuple[str, float], ...] = DEFAULT_FAMILIES
+    geometry: str = "half_width"
+    pair_range: float = 30.0
+    margin: float = 0.0
+    horizon_s: float = 3.0
+    tolerance: float = 1e-6
+    change_tol: float = 0.01
+    gamma: float = 1000.0
+    chunk: int = 2048
+    pedestrian_radius: float = 0.5
+
+
+def parse_families(text: str) -> tuple[tuple[str, float], ...]:
+    """``"distance@4,collision_cone@1"`` -> ``(("distance", 4.0), ("collision_cone", 1.0))`` (kinds checked)."""
+    out = []
+    for item in text.split(","):
+        kind, sep, gain = item.strip().partition("@")
+        try:
+            value = float(gain)
+        except ValueError:
+            value = float("nan")
+        if not sep or not np.isfinite(value) or value <= 0:
+            raise ValueError(f"--families: {item!r} is not KIND@GAIN with a positive gain")
+        CBFParams(kind=kind)  # a clear error for an unknown kind
+        out.append((kind, value))
+    return tuple(out)
+
+
+def cbf_params(kind: str, gain: float, config: ActivityConfig) -> CBFParams:
+    if kind == "distance":
+        return CBFParams(kind=kind, a1=gain, a2=gain, margin=config.margin)
+    return CBFParams(kind=kind, alpha=gain, margin=config.margin, horizon_s=config.horizon_s)
+
+
+def scene_arrays(scene_set, indices: np.ndarray, config: ActivityConfig) -> dict[str, np.ndarray]:
+    """World-frame ``states (S, N, 4)``, ``u (S, N, 2)``, ``present (S, N)``, ``radii (S, N)``, ``offsets
+    (S, N, K, 2)`` of the scenes ``indices`` at their time T."""
+    table = scene_set.table
+    rows = scene_set.scene_rows[indices]
+    present = rows >= 0
+    safe = np.where(present, rows, 0)
+    states = np.stack([table.x[safe], table.y[safe], table.vx[safe], table.vy[safe]], -1)
+    length, width = table.length[safe], table.width[safe]
+    pedestrian = table.row_agent_type[safe] == 1
+    length = np.where(pedestrian, np.nan, length)
+    width = np.where(pedestrian, np.nan, width)
+    radii = disc_radius(length, width, config.geometry, config.pedestrian_radius)
+    offsets = disc_offsets(table.psi[safe], length, config.geometry)
+    f32 = lambda a: np.where(present[(...,) + (None,) * (a.ndim - 2)], a, 0.0).astype(np.float32)  # noqa: E731
+    return {"states": f32(states), "u": f32(scene_set.control[safe]), "present": present, "radii": f32(radii),
+            "offsets": f32(offsets)}
+
+
+def _filter_one(u, states, present, radii, offsets, params: FilterParams, gamma: float):
+    """Filter one scene with every gamma equal to ``gamma``, u_des = ``u`` and the (multi-disc) rows."""
+    qp, clamped = build_qp(u, states, jnp.full(present.shape, gamma, u.dtype), present, radii, params)
+    qp = eqx.tree_at(lambda q: q.rows, qp, pair_rows(states, radii, present, params.cbf, offsets))
+    x, duals, iters = solve(qp, params)
+    return _result(qp, clamped, x, duals, iters, present, params).u
+
+
+def measure(scene_set, split: str = "test", config: ActivityConfig = ActivityConfig(),
+            max_scenes: int = 0, seed: int = 0, progress: bool = True) -> dict:
+    """Constraint activity of ``split`` per family (module docstring): a JSON-able dict keyed ``"kind@gain"``."""
+    indices = scene_set.indices(split)
+    if max_scenes and indices.size > max_scenes:
+        indices = np.sort(np.random.default_rng(seed).choice(indices, max_scenes, replace=False))
+    arrays = scene_arrays(scene_set, indices, config)
+    n_agents = arrays["present"].shape[1]
+    ii, jj = pair_indices(n_agents)
+    out = {"split": split, "n_scenes": int(indices.size), "config": dataclasses.asdict(config)}
+    for kind, gain in config.families:
+        cbf = cbf_params(kind, gain, config)
+        fparams = FilterParams(cbf=cbf)
+
+        @jax.jit
+        def chunk_stats(states, u, present, radii, offsets):
+            rows = pair_rows(states, radii, present, cbf, offsets)
+            value = pair_condition(rows, u)
+            near = rows.present & (jnp.linalg.norm(states[:, ii, :2] - states[:, jj, :2], axis=-1) <= config.pair_range)
+            violated = near & (value < -config.tolerance)
+            u_f = jax.vmap(lambda *a: _filter_one(*a, fparams, config.gamma))(u, states, present, radii, offsets)
+            change = jnp.linalg.norm(u_f - u, axis=-1)
+            return near.sum(), violated.sum(), violated.any(-1).sum(), present.sum(), \
+                (present & (change > config.change_tol)).sum(), jnp.where(present, change**2, 0.0).sum()
+
+        totals = np.zeros(6)
+        n = indices.size
+        for start in tqdm(range(0, n, config.chunk), desc=f"{kind}@{gain:g}", disable=not progress):
+            sl = slice(start, start + config.chunk)
+            part = [arrays[k][sl] for k in ("states", "u", "present", "radii", "offsets")]
+            pad = config.chunk - part[0].shape[0]
+            if pad:  # one compiled shape: pad with empty scenes (no present agent counts)
+                part = [np.concatenate([p, np.zeros((pad,) + p.shape[1:], p.dtype)]) for p in part]
+            totals += np.array([float(v) for v in chunk_stats(*(jnp.asarray(p) for p in part))])
+        pairs, violated, scenes_hit, agents, changed, sq = totals
+        out[f"{kind}@{gain:g}"] = {
+            "kind": kind, "gain": gain, "pairs": int(pairs), "pair_violation": violated / max(pairs, 1),
+            "scene_violation": scenes_hit / max(n, 1), "changed_controls": changed / max(agents, 1),
+            "changed_mse": sq / max(agents, 1),
+        }
+    return out
+
+
+def format_activity(activity: dict) -> str:
+    """A markdown table of ``measure``'s output."""
+    lines = [f"constraint activity on the {activity['split']} split ({activity['n_scenes']} scenes, geometry "
+             f"{activity['config']['geometry']}, pairs within {activity['config']['pair_range']:g} m, "
+             f"filter at gamma = {activity['config']['gamma']:g})", "",
+             "| kind | gain | pairs | pairs violated (%) | scenes violated (%) | controls changed (%) | change MSE |",
+             "|---|---|---|---|---|---|---|"]
+    for key, v in activity.items():
+        if isinstance(v, dict) and "kind" in v:
+            lines.append(f"| {v['kind']} | {v['gain']:g} | {v['pairs']} | {100 * v['pair_violation']:.2f} | "
+                         f"{100 * v['scene_violation']:.2f} | {100 * v['changed_controls']:.2f} | {v['changed_mse']:.4f} |")
+    return "\n".join(lines) + "\n"
