@@ -112,7 +112,8 @@ def test_split_is_reproducible_and_has_no_overlap(rollout_dir, scene_set):
     info = scene_set.metadata["split"]
     assert info["n_blocks"] == 3 and len(info["test_blocks"]) == 1
     assert info["n_train"] + info["n_test"] == scene_set.n_scenes
-    assert scene_set.metadata["rows_used"] == scene_set.n_scenes + info["split_boundary"]
+    skipped = scene_set.metadata["skipped_scenes"]
+    assert scene_set.metadata["rows_used"] == scene_set.n_scenes + info["split_boundary"] + skipped["non_vehicle_ego"]
     table, summary = read_scenario(rollout_dir[0], "cross")
     again = build_scene_set(table, summary, SMALL, SMALL_SPLIT)
     np.testing.assert_array_equal(again.split, scene_set.split)
@@ -163,3 +164,21 @@ def test_nearest_slots_orders_by_distance_and_pads():
     online = jax.jit(nearest_slots, static_argnums=3)(jax.numpy.asarray(pos), jax.numpy.asarray(present),
                                                       jax.numpy.array([1, 2]), 5)
     np.testing.assert_array_equal(online, expect)
+
+
+def test_agent_type_policies(rollout_dir):
+    """Default: vehicles are egos, the pedestrian (P4) stays as a neighbour; vehicles_only drops it; all keeps
+    it as an ego too."""
+    table, summary = read_scenario(rollout_dir[0], "cross")
+    sets = {mode: build_scene_set(table, summary, SceneConfig(n_max=4, history=6, horizon=5, agent_types=mode),
+                                  SMALL_SPLIT) for mode in ("vehicle_egos", "vehicles_only", "all")}
+    ped_rows = {mode: s.table.row_agent_type == 1 for mode, s in sets.items()}
+    ego_is_ped = {mode: ped_rows[mode][s.scene_rows[:, 0]] for mode, s in sets.items()}
+    assert not ego_is_ped["vehicle_egos"].any() and ego_is_ped["all"].any()
+    neighbour_rows = sets["vehicle_egos"].scene_rows[:, 1:]
+    assert ped_rows["vehicle_egos"][neighbour_rows[neighbour_rows >= 0]].any()
+    assert not ped_rows["vehicles_only"].any()
+    assert sets["vehicles_only"].metadata["skipped_rows"]["agent_type_excluded"] == int(ped_rows["all"].sum())
+    assert sets["vehicle_egos"].n_scenes + int(ego_is_ped["all"].sum()) == sets["all"].n_scenes
+    with pytest.raises(ValueError, match="agent_types"):
+        SceneConfig(agent_types="cars")

@@ -27,6 +27,9 @@ def register(cli) -> None:
     p.add_argument("--accel-window", type=int, default=1, help="odd moving-average window of the control (frames)")
     p.add_argument("--radius-mode", default="half_width", choices=("half_width", "equal_area", "covering"),
                    help="disc radius from length and width (resp_env.geometry)")
+    p.add_argument("--agent-types", default="vehicle_egos", choices=("vehicle_egos", "vehicles_only", "all"),
+                   help="vehicle_egos (default): only vehicles are egos, pedestrians/bicycles stay as neighbours; "
+                        "vehicles_only: pedestrians/bicycles dropped; all: everyone is an ego")
     p.add_argument("--test-fraction", type=float, default=0.2)
     p.add_argument("--block-frames", type=int, default=300, help="split block length (frames)")
     p.add_argument("--seed", type=int, default=0, help="seed of the split")
@@ -54,7 +57,8 @@ def run_interaction(args: argparse.Namespace) -> int:
 
     config = SceneConfig(n_max=args.n_max, history=args.history, horizon=args.horizon,
                          accel_window=args.accel_window, radius_mode=args.radius_mode,
-                         desired_policy=args.desired, desired_speed=args.desired_speed)
+                         desired_policy=args.desired, desired_speed=args.desired_speed,
+                         agent_types=args.agent_types)
     split = SplitConfig(test_fraction=args.test_fraction, block_frames=args.block_frames, seed=args.seed)
     t0 = time.perf_counter()
     table, summary = read_scenario(args.root, args.scenario, args.files, progress=True)
@@ -76,7 +80,8 @@ def run_interaction(args: argparse.Namespace) -> int:
         print(f"  skipped {count} rows: {reason} (e.g. {', '.join(meta['skipped_examples'].get(reason, [])[:3])})")
     print(f"  gaps in tracks: {meta['read']['gaps']} ({meta['read']['gap_frames']} missing frames, left unobserved)")
     print(f"rows used: {meta['rows_used']} (= read - skipped), one ego scene each; "
-          f"{meta['skipped_scenes']['split_boundary']} excluded at split boundaries")
+          f"{meta['skipped_scenes']['split_boundary']} excluded at split boundaries, "
+          f"{meta['skipped_scenes']['non_vehicle_ego']} non-vehicle egos (--agent-types {args.agent_types})")
     print(f"scenes: {n} (train {meta['split']['n_train']}, test {meta['split']['n_test']}); "
           f"agents beyond n_max: {meta['scenes']['agents_beyond_n_max']} agent-scene pairs; "
           f"overlapping discs at T: {meta['scenes']['overlapping_pairs_at_T']} pairs")

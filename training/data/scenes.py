@@ -37,6 +37,7 @@ from resp_env.sample import AGENT_TYPE_PEDESTRIAN, SceneSample
 from training.data.interaction import FRAME_MS, ReadSummary, TrackTable, recording_of_file
 from training.data.split import SPLIT_NAMES, SplitConfig, split_scenes
 
+AGENT_TYPE_POLICIES = ("vehicle_egos", "vehicles_only", "all")
 RADIUS_MODES = ("half_width", "equal_area", "covering")  # single-disc kinds of resp_env.geometry
 DT = FRAME_MS / 1000.0
 
@@ -46,7 +47,10 @@ class SceneConfig:
     """How scenes are cut from tracks (recorded in every cache's metadata).
 
     ``desired_speed``: ``None`` for the scene's maximum observed speed over its history window (the paper's
-    default), else a fixed value in m/s. ``recent_window``: steps used for the recent acceleration / yaw rate of
+    default), else a fixed value in m/s. ``agent_types``: who may be an ego and who is read at all -
+    ``"vehicle_egos"`` (default: scenes only for vehicle egos; pedestrians and bicycles stay in the scenes as
+    neighbours, because a car yielding to a pedestrian is part of the interaction), ``"vehicles_only"``
+    (pedestrian/bicycle rows dropped entirely, counted as skipped ``agent_type_excluded``) or ``"all"``. ``recent_window``: steps used for the recent acceleration / yaw rate of
     the desired context.
     """
 
@@ -60,8 +64,11 @@ class SceneConfig:
     desired_policy: str = "linear_feedback"
     desired_speed: float | None = None
     desired_gain: float = 0.5
+    agent_types: str = "vehicle_egos"
 
     def __post_init__(self) -> None:
+        if self.agent_types not in AGENT_TYPE_POLICIES:
+            raise ValueError(f"unknown agent_types {self.agent_types!r}; choose one of {', '.join(AGENT_TYPE_POLICIES)}")
         if self.desired_policy not in DESIRED_POLICIES:
             raise ValueError(f"unknown desired policy {self.desired_policy!r}; choose one of {', '.join(DESIRED_POLICIES)}")
         if self.radius_mode not in RADIUS_MODES:
@@ -256,7 +263,7 @@ def build_scene_set(
     """Scenes of every (frame, ego) of ``table``, split into train/test; the metadata records everything skipped.
 
     Row accounting: ``rows_read = rows_used + sum(skipped row reasons)``; every used row is one ego scene, of
-    which ``split_boundary`` are excluded by the split.
+    which ``split_boundary`` are excluded by the split and ``non_vehicle_ego`` by ``config.agent_types``.
     """
     controls, has_control = row_controls(table, config.accel_window)
     skipped = dict(summary.skipped)
@@ -270,8 +277,16 @@ def build_scene_set(
     row_skips = sum(count for reason, count in skipped.items() if reason != "blank_line")  # blank lines hold no row
     if rows_read != int(has_control.sum()) + row_skips:
         raise RuntimeError(f"row accounting broken: read {rows_read}, used {int(has_control.sum())}, skipped {skipped}")
-    table = select_rows(table, has_control)
-    controls = controls[has_control]
+    keep = has_control
+    if config.agent_types == "vehicles_only":
+        pedestrian = table.row_agent_type == AGENT_TYPE_PEDESTRIAN
+        if pedestrian.any():
+            skipped["agent_type_excluded"] = int((pedestrian & has_control).sum())
+            examples["agent_type_excluded"] = [f"{table.files[table.row_source[r]]}:{table.line[r]}"
+                                               for r in np.flatnonzero(pedestrian & has_control)[:10]]
+        keep = has_control & ~pedestrian
+    table = select_rows(table, keep)
+    controls = controls[keep]
     radius = agent_radius(table, config)
     rows, counts = scene_index(table, radius, config.n_max, progress)
     recording = recording_of_file(table.files)[table.row_source]
@@ -279,9 +294,12 @@ def build_scene_set(
               for r in np.unique(recording)}
     labels, split_info = split_scenes(recording[rows[:, 0]], table.frame[rows[:, 0]], frames,
                                       config.history, config.horizon, split_config)
-    kept = labels >= 0
-    split_info.update(n_train=int((labels == 0).sum()), n_test=int((labels == 1).sum()),
-                      split_boundary=int((~kept).sum()))
+    non_vehicle_ego = np.zeros(len(labels), bool)
+    if config.agent_types == "vehicle_egos":
+        non_vehicle_ego = table.row_agent_type[rows[:, 0]] == AGENT_TYPE_PEDESTRIAN
+    kept = (labels >= 0) & ~non_vehicle_ego
+    split_info.update(n_train=int((kept & (labels == 0)).sum()), n_test=int((kept & (labels == 1)).sum()),
+                      split_boundary=int((labels < 0).sum()))
     metadata = {
         "config": dataclasses.asdict(config),
         "desired": {"policy": config.desired_policy, "gain": config.desired_gain,
@@ -290,7 +308,9 @@ def build_scene_set(
         "read": summary.to_json(),
         "skipped_rows": skipped,
         "skipped_examples": examples,
-        "skipped_scenes": {"split_boundary": int((~kept).sum())},
+        "skipped_scenes": {"split_boundary": int((labels < 0).sum()),
+                           "non_vehicle_ego": int((non_vehicle_ego & (labels >= 0)).sum())},
+        "agent_types": config.agent_types,
         "rows_used": int(table.n_rows),
         "rows_read": int(rows_read),
         "scenes": counts | {"total": int(kept.sum())},
