@@ -46,7 +46,9 @@ def test_cone_row_is_hdot_plus_alpha_h():
         rows = pair_rows(jnp.asarray(np.concatenate([p, v], -1)), jnp.full(2, radius), jnp.ones(2, bool), params)
         row = float(pair_condition(rows, jnp.asarray(u))[0])
         dt = 1e-6
-        h = lambda t: _cone_h(p + v * t + 0.5 * u * t**2, v + u * t, 2 * radius, params)  # noqa: E731
+        def h(t, p=p, v=v, u=u):
+            return _cone_h(p + v * t + 0.5 * u * t**2, v + u * t, 2 * radius, params)
+
         hdot = (h(dt) - h(-dt)) / (2 * dt)
         dp, dv = p[0] - p[1], v[0] - v[1]
         s = np.sqrt(dp @ dp - (2 * radius) ** 2 + params.cone_distance_floor**2)
@@ -171,7 +173,7 @@ def test_filter_kkt_osqp_and_gradients(kind):
     assert int(res.diagnostics.active_pairs.sum()) >= BATCH  # the cone rows bind
     qps = jax.vmap(lambda *a: build_qp(*a, params)[0])(*args)
     for b in range(BATCH):
-        x_ref = _osqp(jax.tree_util.tree_map(lambda v: v[b], qps))
+        x_ref = _osqp(jax.tree_util.tree_map(lambda v, b=b: v[b], qps))
         np.testing.assert_allclose(np.asarray(res.u[b]).reshape(-1), x_ref[:-1], atol=1e-5)
     # Gradients of a weighted sum of the safe controls in u_des, states and gamma against central differences.
     weights = jnp.asarray(np.random.default_rng(1).normal(size=(BATCH, N_AGENTS, 2)))

@@ -156,7 +156,12 @@ def run_stats(args: argparse.Namespace) -> int:
     save(fig, "agents_per_frame.png")
     if args.activity_split != "none":
         from resp_env.geometry import check_geometry
-        from training.data.constraint_stats import ActivityConfig, format_activity, measure, parse_families
+        from training.data.constraint_stats import (
+            ActivityConfig,
+            format_activity,
+            measure,
+            parse_families,
+        )
 
         check_geometry(args.geometry)
         families = parse_families(args.families) if args.families else ActivityConfig().families

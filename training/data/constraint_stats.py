@@ -89,7 +89,7 @@ def scene_arrays(scene_set, indices: np.ndarray, config: ActivityConfig) -> dict
     width = np.where(pedestrian, np.nan, width)
     radii = disc_radius(length, width, config.geometry, config.pedestrian_radius)
     offsets = disc_offsets(table.psi[safe], length, config.geometry)
-    f32 = lambda a: np.where(present[(...,) + (None,) * (a.ndim - 2)], a, 0.0).astype(np.float32)  # noqa: E731
+    f32 = lambda a: np.where(present[(...,) + (None,) * (a.ndim - 2)], a, 0.0).astype(np.float32)
     return {"states": f32(states), "u": f32(scene_set.control[safe]), "present": present, "radii": f32(radii),
             "offsets": f32(offsets)}
 
@@ -117,7 +117,7 @@ def measure(scene_set, split: str = "test", config: ActivityConfig = ActivityCon
         fparams = FilterParams(cbf=cbf)
 
         @jax.jit
-        def chunk_stats(states, u, present, radii, offsets):
+        def chunk_stats(states, u, present, radii, offsets, cbf=cbf, fparams=fparams):
             rows = pair_rows(states, radii, present, cbf, offsets)
             value = pair_condition(rows, u)
             near = rows.present & (jnp.linalg.norm(states[:, ii, :2] - states[:, jj, :2], axis=-1) <= config.pair_range)
@@ -147,12 +147,13 @@ def measure(scene_set, split: str = "test", config: ActivityConfig = ActivityCon
 
 def format_activity(activity: dict) -> str:
     """A markdown table of ``measure``'s output."""
-    lines = [f"constraint activity on the {activity['split']} split ({activity['n_scenes']} scenes, geometry "
+    title = (f"constraint activity on the {activity['split']} split ({activity['n_scenes']} scenes, geometry "
              f"{activity['config']['geometry']}, pairs within {activity['config']['pair_range']:g} m, "
-             f"filter at gamma = {activity['config']['gamma']:g})", "",
+             f"filter at gamma = {activity['config']['gamma']:g})")
+    lines = [title, "",
              "| kind | gain | pairs | pairs violated (%) | scenes violated (%) | controls changed (%) | change MSE |",
              "|---|---|---|---|---|---|---|"]
-    for key, v in activity.items():
+    for v in activity.values():
         if isinstance(v, dict) and "kind" in v:
             lines.append(f"| {v['kind']} | {v['gain']:g} | {v['pairs']} | {100 * v['pair_violation']:.2f} | "
                          f"{100 * v['scene_violation']:.2f} | {100 * v['changed_controls']:.2f} | {v['changed_mse']:.4f} |")

@@ -34,7 +34,12 @@ from resp_env.desired import DESIRED_POLICIES
 from resp_env.features import nearest_slots, observe_scene
 from resp_env.geometry import disc_radius
 from resp_env.sample import AGENT_TYPE_PEDESTRIAN, SceneSample
-from training.data.interaction import FRAME_MS, ReadSummary, TrackTable, recording_of_file
+from training.data.interaction import (
+    FRAME_MS,
+    ReadSummary,
+    TrackTable,
+    recording_of_file,
+)
 from training.data.split import SPLIT_NAMES, SplitConfig, split_scenes
 
 AGENT_TYPE_POLICIES = ("vehicle_egos", "vehicles_only", "all")
