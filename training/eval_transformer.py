@@ -33,6 +33,7 @@ from training.baselines import KINEMATIC_BASELINES, kinematic_prediction
 from training.metrics import trajectory_metrics
 from training.rollout import RolloutConfig, follow_desired, model_policy, rollout_batch
 from training.run_folder import atomic_write_bytes, write_json
+from training.train_desired import is_learned, learned_u_des, load_desired
 
 CSV_COLUMNS = ("method", "activation", "desired", "horizon_s", "ade", "ade_se", "miss_rate", "miss_rate_se", "collision_rate", "k")
 HORIZONS_S = (1.0, 3.0)
@@ -50,8 +51,12 @@ def cache_settings(metadata: dict) -> dict:
 
 
 def with_desired(samples: SceneSample, desired: str, gain: float) -> SceneSample:
-    """The same samples with ``u_des`` recomputed for the desired policy ``desired`` (NumPy arrays)."""
-    u_des = np.asarray(desired_control(desired, jnp.asarray(samples.states), jax.tree_util.tree_map(jnp.asarray, samples.desired), gain))
+    """The same samples with ``u_des`` recomputed for the desired policy ``desired`` (NumPy arrays); ``learned:RUN``
+    applies that ego-only model to each agent's own history (``training.train_desired``)."""
+    if is_learned(desired):
+        u_des = np.asarray(learned_u_des(load_desired(desired), samples))
+    else:
+        u_des = np.asarray(desired_control(desired, jnp.asarray(samples.states), jax.tree_util.tree_map(jnp.asarray, samples.desired), gain))
     u_des = np.where(np.asarray(samples.present)[..., None], u_des, 0.0).astype(samples.u_des.dtype)
     return eqx_replace(samples, u_des=u_des)
 
@@ -136,8 +141,10 @@ def evaluate(
     base_samples, settings = load_split(cache, "test", None, max_scenes, seed)
     rows: list[dict] = []
     timings: dict[str, float] = {}
+    models_desired: list[str] = []
     for run in runs:
         model: TransformerCVAE = load_transformer(run)
+        models_desired.append(model.config.desired)
         c = model.config
         samples = base_samples if c.desired == settings["desired"] else with_desired(base_samples, c.desired, settings["desired_gain"])
         started = time.perf_counter()
@@ -149,7 +156,8 @@ def evaluate(
         method = "direct_u" if c.direct_u else "responsibility"
         rows += _rows_for(method, "" if c.direct_u else c.activation, c.desired, pred, samples)
     if baselines:
-        for desired in DESIRED_POLICIES:
+        learned = sorted({m for m in models_desired if is_learned(m)})
+        for desired in DESIRED_POLICIES + tuple(learned):
             samples = base_samples if desired == settings["desired"] else with_desired(base_samples, desired, settings["desired_gain"])
             pred = follow_desired(samples, horizon, rollout_config(settings, desired))
             rows += _rows_for("u_des", "", desired, pred, samples)

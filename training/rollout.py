@@ -29,6 +29,7 @@ from agents.transformer_cvae import TransformerCVAE
 from resp_env.dynamics import DEFAULT_DT, step as dynamics_step
 from resp_env.features import HEADING_MIN_SPEED, observe_scene, rotate
 from resp_env.sample import SceneSample
+from training.train_desired import is_learned, load_desired
 
 Policy = Callable[[SceneSample, jax.Array], tuple[jax.Array, jax.Array]]
 
@@ -37,7 +38,7 @@ Policy = Callable[[SceneSample, jax.Array], tuple[jax.Array, jax.Array]]
 class RolloutConfig:
     """How rebuilt samples are made: the dataset's desired policy and its settings (from the cache metadata)."""
 
-    desired: str = "linear_feedback"
+    desired: str = "linear_feedback"  # a resp_env.desired policy, or "learned:RUN" (training.train_desired)
     desired_gain: float = 0.5
     recent_window: int = 3
     dt: float = DEFAULT_DT
@@ -81,13 +82,18 @@ def rollout_scene(
     radii = sample.radii
     speed = jnp.max(jnp.where(present, sample.desired.desired_speed, 0.0))
 
+    learned = load_desired(config.desired) if is_learned(config.desired) else None
+
     def body(carry, step_key):
         states_w, heading_w, mask_w = carry
         current = observe_scene(
             states_w, heading_w, mask_w, agent_type, radii,
-            desired_policy=config.desired, desired_speed=speed, desired_gain=config.desired_gain,
-            recent_window=config.recent_window, dt=config.dt,
+            desired_policy="constant_acceleration" if learned is not None else config.desired,
+            desired_speed=speed, desired_gain=config.desired_gain, recent_window=config.recent_window, dt=config.dt,
         )
+        if learned is not None:  # the ego-only learned policy, on the rebuilt history (training.train_desired)
+            u_des = learned(current.history, current.history_mask, current.desired.recent_accel)
+            current = eqx.tree_at(lambda s: s.u_des, current, u_des.astype(current.u_des.dtype))
         u_local, gamma = policy(current, step_key)
         u_world = rotate(jnp.where(present[:, None], u_local, 0.0), current.ego_yaw)
         new_state = dynamics_step(states_w[-1], u_world, config.dt)

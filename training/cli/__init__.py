@@ -17,6 +17,7 @@ COMMAND_MODULES: list[str] = [
     "training.cli.data",
     "training.cli.synthetic",
     "training.cli.transformer",
+    "training.cli.desired",
     "training.cli.highway",
     "training.cli.agents",
 ]

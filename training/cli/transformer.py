@@ -8,13 +8,15 @@ from pathlib import Path
 
 from resp_env.activations import ACTIVATIONS
 from resp_env.desired import DESIRED_POLICIES
+from training.cli.desired import desired_choice
 
 
 def register(cli) -> None:
     p = cli.command("train", "transformer", "Train the transformer responsibility CVAE on a scene cache.")
     p.add_argument("--data", required=True, help="scene cache (.npz from `resp data interaction`)")
     p.add_argument("--activation", default="tanh", choices=ACTIVATIONS, help="gamma output activation")
-    p.add_argument("--desired", default=None, choices=DESIRED_POLICIES, help="desired policy (default: the cache's)")
+    p.add_argument("--desired", default=None, type=desired_choice,
+                   help=f"desired policy: {', '.join(DESIRED_POLICIES)} or learned:RUN (default: the cache's)")
     p.add_argument("--direct-u", action="store_true", help="baseline: predict u directly (no filter)")
     p.add_argument("--quick", action="store_true", help="small CPU configuration (minutes)")
     p.add_argument("--epochs", type=int, default=None, help="override the configuration's epochs")

@@ -1,0 +1,134 @@
+"""A learned free-motion desired policy: what each agent would do ALONE (the ``learned`` desired policy).
+
+Ego-only: the input of agent i is its own history only (no neighbours), expressed in its own frame at the
+conditioning time T (origin at its position, x along its heading): per step ``[x, y, vx, vy, cos dpsi, sin
+dpsi, observed]`` of the last ``history_steps`` steps. The output is a correction to constant acceleration in
+that frame, ``u_i = a_recent_i + MLP(features_i)`` (the last layer starts at zero, so an untrained model *is*
+constant acceleration), rotated back to the scene's frame. Because it never sees the other agents, ``u_des`` says
+what the agent would do in free motion and the responsibility filter has to explain the interaction.
+
+Shapes (one scene, T history steps, N slots): ``history (T, N, 6)`` rows ``[type, x, y, vx, vy, psi]`` and
+``history_mask (T, N)`` as in ``resp_env.sample.SceneSample`` (any common frame), ``recent_accel (N, 2)`` in
+that frame -> ``u_des (N, 2)`` in that frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, PRNGKeyArray
+
+from agents.checkpoint import register_model_kind
+from agents.config import DictConfig
+from resp_env.dynamics import DEFAULT_DT, step as dynamics_step
+from resp_env.features import HEADING_MIN_SPEED, recent_acceleration, rotate, wrap_angle
+
+STEP_FEATURES = 7
+
+
+@dataclasses.dataclass(frozen=True)
+class DesiredModelConfig(DictConfig):
+    """Architecture and training settings of the ego-only desired model (recorded with every run).
+
+    ``rollout_horizon``: steps of the free-motion rollout the loss averages the displacement over;
+    ``position_scale`` / ``velocity_scale``: feature scales (m, m/s).
+    """
+
+    history_steps: int = 10
+    hidden: int = 128
+    depth: int = 2
+    position_scale: float = 10.0
+    velocity_scale: float = 10.0
+    rollout_horizon: int = 30
+    batch_size: int = 256
+    learning_rate: float = 1e-3
+    max_steps: int = 1500
+    seed: int = 0
+    recent_window: int = 3
+
+
+class DesiredModel(eqx.Module):
+    """``u_des = a_recent + MLP(own history)`` per agent (module docstring)."""
+
+    layers: tuple[eqx.nn.Linear, ...]
+    config: DesiredModelConfig = eqx.field(static=True)
+
+    KIND: ClassVar[str] = "desired_mlp"
+
+    def __init__(self, config: DesiredModelConfig, key: PRNGKeyArray):
+        sizes = [config.history_steps * STEP_FEATURES] + [config.hidden] * config.depth + [2]
+        keys = jax.random.split(key, len(sizes) - 1)
+        layers = [eqx.nn.Linear(a, b, key=k) for a, b, k in zip(sizes[:-1], sizes[1:], keys)]
+        last = layers[-1]
+        layers[-1] = eqx.tree_at(lambda m: (m.weight, m.bias), last, (jnp.zeros_like(last.weight), jnp.zeros_like(last.bias)))
+        self.layers = tuple(layers)
+        self.config = config
+
+    @classmethod
+    def from_config(cls, values: dict[str, Any], key: PRNGKeyArray) -> "DesiredModel":
+        return cls(DesiredModelConfig.from_dict(values), key)
+
+    def features(self, history: Float[Array, "T N 6"], mask: Bool[Array, "T N"]) -> Float[Array, "N F"]:
+        """Each agent's last ``history_steps`` steps in its own frame at the last step, flattened."""
+        c = self.config
+        hist, mask = history[-c.history_steps:], mask[-c.history_steps:]
+        if hist.shape[0] != c.history_steps:
+            raise ValueError(f"history has {hist.shape[0]} steps; the desired model needs {c.history_steps}")
+        origin, yaw = hist[-1, :, 1:3], hist[-1, :, 5]
+        pos = rotate(hist[..., 1:3] - origin[None], -yaw[None, :]) / c.position_scale
+        vel = rotate(hist[..., 3:5], -yaw[None, :]) / c.velocity_scale
+        dpsi = wrap_angle(hist[..., 5] - yaw[None])
+        feats = jnp.concatenate([pos, vel, jnp.cos(dpsi)[..., None], jnp.sin(dpsi)[..., None],
+                                 mask[..., None].astype(pos.dtype)], axis=-1)
+        feats = jnp.where(mask[..., None], feats, 0.0)  # (T, N, F)
+        return jnp.moveaxis(feats, 0, 1).reshape(feats.shape[1], -1)
+
+    def correction(self, feats: Float[Array, "N F"]) -> Float[Array, "N 2"]:
+        x = feats
+        for layer in self.layers[:-1]:
+            x = jax.nn.gelu(jax.vmap(layer)(x))
+        return jax.vmap(self.layers[-1])(x)
+
+    def __call__(
+        self, history: Float[Array, "T N 6"], mask: Bool[Array, "T N"], recent_accel: Float[Array, "N 2"]
+    ) -> Float[Array, "N 2"]:
+        """``u_des (N, 2)`` in the frame of ``history``; zero for agents not observed at the last step."""
+        yaw = history[-1, :, 5]
+        local = rotate(recent_accel, -yaw) + self.correction(self.features(history, mask))
+        u = rotate(local, yaw)
+        return jnp.where(mask[-1][:, None], u, 0.0).astype(history.dtype)
+
+    def free_rollout(
+        self, history: Float[Array, "T N 6"], mask: Bool[Array, "T N"], horizon: int, dt: float = DEFAULT_DT
+    ) -> Float[Array, "H N 2"]:
+        """Every agent alone, following this policy for ``horizon`` steps (double integrator, heading along the
+        velocity as in ``training.rollout``): positions ``(H, N, 2)`` in the frame of ``history``. Agents not
+        observed at the last step stay where they are. Differentiable (the training loss)."""
+        present = mask[-1]
+        window = self.config.recent_window
+
+        def body(carry, _):
+            hist, m = carry
+            accel = recent_acceleration(hist[..., 3:5], m, window, dt)
+            u = self(hist, m, accel)
+            state = dynamics_step(hist[-1, :, 1:5], u, dt)
+            moving = jnp.sum(state[:, 2:] ** 2, -1) >= HEADING_MIN_SPEED**2
+            vx = jnp.where(moving, state[:, 2], 1.0)  # finite gradients of arctan2 for slow agents
+            vy = jnp.where(moving, state[:, 3], 0.0)
+            psi = jnp.where(moving, jnp.arctan2(vy, vx), hist[-1, :, 5])
+            row = jnp.concatenate([hist[-1, :, :1], state, psi[:, None]], -1)
+            row = jnp.where(present[:, None], row, hist[-1])
+            hist = jnp.concatenate([hist[1:], row[None]], 0)
+            m = jnp.concatenate([m[1:], present[None]], 0)
+            return (hist, m), row[:, 1:3]
+
+        hist = history[-max(self.config.history_steps, window + 1):]
+        _, positions = jax.lax.scan(body, (hist, mask[-hist.shape[0]:]), None, length=horizon)
+        return positions
+
+
+register_model_kind(DesiredModel.KIND, "agents.desired_model:DesiredModel")
