@@ -129,6 +129,8 @@ def _admit_arrivals(key: jax.Array, state: EnvState, free: Bool[Array, "N"], par
     k_cand, k_gamma = jax.random.split(key)
     cand = params.arrivals(k_cand, state, params)
     wants = cand.present & (state.time < params.horizon)
+    if params.max_episode_agents is not None:
+        wants = wants & (state.next_id + jnp.cumsum(wants) - 1 < params.max_episode_agents)
     cand_rank = jnp.cumsum(wants) - 1  # (M,)
     slot_rank = jnp.cumsum(free) - 1  # (N,)
     match = free[:, None] & wants[None, :] & (slot_rank[:, None] == cand_rank[None, :])  # (N, M)

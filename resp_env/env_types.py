@@ -19,6 +19,7 @@ from resp_env.gamma_sampler import GammaSampler
 from resp_env.types import Scene
 
 ACTION_MODES = ("responsibility", "control")
+OBSERVATION_FRAMES = ("world", "ego")
 
 
 class RewardWeights(eqx.Module):
@@ -32,6 +33,17 @@ class RewardWeights(eqx.Module):
     deviation: float = eqx.field(static=True, default=0.1)
     collision: float = eqx.field(static=True, default=10.0)
     arrival: float = eqx.field(static=True, default=1.0)
+    shared: bool = eqx.field(static=True, default=False)
+
+
+class ObservationLimits(eqx.Module):
+    """Finite bounds of the observation (``resp_env.observation.observation_bounds``); features are clipped to
+    them, so every observation lies in the declared space. Positions saturate at ``position`` m from the origin,
+    velocities at ``speed`` m/s per component, radii at ``radius`` m (relative quantities at twice the bound)."""
+
+    position: float = eqx.field(static=True, default=100.0)
+    speed: float = eqx.field(static=True, default=30.0)
+    radius: float = eqx.field(static=True, default=5.0)
 
 
 class EnvState(eqx.Module):
@@ -140,6 +152,11 @@ class EnvParams(eqx.Module):
       the next one; the exit itself must be passed.
     - ``terminate_on_collision``: collided agents terminate (and leave); else they stay and only get the penalty.
     - ``arrivals``: the scenario's arrival process (``None``: no arrivals after reset).
+    - ``max_episode_agents``: at most this many agents per episode (initial ones included; later arrivals are
+      held back once ``next_id`` reaches it); ``None``: no cap. Bounds the PettingZoo roster of dynamic episodes.
+    - ``observation_frame``: ``"world"`` (vectors in the world frame) or ``"ego"`` (vectors rotated into each
+      agent's frame, x along its heading to the current waypoint; ``resp_env.observation``).
+    - ``observation_limits``: the finite observation bounds (``ObservationLimits``).
     """
 
     dt: float = eqx.field(static=True, default=0.1)
@@ -157,6 +174,9 @@ class EnvParams(eqx.Module):
     waypoint_lookahead: float = eqx.field(static=True, default=2.0)
     terminate_on_collision: bool = eqx.field(static=True, default=True)
     arrivals: ArrivalProcess | None = eqx.field(static=True, default=None)
+    max_episode_agents: int | None = eqx.field(static=True, default=None)
+    observation_frame: str = eqx.field(static=True, default="world")
+    observation_limits: ObservationLimits = eqx.field(static=True, default=ObservationLimits())
 
     def __check_init__(self):
         if self.action_mode not in ACTION_MODES:
@@ -167,3 +187,9 @@ class EnvParams(eqx.Module):
             raise ValueError(f"horizon must be >= 1, got {self.horizon}")
         if self.dt <= 0:
             raise ValueError(f"dt must be > 0, got {self.dt}")
+        if self.observation_frame not in OBSERVATION_FRAMES:
+            raise ValueError(
+                f"unknown observation_frame {self.observation_frame!r}; choose one of {', '.join(OBSERVATION_FRAMES)}"
+            )
+        if self.max_episode_agents is not None and self.max_episode_agents < 1:
+            raise ValueError(f"max_episode_agents must be >= 1 or None, got {self.max_episode_agents}")

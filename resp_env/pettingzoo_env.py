@@ -1,28 +1,44 @@
 """PettingZoo ``ParallelEnv`` over the functional core (``resp_env.env``): dicts keyed by agent exist only here.
 
-Agents are named ``agent_<id>`` by their never-reused integer id; an agent that arrives mid-episode appears in
-all five dicts of the step it arrives in (reward 0, not terminated, not truncated) and one that terminates or is
-truncated appears a last time with the flag set, then leaves ``agents``. ``possible_agents`` lists every name an
-episode can use (initial slots plus ``arrivals.max_per_step`` per step up to the horizon).
+Versioned factories (``resp_env.envs.corridor_v0``, ``intersection_v0``: ``parallel_env()``, ``env()``,
+``raw_env``) wrap this class; it also takes any scenario (a seeded generator ``key -> Scene``).
 
-``fixed_roster=True`` instead exposes one agent per slot, ``slot_<i>``, from reset to the end of the episode
-(for vectorising wrappers that reject late arrivals): the observation's ``active`` entry and ``infos["active"]``
-say whether the slot holds an agent; inactive slots get reward 0 and ignore their actions. All slots are
-truncated at the time limit, or terminated together once no agent is left and none can arrive.
+Rosters:
 
-Spaces (cached, one object per agent, each seeded with ``reset seed + index`` where index is the agent id, or
-the slot in the fixed roster): observation ``Box(-inf, inf, (12 + 6 k,), float32)`` (layout:
-``resp_env.observation``); action ``Box(gamma_lo, gamma_hi, (1,))`` in ``responsibility`` mode or
-``Box(-u_max, u_max, (2,))`` in ``control`` mode. An active agent missing from the actions dict acts with its
-sampled gamma (or its desired control).
+- dynamic (``fixed_roster=False``): agents are named ``agent_<id>`` by their integer id, unique within an episode
+  and restarting at 0 every episode. An agent that arrives mid-episode appears in all five dicts of the step it
+  arrives in (reward 0, not terminated, not truncated); one that terminates or is truncated appears a last time
+  with the flag set, then leaves ``agents``. ``possible_agents`` has ``EnvParams.max_episode_agents`` names when
+  that cap is set (arrivals stop at the cap), else ``max_agents + arrivals.max_per_step * horizon``. While the
+  scene is empty but arrivals are still due the env advances to the next arrival inside the same step, so an
+  episode runs until the horizon (``resp_env.env_host``).
+- fixed (``fixed_roster=True``): one agent per slot, ``slot_<i>``, from reset to the end of the episode (for
+  vectorising wrappers that reject late arrivals). ``infos[slot]["active"]`` and the observation's ``active``
+  entry say whether the slot holds an agent; ``infos[slot]["agent_terminated"]`` / ``["agent_truncated"]`` flag
+  the last step of the slot's occupant (``infos[slot]["agent_id"]`` names it). Inactive slots get reward 0 and
+  ignore their actions. All slots are truncated at the time limit, or terminated together once no agent is left
+  and none can arrive.
+
+Spaces (cached, one object per agent, each seeded with ``reset seed + index``, the index being the agent id or
+slot): observation ``Box(low, high, (12 + 6 k,), float32)`` with the finite bounds and layout of
+``resp_env.observation``; action ``Box(gamma_lo, gamma_hi, (1,))`` (``EnvParams.gamma_action_range``) in
+``responsibility`` mode or ``Box(-u_max, u_max, (2,))`` in ``control`` mode. An active agent missing from the
+actions dict acts with its sampled gamma (or its desired control). ``state()`` is the global state
+(``resp_env.observation.global_state``, ``(N * 12,)``) in ``state_space``; the core's ``EnvState`` is
+``core_state``.
+
+Each ``step`` is one compiled call and one device -> host copy (``resp_env.env_host``); ``reset`` likewise.
 
 Reward: ``resp_env.rewards`` (progress along the route, minus filter deviation and collision penalties, plus an
-arrival bonus). Infos per agent: ``u_des (2,)``, ``u_safe (2,)``, ``gamma``, ``slack``, ``min_distance`` (scene's
-smallest pairwise clearance, m), ``collision``, ``arrived``, ``active``, ``slot``, ``agent_id``.
+arrival bonus; ``RewardWeights.shared`` for the cooperative team reward). Infos per agent: ``u_des (2,)``,
+``u_safe (2,)``, ``gamma``, ``slack``, ``min_distance`` (scene's smallest pairwise clearance, m), ``collision``,
+``arrived``, ``active``, ``slot``, ``agent_id``, ``agent_terminated``, ``agent_truncated``, ``filter_ok``.
 
-``reset(seed, options={"scene": Scene})`` starts from the given scene (replays, counterfactuals);
-``options={"key": k}`` uses ``k`` as the episode key, so the episode replays environment b of
-``rollout(key, ...)`` when ``k = jax.random.split(key, n_envs)[b]`` and the agents act like the rollout's policy.
+``reset(seed, options)`` accepts ``options={"scene": Scene}`` (start from that scene: replays, counterfactuals)
+and ``options={"key": k}`` (``k`` is the episode key, so the episode replays environment b of
+``rollout(key, ...)`` when ``k = jax.random.split(key, n_envs)[b]`` and the agents act like the rollout's
+policy); any other option key is refused with ``ValueError`` (except ``"options"``, the probe PettingZoo's API
+tests send).
 """
 
 from __future__ import annotations
@@ -35,18 +51,49 @@ import jax.numpy as jnp
 import numpy as np
 from pettingzoo import ParallelEnv
 
-from resp_env.env import reset as core_reset
-from resp_env.env import step as core_step
+from resp_env.env_host import (
+    action_size,
+    columns,
+    compiled_reset,
+    compiled_step,
+    next_episode_key_jit,
+)
 from resp_env.env_types import EnvParams, EnvState
-from resp_env.observation import observation_size
+from resp_env.observation import (
+    global_state,
+    observation_bounds,
+    observation_size,
+    state_bounds,
+)
 from resp_env.render import SceneRenderer, extent_of
-from resp_env.rollout import default_policy, step_key_stream
 from resp_env.types import Scene
 
-_reset_jit = jax.jit(core_reset, static_argnums=(1, 2))
-_reset_scene_jit = jax.jit(lambda key, scene, params: core_reset(key, params, scene), static_argnums=(2,))
-_step_jit = jax.jit(core_step, static_argnums=(3,))
-_default_actions_jit = jax.jit(lambda state, params: default_policy(params)(None, None, state, params), static_argnums=(1,))
+RESET_OPTIONS = ("scene", "key")
+# PettingZoo's api_test / parallel_api_test call reset(options={"options": 1}) to check that reset takes options;
+# that probe is accepted (and ignored) so the conformance tests run. Every other unknown key is refused.
+PETTINGZOO_PROBE_OPTION = "options"
+_global_state_jit = jax.jit(global_state, static_argnums=(1,))
+_NON_INTERACTIVE_BACKENDS = ("agg", "pdf", "ps", "svg", "cairo", "template")
+
+
+class BoundedBox(gymnasium.spaces.Box):
+    """A ``Box`` whose ``sample()`` takes the short path for a fully bounded float box: the same draw from the
+    same generator as ``Box.sample`` (``np_random.uniform(low, high)``), without its per-interval bookkeeping,
+    which costs ~30 us per call (six agents sampling spent more than the compiled step)."""
+
+    def sample(self, mask=None, probability=None):
+        if mask is None and probability is None and self.dtype.kind == "f" and self.is_bounded("both"):
+            return self.np_random.uniform(low=self.low, high=self.high, size=self.shape).astype(self.dtype)
+        return super().sample(mask, probability)
+
+
+def roster_size(params: EnvParams) -> int:
+    """How many distinct agents one dynamic-roster episode can hold (the length of ``possible_agents``)."""
+    if params.arrivals is None or params.arrivals.max_per_step == 0:
+        return params.max_agents
+    if params.max_episode_agents is not None:
+        return params.max_episode_agents
+    return params.max_agents + params.arrivals.max_per_step * params.horizon
 
 
 class RespParallelEnv(ParallelEnv):
@@ -54,7 +101,8 @@ class RespParallelEnv(ParallelEnv):
 
     metadata = {"render_modes": ["rgb_array", "human"], "name": "resp_v0", "render_fps": 10, "is_parallelizable": True}
 
-    def __init__(self, scenario, params: EnvParams | None = None, render_mode: str | None = None, fixed_roster: bool = False):
+    def __init__(self, scenario, params: EnvParams | None = None, render_mode: str | None = None,
+                 fixed_roster: bool = False):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"unknown render_mode {render_mode!r}; choose one of {self.metadata['render_modes']}")
         if params is None:
@@ -64,25 +112,34 @@ class RespParallelEnv(ParallelEnv):
         self.render_mode = render_mode
         self.fixed_roster = fixed_roster
         n = params.max_agents
-        if fixed_roster:
-            self.possible_agents = [f"slot_{i}" for i in range(n)]
-        else:
-            per_step = params.arrivals.max_per_step if params.arrivals is not None else 0
-            self.possible_agents = [f"agent_{i}" for i in range(n + per_step * params.horizon)]
+        self.possible_agents = [f"slot_{i}" for i in range(n)] if fixed_roster else \
+            [f"agent_{i}" for i in range(roster_size(params))]
         self.agents: list[str] = []
+        self._fast_forward = (not fixed_roster) and params.arrivals is not None
+        self._step_fn = compiled_step(params, self._fast_forward)
+        self._reset_fn = compiled_reset(params, scenario, self._fast_forward)
         self._obs_dim = observation_size(params)
+        self._cols = columns(params)
+        self._obs_low, self._obs_high = observation_bounds(params)
+        self.state_space = BoundedBox(*state_bounds(params), dtype=np.float32)
+        self._values = np.zeros((n, action_size(params)), np.float32)
+        self._given = np.zeros(n, bool)
         self._obs_spaces: dict[str, gymnasium.spaces.Box] = {}
         self._action_spaces: dict[str, gymnasium.spaces.Box] = {}
         self._space_seed: int | None = None
         self._key = None
-        self.state: EnvState | None = None
+        self._stream = None
+        self.core_state: EnvState | None = None
         self._slot_of: dict[str, int] = {}
         self._renderer: SceneRenderer | None = None
         self._human_figure = None
-        self._last_gamma = None
+        self._warned_headless = False
+        self._gamma_shown: np.ndarray | None = None
+        self._spawned: np.ndarray | None = None
 
     # ----- spaces -----------------------------------------------------------------------------------------------
-    def _index(self, agent: str) -> int:
+    @staticmethod
+    def _index(agent: str) -> int:
         return int(agent.rsplit("_", 1)[1])
 
     def _seed_space(self, space: gymnasium.spaces.Space, agent: str) -> None:
@@ -92,7 +149,7 @@ class RespParallelEnv(ParallelEnv):
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
         space = self._obs_spaces.get(agent)
         if space is None:
-            space = gymnasium.spaces.Box(-np.inf, np.inf, (self._obs_dim,), np.float32)
+            space = BoundedBox(self._obs_low, self._obs_high, (self._obs_dim,), np.float32)
             self._seed_space(space, agent)
             self._obs_spaces[agent] = space
         return space
@@ -102,19 +159,29 @@ class RespParallelEnv(ParallelEnv):
         if space is None:
             if self.params.action_mode == "responsibility":
                 lo, hi = self.params.gamma_action_range
-                space = gymnasium.spaces.Box(lo, hi, (1,), np.float32)
+                space = BoundedBox(lo, hi, (1,), np.float32)
             else:
                 u = self.params.filter.u_max
-                space = gymnasium.spaces.Box(-u, u, (2,), np.float32)
+                space = BoundedBox(-u, u, (2,), np.float32)
             self._seed_space(space, agent)
             self._action_spaces[agent] = space
         return space
 
-    # ----- episode ----------------------------------------------------------------------------------------------
-    def _name(self, slot: int, agent_id: int) -> str:
-        return f"slot_{slot}" if self.fixed_roster else f"agent_{agent_id}"
+    def state(self) -> np.ndarray:
+        """The global state ``(N * 12,)`` float32 (``resp_env.observation.global_state``), in ``state_space``."""
+        if self.core_state is None:
+            raise RuntimeError("call reset() before state()")
+        return np.asarray(_global_state_jit(self.core_state, self.params))
 
+    # ----- episode ----------------------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
+        options = options or {}
+        unknown = sorted(set(options) - set(RESET_OPTIONS) - {PETTINGZOO_PROBE_OPTION})
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {unknown}; this env accepts {list(RESET_OPTIONS)}")
+        scene = options.get("scene")
+        if scene is not None and not isinstance(scene, Scene):
+            raise TypeError(f"options['scene'] must be a resp_env.types.Scene, got {type(scene).__name__}")
         if seed is not None:
             self._key = jax.random.PRNGKey(seed)
             self._space_seed = int(seed)
@@ -122,132 +189,144 @@ class RespParallelEnv(ParallelEnv):
                 self._seed_space(space, name)
         elif self._key is None:
             self._key = jax.random.PRNGKey(np.random.SeedSequence().entropy % (2**31))
-        self._key, k_reset = jax.random.split(self._key)
-        if (options or {}).get("key") is not None:
-            k_reset = jnp.asarray(options["key"])
-        self._step_stream = step_key_stream(k_reset)
-        scene = (options or {}).get("scene")
-        if scene is not None and not isinstance(scene, Scene):
-            raise TypeError(f"options['scene'] must be a resp_env.types.Scene, got {type(scene).__name__}")
-        if scene is not None:
-            self.state, obs = _reset_scene_jit(k_reset, scene, self.params)
-        else:
-            self.state, obs = _reset_jit(k_reset, self.params, self.scenario)
-        obs = np.asarray(obs)
-        present = np.asarray(self.state.present)
-        ids = np.asarray(self.state.agent_id)
-        gamma = np.asarray(self.state.gamma)
-        self._last_gamma = gamma
+        self._key, episode_key = next_episode_key_jit(self._key)
+        if options.get("key") is not None:
+            episode_key = jnp.asarray(options["key"])
+        self.core_state, self._stream, packed = self._reset_fn(episode_key, scene=scene)
+        rows, scalars = self._unpack(packed)
+        c = self._cols
+        present = rows[:, c["present"]] > 0.5
+        ids = rows[:, c["spawned_id"]].astype(np.int64)
+        obs = rows[:, : self._obs_dim]
+        self._gamma_shown = rows[:, c["gamma"]]
+        self._spawned = np.zeros_like(present)
         slots = range(self.params.max_agents) if self.fixed_roster else np.nonzero(present)[0]
         self._slot_of = {self._name(int(s), int(ids[s])): int(s) for s in slots}
         self.agents = list(self._slot_of)
         observations = {a: obs[s] for a, s in self._slot_of.items()}
-        zeros2 = np.zeros(2, np.float32)
-        infos = {
-            a: self._agent_info(s, ids[s], present[s], zeros2, zeros2, gamma[s], 0.0, self._min_gap(), False, False)
-            for a, s in self._slot_of.items()
-        }
+        infos = {a: self._info(rows, scalars, s, int(ids[s]), bool(present[s]), False, False)
+                 for a, s in self._slot_of.items()}
         if self.render_mode == "human":
             self.render()
         return observations, infos
 
-    def _min_gap(self) -> float:
-        from resp_env.env import pairwise_clearance
-
-        gap, _ = pairwise_clearance(self.state.states, self.state.radii, self.state.present)
-        return float(gap)
+    def _name(self, slot: int, agent_id: int) -> str:
+        return f"slot_{slot}" if self.fixed_roster else f"agent_{agent_id}"
 
     @staticmethod
-    def _agent_info(slot, agent_id, active, u_des, u_safe, gamma, slack, min_distance, collision, arrived) -> dict:
+    def _unpack(packed) -> tuple[np.ndarray, np.ndarray]:
+        host = np.asarray(packed)  # the one device -> host copy of the call
+        return host[:-1], host[-1]
+
+    def _info(self, rows, scalars, slot, agent_id, active, agent_terminated, agent_truncated) -> dict:
+        c = self._cols
+        row = rows[slot]
         return {
-            "u_des": np.asarray(u_des, np.float32),
-            "u_safe": np.asarray(u_safe, np.float32),
-            "gamma": float(gamma),
-            "slack": float(slack),
-            "min_distance": float(min_distance),
-            "collision": bool(collision),
-            "arrived": bool(arrived),
-            "active": bool(active),
-            "slot": int(slot),
-            "agent_id": int(agent_id),
+            "u_des": row[c["u_des_x"]: c["u_des_y"] + 1].copy(),
+            "u_safe": row[c["u_safe_x"]: c["u_safe_y"] + 1].copy(),
+            "gamma": float(row[c["gamma"]]),
+            "slack": float(scalars[0]),
+            "min_distance": float(scalars[1]),
+            "collision": bool(row[c["collided"]] > 0.5),
+            "arrived": bool(row[c["arrived"]] > 0.5),
+            "active": active,
+            "slot": slot,
+            "agent_id": agent_id,
+            "agent_terminated": agent_terminated,
+            "agent_truncated": agent_truncated,
+            "filter_ok": bool(scalars[4] > 0.5),
         }
 
-    def _action_array(self, actions: dict[str, Any]) -> jnp.ndarray:
-        default = np.array(_default_actions_jit(self.state, self.params))
+    def _fill_actions(self, actions: dict[str, Any]) -> None:
+        values, given = self._values, self._given
+        given[:] = False
+        width = values.shape[1]
         for agent, action in actions.items():
             slot = self._slot_of.get(agent)
             if slot is None:
                 raise KeyError(f"action for {agent!r}, which is not an active agent")
-            value = np.asarray(action, default.dtype).reshape(default.shape[1:])
-            if not np.all(np.isfinite(value)):
+            value = np.asarray(action, np.float32).reshape(width)
+            if not np.isfinite(value).all():
                 raise ValueError(f"non-finite action {action!r} for {agent!r}")
-            default[slot] = value
-        return jnp.asarray(default)
+            values[slot] = value
+            given[slot] = True
 
     def step(self, actions: dict[str, Any]):
-        if self.state is None:
+        if self.core_state is None:
             raise RuntimeError("call reset() before step()")
         if not self.agents:
             return {}, {}, {}, {}, {}
-        _, k_step = jax.random.split(jax.random.fold_in(self._step_stream, int(self.state.time)))
-        was_present = np.asarray(self.state.present)
-        self.state, obs, rewards, terminated, truncated, info = _step_jit(
-            k_step, self.state, self._action_array(actions), self.params
-        )
-        obs, rewards = np.asarray(obs), np.asarray(rewards)
-        terminated, truncated = np.asarray(terminated), np.asarray(truncated)
-        ids, acted, spawned = np.asarray(info.agent_id), np.asarray(info.acted), np.asarray(info.spawned)
-        u_des, u_safe, gamma = np.asarray(info.u_des), np.asarray(info.u_safe), np.asarray(info.gamma)
-        slack, min_distance = float(info.slack), float(info.min_distance)
-        collided, arrived = np.asarray(info.collided), np.asarray(info.arrived)
-        episode_done = bool(info.episode_done)
-        self._last_gamma = np.where(spawned, np.asarray(self.state.gamma), gamma)
-        now_present = np.asarray(self.state.present)
-
+        self._fill_actions(actions)
+        self.core_state, packed = self._step_fn(self._stream, self.core_state, self._values, self._given)
+        rows, scalars = self._unpack(packed)
+        c = self._cols
+        d = self._obs_dim
+        acted = rows[:, c["acted"]] > 0.5
+        spawned = rows[:, c["spawned"]] > 0.5
+        terminated = rows[:, c["terminated"]] > 0.5
+        truncated = rows[:, c["truncated"]] > 0.5
+        episode_done = bool(scalars[2] > 0.5)
+        self._gamma_shown = rows[:, c["gamma"]]
+        self._spawned = spawned
+        observations, rewards, terminations, truncations, infos = {}, {}, {}, {}, {}
         if self.fixed_roster:
-            slots = list(range(self.params.max_agents))
-            time_up = bool(np.asarray(self.state.time) >= self.params.horizon)
-            term_flags = {s: (not time_up) and episode_done for s in slots}
-            trunc_flags = {s: time_up for s in slots}
-            reward_of = {s: float(rewards[s]) if was_present[s] else 0.0 for s in slots}
-            active = {s: bool(now_present[s] or acted[s]) for s in slots}
+            time_up = scalars[3] >= self.params.horizon
+            present_after = rows[:, c["present"]] > 0.5
+            for s in range(self.params.max_agents):
+                name = f"slot_{s}"
+                observations[name] = rows[s, :d]
+                rewards[name] = float(rows[s, c["reward"]]) if acted[s] else 0.0
+                terminations[name] = bool(episode_done and not time_up)
+                truncations[name] = bool(time_up)
+                agent_id = int(rows[s, c["acted_id"] if acted[s] else c["spawned_id"]])
+                infos[name] = self._info(rows, scalars, s, agent_id, bool(present_after[s] or acted[s]),
+                                         bool(terminated[s]), bool(truncated[s]))
+            self._slot_of = {} if episode_done else {f"slot_{s}": s for s in range(self.params.max_agents)}
         else:
-            slots = [int(s) for s in np.nonzero(acted | spawned)[0]]
-            term_flags = {s: bool(terminated[s]) for s in slots}
-            trunc_flags = {s: bool(truncated[s]) or (episode_done and not terminated[s]) for s in slots}
-            reward_of = {s: float(rewards[s]) for s in slots}
-            active = {s: True for s in slots}
-        names = {s: self._name(s, int(ids[s]) if ids[s] >= 0 else -1) for s in slots}
-        observations = {names[s]: obs[s] for s in slots}
-        rewards_d = {names[s]: reward_of[s] for s in slots}
-        terminations = {names[s]: term_flags[s] for s in slots}
-        truncations = {names[s]: trunc_flags[s] for s in slots}
-        infos = {
-            names[s]: self._agent_info(
-                s, ids[s], active[s], u_des[s], u_safe[s], self._last_gamma[s], slack, min_distance, collided[s], arrived[s]
-            )
-            for s in slots
-        }
-        self._slot_of = {names[s]: s for s in slots if not (terminations[names[s]] or truncations[names[s]])}
+            next_slots = {}
+            for s in np.nonzero(acted)[0]:
+                name = f"agent_{int(rows[s, c['acted_id']])}"
+                term = bool(terminated[s])
+                trunc = bool(truncated[s]) or (episode_done and not term)
+                observations[name] = rows[s, :d]
+                rewards[name] = float(rows[s, c["reward"]])
+                terminations[name] = term
+                truncations[name] = trunc
+                infos[name] = self._info(rows, scalars, int(s), int(rows[s, c["acted_id"]]), True, term, trunc)
+                if not (term or trunc):
+                    next_slots[name] = int(s)
+            obs_arrived = c["obs_arrived"] if self._fast_forward else 0
+            for s in np.nonzero(spawned)[0]:
+                agent_id = int(rows[s, c["spawned_id"]])
+                name = f"agent_{agent_id}"
+                observations[name] = rows[s, obs_arrived: obs_arrived + d]
+                rewards[name] = 0.0
+                terminations[name] = False
+                truncations[name] = episode_done
+                infos[name] = self._info(rows, scalars, int(s), agent_id, True, False, episode_done)
+                if not episode_done:
+                    next_slots[name] = int(s)
+            self._slot_of = next_slots
         self.agents = list(self._slot_of)
         if self.render_mode == "human":
             self.render()
-        return observations, rewards_d, terminations, truncations, infos
+        return observations, rewards, terminations, truncations, infos
 
     # ----- rendering --------------------------------------------------------------------------------------------
     def render(self):
         if self.render_mode is None:
             gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
             return None
-        if self.state is None:
+        if self.core_state is None:
             raise RuntimeError("call reset() before render()")
+        state = self.core_state
         if self._renderer is None:
             extent = getattr(self.scenario, "extent", None)
             if extent is None:
-                extent = extent_of(np.asarray(self.state.route), np.asarray(self.state.present))
+                extent = extent_of(np.asarray(state.route), np.asarray(state.present))
             self._renderer = SceneRenderer(extent, gamma_range=self.params.gamma_action_range)
-        state = self.state
-        gamma = self._last_gamma if self._last_gamma is not None else np.asarray(state.gamma)
+        # Slots that acted show the gamma they used; fresh arrivals the gamma they drew.
+        gamma = np.where(self._spawned, np.asarray(state.gamma), self._gamma_shown)
         self._renderer.draw(
             state.states, state.present, state.radii, gamma, np.asarray(state.route), title=f"t = {int(state.time)}"
         )
@@ -258,11 +337,17 @@ class RespParallelEnv(ParallelEnv):
         return None
 
     def _show(self, frame: np.ndarray) -> None:
-        """Display in a window when an interactive matplotlib backend is available; headless runs draw only."""
+        """Display in a window when an interactive matplotlib backend is available; else warn once and draw only."""
         import matplotlib
 
         backend = matplotlib.get_backend().lower()
-        if backend in ("agg", "pdf", "ps", "svg", "cairo", "template") or "inline" in backend:
+        if backend in _NON_INTERACTIVE_BACKENDS or "inline" in backend:
+            if not self._warned_headless:
+                gymnasium.logger.warn(
+                    f"render_mode='human' cannot open a window: matplotlib backend {backend!r} is non-interactive "
+                    "(no display?); frames are drawn but not shown. Use render_mode='rgb_array' to get them."
+                )
+                self._warned_headless = True
             return
         import matplotlib.pyplot as plt
 

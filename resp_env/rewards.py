@@ -6,7 +6,12 @@
         + w_arrival * arrived_i                        passed the exit this step
 
 ``v_i'`` is the velocity after the step and ``t_i`` the unit direction towards the waypoint the agent headed to.
-Slots without an agent get 0.
+Slots without an agent get 0. With ``RewardWeights.shared`` (the cooperative option) every present agent gets
+the mean of the present agents' ``r_i``.
+
+Incentive to know about: under the per-agent reward the least responsible action (the largest gamma, which
+makes the agent's own deviation costliest, so the partners yield) maximises the agent's own return when the
+others keep their gamma; the shared reward scores the team instead.
 """
 
 from __future__ import annotations
@@ -38,4 +43,8 @@ def compute_rewards(
         - weights.collision * collided.astype(u_safe.dtype)
         + weights.arrival * arrived.astype(u_safe.dtype)
     )
-    return jnp.where(present, reward, 0.0)
+    reward = jnp.where(present, reward, 0.0)
+    if weights.shared:
+        team = jnp.sum(reward) / jnp.maximum(jnp.sum(present), 1)
+        reward = jnp.where(present, team, 0.0)
+    return reward

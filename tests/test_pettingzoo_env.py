@@ -128,3 +128,194 @@ def test_wrapper_and_batched_core_agree_step_by_step():
             np.testing.assert_allclose(rew[a], rewards[t, s], atol=1e-4)
         if not env.agents:
             break
+
+
+# ----- the versioned modules and PettingZoo conventions ------------------------------------------------------------
+def small(module, **defaults):
+    """``module`` with smaller default scenes (PettingZoo's module tests call ``parallel_env(**kw)``/``env(**kw)``)."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(
+        parallel_env=lambda **kw: module.parallel_env(**{**defaults, **kw}),
+        env=lambda **kw: module.env(**{**defaults, **kw}),
+    )
+
+
+SMALL_CORRIDOR = dict(n_agents=3)
+SMALL_INTERSECTION = dict(max_agents=6, arrival_rate=0.5)
+
+
+def test_versioned_modules_metadata_and_factories():
+    from resp_env.envs import corridor_v0, intersection_v0
+
+    for module, name, kw in ((corridor_v0, "corridor_v0", SMALL_CORRIDOR),
+                             (intersection_v0, "intersection_v0", SMALL_INTERSECTION)):
+        par = module.parallel_env(max_cycles=120, **kw)
+        assert isinstance(par, module.raw_env)
+        meta = par.metadata
+        assert meta["name"] == name and meta["is_parallelizable"] and meta["render_fps"] > 0
+        assert set(meta["render_modes"]) == {"rgb_array", "human"}
+        aec = module.env(max_cycles=120, **kw)
+        assert aec.metadata["name"] == name
+        aec.reset(seed=0)
+        # state() works through parallel_to_aec and the wrappers, and lies in state_space.
+        assert par.state_space.contains(aec.state()) and aec.state_space == par.state_space
+
+
+@pytest.mark.parametrize("which", ["corridor", "intersection"])
+def test_max_cycles_and_aec_api(which):
+    from pettingzoo.test import api_test, max_cycles_test
+
+    from resp_env.envs import corridor_v0, intersection_v0
+
+    module, kw = (corridor_v0, SMALL_CORRIDOR) if which == "corridor" else (intersection_v0, SMALL_INTERSECTION)
+    max_cycles_test(small(module, **kw))
+    api_test(module.env(max_cycles=120, **kw), num_cycles=50)
+
+
+def test_intersection_v0_possible_agents_are_bounded_and_never_reused_within_an_episode():
+    from resp_env.envs import intersection_v0
+
+    env = intersection_v0.parallel_env(fixed_roster=False, max_cycles=120, **SMALL_INTERSECTION)
+    assert len(env.possible_agents) == 8 * 6  # EPISODE_AGENTS_PER_SLOT * max_agents, not 6 + 4 * horizon
+    for seed in (0, 1):
+        env.reset(seed=seed)
+        seen = set(env.agents)
+        while env.agents:
+            obs, *_ = env.step({})
+            new = set(obs) - seen
+            assert not (new & seen)
+            seen |= set(obs)
+        assert seen <= set(env.possible_agents) and "agent_0" in seen  # names restart every episode
+
+
+def test_observations_and_state_are_finite_and_in_their_spaces():
+    env = intersection_env()
+    obs, _ = env.reset(seed=3)
+    space = env.observation_space(env.agents[0])
+    assert np.isfinite(space.low).all() and np.isfinite(space.high).all()
+    for _ in range(40):
+        for a, o in obs.items():
+            assert env.observation_space(a).contains(o), a
+        assert env.state_space.contains(env.state())
+        obs, *_ = env.step({})
+        if not env.agents:
+            break
+    # Far outside the declared limits the features saturate at the bounds instead of leaving the space.
+    scene = CORRIDOR(jax.random.PRNGKey(0))
+    far = scene.__class__(**{**scene.__dict__, "states": scene.states.at[0, 0].set(1e4)})
+    obs, _ = corridor_env().reset(seed=0, options={"scene": far})
+    assert obs["agent_0"][0] == CORRIDOR_PARAMS.observation_limits.position
+
+
+def test_unknown_reset_option_is_refused():
+    env = corridor_env()
+    with pytest.raises(ValueError, match="unknown reset option.*'sceen'"):
+        env.reset(seed=0, options={"sceen": None})
+
+
+def test_human_render_without_a_window_warns():
+    import matplotlib
+
+    assert matplotlib.get_backend().lower() == "agg"  # the test session is headless
+    env = corridor_env(render_mode="human")
+    with pytest.warns(UserWarning, match="cannot open a window"):
+        env.reset(seed=0)
+
+
+def test_fixed_roster_flags_each_occupants_last_step():
+    env = corridor_env(fixed_roster=True)
+    env.reset(seed=5)
+    finished = {}
+    while env.agents:
+        obs, rewards, terms, truncs, infos = env.step({})
+        for a, info in infos.items():
+            assert info["agent_terminated"] == (info["arrived"] or info["collision"])
+            if info["agent_terminated"] or info["agent_truncated"]:
+                assert a not in finished, "an occupant is flagged once"
+                finished[a] = info["agent_id"]
+    assert set(finished) == set(env.possible_agents)  # every corridor agent's last step was flagged
+
+
+def test_shared_reward_gives_every_agent_the_team_mean():
+    from resp_env.envs import corridor_v0
+
+    env = corridor_v0.parallel_env(max_cycles=120, shared_reward=True, fixed_roster=False, **SMALL_CORRIDOR)
+    own = corridor_env()
+    env.reset(seed=0)
+    own.reset(seed=0)
+    for _ in range(20):
+        _, team, *_ = env.step({})
+        _, rewards, *_ = own.step({})
+        np.testing.assert_allclose(list(team.values()), np.mean(list(rewards.values())), rtol=1e-5)
+
+
+def test_ego_frame_rotates_vectors_and_keeps_distances():
+    from resp_env.envs import corridor_v0
+    from resp_env.observation import OBS_NEIGHBOUR
+
+    ego = corridor_v0.parallel_env(max_cycles=120, observation_frame="ego", fixed_roster=False, **SMALL_CORRIDOR)
+    world = corridor_env()
+    obs_e, _ = ego.reset(seed=1)
+    obs_w, _ = world.reset(seed=1)
+    for a in obs_w:
+        e, w = obs_e[a], obs_w[a]
+        np.testing.assert_allclose(e[:2], w[:2])  # positions stay world coordinates
+        assert e[4] > 0 and abs(e[5]) < 1e-3  # the target waypoint lies straight ahead
+        for start in (2, 4, 6, OBS_OWN, OBS_OWN + 2, OBS_OWN + OBS_NEIGHBOUR):
+            np.testing.assert_allclose(np.linalg.norm(e[start:start + 2]), np.linalg.norm(w[start:start + 2]),
+                                       rtol=1e-5, atol=1e-5)
+
+
+def test_bounded_box_samples_like_gymnasium_box():
+    import gymnasium
+
+    from resp_env.pettingzoo_env import BoundedBox
+
+    ours, theirs = BoundedBox(-2.0, 3.0, (3,), np.float32), gymnasium.spaces.Box(-2.0, 3.0, (3,), np.float32)
+    ours.seed(7)
+    theirs.seed(7)
+    for _ in range(5):
+        np.testing.assert_array_equal(ours.sample(), theirs.sample())
+
+
+# ----- dynamic episodes run until the horizon while arrivals are due ------------------------------------------------
+# Arrivals only (no filter: cheap to compile): one car every 10 s from arm 1, 2, ... (period 40 s, quarter phases),
+# each crossing the short arms in ~5 s, so the scene is empty between cars.
+GAPS = make_scenario("intersection", max_agents=2, n_initial=0, arm_length=12.0, arrival_process="periodic",
+                     arrival_period=40.0, spawn_clearance=5.0)
+GAPS_PARAMS = GAPS.default_params(horizon=250, use_filter=False)
+
+
+def test_dynamic_episode_skips_empty_stretches_and_replays_the_rollout():
+    key = jax.random.PRNGKey(3)
+    _, traj = rollout_jit(key, GAPS_PARAMS, GAPS, None, 1, GAPS_PARAMS.horizon)
+    present, ids, states = (np.asarray(x[:, 0]) for x in (traj.present, traj.agent_id, traj.states))
+    assert not present[:100].any() and present[101:110].any() and not present[190:200].any()  # gaps exist
+    env = RespParallelEnv(GAPS, GAPS_PARAMS)
+    obs, _ = env.reset(options={"key": jax.random.split(key, 1)[0]})
+    times = []
+    while env.agents:
+        t = int(env.core_state.time)
+        times.append(t)
+        names = {f"agent_{ids[t, s]}": s for s in np.nonzero(present[t])[0]}
+        assert set(env.agents) == set(names), t
+        for a, s in names.items():
+            np.testing.assert_allclose(obs[a][:4], states[t, s], atol=1e-4)
+        obs, rewards, terms, truncs, _ = env.step({})
+    assert times[0] == 100 and int(env.core_state.time) == GAPS_PARAMS.horizon
+    assert np.diff(times).max() > 1  # the empty stretch was skipped inside one step
+
+
+def test_episode_agent_cap_bounds_arrivals():
+    import dataclasses
+
+    params = dataclasses.replace(GAPS_PARAMS, max_episode_agents=1)
+    env = RespParallelEnv(GAPS, params)
+    assert env.possible_agents == ["agent_0"]
+    env.reset(seed=0)
+    seen = set(env.agents)
+    while env.agents:
+        obs, *_ = env.step({})
+        seen |= set(obs)
+    assert seen == {"agent_0"} and int(env.core_state.time) == params.horizon
