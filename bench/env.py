@@ -1,9 +1,25 @@
-"""Benchmark the simulator: agent-steps/s of the batched core (with the filter) and of the PettingZoo wrapper,
-against highway-env ``intersection-v0`` (vehicle-steps/s) and MPE2 ``simple_spread_v4`` (agent-steps/s), measured
-in the same run. Writes ``bench/results/env.json`` (a list of records) atomically.
+"""Benchmark the simulator against its peers, measured in the same run; writes ``bench/results/env.json`` (a list
+of records) atomically.
 
-    python bench/env.py            # full
-    python bench/env.py --quick    # shorter timings (smoke)
+Records (``what``):
+
+- ``core``: the batched core with the filter (``rollout_jit``: one ``lax.scan``), agent-steps/s, at 6 agents for
+  1, 64 and 1,024 envs and at every ``--agents`` count for ``--sweep-envs`` envs; ``compile_s`` = first call
+  minus a timed call.
+- ``vector``: the vectorised API (``resp_env.vector.VectorEnv``, one jitted ``step`` per call from Python, with
+  auto-reset) at 6 agents x 1,024 envs, with ``ratio_vs_core`` against the core row of the same configuration;
+  ``vector_numpy`` the same through ``NumpyVectorEnv`` (numpy in and out).
+- ``wrapper``: the PettingZoo ``ParallelEnv`` (``resp_env.envs.corridor_v0``, filter on), one env, actions
+  sampled from the action spaces, with ``reset_ms`` (median ``reset(seed)``).
+
+Peers: MPE2 ``simple_spread_v4`` (PettingZoo parallel API, discrete actions sampled the same way) at the same
+agent count, agent-steps/s; highway-env ``intersection-v0``, counted in **vehicle-steps per policy step** (each
+``env.step`` advances every vehicle on the road by one policy step = ``simulation_frequency / policy_frequency``
+simulation frames; ``highway_vehicle_frames_per_s`` gives the per-frame count too). JaxMARL is not installed
+(reason in each record's ``jaxmarl`` field).
+
+    python bench/env.py            # full: agents 2, 6, 12, 24, 50
+    python bench/env.py --quick    # a few minutes: agents 2, 6, 12, short timings
 """
 
 from __future__ import annotations
@@ -19,43 +35,99 @@ import jax
 import numpy as np
 
 from resp_env.atomic import atomic_write_bytes
-from resp_env.pettingzoo_env import RespParallelEnv
+from resp_env.envs import corridor_v0
 from resp_env.rollout import rollout_jit
+from resp_env.vector import NumpyVectorEnv, VectorEnv, compiled_vector
 from scenarios import make_scenario
 
 RESULTS = Path(__file__).parent / "results" / "env.json"
+JAXMARL = ("not measured: `pip install jaxmarl` (0.2.0) would keep jax 0.10.2 but replace gymnasium 1.4.0 with "
+           "1.3.0 and add flax/orbax/gcsfs/tensorstore to the shared environment; its MPE needs flax, so a "
+           "--no-deps install does not import either")
+
+
+def corridor(n_agents: int, horizon: int):
+    scenario = make_scenario("corridor", n_agents=n_agents)
+    return scenario, scenario.default_params(horizon=horizon)
 
 
 def time_core(n_agents: int, n_envs: int, n_steps: int, repeats: int) -> tuple[float, dict]:
-    scenario = make_scenario("corridor", n_agents=n_agents)
-    params = scenario.default_params(horizon=n_steps)
-    _, traj = rollout_jit(jax.random.PRNGKey(0), params, scenario, None, n_envs, n_steps)  # compile
+    scenario, params = corridor(n_agents, n_steps)
+    start = time.perf_counter()
+    _, traj = rollout_jit(jax.random.PRNGKey(0), params, scenario, None, n_envs, n_steps)
     jax.block_until_ready(traj)
-    best = 0.0
+    first = time.perf_counter() - start
+    best, best_elapsed = 0.0, first
     for r in range(repeats):
         start = time.perf_counter()
         _, traj = rollout_jit(jax.random.PRNGKey(r + 1), params, scenario, None, n_envs, n_steps)
         jax.block_until_ready(traj)
         elapsed = time.perf_counter() - start
-        best = max(best, float(np.asarray(traj.acted).sum()) / elapsed)
-    return best, {"solver": params.filter.solver, "n_steps": n_steps, "collisions": int(np.asarray(traj.collided).sum())}
+        rate = float(np.asarray(traj.acted).sum()) / elapsed
+        if rate > best:
+            best, best_elapsed = rate, elapsed
+    return best, {"solver": params.filter.solver, "n_steps": n_steps, "compile_s": max(first - best_elapsed, 0.0),
+                  "collisions": int(np.asarray(traj.collided).sum())}
 
 
-def time_wrapper(n_agents: int, seconds: float) -> float:
-    scenario = make_scenario("corridor", n_agents=n_agents)
-    env = RespParallelEnv(scenario, scenario.default_params(horizon=100))
+def time_vector(n_agents: int, n_envs: int, n_steps: int, repeats: int) -> tuple[float, float, dict]:
+    """Agent-steps/s of ``VectorEnv`` (functional) and ``NumpyVectorEnv`` over ``n_steps`` steps."""
+    scenario, params = corridor(n_agents, n_steps)
+    venv = VectorEnv(scenario=scenario, params=params, n_envs=n_envs)
+    v_reset, v_step = compiled_vector(venv)
+    start = time.perf_counter()
+    vstate, _ = v_reset(jax.random.PRNGKey(0))
+    jax.block_until_ready(v_step(vstate, vstate.env.gamma))
+    compile_s = time.perf_counter() - start
+    best = 0.0
+    for r in range(repeats):
+        vstate, _ = v_reset(jax.random.PRNGKey(r + 1))
+        jax.block_until_ready(vstate)
+        agent_steps, start = 0, time.perf_counter()
+        for _ in range(n_steps):
+            active = vstate.env.present
+            vstate, *_ = v_step(vstate, vstate.env.gamma)
+            agent_steps += active  # device arrays: summed once at the end, no per-step sync
+        jax.block_until_ready(vstate)
+        best = max(best, float(np.asarray(agent_steps).sum()) / (time.perf_counter() - start))
+    np_env = NumpyVectorEnv(scenario, params, n_envs=n_envs)
+    np_env.reset(seed=0)
+    np_env.step(np_env.action_space.sample())
+    np_best = 0.0
+    for r in range(repeats):
+        _, infos = np_env.reset(seed=r + 1)
+        active, agent_steps, start = infos["active"], 0, time.perf_counter()
+        for _ in range(n_steps):
+            agent_steps += int(active.sum())
+            _, _, _, _, infos = np_env.step(np_env.action_space.sample())
+            active = infos["active"]
+        np_best = max(np_best, agent_steps / (time.perf_counter() - start))
+    return best, np_best, {"n_steps": n_steps, "compile_s": compile_s}
+
+
+def time_wrapper(n_agents: int, seconds: float) -> tuple[float, dict]:
+    env = corridor_v0.parallel_env(n_agents=n_agents, max_cycles=100, fixed_roster=False)
+    start = time.perf_counter()
     env.reset(seed=0)
-    env.step({})  # compile
+    env.step({})
+    compile_s = time.perf_counter() - start
+    resets = []
+    for seed in range(20):
+        start = time.perf_counter()
+        env.reset(seed=seed)
+        resets.append(time.perf_counter() - start)
     agent_steps, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         if not env.agents:
             env.reset()
         agent_steps += len(env.agents)
         env.step({a: env.action_space(a).sample() for a in env.agents})
-    return agent_steps / (time.perf_counter() - start)
+    rate = agent_steps / (time.perf_counter() - start)
+    return rate, {"reset_ms": 1e3 * float(np.median(resets)), "compile_s": compile_s}
 
 
-def time_highway(seconds: float) -> float:
+def time_highway(seconds: float) -> tuple[float, float]:
+    """``(vehicle-steps per policy step / s, vehicle simulation frames / s)`` of highway-env intersection-v0."""
     import gymnasium
     import highway_env  # noqa: F401  (registers the envs)
 
@@ -67,10 +139,11 @@ def time_highway(seconds: float) -> float:
     while time.perf_counter() - start < seconds:
         n_vehicles = len(env.unwrapped.road.vehicles)
         _, _, terminated, truncated, _ = env.step(env.action_space.sample())
-        vehicle_steps += n_vehicles * frames_per_step
+        vehicle_steps += n_vehicles
         if terminated or truncated:
             env.reset()
-    return vehicle_steps / (time.perf_counter() - start)
+    rate = vehicle_steps / (time.perf_counter() - start)
+    return rate, rate * frames_per_step
 
 
 def time_mpe(n_agents: int, seconds: float) -> float:
@@ -89,31 +162,60 @@ def time_mpe(n_agents: int, seconds: float) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="short timings")
-    parser.add_argument("--n-agents", type=int, default=6)
+    parser.add_argument("--quick", action="store_true", help="short timings, agents 2, 6, 12 (a few minutes)")
+    parser.add_argument("--agents", type=str, default=None, help="comma-separated agent counts of the sweep")
+    parser.add_argument("--sweep-envs", type=int, default=None, help="envs per sweep row (full 1024, quick 64)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
-    seconds = 3.0 if args.quick else 10.0
-    n_steps, repeats = (50, 2) if args.quick else (100, 3)
+    seconds = 2.0 if args.quick else 8.0
+    n_steps, repeats = (30, 1) if args.quick else (100, 2)
+    agents = [int(a) for a in (args.agents or ("2,6,12" if args.quick else "2,6,12,24,50")).split(",")]
+    sweep_envs = args.sweep_envs or (64 if args.quick else 1024)
+    vector_envs = 256 if args.quick else 1024
 
-    highway = time_highway(seconds)
-    mpe = time_mpe(args.n_agents, seconds)
-    print(f"highway-env intersection-v0: {highway:,.0f} vehicle-steps/s; MPE2 simple_spread: {mpe:,.0f} agent-steps/s")
+    highway, highway_frames = time_highway(seconds)
+    mpe = {n: time_mpe(n, seconds) for n in sorted(set(agents) | {6})}
+    print(f"highway-env intersection-v0: {highway:,.0f} vehicle-steps/s (per policy step), "
+          f"{highway_frames:,.0f} vehicle-frames/s")
+    print("MPE2 simple_spread agent-steps/s: " + ", ".join(f"N={n}: {r:,.0f}" for n, r in mpe.items()))
     config = {"quick": args.quick, "seed": 0, "jax": jax.__version__, "platform": platform.platform(),
-              "backend": jax.default_backend(), "cpu_count": os.cpu_count()}
+              "backend": jax.default_backend(), "cpu_count": os.cpu_count(), "agents": agents,
+              "sweep_envs": sweep_envs, "command": "python bench/env.py" + (" --quick" if args.quick else "")}
     records = []
-    for what, n_envs, rate, extra in (
-        [("core", n, *time_core(args.n_agents, n, n_steps, repeats)) for n in (1, 64, 1024)]
-        + [("wrapper", 1, time_wrapper(args.n_agents, seconds), {})]
-    ):
-        record = {
-            "what": what, "n_agents": args.n_agents, "n_envs": n_envs, "agent_steps_per_s": rate,
-            "highway_vehicle_steps_per_s": highway, "mpe_agent_steps_per_s": mpe,
-            "ratio_vs_highway": rate / highway, "ratio_vs_mpe": rate / mpe, **extra, "config": config,
+
+    def record(what, n_agents, n_envs, rate, **extra):
+        row = {
+            "what": what, "n_agents": n_agents, "n_envs": n_envs, "agent_steps_per_s": rate,
+            "highway_vehicle_steps_per_s": highway, "highway_vehicle_frames_per_s": highway_frames,
+            "highway_count": "vehicle-steps per policy step", "mpe_agent_steps_per_s": mpe.get(n_agents),
+            "ratio_vs_highway": rate / highway,
+            "ratio_vs_mpe": rate / mpe[n_agents] if n_agents in mpe else None, "jaxmarl": JAXMARL,
+            **extra, "config": config,
         }
-        print(f"{what:8s} n_envs={n_envs:5d}: {rate:12,.0f} agent-steps/s  x{rate / highway:7.1f} highway  "
-              f"x{rate / mpe:6.1f} MPE")
-        records.append(record)
+        ratio = f"x{row['ratio_vs_mpe']:6.1f} MPE" if row["ratio_vs_mpe"] is not None else ""
+        print(f"{what:12s} N={n_agents:3d} n_envs={n_envs:5d}: {rate:12,.0f} agent-steps/s  "
+              f"x{rate / highway:7.1f} highway  {ratio}  " + " ".join(f"{k}={v:.3g}" for k, v in extra.items()
+                                                                      if isinstance(v, float)), flush=True)
+        records.append(row)
+        return row
+
+    core_rows = {}
+    for n_envs in (1, 64, vector_envs):
+        rate, extra = time_core(6, n_envs, n_steps, repeats)
+        core_rows[(6, n_envs)] = record("core", 6, n_envs, rate, **extra)["agent_steps_per_s"]
+    sweep_steps = max(n_steps // 5, 10)  # the fixed-iteration solver costs the same every step
+    for n in agents:
+        if (n, sweep_envs) in core_rows:
+            continue
+        rate, extra = time_core(n, sweep_envs, sweep_steps, repeats)
+        core_rows[(n, sweep_envs)] = record("core", n, sweep_envs, rate, **extra)["agent_steps_per_s"]
+    rate, np_rate, extra = time_vector(6, vector_envs, n_steps, repeats)
+    core = core_rows[(6, vector_envs)]
+    record("vector", 6, vector_envs, rate, ratio_vs_core=rate / core, **extra)
+    record("vector_numpy", 6, vector_envs, np_rate, ratio_vs_core=np_rate / core, **extra)
+    for n in sorted({6} | {a for a in agents if a <= 12}):
+        rate, extra = time_wrapper(n, seconds)
+        record("wrapper", n, 1, rate, **extra)
     atomic_write_bytes(args.out, json.dumps(records, indent=2).encode())
     print(f"wrote {args.out}")
 
