@@ -105,3 +105,23 @@ def test_intersection_initial_scene_and_config_errors():
         IntersectionConfig(arrival_process="burst")
     with pytest.raises(ValueError, match="n_initial"):
         IntersectionConfig(max_agents=2, n_initial=3)
+
+
+@pytest.mark.parametrize("n_agents", [24, 50])
+def test_large_scenes_start_without_overlap_at_the_queue_density(n_agents):
+    """24- and 50-agent scenes (the scale sweep of bench/env.py): every agent present, no two discs overlapping,
+    queues at the configured spacing (density does not grow with N: the scene gets longer instead)."""
+    import numpy as np
+
+    from resp_env.env import pairwise_clearance
+
+    for scenario in (make_scenario("corridor", n_agents=n_agents),
+                     make_scenario("intersection", max_agents=n_agents, n_initial=n_agents)):
+        for seed in range(3):
+            scene = scenario(jax.random.PRNGKey(seed))
+            assert scene.states.shape == (n_agents, 4) and bool(scene.present.all())
+            gap, _ = pairwise_clearance(scene.states, scene.radii, scene.present)
+            assert float(gap) > 0.0, (scenario.name, seed, float(gap))
+            positions = np.asarray(scene.states[:, :2])
+            nearest = np.sort(np.linalg.norm(positions[:, None] - positions[None], axis=-1), axis=1)[:, 1]
+            assert np.median(nearest) < 12.0  # neighbours stay as close as in the small scenes
