@@ -17,6 +17,7 @@ no agent left and no arrivals), the returned state and ``obs`` are those of its 
 autoreset); the last observation of the ended episode is ``info.final_obs``. ``rewards``, ``terminated`` and
 ``truncated`` (``(B, N)``, per slot, as ``resp_env.env.step``) always belong to the step just taken.
 ``info.active (B, N)`` marks the slots holding an agent after the step (after the reset where one happened).
+The restart runs under a batch-level ``lax.cond``: steps where no episode ends skip it.
 
 Spaces (``observation_space``, ``action_space``, and ``single_*`` for one environment) are gymnasium ``Box``es
 with the finite bounds of ``resp_env.observation``. ``NumpyVectorEnv`` wraps the same calls with numpy in and out
@@ -125,24 +126,31 @@ class VectorEnv(eqx.Module):
         actions = jnp.reshape(actions, (self.n_envs, params.max_agents, action_size(params)))
         actions = actions[..., 0] if actions.shape[-1] == 1 else actions
 
-        def one(state, stream, carry, act):
+        def one(state, stream, act):
             key = jax.random.split(jax.random.fold_in(stream, state.time))[1]
-            nxt, obs, rewards, terminated, truncated, info = env_step(key, state, act, params)
-            # The one place where episodes restart: select the next episode's start where this one ended.
-            new_carry, episode_key = jax.random.split(carry)
-            fresh, fresh_obs, fresh_stream = _start(episode_key, params, self.scenario)
-            done = info.episode_done
+            return env_step(key, state, act, params)
+
+        nxt, obs, rewards, terminated, truncated, info = jax.vmap(one)(vstate.env, vstate.stream, actions)
+        done = info.episode_done
+
+        def restart(operands):
+            """The one place where episodes restart: the next episode's start where this one ended."""
+            nxt, stream, carry, obs = operands
+            new_carry, episode_key = jax.vmap(jax.random.split, out_axes=1)(carry)
+            fresh, fresh_obs, fresh_stream = jax.vmap(lambda k: _start(k, params, self.scenario))(episode_key)
 
             def pick(a, b):
-                return jnp.where(jnp.reshape(done, (1,) * a.ndim), a, b)
+                return jnp.where(jnp.reshape(done, done.shape + (1,) * (a.ndim - 1)), a, b)
 
-            state_out = jax.tree_util.tree_map(pick, fresh, nxt)
-            out = (state_out, pick(fresh_stream, stream), pick(new_carry, carry), pick(fresh_obs, obs))
-            return out, (rewards, terminated, truncated, info, done, obs)
+            return (jax.tree_util.tree_map(pick, fresh, nxt), pick(fresh_stream, stream), pick(new_carry, carry),
+                    pick(fresh_obs, obs))
 
-        (state, stream, carry, obs), (rewards, terminated, truncated, info, done, final_obs) = jax.vmap(one)(
-            vstate.env, vstate.stream, vstate.carry, actions
+        # Skipped (not just masked) on the many steps where no episode ends.
+        state, stream, carry, obs_out = jax.lax.cond(
+            jnp.any(done), restart, lambda operands: operands, (nxt, vstate.stream, vstate.carry, obs)
         )
+        final_obs = obs
+        obs = obs_out
         vinfo = VectorInfo(step=info, done=done, final_obs=final_obs, active=state.present)
         return VectorState(env=state, stream=stream, carry=carry), obs, rewards, terminated, truncated, vinfo
 
