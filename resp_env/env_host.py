@@ -18,6 +18,7 @@ arrivals report the last step's (their observation in ``obs_arrived``).
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -55,8 +56,26 @@ def columns(params: EnvParams) -> dict[str, int]:
     return index
 
 
-def _pack(obs, rewards, terminated, truncated, acted, spawned, acted_id, spawned_id, info, present, obs_arrived,
-          episode_done, time, params: EnvParams, fast_forward: bool):
+class _Reported(NamedTuple):
+    """The per-step fields the host reads (from ``StepInfo`` after a step, zeros at reset)."""
+
+    gamma: Array
+    u_des: Array
+    u_safe: Array
+    collided: Array
+    arrived: Array
+    slack: Array
+    min_distance: Array
+    filter_ok: Array
+
+    @classmethod
+    def of(cls, info: StepInfo) -> _Reported:
+        return cls(info.gamma, info.u_des, info.u_safe, info.collided, info.arrived, info.slack, info.min_distance,
+                   info.filter_ok)
+
+
+def _pack(obs, rewards, terminated, truncated, acted, spawned, acted_id, spawned_id, info: _Reported, present,
+          obs_arrived, episode_done, time, fast_forward: bool):
     f = jnp.float32
     per_slot = [
         obs.astype(f), rewards[:, None].astype(f), terminated[:, None].astype(f), truncated[:, None].astype(f),
@@ -110,8 +129,8 @@ def step_packed(
             stream, nxt, obs_arrived, spawned, spawned_id, params, jnp.zeros_like(actions)
         )
     episode_done = info.episode_done | (nxt.time >= params.horizon)
-    packed = _pack(obs, rewards, terminated, truncated, info.acted, spawned, acted_id, spawned_id, info,
-                   nxt.present, obs_arrived, episode_done, nxt.time, params, fast_forward)
+    packed = _pack(obs, rewards, terminated, truncated, info.acted, spawned, acted_id, spawned_id,
+                   _Reported.of(info), nxt.present, obs_arrived, episode_done, nxt.time, fast_forward)
     return nxt, packed
 
 
@@ -130,14 +149,11 @@ def reset_packed(
     min_distance, _ = pairwise_clearance(state.states, state.radii, state.present)
     zeros_n = jnp.zeros(n, bool)
     ids = jnp.where(state.present, state.agent_id, -1)
-    info = StepInfo(
-        u_des=jnp.zeros((n, 2), jnp.float32), u_safe=jnp.zeros((n, 2), jnp.float32), gamma=state.gamma,
-        slack=jnp.zeros((), jnp.float32), min_distance=min_distance, collided=zeros_n, arrived=zeros_n,
-        acted=zeros_n, spawned=state.present, agent_id=ids, filter_ok=jnp.ones((), bool),
-        episode_done=jnp.zeros((), bool),
-    )
+    zeros2 = jnp.zeros((n, 2), jnp.float32)
+    info = _Reported(gamma=state.gamma, u_des=zeros2, u_safe=zeros2, collided=zeros_n, arrived=zeros_n,
+                     slack=jnp.zeros((), jnp.float32), min_distance=min_distance, filter_ok=jnp.ones((), bool))
     packed = _pack(obs, jnp.zeros(n), zeros_n, zeros_n, zeros_n, state.present, jnp.full(n, -1), ids, info,
-                   state.present, obs, info.episode_done, state.time, params, fast_forward)
+                   state.present, obs, jnp.zeros((), bool), state.time, fast_forward)
     return state, stream, packed
 
 
