@@ -113,7 +113,7 @@ def _advance_to_arrival(stream, state, obs, spawned, spawned_id, params: EnvPara
 
 
 def step_packed(
-    stream: jax.Array, state: EnvState, values: Float[Array, "N A"], given: Bool[Array, N], params: EnvParams,
+    stream: jax.Array, state: EnvState, values: Float[Array, "N A"], given: Bool[Array, "N"], params: EnvParams,
     fast_forward: bool,
 ) -> tuple[EnvState, Float[Array, "rows C"]]:
     """One wrapper step: slots with ``given`` act with ``values`` (``(N, action_size)``), the others with the

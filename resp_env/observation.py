@@ -106,7 +106,7 @@ def _own_features(state: EnvState, params: EnvParams, yaw: Array | None) -> Floa
     )
 
 
-def global_state(state: EnvState, params: EnvParams) -> Float[Array, S]:
+def global_state(state: EnvState, params: EnvParams) -> Float[Array, "S"]:
     """PettingZoo's global ``state()``: every slot's own features in the world frame, flattened ``(N * 12,)``
     float32, zeros for empty slots, clipped to ``state_bounds``."""
     own = jnp.where(state.present[:, None], _own_features(state, params, None), 0.0)

@@ -62,7 +62,7 @@ class VectorInfo(eqx.Module):
     """
 
     step: StepInfo
-    done: Bool[Array, B]
+    done: Bool[Array, "B"]
     final_obs: Float[Array, "B N D"]
     active: Bool[Array, "B N"]
 
