@@ -25,7 +25,11 @@ def register(cli) -> None:
     p.add_argument("--history", type=int, default=30, help="history steps (10 Hz)")
     p.add_argument("--horizon", type=int, default=30, help="ground-truth future steps (10 Hz)")
     p.add_argument("--accel-window", type=int, default=1, help="odd moving-average window of the control (frames)")
-    p.add_argument("--radius-mode", default="half_width", choices=("half_width", "covering"))
+    p.add_argument("--radius-mode", default="half_width", choices=("half_width", "equal_area", "covering"),
+                   help="disc radius from length and width (resp_env.geometry)")
+    p.add_argument("--agent-types", default="vehicle_egos", choices=("vehicle_egos", "vehicles_only", "all"),
+                   help="vehicle_egos (default): only vehicles are egos, pedestrians/bicycles stay as neighbours; "
+                        "vehicles_only: pedestrians/bicycles dropped; all: everyone is an ego")
     p.add_argument("--test-fraction", type=float, default=0.2)
     p.add_argument("--block-frames", type=int, default=300, help="split block length (frames)")
     p.add_argument("--seed", type=int, default=0, help="seed of the split")
@@ -34,6 +38,14 @@ def register(cli) -> None:
     s = cli.command("data", "stats", "Print and plot the distributions of a scene cache.")
     s.add_argument("cache", help="cache written by `resp data interaction`")
     s.add_argument("--plots", default=None, help="directory for the PNGs and stats.json (default: CACHE_stats/)")
+    s.add_argument("--activity-split", default="test", choices=("train", "test", "none"),
+                   help="split on which constraint activity per CBF kind and gain is measured ('none': skip)")
+    s.add_argument("--geometry", default="half_width", help="disc geometry for the activity (resp_env.geometry)")
+    s.add_argument("--pair-range", type=float, default=30.0, help="pairs counted for the activity are within this (m)")
+    s.add_argument("--max-scenes", type=int, default=0, help="activity on a random subset of scenes (0: all)")
+    s.add_argument("--families", default=None,
+                   help="comma-separated KIND@GAIN to measure (default: distance@1,2,4, collision_cone@1,2,4, "
+                        "collision_cone_horizon@1,2)")
     s.set_defaults(func=run_stats)
 
 
@@ -45,7 +57,8 @@ def run_interaction(args: argparse.Namespace) -> int:
 
     config = SceneConfig(n_max=args.n_max, history=args.history, horizon=args.horizon,
                          accel_window=args.accel_window, radius_mode=args.radius_mode,
-                         desired_policy=args.desired, desired_speed=args.desired_speed)
+                         desired_policy=args.desired, desired_speed=args.desired_speed,
+                         agent_types=args.agent_types)
     split = SplitConfig(test_fraction=args.test_fraction, block_frames=args.block_frames, seed=args.seed)
     t0 = time.perf_counter()
     table, summary = read_scenario(args.root, args.scenario, args.files, progress=True)
@@ -67,7 +80,8 @@ def run_interaction(args: argparse.Namespace) -> int:
         print(f"  skipped {count} rows: {reason} (e.g. {', '.join(meta['skipped_examples'].get(reason, [])[:3])})")
     print(f"  gaps in tracks: {meta['read']['gaps']} ({meta['read']['gap_frames']} missing frames, left unobserved)")
     print(f"rows used: {meta['rows_used']} (= read - skipped), one ego scene each; "
-          f"{meta['skipped_scenes']['split_boundary']} excluded at split boundaries")
+          f"{meta['skipped_scenes']['split_boundary']} excluded at split boundaries, "
+          f"{meta['skipped_scenes']['non_vehicle_ego']} non-vehicle egos (--agent-types {args.agent_types})")
     print(f"scenes: {n} (train {meta['split']['n_train']}, test {meta['split']['n_test']}); "
           f"agents beyond n_max: {meta['scenes']['agents_beyond_n_max']} agent-scene pairs; "
           f"overlapping discs at T: {meta['scenes']['overlapping_pairs_at_T']} pairs")
@@ -140,6 +154,21 @@ def run_stats(args: argparse.Namespace) -> int:
     ax.hist(agents_per_frame, bins=np.arange(agents_per_frame.max() + 2) - 0.5)
     ax.set(xlabel="agents in the frame", ylabel="frames", title="Agents per frame")
     save(fig, "agents_per_frame.png")
+    if args.activity_split != "none":
+        from resp_env.geometry import check_geometry
+        from training.data.constraint_stats import (
+            ActivityConfig,
+            format_activity,
+            measure,
+            parse_families,
+        )
+
+        check_geometry(args.geometry)
+        families = parse_families(args.families) if args.families else ActivityConfig().families
+        config = ActivityConfig(families=families, geometry=args.geometry, pair_range=args.pair_range)
+        activity = measure(scene_set, args.activity_split, config, args.max_scenes)
+        stats["constraint_activity"] = activity
+        print(format_activity(activity))
     atomic_write_bytes(plots / "stats.json", json.dumps(stats, indent=2).encode())
     print(f"wrote {plots}/acceleration.png, speed.png, agents_per_frame.png, stats.json")
     return 0
