@@ -166,9 +166,17 @@ def run(sizes, batches, dtypes) -> list[dict]:
                 qpax_scenes_per_s=qpax_per_s, osqp_scenes_per_s=osqp_per_s,
                 ratio_vs_qpax=scenes_per_s / qpax_per_s, ratio_vs_osqp=scenes_per_s / osqp_per_s,
                 max_kkt_residual=residual,
+                # Share of scenes the structured solver re-solved (first pass missed its tolerance) and that got
+                # the safe fallback (resp_env.filter): the hot path's speed holds only while these stay rare.
+                resolved_fraction=float(jnp.mean(res.diagnostics.resolved)),
+                fallback_fraction=float(jnp.mean(res.diagnostics.fallback)),
             )
         )
     return records
+
+
+def _share(record: dict, key: str) -> str:
+    return f"{record[key]:.1%}" if key in record else "-"  # rows measured before the fallback existed
 
 
 def markdown(records: list[dict], command: str, note: str = "") -> str:
@@ -177,15 +185,15 @@ def markdown(records: list[dict], command: str, note: str = "") -> str:
         "processes: absolute rates are noisy, ratios within a row are from the same run)." + note,
         "",
         "| N | batch | dtype | mode | scenes/s | latency (ms) | compile (s) | qpax scenes/s | OSQP scenes/s "
-        "| x qpax | x OSQP | max KKT residual |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| x qpax | x OSQP | max KKT residual | re-solved | fallback |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in records:
         lines.append(
             f"| {r['n_agents']} | {r['batch']} | {r['dtype']} | {r['mode']} | {r['scenes_per_s']:,.0f} "
             f"| {1e3 * r['latency_s']:.2f} | {r['compile_s']:.1f} | {r['qpax_scenes_per_s']:,.0f} "
             f"| {r['osqp_scenes_per_s']:,.0f} | {r['ratio_vs_qpax']:.1f} | {r['ratio_vs_osqp']:.1f} "
-            f"| {r['max_kkt_residual']:.1e} |"
+            f"| {r['max_kkt_residual']:.1e} | {_share(r, 'resolved_fraction')} | {_share(r, 'fallback_fraction')} |"
         )
     return "\n".join(lines) + "\n"
 

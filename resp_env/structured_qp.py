@@ -164,6 +164,16 @@ def _apply_at(prob: _Problem, t: jax.Array) -> jax.Array:
     return jnp.concatenate([u_part, e_part], axis=0)
 
 
+def _apply_abs_at(prob: _Problem, t: jax.Array) -> jax.Array:
+    """``|A|' |t|`` (the scale of ``A' t`` before cancellation, for round-off-aware residuals): ``(n, B)``."""
+    n_agents, _ = _sizes(prob)
+    t_pair, t_up, t_lo, t_eps = _split(prob, jnp.abs(t))
+    scatter = _pair_scatter(jnp.abs(prob.normal) * t_pair[:, None], n_agents, 1.0)  # (N, 2, B)
+    u_part = scatter.reshape(2 * n_agents, -1) + t_up + t_lo
+    e_part = jnp.sum(t_pair, axis=0, keepdims=True) + t_eps
+    return jnp.concatenate([u_part, e_part], axis=0)
+
+
 @lru_cache(maxsize=None)
 def _entry_matrix(n_agents: int) -> np.ndarray:
     """``(n, n)`` static gather index: ``K[r, c] = table[index[r, c]]`` for the rows of ``_entry_table``.
@@ -371,8 +381,9 @@ def scaled_residual(prob: _Problem, x: jax.Array, z: jax.Array) -> jax.Array:
 
     Every condition is measured in units of ``x`` relative to ``1 + |x|`` (``x_u``: the controls), so the figure
     bounds the error the residual can cause, at any size of the data and for tiny weights alike:
-    stationarity row by row, ``|r_k| / (H_k (1 + |x_k|) + |f_k| + |A' z|_k)`` (in an unconstrained direction the
-    error of ``x_k`` is ``r_k / H_k``); each inequality's violation against ``1 + |c_r|``; complementarity as
+    stationarity row by row, ``|r_k| / (H_k (1 + |x_k|) + |f_k| + (|A|' |z|)_k)`` (in an unconstrained direction
+    the error of ``x_k`` is ``r_k / H_k``; ``|A|' |z|`` is the size of the terms that cancel in ``A' z``, so
+    round-off in large opposing multipliers is not mistaken for an error); each inequality's violation against ``1 + |c_r|``; complementarity as
     ``min(z_r / (kappa_r (1 + max |x_u|)), gap_r / (1 + |c_r|))`` with ``kappa_r`` the row's smallest Hessian
     entry (a row is either slack with a multiplier too small to move ``x``, or tight); negative multipliers
     on the same scale.
@@ -380,7 +391,7 @@ def scaled_residual(prob: _Problem, x: jax.Array, z: jax.Array) -> jax.Array:
     hx = prob.hd * x
     at_z = _apply_at(prob, z)
     r_d = hx + prob.f + at_z
-    row_scale = prob.hd * (1.0 + jnp.abs(x)) + jnp.abs(prob.f) + jnp.abs(at_z)
+    row_scale = prob.hd * (1.0 + jnp.abs(x)) + jnp.abs(prob.f) + _apply_abs_at(prob, z)
     stationarity = jnp.max(jnp.abs(r_d) / row_scale, axis=0)
     dual_scale = _row_curvature(prob) * (1.0 + jnp.max(jnp.abs(x[:-1]), axis=0))
     rel_gap = (prob.c - _apply_a(prob, x)) / (1.0 + jnp.abs(prob.c))

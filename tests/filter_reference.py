@@ -1,7 +1,7 @@
 """An independent float64 reference for the filter QP, and the scene generators of the property suite.
 
 The reference rebuilds the dense problem from ``build_qp`` (whose rows ``tests/test_cbf.py`` checks against the
-formulas) and solves it with Clarabel at 1e-12, then polishes it on Clarabel's active set (an exact
+formulas) and solves it with Clarabel at the tightest of 1e-12 / 1e-10 / 1e-8 that it reports solved, then polishes it on Clarabel's active set (an exact
 equality-constrained KKT solve, kept only if it is feasible with non-negative multipliers).
 """
 
@@ -34,15 +34,23 @@ def reference_solution(u_des, states, gamma, present, radii, params=FilterParams
                          f64(upper))
         a, c = (np.asarray(v, np.float64) for v in dense_inequalities(qp))
         hess, lin = np.asarray(qp.hess_diag, np.float64), np.asarray(qp.linear, np.float64)
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-12
-    settings.max_iter = 500
-    solver = clarabel.DefaultSolver(sp.csc_matrix(np.diag(hess)), lin, sp.csc_matrix(a), c,
-                                    [clarabel.NonnegativeConeT(a.shape[0])], settings)
-    solution = solver.solve()
-    if "Infeasible" in str(solution.status):
-        return None
+    # The tightest tolerance Clarabel reaches: at 1e-12 it sometimes stops with InsufficientProgress at a point
+    # worse than ours by 1e-3 in the objective, so step down until it reports Solved.
+    for tol in (1e-12, 1e-10, 1e-8):
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tol
+        settings.max_iter = 500
+        solver = clarabel.DefaultSolver(sp.csc_matrix(np.diag(hess)), lin, sp.csc_matrix(a), c,
+                                        [clarabel.NonnegativeConeT(a.shape[0])], settings)
+        solution = solver.solve()
+        status = str(solution.status)
+        if "Infeasible" in status:
+            return None
+        if status.endswith("Solved") and "Almost" not in status:
+            break
+    else:
+        raise RuntimeError(f"Clarabel did not solve the reference QP: {status}")
     x = _polish(hess, lin, a, c, np.asarray(solution.x))
     n = len(present)
     return x[: 2 * n].reshape(n, 2), float(x[-1])

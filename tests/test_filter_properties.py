@@ -30,7 +30,10 @@ def _check(scenes, res, dtype, lower=None, upper=None, max_flagged=0.01):
     assert np.all(np.isfinite(u)) and np.all(np.isfinite(slack))
     lo = -PARAMS.u_max if lower is None else np.asarray(lower)
     hi = PARAMS.u_max if upper is None else np.asarray(upper)
-    assert np.all((u >= np.minimum(lo, hi) - 1e-6) & (u <= np.maximum(hi, lo) + 1e-6))
+    inside = (u >= np.minimum(lo, hi) - 1e-6) & (u <= np.maximum(hi, lo) + 1e-6)
+    present = np.stack([scene[3] for scene in scenes])
+    assert np.all(inside[present])
+    np.testing.assert_array_equal(u[~present], 0.0)  # absent slots are inert
     np.testing.assert_array_equal(fallback, ~converged)
     atol = ACCURACY[dtype]
     errors = []
