@@ -173,6 +173,14 @@ def test_max_cycles_and_aec_api(which):
     api_test(module.env(max_cycles=120, **kw), num_cycles=50)
 
 
+def test_aec_api_with_arrivals_and_departures():
+    from pettingzoo.test import api_test
+
+    from resp_env.envs import intersection_v0
+
+    api_test(intersection_v0.env(fixed_roster=False, max_cycles=120, **SMALL_INTERSECTION), num_cycles=150)
+
+
 def test_intersection_v0_possible_agents_are_bounded_and_never_reused_within_an_episode():
     from resp_env.envs import intersection_v0
 
