@@ -81,8 +81,12 @@ class BoundedBox(gymnasium.spaces.Box):
     same generator as ``Box.sample`` (``np_random.uniform(low, high)``), without its per-interval bookkeeping,
     which costs ~30 us per call (six agents sampling spent more than the compiled step)."""
 
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._short_path = self.dtype.kind == "f" and self.is_bounded("both")
+
     def sample(self, mask=None, probability=None):
-        if mask is None and probability is None and self.dtype.kind == "f" and self.is_bounded("both"):
+        if mask is None and probability is None and self._short_path:
             return self.np_random.uniform(low=self.low, high=self.high, size=self.shape).astype(self.dtype)
         return super().sample(mask, probability)
 
