@@ -214,8 +214,12 @@ def main() -> None:
     record("vector", 6, vector_envs, rate, ratio_vs_core=rate / core, **extra)
     record("vector_numpy", 6, vector_envs, np_rate, ratio_vs_core=np_rate / core, **extra)
     for n in sorted({6} | {a for a in agents if a <= 12}):
+        # The peer again right before the wrapper: the machine's load drifts over a long run, and the wrapper
+        # (Python-bound like MPE2) is the row whose ratio it moves most.
+        mpe_adjacent = time_mpe(n, seconds)
         rate, extra = time_wrapper(n, seconds)
-        record("wrapper", n, 1, rate, **extra)
+        record("wrapper", n, 1, rate, mpe_adjacent_agent_steps_per_s=mpe_adjacent,
+               ratio_vs_mpe_adjacent=rate / mpe_adjacent, **extra)
     atomic_write_bytes(args.out, json.dumps(records, indent=2).encode())
     print(f"wrote {args.out}")
 
