@@ -197,18 +197,13 @@ def main() -> None:
               f"x{rate / highway:7.1f} highway  {ratio}  " + " ".join(f"{k}={v:.3g}" for k, v in extra.items()
                                                                       if isinstance(v, float)), flush=True)
         records.append(row)
+        atomic_write_bytes(args.out, json.dumps(records, indent=2).encode())  # a long sweep keeps what it has
         return row
 
     core_rows = {}
     for n_envs in (1, 64, vector_envs):
         rate, extra = time_core(6, n_envs, n_steps, repeats)
         core_rows[(6, n_envs)] = record("core", 6, n_envs, rate, **extra)["agent_steps_per_s"]
-    sweep_steps = max(n_steps // 5, 10)  # the fixed-iteration solver costs the same every step
-    for n in agents:
-        if (n, sweep_envs) in core_rows:
-            continue
-        rate, extra = time_core(n, sweep_envs, sweep_steps, repeats)
-        core_rows[(n, sweep_envs)] = record("core", n, sweep_envs, rate, **extra)["agent_steps_per_s"]
     rate, np_rate, extra = time_vector(6, vector_envs, n_steps, repeats)
     core = core_rows[(6, vector_envs)]
     record("vector", 6, vector_envs, rate, ratio_vs_core=rate / core, **extra)
@@ -220,6 +215,12 @@ def main() -> None:
         rate, extra = time_wrapper(n, seconds)
         record("wrapper", n, 1, rate, mpe_adjacent_agent_steps_per_s=mpe_adjacent,
                ratio_vs_mpe_adjacent=rate / mpe_adjacent, **extra)
+    sweep_steps = max(n_steps // 5, 10)  # the fixed-iteration solver costs the same every step
+    for n in agents:
+        if (n, sweep_envs) in core_rows:
+            continue
+        rate, extra = time_core(n, sweep_envs, sweep_steps, repeats)
+        core_rows[(n, sweep_envs)] = record("core", n, sweep_envs, rate, **extra)["agent_steps_per_s"]
     atomic_write_bytes(args.out, json.dumps(records, indent=2).encode())
     print(f"wrote {args.out}")
 
