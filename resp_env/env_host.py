@@ -167,13 +167,22 @@ next_episode_key_jit = jax.jit(next_episode_key)
 
 
 @functools.cache
-def compiled_step(params: EnvParams, fast_forward: bool):
-    """``step_packed`` jitted for one configuration: ``f(stream, state, values, given) -> (state, packed)``.
+def compiled_step(params: EnvParams, fast_forward: bool, state_treedef):
+    """``step_packed`` jitted for one configuration, on the state's leaves:
+    ``f(stream, leaves, values, given) -> (leaves, packed)`` with ``leaves`` the tuple of
+    ``jax.tree_util.tree_flatten(state)`` for ``state_treedef``.
 
-    Cached by ``(params, fast_forward)``, so every env with equal parameters shares one compiled step; the
-    configuration is bound here rather than passed as a static argument, which spares hashing the parameter
-    tree on every call (~30 us of a wrapper step)."""
-    return jax.jit(functools.partial(step_packed, params=params, fast_forward=fast_forward))
+    Cached by configuration, so every env with equal parameters shares one compiled step. The configuration is
+    bound here rather than passed as a static argument (that hashed the parameter tree on every call, ~30 us),
+    and the state travels as a flat tuple, which jax flattens in C++ (an Equinox module is flattened in Python;
+    ~40 us of a 6-agent step)."""
+
+    def run(stream, leaves, values, given):
+        state = jax.tree_util.tree_unflatten(state_treedef, leaves)
+        nxt, packed = step_packed(stream, state, values, given, params=params, fast_forward=fast_forward)
+        return tuple(jax.tree_util.tree_leaves(nxt)), packed
+
+    return jax.jit(run)
 
 
 @functools.cache

@@ -120,8 +120,8 @@ class RespParallelEnv(ParallelEnv):
             [f"agent_{i}" for i in range(roster_size(params))]
         self.agents: list[str] = []
         self._fast_forward = (not fixed_roster) and params.arrivals is not None
-        self._step_fn = compiled_step(params, self._fast_forward)
         self._reset_fn = compiled_reset(params, scenario, self._fast_forward)
+        self._step_fn = None  # compiled_step for the state's tree structure, set at the first reset
         self._obs_dim = observation_size(params)
         self._cols = columns(params)
         self._obs_low, self._obs_high = observation_bounds(params)
@@ -133,7 +133,8 @@ class RespParallelEnv(ParallelEnv):
         self._space_seed: int | None = None
         self._key = None
         self._stream = None
-        self.core_state: EnvState | None = None
+        self._state_leaves: tuple | None = None
+        self._state_treedef = None
         self._slot_of: dict[str, int] = {}
         self._renderer: SceneRenderer | None = None
         self._human_figure = None
@@ -171,6 +172,13 @@ class RespParallelEnv(ParallelEnv):
             self._action_spaces[agent] = space
         return space
 
+    @property
+    def core_state(self) -> EnvState | None:
+        """The core's ``EnvState`` of the running episode (None before the first reset)."""
+        if self._state_leaves is None:
+            return None
+        return jax.tree_util.tree_unflatten(self._state_treedef, self._state_leaves)
+
     def state(self) -> np.ndarray:
         """The global state ``(N * 12,)`` float32 (``resp_env.observation.global_state``), in ``state_space``."""
         if self.core_state is None:
@@ -196,7 +204,12 @@ class RespParallelEnv(ParallelEnv):
         self._key, episode_key = next_episode_key_jit(self._key)
         if options.get("key") is not None:
             episode_key = jnp.asarray(options["key"])
-        self.core_state, self._stream, packed = self._reset_fn(episode_key, scene=scene)
+        state, self._stream, packed = self._reset_fn(episode_key, scene=scene)
+        leaves, treedef = jax.tree_util.tree_flatten(state)
+        if self._state_treedef is None or treedef != self._state_treedef:
+            self._state_treedef = treedef
+            self._step_fn = compiled_step(self.params, self._fast_forward, treedef)
+        self._state_leaves = tuple(leaves)
         rows, scalars = self._unpack(packed)
         c = self._cols
         present = rows[:, c["present"]] > 0.5
@@ -256,12 +269,12 @@ class RespParallelEnv(ParallelEnv):
             given[slot] = True
 
     def step(self, actions: dict[str, Any]):
-        if self.core_state is None:
+        if self._state_leaves is None:
             raise RuntimeError("call reset() before step()")
         if not self.agents:
             return {}, {}, {}, {}, {}
         self._fill_actions(actions)
-        self.core_state, packed = self._step_fn(self._stream, self.core_state, self._values, self._given)
+        self._state_leaves, packed = self._step_fn(self._stream, self._state_leaves, self._values, self._given)
         rows, scalars = self._unpack(packed)
         c = self._cols
         d = self._obs_dim
