@@ -26,12 +26,14 @@ float32 floor while its multiplier is large, the clamped weight makes the Newton
 converged scene could jump away again (that, not slow convergence, was the 0.04-0.3 worst-case float32 residual
 at batch 1024; more iterations made it worse).
 
-Iterations (``FilterParams.iterations`` overrides): 10 in float32, 20 in float64. Supported accuracy, measured
-on 1024 random scenes per N with several binding pairs (``bench/filter.py``, ``tests/test_filter.py``):
-float64 KKT residual below 1e-6 (typically 1e-11) and agreement with OSQP to 1e-5 (tested); float32 KKT
-residual at most 1e-3 (measured max 2.6e-4 at N = 6, 5e-4 at N = 12; p99 7e-5 / 2e-4), controls within 2e-2
-m/s^2 of the float64 solution (measured max 2.5e-3 at N = 6, 1.3e-2 at N = 12 in near-degenerate scenes; p99
-8e-4 / 7e-3), tested at 2e-2 against OSQP.
+Iterations (``FilterParams.iterations`` overrides): 10 in float32, 20 in float64. Convergence is judged by
+``scaled_residual`` (every KKT condition in units of ``x`` relative to ``1 + |x|``) against ``TOL_FLOAT32 = 3e-4``
+/ ``TOL_FLOAT64 = 1e-8``; scenes that miss it are re-solved in float64 (``_resolve_failures``, only when some scene
+failed). Measured against Clarabel + exact polish on the issue's hard distribution (gamma log-uniform in
+[1e-2, 1e2], radii 0.1-0.6, 300 scenes per N; docs/filter.md): float32 max error 9.6e-4 (N = 6) and 2.0e-3
+(N = 12) where converged, 0 scenes flagged after the re-solve (5% and 66% re-solved); float64 max error 1.3e-8
+(N = 12). Tested: converged implies within 1e-5 (float64) / 2e-2 (float32) of the reference
+(``tests/test_filter_properties.py``).
 
 Gradients: ``jax.custom_vjp`` differentiates the KKT conditions implicitly at the returned point, never through
 the unrolled loop. Gradients reach ``hess_diag, linear, rows.normal, rows.h, lower, upper`` (hence gamma, u_des

@@ -10,7 +10,9 @@ Per bin of the agents' relative x-distance ``dx = |px_1 - px_2|`` (equal-width b
 - ``u_w1``: W1 between the model's u_x of agent 1 (each gamma sample through the filter) and the true u_x of agent
   1 (fresh gamma from the law for the same scenes, through the same filter), both ``samples_per_scene`` per scene.
 
-Headline numbers are means over bins (``gamma_w1_mean``, ``u_w1``) and the pooled ``mode_mass``. The model needs
+Headline numbers are means over bins (``gamma_w1_mean``, ``u_w1``) and the pooled ``mode_mass``. ``truth_filter``
+counts the ground-truth filter solves that were re-solved / replaced by the safe fallback (``resp_env.filter``).
+The model needs
 ``sample_controls(key, sample) -> (gamma (N,), u_hat (N, 2))`` and ``config.filter_params()`` (both CVAEs).
 """
 
@@ -110,8 +112,10 @@ def sample_model(model, samples: SceneSample, key: jax.Array, k: int, chunk: int
 
 def sample_truth(
     samples: SceneSample, law: CorridorBimodalLaw, params: FilterParams, key: jax.Array, k: int, chunk: int = 4096
-) -> tuple[np.ndarray, np.ndarray]:
-    """``k`` fresh draws per scene from the true law and their Problem-2 controls: ``(n, k, N)``, ``(n, k, N, 2)``."""
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """``k`` fresh draws per scene from the true law and their Problem-2 controls: ``(n, k, N)``, ``(n, k, N, 2)``,
+    and the filter's report on those solves (``filter_resolved`` / ``filter_fallback``: how many were re-solved /
+    replaced by the safe fallback, ``resp_env.filter``)."""
     n = dataset_size(samples)
 
     @jax.jit
@@ -121,10 +125,11 @@ def sample_truth(
         shape = (keys.shape[0],) + lower.shape
         res = batched_filter(batch.u_des, batch.states, gamma, batch.present, batch.radii, params,
                              jnp.broadcast_to(lower, shape), jnp.broadcast_to(upper, shape))
-        return gamma, res.u
+        return gamma, res.u, res.diagnostics.resolved, res.diagnostics.fallback
 
-    gamma, u = _in_chunks(fn, jax.random.split(key, n * k), _repeat(samples, k), chunk)
-    return gamma.reshape(n, k, -1), u.reshape(n, k, -1, 2)
+    gamma, u, resolved, fallback = _in_chunks(fn, jax.random.split(key, n * k), _repeat(samples, k), chunk)
+    report = {"filter_resolved": int(resolved.sum()), "filter_fallback": int(fallback.sum()), "filter_solves": int(n * k)}
+    return gamma.reshape(n, k, -1), u.reshape(n, k, -1, 2), report
 
 
 def bin_edges(dx: np.ndarray, n_bins: int) -> np.ndarray:
@@ -138,7 +143,7 @@ def evaluate_synthetic(
     k = config.samples_per_scene
     key_model, key_true = jax.random.split(jax.random.PRNGKey(config.seed))
     gamma_m, u_m = sample_model(model, samples, key_model, k, config.chunk)
-    gamma_t, u_t = sample_truth(samples, law, model.config.filter_params(), key_true, k, config.chunk)
+    gamma_t, u_t, truth_filter = sample_truth(samples, law, model.config.filter_params(), key_true, k, config.chunk)
     dx = np.asarray(corridor_relative_x(jnp.asarray(samples.states)))
     edges = bin_edges(dx, config.n_bins)
     which = np.clip(np.digitize(dx, edges) - 1, 0, config.n_bins - 1)
@@ -165,5 +170,6 @@ def evaluate_synthetic(
         "n_scenes": int(dx.size),
         "samples_per_scene": k,
         "eval_seed": config.seed,
+        "truth_filter": truth_filter,
     }
     return EvalResult(metrics, dx, gamma_m, u_m, gamma_t, u_t)
