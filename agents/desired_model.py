@@ -44,9 +44,9 @@ class DesiredModelConfig(DictConfig):
     position_scale: float = 10.0
     velocity_scale: float = 10.0
     rollout_horizon: int = 30
-    batch_size: int = 256
+    batch_size: int = 64
     learning_rate: float = 1e-3
-    max_steps: int = 1500
+    max_steps: int = 800
     seed: int = 0
     recent_window: int = 3
 

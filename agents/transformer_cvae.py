@@ -65,7 +65,8 @@ class TransformerCVAEConfig(DictConfig):
     CBF gains: ``cbf_a1 = cbf_a2 = 4`` (1/s). Measured on the INTERACTION roundabout cache: with gains 1 the
     recorded states violate the CBF in 39% of scenes and the filter changes 14% of recorded controls even at
     gamma = 1000 (u MSE 0.097 vs 0.019 for u_des itself); with gains 4 it changes 0.1% (MSE 0.019), so the
-    filter binds only on genuinely closing pairs.
+    filter binds only on genuinely closing pairs. ``cbf_kind`` / ``cbf_alpha`` / ``cbf_horizon_s`` choose the
+    constraint family of ``resp_env.cbf`` (the cone kinds bind where somebody must yield).
     """
 
     n_layers: int = 4
@@ -100,6 +101,9 @@ class TransformerCVAEConfig(DictConfig):
     cbf_margin: float = 0.0
     learn_sigma: bool = False
     output_bias: float = 0.0
+    cbf_kind: str = "distance"
+    cbf_alpha: float = 1.0
+    cbf_horizon_s: float = 3.0
 
     def __post_init__(self) -> None:
         if self.activation not in ACTIVATIONS:
@@ -123,7 +127,8 @@ class TransformerCVAEConfig(DictConfig):
             beta2=self.filter_beta2,
             solver=self.filter_solver,
             iterations=self.filter_iterations,
-            cbf=CBFParams(a1=self.cbf_a1, a2=self.cbf_a2, margin=self.cbf_margin),
+            cbf=CBFParams(a1=self.cbf_a1, a2=self.cbf_a2, margin=self.cbf_margin, kind=self.cbf_kind,
+                          alpha=self.cbf_alpha, horizon_s=self.cbf_horizon_s),
         )
 
     def to_json(self) -> str:

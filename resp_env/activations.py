@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-ACTIVATIONS = ("none", "softmax", "clip0", "clip_neg_beta", "tanh")
+ACTIVATIONS = ("none", "softmax", "clip0", "clip_neg_beta", "tanh", "exp")
 ABSENT_GAMMA = 1.0
 
 
@@ -42,6 +42,10 @@ def apply_activation(
     - ``clip0``: ``max(raw, 0)``.
     - ``clip_neg_beta``: ``max(raw, -beta1 + margin)``.
     - ``tanh``: ``tanh(raw)`` in (-1, 1), softly floored.
+    - ``exp``: ``exp(raw)`` (raw = log gamma, clipped to [-12, 12]), always above the floor. The unconstrained
+      multiplier ``gamma / (gamma + beta1)`` is then ``sigmoid(raw - log beta1)``: equal steps in raw move it
+      equally on the logit scale, so an optimiser that starts near ``u = u_des`` (gamma ~ 20) can reach gamma ~ 1
+      in tens of Adam steps instead of the ~20,000 that ``none`` needs at lr 1e-3.
     """
     floor = convexity_floor(beta1, margin)
     if name == "none":
@@ -55,6 +59,8 @@ def apply_activation(
         gamma = jnp.maximum(raw, floor)
     elif name == "tanh":
         gamma = _soft_floor(jnp.tanh(raw), floor)
+    elif name == "exp":
+        gamma = jnp.exp(jnp.clip(raw, -12.0, 12.0))
     else:
         raise ValueError(f"unknown gamma activation {name!r}; choose one of {', '.join(ACTIVATIONS)}")
     return jnp.where(present, gamma, ABSENT_GAMMA)

@@ -36,5 +36,6 @@ def test_clips_and_unknown_name():
     np.testing.assert_allclose(apply_activation("clip0", raw, present, BETA1, MARGIN), [0.0, 0.5])
     np.testing.assert_allclose(apply_activation("clip_neg_beta", raw, present, BETA1, MARGIN), [-BETA1 + MARGIN, 0.5])
     np.testing.assert_allclose(apply_activation("none", jnp.array([3.0]), jnp.ones(1, bool), BETA1, MARGIN), [3.0], rtol=1e-6)
+    np.testing.assert_allclose(apply_activation("exp", jnp.log(jnp.array([2.0, 1e-3])), present, BETA1, MARGIN), [2.0, 1e-3], rtol=1e-6)
     with pytest.raises(ValueError, match="unknown gamma activation"):
         apply_activation("relu", raw, present, BETA1, MARGIN)

@@ -31,7 +31,7 @@ from resp_env.desired import DESIRED_POLICIES, desired_control
 from resp_env.sample import SceneSample
 from training.baselines import KINEMATIC_BASELINES, kinematic_prediction
 from training.metrics import trajectory_metrics
-from training.rollout import RolloutConfig, follow_desired, model_policy, rollout_batch
+from training.rollout import RolloutConfig, follow_desired, model_no_filter_policy, model_policy, rollout_batch
 from training.run_folder import atomic_write_bytes, write_json
 from training.train_desired import is_learned, learned_u_des, load_desired
 
@@ -155,6 +155,12 @@ def evaluate(
         timings[str(run)] = time.perf_counter() - started
         method = "direct_u" if c.direct_u else "responsibility"
         rows += _rows_for(method, "" if c.direct_u else c.activation, c.desired, pred, samples)
+        if not c.direct_u:  # the ablation: same weights, filter removed (u = gamma / (gamma + beta1) u_des)
+            pred_nf, _ = rollout_batch(
+                model_no_filter_policy(model), samples, jax.random.PRNGKey(seed), horizon, n_samples,
+                rollout_config(settings, c.desired), progress=progress,
+            )
+            rows += _rows_for("responsibility_no_filter", c.activation, c.desired, pred_nf, samples)
     if baselines:
         learned = sorted({m for m in models_desired if is_learned(m)})
         for desired in DESIRED_POLICIES + tuple(learned):
@@ -185,6 +191,8 @@ def write_results(rows: list[dict], out: Path) -> None:
 def _label(row: dict) -> str:
     if row["method"] == "responsibility":
         return f"responsibility, {row['activation']} (u_des: {row['desired']})"
+    if row["method"] == "responsibility_no_filter":
+        return f"responsibility without filter, {row['activation']} (u_des: {row['desired']})"
     if row["method"] == "direct_u":
         return "Direct u prediction"
     if row["method"] == "u_des":

@@ -26,6 +26,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from agents.transformer_cvae import TransformerCVAE
+from resp_env.activations import apply_activation
 from resp_env.dynamics import DEFAULT_DT, step as dynamics_step
 from resp_env.features import HEADING_MIN_SPEED, observe_scene, rotate
 from resp_env.sample import SceneSample
@@ -58,6 +59,25 @@ def model_policy(model: TransformerCVAE) -> Policy:
     def policy(sample: SceneSample, key: jax.Array):
         u, gamma = model.sample_controls(sample, key, 1)
         return u[0], gamma[0]
+
+    return policy
+
+
+def model_no_filter_policy(model: TransformerCVAE) -> Policy:
+    """The ``responsibility_no_filter`` ablation: the model's gamma (one prior sample per step, as in
+    ``model_policy``) with the filter removed, ``u = gamma / (gamma + beta1) * u_des`` (the filter's
+    unconstrained optimum; gamma floored at the filter's convexity floor)."""
+    params = model.config.filter_params()
+
+    def policy(sample: SceneSample, key: jax.Array):
+        ctx = model.encode_context(sample)
+        mean, log_var = model.prior(ctx)
+        z = mean + jnp.exp(0.5 * log_var) * jax.random.normal(key, mean.shape, mean.dtype)
+        raw = model.raw_output(ctx, sample, z)
+        gamma = apply_activation(model.config.activation, raw[:, 0], sample.present, params.beta1, params.gamma_margin)
+        gamma = jnp.maximum(gamma, params.gamma_floor)
+        u = gamma[:, None] / (gamma[:, None] + params.beta1) * sample.u_des
+        return jnp.where(sample.present[:, None], u, 0.0), gamma
 
     return policy
 

@@ -24,9 +24,10 @@ def register(cli) -> None:
     p = cli.command("train", "desired", "Train the ego-only desired policy (free motion, no neighbours) on a cache.")
     p.add_argument("--data", required=True, help="scene cache (.npz from `resp data interaction`)")
     p.add_argument("--out", required=True, help="run folder to write")
-    p.add_argument("--max-steps", type=int, default=None, help="optimisation steps (default: the config's 1500)")
+    p.add_argument("--max-steps", type=int, default=None, help="optimisation steps (default: the config's 800)")
     p.add_argument("--max-scenes", type=int, default=0, help="train on a random subset of this many scenes (0: all)")
     p.add_argument("--rollout-horizon", type=int, default=None, help="free-motion rollout steps of the loss (30)")
+    p.add_argument("--batch-size", type=int, default=None, help="scenes per step (default: the config's)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_train)
 
@@ -42,6 +43,8 @@ def _train(args: argparse.Namespace) -> int:
     overrides = {"seed": args.seed}
     if args.max_steps is not None:
         overrides["max_steps"] = args.max_steps
+    if args.batch_size is not None:
+        overrides["batch_size"] = args.batch_size
     if args.rollout_horizon is not None:
         overrides["rollout_horizon"] = args.rollout_horizon
     config = DesiredModelConfig(**overrides)

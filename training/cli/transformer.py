@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from resp_env.activations import ACTIVATIONS
+from resp_env.cbf import CBF_KINDS
 from resp_env.desired import DESIRED_POLICIES
 from training.cli.desired import desired_choice
 
@@ -31,6 +32,9 @@ def register(cli) -> None:
     p.add_argument("--rollout-horizon", type=int, default=10, help="steps of the training rollout (with the weight)")
     p.add_argument("--init-from", default=None,
                    help="start from this run's parameters (same architecture, activation, desired and filter)")
+    p.add_argument("--cbf-kind", default=None, choices=CBF_KINDS, help="constraint family (resp_env.cbf)")
+    p.add_argument("--cbf-gain", type=float, default=None,
+                   help="a1 = a2 of the distance HOCBF, alpha of the cone kinds")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run folder to write")
     p.set_defaults(func=_train)
@@ -43,6 +47,8 @@ def register(cli) -> None:
     p.add_argument("--max-scenes", type=int, default=0, help="evaluate a random subset of test scenes (0: all)")
     p.add_argument("--no-baselines", action="store_true", help="skip the u_des and kinematic baselines")
     p.add_argument("--plot", action="store_true", help="also draw the gamma-density figure for one test scene")
+    p.add_argument("--yield", dest="yield_test", action="store_true",
+                   help="the yield test: does gamma rank the agent that gave way as more responsible (yield.json)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=_eval)
@@ -68,6 +74,11 @@ def _train(args: argparse.Namespace) -> int:
         overrides["learning_rate"] = args.learning_rate
     if args.free_nats is not None:
         overrides["kl_free_nats"] = args.free_nats
+    if args.cbf_kind is not None:
+        overrides["cbf_kind"] = args.cbf_kind
+    if args.cbf_gain is not None:
+        kind = args.cbf_kind or "distance"
+        overrides.update({"cbf_a1": args.cbf_gain, "cbf_a2": args.cbf_gain} if kind == "distance" else {"cbf_alpha": args.cbf_gain})
     config = TransformerCVAEConfig.quick(**overrides) if args.quick else TransformerCVAEConfig(**overrides)
     if args.rollout_loss_weight < 0 or args.rollout_horizon < 1:
         raise ValueError("--rollout-loss-weight must be >= 0 and --rollout-horizon >= 1")
@@ -87,11 +98,16 @@ def _train(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     from training.eval_transformer import evaluate, find_runs, markdown_table
 
-    if not args.table:
-        raise ValueError("nothing to do: pass --table to write results.csv / results.md")
+    if not args.table and not args.yield_test:
+        raise ValueError("nothing to do: pass --table (results.csv / results.md) and/or --yield (yield.json)")
     runs = find_runs(args.run)
-    rows = evaluate(runs, args.data, args.out, args.samples, args.max_scenes, args.seed, not args.no_baselines)
-    print(markdown_table(rows))
+    if args.table:
+        rows = evaluate(runs, args.data, args.out, args.samples, args.max_scenes, args.seed, not args.no_baselines)
+        print(markdown_table(rows))
+    if args.yield_test:
+        from training.yield_eval import evaluate_yield
+
+        print(json.dumps(evaluate_yield(runs, args.data, args.out, args.samples, args.max_scenes, args.seed), indent=1))
     if args.plot:
         from training.plots_transformer import plot_first_run
 
