@@ -42,7 +42,7 @@ def apply_activation(
     - ``clip0``: ``max(raw, 0)``.
     - ``clip_neg_beta``: ``max(raw, -beta1 + margin)``.
     - ``tanh``: ``tanh(raw)`` in (-1, 1), softly floored.
-    - ``exp``: ``exp(raw)`` (raw = log gamma, clipped to [-12, 12]), always above the floor. The unconstrained
+    - ``exp``: ``exp(12 tanh(raw / 12))`` (raw ~ log gamma, softly bounded in (-12, 12)), above the floor. The unconstrained
       multiplier ``gamma / (gamma + beta1)`` is then ``sigmoid(raw - log beta1)``: equal steps in raw move it
       equally on the logit scale, so an optimiser that starts near ``u = u_des`` (gamma ~ 20) can reach gamma ~ 1
       in tens of Adam steps instead of the ~20,000 that ``none`` needs at lr 1e-3.
@@ -60,7 +60,9 @@ def apply_activation(
     elif name == "tanh":
         gamma = _soft_floor(jnp.tanh(raw), floor)
     elif name == "exp":
-        gamma = jnp.exp(jnp.clip(raw, -12.0, 12.0))
+        # A soft bound |log gamma| < 12: a hard clip has zero gradient, and a model that wants u = u_des
+        # pushes log gamma into it and stays there (all gammas equal: no allocation left to learn).
+        gamma = jnp.exp(12.0 * jnp.tanh(raw / 12.0))
     else:
         raise ValueError(f"unknown gamma activation {name!r}; choose one of {', '.join(ACTIVATIONS)}")
     return jnp.where(present, gamma, ABSENT_GAMMA)

@@ -36,6 +36,27 @@ TRAINING_ONLY_FIELDS = frozenset({
 })
 
 
+# The recommended configuration: what ``resp train transformer --data CACHE --out RUN`` trains (on top of
+# ``TransformerCVAEConfig.quick()``), with the learned ego-only desired policy trained first into RUN/desired
+# (``train_default_desired``). See docs/results.md for its measured tables and wall time.
+RECOMMENDED: dict = {
+    "activation": "exp", "output_bias": 3.0, "learning_rate": 3e-3, "max_steps": 300,
+    "cbf_kind": "collision_cone_horizon", "cbf_alpha": 1.0, "cbf_horizon_s": 3.0,
+}
+
+
+def train_default_desired(cache: str | Path, run_dir: Path, seed: int = 0) -> str:
+    """Train the default ego-only desired model on ``cache``'s train split into ``run_dir``; ``"learned:RUN"``."""
+    from agents.desired_model import DesiredModelConfig
+    from training.eval_transformer import load_split
+    from training.train_desired import train_desired
+
+    samples, settings = load_split(cache, "train", None, 0, seed)
+    train_desired(DesiredModelConfig(seed=seed), samples, run_dir,
+                  run_info={"data": str(Path(cache).resolve()), "data_settings": settings})
+    return f"learned:{Path(run_dir).resolve()}"
+
+
 @dataclasses.dataclass(frozen=True)
 class RolloutLoss:
     """The optional multi-step training term: ``weight`` (per metre of average displacement) times the ADE of a

@@ -14,8 +14,7 @@ agents (ego = the yielder if the passer is among its nearest slots, else the oth
   (lower gamma): ``P(gamma_yielder < gamma_passer)``, ties 1/2; ``auc_posterior``: the same at the posterior
   mean (which sees the recorded control at that time);
 - ``auc_cv_arrival``: the kinematic heuristic "the later constant-velocity arrival yields" on the same pairs
-  (arrival time = distance to the conflict point along the current velocity / speed; never for an agent moving
-  away or slower than 0.1 m/s);
+  (arrival time = distance to the conflict point / current speed; never for an agent slower than 0.1 m/s);
 - ``ci_low, ci_high``: bootstrap 95% interval of ``auc_prior`` (resampled pairs);
 - genuine conflicts: pairs whose constant-velocity arrival times are within ``genuine_window`` (1 s):
   ``n_genuine``, ``auc_prior_genuine``, ``auc_cv_arrival_genuine``.
@@ -57,15 +56,15 @@ class Conflict:
     point: np.ndarray  # (2,) conflict point (midpoint of the two path points)
 
 
-def _test_rows(scene_set) -> np.ndarray:
-    """Rows of the table that are egos of test scenes (the test-split part of every track)."""
-    return np.unique(scene_set.scene_rows[scene_set.indices("test"), 0])
+def _split_rows(scene_set, split: str | None) -> np.ndarray:
+    """Rows of the table that are egos of ``split``'s scenes (that split's part of every track)."""
+    return np.unique(scene_set.scene_rows[scene_set.indices(split), 0])
 
 
-def find_conflicts(scene_set, config: YieldConfig = YieldConfig()) -> list[Conflict]:
-    """Crossing pairs of test-split tracks (module docstring)."""
+def find_conflicts(scene_set, config: YieldConfig = YieldConfig(), split: str | None = "test") -> list[Conflict]:
+    """Crossing pairs of the tracks' ``split`` part (module docstring; ``None``: whole tracks)."""
     table = scene_set.table
-    rows = _test_rows(scene_set)
+    rows = _split_rows(scene_set, split)
     recording = recording_of_file(table.files)[table.row_source]
     by_track: dict[int, np.ndarray] = {}
     for track in np.unique(table.track[rows]):
@@ -104,13 +103,13 @@ def find_conflicts(scene_set, config: YieldConfig = YieldConfig()) -> list[Confl
 
 
 def cv_arrival(state: np.ndarray, point: np.ndarray) -> float:
-    """Constant-velocity arrival time (s) at ``point`` of ``state [x, y, vx, vy]``; inf if moving away or slow."""
-    v = state[2:]
-    speed_sq = float(v @ v)
-    along = float((point - state[:2]) @ v)
-    if speed_sq < 0.01 or along <= 0:
+    """Constant-speed arrival time (s) at ``point`` of ``state [x, y, vx, vy]``: distance / speed (the path to a
+    conflict point bends for turning agents, so the distance is not projected on the velocity); inf below
+    0.1 m/s."""
+    speed = float(np.hypot(state[2], state[3]))
+    if speed < 0.1:
         return float("inf")
-    return along / speed_sq
+    return float(np.hypot(*(point - state[:2]))) / speed
 
 
 def _pair_scenes(scene_set, conflicts: list[Conflict], lead_frames: int):

@@ -15,11 +15,16 @@ from training.cli.desired import desired_choice
 def register(cli) -> None:
     p = cli.command("train", "transformer", "Train the transformer responsibility CVAE on a scene cache.")
     p.add_argument("--data", required=True, help="scene cache (.npz from `resp data interaction`)")
-    p.add_argument("--activation", default="tanh", choices=ACTIVATIONS, help="gamma output activation")
+    p.add_argument("--paper", action="store_true",
+                   help="the paper's configuration (4 layers, tanh, the cache's desired policy) instead of the "
+                        "recommended one (training.train_transformer.RECOMMENDED)")
+    p.add_argument("--activation", default=None, choices=ACTIVATIONS,
+                   help="gamma output activation (default: exp; tanh with --paper / --quick)")
     p.add_argument("--desired", default=None, type=desired_choice,
                    help=f"desired policy: {', '.join(DESIRED_POLICIES)} or learned:RUN (default: the cache's)")
     p.add_argument("--direct-u", action="store_true", help="baseline: predict u directly (no filter)")
-    p.add_argument("--quick", action="store_true", help="small CPU configuration (minutes)")
+    p.add_argument("--quick", action="store_true",
+                   help="the small CPU configuration of Table I (minutes; tanh and the cache's desired by default)")
     p.add_argument("--epochs", type=int, default=None, help="override the configuration's epochs")
     p.add_argument("--max-steps", type=int, default=None, help="cap on optimisation steps (0: none)")
     p.add_argument("--max-scenes", type=int, default=0, help="train on a random subset of this many scenes (0: all)")
@@ -58,12 +63,17 @@ def _train(args: argparse.Namespace) -> int:
     from agents.transformer_cvae import TransformerCVAEConfig
     from training.eval_transformer import load_split, rollout_config
     from training.train import describe
-    from training.train_transformer import RolloutLoss, train_transformer
+    from training.train_transformer import RECOMMENDED, RolloutLoss, train_default_desired, train_transformer
     from training.data.cache import read_metadata
 
     metadata = read_metadata(args.data)
+    recommended = not (args.paper or args.quick)
     desired = args.desired or metadata.get("config", {}).get("desired_policy", "linear_feedback")
-    overrides = dict(activation=args.activation, desired=desired, direct_u=args.direct_u, seed=args.seed)
+    overrides = dict(RECOMMENDED) if recommended else {}
+    if recommended and args.desired is None:  # the recommended desired policy: learned, trained first
+        desired = train_default_desired(args.data, Path(args.out) / "desired", args.seed)
+    overrides.update(activation=args.activation or overrides.get("activation", "tanh"), desired=desired,
+                     direct_u=args.direct_u, seed=args.seed)
     if args.epochs is not None:
         overrides["epochs"] = args.epochs
     if args.max_steps is not None:
@@ -79,7 +89,7 @@ def _train(args: argparse.Namespace) -> int:
     if args.cbf_gain is not None:
         kind = args.cbf_kind or "distance"
         overrides.update({"cbf_a1": args.cbf_gain, "cbf_a2": args.cbf_gain} if kind == "distance" else {"cbf_alpha": args.cbf_gain})
-    config = TransformerCVAEConfig.quick(**overrides) if args.quick else TransformerCVAEConfig(**overrides)
+    config = TransformerCVAEConfig(**overrides) if args.paper else TransformerCVAEConfig.quick(**overrides)
     if args.rollout_loss_weight < 0 or args.rollout_horizon < 1:
         raise ValueError("--rollout-loss-weight must be >= 0 and --rollout-horizon >= 1")
     samples, settings = load_split(args.data, "train", desired, args.max_scenes, args.seed)
