@@ -24,7 +24,8 @@ from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from agents.checkpoint import register_model_kind
 from agents.config import DictConfig
-from resp_env.dynamics import DEFAULT_DT, step as dynamics_step
+from resp_env.dynamics import DEFAULT_DT
+from resp_env.dynamics import step as dynamics_step
 from resp_env.features import HEADING_MIN_SPEED, recent_acceleration, rotate, wrap_angle
 
 STEP_FEATURES = 7

@@ -3,8 +3,8 @@ gamma spread decomposition."""
 
 import numpy as np
 
-from training.data.interaction import read_scenario
 from training.data.export import export_rollout
+from training.data.interaction import read_scenario
 from training.data.scenes import SceneConfig, build_scene_set
 from training.data.split import SplitConfig
 from training.yield_eval import auc, cv_arrival, find_conflicts, gamma_spread

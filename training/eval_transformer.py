@@ -31,7 +31,13 @@ from resp_env.desired import DESIRED_POLICIES, desired_control
 from resp_env.sample import SceneSample
 from training.baselines import KINEMATIC_BASELINES, kinematic_prediction
 from training.metrics import trajectory_metrics
-from training.rollout import RolloutConfig, follow_desired, model_no_filter_policy, model_policy, rollout_batch
+from training.rollout import (
+    RolloutConfig,
+    follow_desired,
+    model_no_filter_policy,
+    model_policy,
+    rollout_batch,
+)
 from training.run_folder import atomic_write_bytes, write_json
 from training.train_desired import is_learned, learned_u_des, load_desired
 

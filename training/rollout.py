@@ -27,7 +27,8 @@ from tqdm.auto import tqdm
 
 from agents.transformer_cvae import TransformerCVAE
 from resp_env.activations import apply_activation
-from resp_env.dynamics import DEFAULT_DT, step as dynamics_step
+from resp_env.dynamics import DEFAULT_DT
+from resp_env.dynamics import step as dynamics_step
 from resp_env.features import HEADING_MIN_SPEED, observe_scene, rotate
 from resp_env.sample import SceneSample
 from training.train_desired import is_learned, load_desired

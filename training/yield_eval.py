@@ -186,8 +186,9 @@ def yield_test(model, scene_set, samples_fn, config: YieldConfig = YieldConfig()
         for _ in range(config.bootstrap if len(prior) else 0):
             idx = rng.integers(0, len(prior), len(prior))
             boot.append(auc(prior[idx, 0], prior[idx, 1]))
-        finite = np.isfinite(arrival)
-        gap = np.where(finite.all(1), np.abs(arrival[:, 0] - arrival[:, 1]), np.inf)
+        finite = np.isfinite(arrival).all(1)
+        gap = np.full(len(arrival), np.inf)
+        gap[finite] = np.abs(arrival[finite, 0] - arrival[finite, 1])
         genuine = gap <= config.genuine_window
         result[f"{lead:g}"] = {
             "n_pairs": int(len(prior)),
@@ -200,6 +201,9 @@ def yield_test(model, scene_set, samples_fn, config: YieldConfig = YieldConfig()
             "auc_prior_genuine": auc(prior[genuine, 0], prior[genuine, 1]),
             "auc_cv_arrival_genuine": auc(-arrival[genuine, 0], -arrival[genuine, 1]),
         }
+        # JSON has no NaN: an AUC over no pair is null.
+        result[f"{lead:g}"] = {k: (None if isinstance(v, float) and not np.isfinite(v) else v)
+                               for k, v in result[f"{lead:g}"].items()}
     return result
 
 
@@ -250,7 +254,7 @@ def evaluate_yield(runs, cache, out, n_samples: int = 8, max_scenes: int = 0, se
 
         report = yield_test(model, scene_set, samples_fn, config)
         test, _ = load_split(cache, "test", desired, max_scenes or 200, seed)
-        draw = jax.jit(jax.vmap(lambda s, k: model.sample_controls(s, k, n_samples)[1]))
+        draw = jax.jit(jax.vmap(lambda s, k, model=model: model.sample_controls(s, k, n_samples)[1]))
         keys = jax.random.split(jax.random.PRNGKey(seed), test.present.shape[0])
         gamma = np.concatenate([np.asarray(draw(jax.tree_util.tree_map(lambda x, i=i: jnp.asarray(x[i:i + 256]), test),
                                                 keys[i:i + 256])) for i in range(0, test.present.shape[0], 256)])

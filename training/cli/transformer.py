@@ -61,10 +61,15 @@ def register(cli) -> None:
 
 def _train(args: argparse.Namespace) -> int:
     from agents.transformer_cvae import TransformerCVAEConfig
+    from training.data.cache import read_metadata
     from training.eval_transformer import load_split, rollout_config
     from training.train import describe
-    from training.train_transformer import RECOMMENDED, RolloutLoss, train_default_desired, train_transformer
-    from training.data.cache import read_metadata
+    from training.train_transformer import (
+        RECOMMENDED,
+        RolloutLoss,
+        train_default_desired,
+        train_transformer,
+    )
 
     metadata = read_metadata(args.data)
     recommended = not (args.paper or args.quick)
