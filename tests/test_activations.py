@@ -36,6 +36,11 @@ def test_clips_and_unknown_name():
     np.testing.assert_allclose(apply_activation("clip0", raw, present, BETA1, MARGIN), [0.0, 0.5])
     np.testing.assert_allclose(apply_activation("clip_neg_beta", raw, present, BETA1, MARGIN), [-BETA1 + MARGIN, 0.5])
     np.testing.assert_allclose(apply_activation("none", jnp.array([3.0]), jnp.ones(1, bool), BETA1, MARGIN), [3.0], rtol=1e-6)
-    np.testing.assert_allclose(apply_activation("exp", jnp.log(jnp.array([2.0, 1e-3])), present, BETA1, MARGIN), [2.0, 1e-3], rtol=1e-6)
+    # exp: log gamma ~ raw near 0, softly bounded below 12 in magnitude (gradient never zero)
+    raw_log = jnp.array([np.log(2.0), 40.0])
+    np.testing.assert_allclose(apply_activation("exp", raw_log, present, BETA1, MARGIN),
+                               np.exp(12 * np.tanh(np.asarray(raw_log) / 12)), rtol=1e-5)
+    np.testing.assert_allclose(float(apply_activation("exp", raw_log, present, BETA1, MARGIN)[0]), 2.0, rtol=2e-3)
+    assert float(jax.grad(lambda r: apply_activation("exp", r, jnp.ones(1, bool), BETA1, MARGIN)[0])(jnp.array([40.0]))) > 0
     with pytest.raises(ValueError, match="unknown gamma activation"):
         apply_activation("relu", raw, present, BETA1, MARGIN)
