@@ -41,6 +41,6 @@ def test_clips_and_unknown_name():
     np.testing.assert_allclose(apply_activation("exp", raw_log, present, BETA1, MARGIN),
                                np.exp(12 * np.tanh(np.asarray(raw_log) / 12)), rtol=1e-5)
     np.testing.assert_allclose(float(apply_activation("exp", raw_log, present, BETA1, MARGIN)[0]), 2.0, rtol=2e-3)
-    assert float(jax.grad(lambda r: apply_activation("exp", r, jnp.ones(1, bool), BETA1, MARGIN)[0])(jnp.array([40.0]))) > 0
+    assert float(jax.grad(lambda r: apply_activation("exp", r, jnp.ones(1, bool), BETA1, MARGIN)[0])(jnp.array([40.0]))[0]) > 0
     with pytest.raises(ValueError, match="unknown gamma activation"):
         apply_activation("relu", raw, present, BETA1, MARGIN)
