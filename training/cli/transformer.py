@@ -47,7 +47,8 @@ def register(cli) -> None:
     p = cli.command("eval", "transformer", "Roll out transformer runs and the baselines on the test split (Table I).")
     p.add_argument("--run", required=True, help="a run folder, or a folder of run folders")
     p.add_argument("--data", required=True, help="scene cache (.npz)")
-    p.add_argument("--table", action="store_true", help="write results.csv and results.md (Table I)")
+    p.add_argument("--table", action="store_true",
+                   help="write results.csv and results.md (Table I); with neither --table nor --yield: both")
     p.add_argument("--samples", type=int, default=8, help="z samples K per scene")
     p.add_argument("--max-scenes", type=int, default=0, help="evaluate a random subset of test scenes (0: all)")
     p.add_argument("--no-baselines", action="store_true", help="skip the u_des and kinematic baselines")
@@ -113,8 +114,8 @@ def _train(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     from training.eval_transformer import evaluate, find_runs, markdown_table
 
-    if not args.table and not args.yield_test:
-        raise ValueError("nothing to do: pass --table (results.csv / results.md) and/or --yield (yield.json)")
+    if not args.table and not args.yield_test:  # neither asked for: both (the table and the yield test)
+        args.table = args.yield_test = True
     runs = find_runs(args.run)
     if args.table:
         rows = evaluate(runs, args.data, args.out, args.samples, args.max_scenes, args.seed, not args.no_baselines)
