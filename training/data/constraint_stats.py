@@ -26,7 +26,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from resp_env.cbf import CBFParams, pair_condition, pair_indices, pair_rows
-from resp_env.filter import FilterParams, _result, build_qp, solve
+from resp_env.filter import FilterParams, build_qp, solve
 from resp_env.geometry import disc_offsets, disc_radius
 
 DEFAULT_FAMILIES = (
@@ -96,10 +96,11 @@ def scene_arrays(scene_set, indices: np.ndarray, config: ActivityConfig) -> dict
 
 def _filter_one(u, states, present, radii, offsets, params: FilterParams, gamma: float):
     """Filter one scene with every gamma equal to ``gamma``, u_des = ``u`` and the (multi-disc) rows."""
-    qp, clamped = build_qp(u, states, jnp.full(present.shape, gamma, u.dtype), present, radii, params)
+    qp, _ = build_qp(u, states, jnp.full(present.shape, gamma, u.dtype), present, radii, params)
     qp = eqx.tree_at(lambda q: q.rows, qp, pair_rows(states, radii, present, params.cbf, offsets))
-    x, duals, iters = solve(qp, params)
-    return _result(qp, clamped, x, duals, iters, present, params).u
+    x = solve(qp, params)[0]
+    n_agents = present.shape[0]
+    return jnp.where(present[:, None], x[: 2 * n_agents].reshape(n_agents, 2), 0.0)
 
 
 def measure(scene_set, split: str = "test", config: ActivityConfig = ActivityConfig(),
