@@ -24,7 +24,8 @@ from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from agents.checkpoint import register_model_kind
 from agents.config import DictConfig
-from resp_env.dynamics import DEFAULT_DT, step as dynamics_step
+from resp_env.dynamics import DEFAULT_DT
+from resp_env.dynamics import step as dynamics_step
 from resp_env.features import HEADING_MIN_SPEED, recent_acceleration, rotate, wrap_angle
 
 STEP_FEATURES = 7
@@ -44,9 +45,9 @@ class DesiredModelConfig(DictConfig):
     position_scale: float = 10.0
     velocity_scale: float = 10.0
     rollout_horizon: int = 30
-    batch_size: int = 256
+    batch_size: int = 64
     learning_rate: float = 1e-3
-    max_steps: int = 1500
+    max_steps: int = 800
     seed: int = 0
     recent_window: int = 3
 
