@@ -250,6 +250,15 @@ def pair_values(qp: FilterQP, u: Float[Array, "N 2"]) -> Float[Array, "P"]:
     return jnp.sum(qp.rows.normal * (u[ii] - u[jj]), -1) + qp.rows.h
 
 
+def _incidence(n_agents: int) -> np.ndarray:
+    """``(P, N)``: +1 at each pair's first agent, -1 at its second."""
+    ii, jj = pair_indices(n_agents)
+    out = np.zeros((len(ii), n_agents), np.float32)
+    out[np.arange(len(ii)), ii] = 1.0
+    out[np.arange(len(ii)), jj] = -1.0
+    return out
+
+
 def safe_fallback_control(qp: FilterQP, u_des: Float[Array, "N 2"], present: Bool[Array, "N"]) -> Float[Array, "N 2"]:
     """The fallback for a scene whose solve failed (module docstring), always finite for finite boxes.
 
@@ -269,8 +278,8 @@ def safe_fallback_control(qp: FilterQP, u_des: Float[Array, "N 2"], present: Boo
     values = pair_values(qp, u_clip)
     violation = jnp.where(rows.present & jnp.isfinite(values), jnp.maximum(-values, 0.0), 0.0)
     push = jnp.where(jnp.isfinite(rows.normal), rows.normal, 0.0) * violation[:, None]
-    ii, jj = pair_indices(n_agents)
-    direction = jnp.zeros((n_agents, 2), u_des.dtype).at[ii].add(push).at[jj].add(-push)
+    # Incidence matmul, not a scatter: this runs for every scene (selected by where), and XLA's scatter is slow.
+    direction = jnp.einsum("pn,pc->nc", _incidence(n_agents).astype(u_des.dtype), push)
     coast = jnp.clip(jnp.zeros_like(u_clip), lower, upper)
     brake = jnp.where(direction > 0, upper, jnp.where(direction < 0, lower, coast))
     brake = jnp.where(present[:, None], brake, 0.0)

@@ -72,7 +72,7 @@ TOL_FLOAT64 = 1e-8
 RESOLVE_FACTOR = 4
 RESOLVE_CHUNK = 16
 POLISH_REFINEMENTS = 6
-RESOLVE_REFINEMENTS = 2
+RESOLVE_REFINEMENTS = 0
 
 
 def default_iterations(dtype) -> int:
@@ -415,30 +415,41 @@ def _x64_enabled() -> bool:
     return jax.dtypes.canonicalize_dtype(jnp.float64) == jnp.float64
 
 
-def _resolve_chunk(sub: _Problem, start, residual_start, n_iterations: int):
-    """Best of the first-pass point, a longer cold solve and the polish of both, in float64: ``(x, s, z,
-    residual)`` in the input dtype."""
+def _resolve_chunk(sub: _Problem, start, residual_start, valid, n_iterations: int, tol: float):
+    """Best of the first-pass point, its active-set polish and (only if the polish left a scene failing) a longer
+    cold solve and its polish, in float64: ``(x, s, z, residual)`` in the input dtype."""
     dtype = sub.hd.dtype
     with jax.enable_x64(True):
         # float64 even when JAX runs in float32 (the switch only affects the types traced here; every value is
         # cast back before it leaves): float32's round-off floor, not the iteration count, is what fails there.
         wide = _Problem(*(a.astype(jnp.float64) for a in sub))
         start = tuple(a.astype(jnp.float64) for a in start)
-        fresh = _iterate(wide, RESOLVE_FACTOR * max(n_iterations, ITERATIONS_FLOAT64), RESOLVE_REFINEMENTS)
+
+        def judged(cand):  # in the problem's own dtype: that is the point the caller receives
+            return scaled_residual(sub, cand[0].astype(dtype), cand[2].astype(dtype)).astype(jnp.float64)
+
+        polished = _polish(wide, *start)
+
+        def cold():
+            fresh = _iterate(wide, RESOLVE_FACTOR * max(n_iterations, ITERATIONS_FLOAT64), RESOLVE_REFINEMENTS)
+            return fresh, _polish(wide, *fresh)
+
+        still = jnp.any(valid & (judged(polished) > tol))
+        extra = jax.lax.cond(still, cold, lambda: (start, start))
         x2, s2, z2 = start
         best = residual_start.astype(jnp.float64)
-        for cand in (fresh, _polish(wide, *start), _polish(wide, *fresh)):
-            # Judged in the problem's own dtype: that is the point the caller receives.
-            res_c = scaled_residual(sub, cand[0].astype(dtype), cand[2].astype(dtype)).astype(jnp.float64)
+        for cand in (polished, *extra):
+            res_c = judged(cand)
             take = res_c < best
             x2, s2, z2 = (jnp.where(take, new, old) for new, old in zip(cand, (x2, s2, z2)))
             best = jnp.minimum(best, res_c)
         return x2.astype(dtype), s2.astype(dtype), z2.astype(dtype), best.astype(dtype)
 
 
-def _resolve_failures(prob: _Problem, x, s, z, ok, n_iterations):
-    """Re-solve the scenes that failed (``~ok``) in float64: from a cold start with ``RESOLVE_FACTOR`` times
-    the iterations, and an exact active-set polish (``_polish``) of both that point and the first pass's;
+def _resolve_failures(prob: _Problem, x, s, z, ok, n_iterations, tol):
+    """Re-solve the scenes that failed (``~ok``) in float64: an exact active-set polish (``_polish``) of the first
+    pass's point and, where that is not enough, a cold start with ``RESOLVE_FACTOR`` times the iterations and its
+    polish;
     ``RESOLVE_CHUNK`` failing scenes at a time (gathered, so the cost is that of the failures, not of the
     batch). A scene keeps whichever point has the smallest ``scaled_residual``.
     Returns ``(x, s, z, resolved (B,))``."""
@@ -455,7 +466,7 @@ def _resolve_failures(prob: _Problem, x, s, z, ok, n_iterations):
         valid = jnp.arange(chunk) < jnp.sum(todo)
         sub = _Problem(*(a[..., index] for a in prob))
         start = tuple(a[..., index] for a in (x, s, z))
-        x2, s2, z2, best = _resolve_chunk(sub, start, residual0[index], n_iterations)
+        x2, s2, z2, best = _resolve_chunk(sub, start, residual0[index], valid, n_iterations, tol)
         better = valid & (best < residual0[index])
         target = jnp.where(better, index, batch)  # out of range: dropped
         put = lambda old, new: old.at[..., target].set(new, mode="drop")  # noqa: E731
@@ -475,7 +486,7 @@ def _solve_with_fallback(prob: _Problem, n_iterations: int, tol: float):
     x, s, z, resolved = jax.lax.cond(
         jnp.all(ok),
         lambda: (x, s, z, jnp.zeros_like(ok)),
-        lambda: _resolve_failures(prob, x, s, z, ok, n_iterations),
+        lambda: _resolve_failures(prob, x, s, z, ok, n_iterations, tol),
     )
     return x, s, z, resolved.astype(x.dtype)
 
