@@ -3,8 +3,9 @@
 ``save_model(path, model)`` writes ``<path>.eqx`` (``eqx.tree_serialise_leaves``) and ``<path>.json``
 (``{"format", "format_version", "kind", "config", "metadata"}``), both atomically. ``load_model(path)`` rebuilds
 the skeleton from the JSON and reads the leaves. A model class takes part by having ``KIND`` (a string),
-``config.to_dict()`` and a classmethod ``from_config(values: dict, key) -> model``, and by being listed in
-``MODEL_KINDS`` (``"kind": "module:Class"``, imported on load) or added with ``register_model_kind``.
+``config.to_dict()`` and a classmethod ``from_config(values: dict, key) -> model`` (``agents.model``'s
+``ResponsibilityModel``), and by being listed in ``MODEL_KINDS``, the one table of checkpoint kinds
+(``"kind": "module:Class"``, imported on load, so a fresh process can load every kind).
 """
 
 from __future__ import annotations
@@ -20,13 +21,12 @@ import equinox as eqx
 import jax
 
 FORMAT_NAME = "resp-model"
-FORMAT_VERSION = 1
-MODEL_KINDS: dict[str, str] = {"mlp_cvae": "agents.mlp_cvae:MLPCVAE"}
-
-
-def register_model_kind(kind: str, target: str) -> None:
-    """Make ``load_model`` able to rebuild models of ``kind``; ``target`` is ``"package.module:ClassName"``."""
-    MODEL_KINDS[kind] = target
+# Version 2: the filter settings are one nested ``filter`` entry and training settings are not in the config.
+FORMAT_VERSION = 2
+MODEL_KINDS: dict[str, str] = {
+    "mlp_cvae": "agents.mlp_cvae:MLPCVAE",
+    "transformer_cvae": "agents.transformer_cvae:TransformerCVAE",  # also the direct-u baseline (config.direct_u)
+}
 
 
 def checkpoint_paths(path: str | os.PathLike) -> tuple[Path, Path]:
@@ -64,12 +64,14 @@ def read_header(path: str | os.PathLike) -> dict:
         raise FileNotFoundError(f"model checkpoint config {config_path} does not exist")
     try:
         header = json.loads(config_path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{config_path} is not a resp model config: {err}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{config_path} is not a resp model config: {_first_line(err)}") from None
     if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
         raise ValueError(f"{config_path} is not a resp model config")
     if header.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{config_path} has model format version {header.get('format_version')!r}; expected {FORMAT_VERSION}")
+    if not isinstance(header.get("config"), dict):
+        raise ValueError(f"{config_path} has no model config")
     if header.get("kind") not in MODEL_KINDS:
         raise ValueError(f"{config_path}: unknown model kind {header.get('kind')!r}; known: {sorted(MODEL_KINDS)}")
     return header
@@ -81,13 +83,25 @@ def model_class(kind: str) -> type:
 
 
 def load_model(path: str | os.PathLike) -> Any:
-    """Rebuild the model saved at checkpoint stem ``path`` (or either of its files)."""
+    """Rebuild the model saved at checkpoint stem ``path`` (or either of its files). A malformed checkpoint raises
+    ``ValueError`` with one line naming the file and what is wrong."""
     header = read_header(path)
-    leaves_path, _ = checkpoint_paths(path)
+    leaves_path, config_path = checkpoint_paths(path)
     if not leaves_path.exists():
         raise FileNotFoundError(f"model checkpoint leaves {leaves_path} do not exist")
-    skeleton = model_class(header["kind"]).from_config(header["config"], jax.random.PRNGKey(0))
+    try:
+        skeleton = model_class(header["kind"]).from_config(header["config"], jax.random.PRNGKey(0))
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{config_path}: invalid {header['kind']} config: {_first_line(err)}") from None
     try:
         return eqx.tree_deserialise_leaves(leaves_path, skeleton)
     except Exception as err:  # equinox raises assorted errors for truncated or mismatched files
-        raise ValueError(f"{leaves_path} does not match its config {header['config']}: {err}") from None
+        raise ValueError(
+            f"{leaves_path} is truncated or does not match the {header['kind']} model of {config_path.name} "
+            f"({type(err).__name__}: {_first_line(err)})"
+        ) from None
+
+
+def _first_line(err: Exception) -> str:
+    text = str(err).strip().splitlines()
+    return text[0][:200] if text else type(err).__name__

@@ -25,9 +25,10 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from agents.config import DictConfig
+from agents.config import DictConfig, FilterConfig
+from agents.model import Prediction, ResponsibilityModel, gaussian_kl
 from resp_env.activations import ACTIVATIONS, apply_activation
-from resp_env.filter import SOLVERS, FilterParams, FilterResult, responsibility_filter
+from resp_env.filter import FilterResult, responsibility_filter
 from resp_env.sample import SceneSample
 
 LATENTS = ("continuous", "discrete")
@@ -42,8 +43,8 @@ class MLPCVAEConfig(DictConfig):
     Defaults are the paper's: three hidden layers of width 16 with tanh, latent size 2 (2 x 2 categories for the
     discrete latent). ``gamma_activation`` is one of ``resp_env.activations.ACTIVATIONS``. ``sigma`` is the fixed
     likelihood standard deviation (m/s^2), or the initial one when ``sigma_mode == "learned"`` (one per agent slot
-    and axis). The ``*_scale`` fields divide positions, velocities and accelerations before the MLPs. ``beta1``,
-    ``beta2``, ``u_max``, ``solver``: the filter (``FilterParams``), which must match the data's.
+    and axis). The ``*_scale`` fields divide positions, velocities and accelerations before the MLPs. ``filter``:
+    the responsibility filter (``FilterConfig``), which must match the data's.
     """
 
     n_agents: int = 2
@@ -59,17 +60,13 @@ class MLPCVAEConfig(DictConfig):
     position_scale: float = 10.0
     velocity_scale: float = 2.0
     accel_scale: float = 1.0
-    beta1: float = FilterParams().beta1
-    beta2: float = FilterParams().beta2
-    u_max: float = FilterParams().u_max
-    solver: str = FilterParams().solver
+    filter: FilterConfig = dataclasses.field(default_factory=FilterConfig)
 
     def __post_init__(self) -> None:
         choices = {
             "latent": LATENTS,
             "gamma_activation": ACTIVATIONS,
             "sigma_mode": SIGMA_MODES,
-            "solver": SOLVERS,
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -80,13 +77,10 @@ class MLPCVAEConfig(DictConfig):
                 raise ValueError(f"{name} must be a positive integer; got {value!r}")
         if self.latent == "discrete" and (not isinstance(self.n_categories, int) or self.n_categories < 2):
             raise ValueError(f"n_categories must be an integer >= 2 for a discrete latent; got {self.n_categories!r}")
-        for name in ("sigma", "gumbel_temperature", "position_scale", "velocity_scale", "accel_scale", "beta1", "u_max"):
+        for name in ("sigma", "gumbel_temperature", "position_scale", "velocity_scale", "accel_scale"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and value > 0):
                 raise ValueError(f"{name} must be a positive number; got {value!r}")
-
-    def filter_params(self) -> FilterParams:
-        return FilterParams(beta1=self.beta1, beta2=self.beta2, u_max=self.u_max, solver=self.solver)
 
     @property
     def latent_dim(self) -> int:
@@ -99,10 +93,12 @@ class MLPCVAEConfig(DictConfig):
         return self.n_categories**self.latent_size
 
 
-class MLPCVAE(eqx.Module):
+class MLPCVAE(ResponsibilityModel):
     """Responsibility CVAE with MLP encoders and decoder; see the module docstring."""
 
     KIND: ClassVar[str] = "mlp_cvae"
+    # The MLP sees only the current state; two steps give ``observe_scene`` a velocity history in closed loop.
+    HISTORY_STEPS: ClassVar[int] = 2
 
     posterior: eqx.nn.MLP
     prior: eqx.nn.MLP
@@ -130,6 +126,14 @@ class MLPCVAE(eqx.Module):
     def from_config(cls, values: dict[str, Any], key: jax.Array) -> "MLPCVAE":
         """Checkpoint protocol (``agents.checkpoint``): a fresh model from ``config.to_dict()`` output."""
         return cls(MLPCVAEConfig.from_dict(values), key)
+
+    @property
+    def history_steps(self) -> int:
+        return self.HISTORY_STEPS
+
+    @property
+    def fixed_slots(self) -> int:
+        return self.config.n_agents
 
     # -- scene encoding ---------------------------------------------------------------------------------------
     def scene_features(self, sample: SceneSample) -> Float[Array, "F"]:
@@ -187,9 +191,7 @@ class MLPCVAE(eqx.Module):
     def kl(self, posterior_params: Array, prior_params: Array) -> Float[Array, ""]:
         """KL(q(z | s, u) || p(z | s)) in nats (closed form for both latents)."""
         if self.config.latent == "continuous":
-            mq, lq = self._gaussian(posterior_params)
-            mp, lp = self._gaussian(prior_params)
-            return 0.5 * jnp.sum(lp - lq + (jnp.exp(lq) + (mq - mp) ** 2) / jnp.exp(lp) - 1.0)
+            return gaussian_kl(*self._gaussian(posterior_params), *self._gaussian(prior_params))
         log_q, log_p = self._logits(posterior_params), self._logits(prior_params)
         return jnp.sum(jnp.exp(log_q) * (log_q - log_p))
 
@@ -204,12 +206,12 @@ class MLPCVAE(eqx.Module):
         else:
             mean, log_std = jnp.split(out, 2)
             raw = mean + jnp.exp(jnp.clip(log_std, -9.0, 2.0)) * jax.random.normal(key, mean.shape, mean.dtype)
-        return apply_activation(c.gamma_activation, raw, sample.present, c.beta1, c.filter_params().gamma_margin)
+        return apply_activation(c.gamma_activation, raw, sample.present, c.filter.beta1, c.filter.gamma_margin)
 
     def filter_controls(self, gamma: Float[Array, "N"], sample: SceneSample) -> FilterResult:
         """Problem 2 on this scene with the given gamma: ``u_hat = proj(u_des; s, gamma)``."""
         return responsibility_filter(
-            sample.u_des, sample.states, gamma, sample.present, sample.radii, self.config.filter_params()
+            sample.u_des, sample.states, gamma, sample.present, sample.radii, self.filter_params
         )
 
     def sigma(self) -> Float[Array, "N 2"]:
@@ -220,22 +222,30 @@ class MLPCVAE(eqx.Module):
         return jnp.exp(log_sigma)
 
     # -- the two paths ---------------------------------------------------------------------------------------------
-    def reconstruct(self, key: jax.Array, sample: SceneSample) -> tuple[Array, Array, Array]:
-        """Training path: z ~ q(z | s, u) -> gamma -> u_hat. Returns ``(u_hat (N, 2), gamma (N,), kl ())``."""
+    def reconstruct(self, key: jax.Array, sample: SceneSample, free_nats: float = 0.0) -> tuple[Array, Array, Array]:
+        """Training path: z ~ q(z | s, u) -> gamma -> u_hat. Returns ``(u_hat (N, 2), gamma (N,), kl ())``; the KL
+        (of the whole latent) is floored at ``free_nats``."""
         k_z, k_gamma = jax.random.split(key)
         q_params = self.posterior_params(sample)
         z = self.sample_latent(q_params, k_z, relaxed=True)
         gamma = self.decode_gamma(z, sample, k_gamma)
         u_hat = self.filter_controls(gamma, sample).u
-        return u_hat, gamma, self.kl(q_params, self.prior_params(sample))
+        return u_hat, gamma, jnp.maximum(self.kl(q_params, self.prior_params(sample)), free_nats)
 
-    def sample_gamma(self, key: jax.Array, sample: SceneSample) -> Float[Array, "N"]:
-        """One draw from the model's p(gamma | s) (z from the prior)."""
+    def sample_gamma(self, key: jax.Array, sample: SceneSample, posterior: bool = False) -> Float[Array, "N"]:
+        """One draw of gamma ``(N,)``: z from the prior p(z | s), or from the posterior q(z | s, u) (one-hot for the
+        discrete latent, no relaxation)."""
         k_z, k_gamma = jax.random.split(key)
-        z = self.sample_latent(self.prior_params(sample), k_z, relaxed=False)
+        params = self.posterior_params(sample) if posterior else self.prior_params(sample)
+        z = self.sample_latent(params, k_z, relaxed=False)
         return self.decode_gamma(z, sample, k_gamma)
 
-    def sample_controls(self, key: jax.Array, sample: SceneSample) -> tuple[Array, Array]:
-        """One draw of ``(gamma (N,), u_hat (N, 2))`` from the prior path (what a policy does online)."""
-        gamma = self.sample_gamma(key, sample)
-        return gamma, self.filter_controls(gamma, sample).u
+    def sample(self, key: jax.Array, sample: SceneSample, n: int) -> Prediction:
+        """``n`` prior draws (one key each): ``gamma (n, N)``, ``u_hat (n, N, 2)``, ``slack (n,)``."""
+
+        def one(k):
+            gamma = self.sample_gamma(k, sample)
+            result = self.filter_controls(gamma, sample)
+            return Prediction(gamma=gamma, u_hat=result.u, slack=result.slack)
+
+        return jax.vmap(one)(jax.random.split(key, n))

@@ -43,11 +43,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-import agents.transformer_cvae  # noqa: F401  (registers the transformer checkpoint kind)
 from agents.checkpoint import load_model
-from agents.mlp_cvae import MLPCVAE
-from agents.transformer_cvae import TransformerCVAE
-from resp_env.activations import apply_activation
+from agents.model import ResponsibilityModel
 from resp_env.env import desired_controls
 from resp_env.env_routes import target_heading
 from resp_env.env_types import EnvParams, EnvState
@@ -56,7 +53,6 @@ from resp_env.rollout import StatefulPolicy
 from resp_env.sample import SceneSample
 
 DEFAULT_SLOTS = 6  # agents per ego scene for the transformer (the data pipeline's default n_max)
-MLP_HISTORY_STEPS = 2  # the MLP CVAE sees only the current state; two steps give observe_scene a velocity history
 
 
 class Policy(StatefulPolicy, Protocol):
@@ -197,29 +193,6 @@ class FixedGammaPolicy(eqx.Module):
 
 
 # -- learned policies ------------------------------------------------------------------------------------------
-def _transformer_raw(model: TransformerCVAE, sample: SceneSample, key: jax.Array, posterior: bool) -> Array:
-    """Decoder head output ``(M, out)`` of one ego scene for one z from the prior (or the posterior)."""
-    ctx = model.encode_context(sample)
-    mean, log_var = model.posterior(ctx, sample) if posterior else model.prior(ctx)
-    z = mean + jnp.exp(0.5 * log_var) * jax.random.normal(key, mean.shape, mean.dtype)
-    return model.raw_output(ctx, sample, z)
-
-
-def _scene_gamma(model: MLPCVAE | TransformerCVAE, sample: SceneSample, key: jax.Array, posterior: bool) -> Array:
-    """Gamma ``(M,)`` of every slot of one scene from one latent draw (the filter is not solved: only gamma is
-    needed)."""
-    if isinstance(model, MLPCVAE):
-        if not posterior:
-            return model.sample_gamma(key, sample)
-        k_z, k_gamma = jax.random.split(key)
-        z = model.sample_latent(model.posterior_params(sample), k_z, relaxed=False)
-        return model.decode_gamma(z, sample, k_gamma)
-    c = model.config
-    filter_params = c.filter_params()
-    raw = _transformer_raw(model, sample, key, posterior)
-    return apply_activation(c.activation, raw[:, 0], sample.present, filter_params.beta1, filter_params.gamma_margin)
-
-
 class _SequencePolicy(eqx.Module):
     """Shared carry handling of the learned policies: a ``History`` window of ``history_steps``."""
 
@@ -249,19 +222,20 @@ class ResponsibilityCVAEPolicy(_SequencePolicy):
     sample; N times cheaper). For the MLP CVAE in joint mode the env must have its ``n_agents`` slots.
     """
 
-    model: MLPCVAE | TransformerCVAE
+    model: ResponsibilityModel
     n_slots: int = eqx.field(static=True, default=DEFAULT_SLOTS)
     joint: bool = eqx.field(static=True, default=False)
     action_mode: ClassVar[str] = "responsibility"
 
     def __check_init__(self):
-        if isinstance(self.model, TransformerCVAE) and self.model.config.direct_u:
-            raise ValueError("a direct-u transformer predicts controls, not gamma: use DirectControlPolicy")
-        if isinstance(self.model, MLPCVAE) and self.n_slots != self.model.config.n_agents:
-            raise ValueError(f"the MLP CVAE has {self.model.config.n_agents} agent slots; n_slots is {self.n_slots}")
+        if not self.model.predicts_gamma:
+            raise ValueError(f"a direct-u {type(self.model).__name__} predicts controls, not gamma: use DirectControlPolicy")
+        slots = self.model.fixed_slots
+        if slots is not None and self.n_slots != slots:
+            raise ValueError(f"the {type(self.model).__name__} has {slots} agent slots; n_slots is {self.n_slots}")
 
     def history_steps(self) -> int:
-        return self.model.config.history_steps if isinstance(self.model, TransformerCVAE) else MLP_HISTORY_STEPS
+        return self.model.history_steps
 
     def _gamma(self, key, state, carry, params, control, posterior):
         n = state.present.shape[0]
@@ -271,12 +245,12 @@ class ResponsibilityCVAEPolicy(_SequencePolicy):
             observed = rotate(control[jnp.maximum(slots, 0)], -samples.ego_yaw[:, None])
             samples = dataclasses.replace(samples, u=jnp.where(samples.present[..., None], observed, 0.0))
         if self.joint:
-            scene_gamma = _scene_gamma(self.model, jax.tree_util.tree_map(lambda x: x[0], samples), key, posterior)
+            scene_gamma = self.model.sample_gamma(key, jax.tree_util.tree_map(lambda x: x[0], samples), posterior)
             target = jnp.where(slots[0] >= 0, slots[0], n)  # empty sample slots are dropped
             gamma = jnp.ones(n, scene_gamma.dtype).at[target].set(scene_gamma, mode="drop")
         else:
             keys = jax.random.split(key, n)
-            gamma = jax.vmap(lambda s, k: _scene_gamma(self.model, s, k, posterior)[0])(samples, keys)
+            gamma = jax.vmap(lambda s, k: self.model.sample_gamma(k, s, posterior)[0])(samples, keys)
         return jnp.where(state.present, gamma, 1.0).astype(state.states.dtype), window
 
     def __call__(self, key: jax.Array, state: EnvState, carry: History, params: EnvParams) -> tuple[Array, History]:
@@ -291,24 +265,23 @@ class ResponsibilityCVAEPolicy(_SequencePolicy):
 
 
 class DirectControlPolicy(_SequencePolicy):
-    """Control mode: the direct-u transformer baseline (each agent's slot-0 control of a prior draw)."""
+    """Control mode: a direct-u model (the transformer baseline): each agent's slot-0 control of a prior draw."""
 
-    model: TransformerCVAE
+    model: ResponsibilityModel
     n_slots: int = eqx.field(static=True, default=DEFAULT_SLOTS)
     action_mode: ClassVar[str] = "control"
 
     def __check_init__(self):
-        if not (isinstance(self.model, TransformerCVAE) and self.model.config.direct_u):
-            raise ValueError("DirectControlPolicy needs a transformer checkpoint trained with direct_u")
+        if self.model.predicts_gamma:
+            raise ValueError("DirectControlPolicy needs a direct-u checkpoint (a transformer trained with direct_u)")
 
     def history_steps(self) -> int:
-        return self.model.config.history_steps
+        return self.model.history_steps
 
     def __call__(self, key: jax.Array, state: EnvState, carry: History, params: EnvParams) -> tuple[Array, History]:
         samples, _, window = self.samples(state, carry, params)
         keys = jax.random.split(key, state.present.shape[0])
-        scale = self.model.config.control_scale
-        u_local = jax.vmap(lambda s, k: _transformer_raw(self.model, s, k, False)[0] * scale)(samples, keys)
+        u_local = jax.vmap(lambda s, k: self.model.sample(k, s, 1).u_hat[0, 0])(samples, keys)
         u_world = rotate(u_local, samples.ego_yaw)
         return jnp.where(state.present[:, None], u_world, 0.0).astype(state.states.dtype), window
 
@@ -343,13 +316,11 @@ class GammaOverride(eqx.Module):
 def policy_from_model(model: Any, n_slots: int = DEFAULT_SLOTS, joint: bool = False) -> Policy:
     """The policy a loaded model defines: direct-u transformer -> ``DirectControlPolicy``, else responsibility
     (``joint`` as in ``ResponsibilityCVAEPolicy``)."""
-    if isinstance(model, TransformerCVAE) and model.config.direct_u:
+    if not isinstance(model, ResponsibilityModel):
+        raise ValueError(f"no policy for a model of type {type(model).__name__}")
+    if not model.predicts_gamma:
         return DirectControlPolicy(model, n_slots)
-    if isinstance(model, MLPCVAE):
-        return ResponsibilityCVAEPolicy(model, model.config.n_agents, joint)
-    if isinstance(model, TransformerCVAE):
-        return ResponsibilityCVAEPolicy(model, n_slots, joint)
-    raise ValueError(f"no policy for a model of type {type(model).__name__}")
+    return ResponsibilityCVAEPolicy(model, model.fixed_slots or n_slots, joint)
 
 
 def load_policy(spec: str, n_slots: int = DEFAULT_SLOTS, joint: bool = False) -> Policy:
@@ -373,13 +344,9 @@ def policy_filter_params(policy: Any, default):
     ``beta1``/``beta2`` (gamma's convexity floor and scale), the env's CBF geometry and solver otherwise."""
     base = policy.base if isinstance(policy, GammaOverride) else policy
     model = getattr(base, "model", None)
-    if isinstance(model, MLPCVAE):
-        beta1, beta2 = model.config.beta1, model.config.beta2
-    elif isinstance(model, TransformerCVAE):
-        beta1, beta2 = model.config.filter_beta1, model.config.filter_beta2
-    else:
+    if not isinstance(model, ResponsibilityModel):
         return default
-    return dataclasses.replace(default, beta1=beta1, beta2=beta2)
+    return dataclasses.replace(default, beta1=model.filter_config.beta1, beta2=model.filter_config.beta2)
 
 
 def env_policy(policy: Policy):

@@ -18,7 +18,7 @@ All public functions take ONE scene (``SceneSample`` without batch axis); use ``
 slot embedding is used, so permuting agent slots permutes every output; padded slots cannot change present ones.
 
 Shapes (N agent slots, Z latent size, K samples): ``gamma (N,)``, ``u_hat (N, 2)``, latent means / log-variances
-``(N, Z)``; ``sample_controls`` returns ``(K, N, 2)`` and ``(K, N)``.
+``(N, Z)``; ``sample`` returns a ``Prediction`` with ``gamma (K, N)``, ``u_hat (K, N, 2)``.
 """
 
 from __future__ import annotations
@@ -34,13 +34,13 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from agents.attention import DecoderLayer, EncoderLayer, _dense
-from agents.checkpoint import register_model_kind
-from agents.config import DictConfig
+from agents.config import DictConfig, FilterConfig
+from agents.model import Prediction, ResponsibilityModel, gaussian_kl
 from resp_env.activations import ACTIVATIONS, apply_activation
-from resp_env.cbf import CBFParams
-from resp_env.filter import FilterParams, FilterResult, responsibility_filter
+from resp_env.filter import FilterResult, responsibility_filter
 from resp_env.sample import SceneSample
 
+TRANSFORMER_FILTER = FilterConfig(iterations=12, cbf_a1=4.0, cbf_a2=4.0, cbf_margin=0.0)
 SIGMA_FLOOR = 0.02  # m/s^2: a learned decoder std below this would let the NLL diverge on exact fits
 TOKEN_FEATURES = 7  # type, x, y, vx, vy, cos psi, sin psi
 AGENT_FEATURES = 8  # px, py, vx, vy, u_des x, u_des y, radius, type
@@ -48,24 +48,18 @@ AGENT_FEATURES = 8  # px, py, vx, vy, u_des x, u_des y, radius, type
 
 @dataclasses.dataclass(frozen=True)
 class TransformerCVAEConfig(DictConfig):
-    """Architecture, filter and training hyper-parameters (JSON round-trippable; recorded with every run).
+    """Architecture, inputs and filter of the model (JSON round-trippable; stored with every checkpoint). How it is
+    trained (epochs, batch, learning rate, KL schedule, ...) is ``training.train_transformer.TransformerTrainConfig``.
 
-    Paper defaults (Sec. V-B): 4 layers, 8 heads, embedding 64, hidden 256, latent 32, batch 32, lr 1e-3,
-    100 epochs, beta annealing, history 30 steps (3 s). ``quick()`` is a CPU-sized variant.
-    ``sigma`` is the decoder's fixed std of ``p(u | s, z)`` (m/s^2). ``beta_*`` define the KL anneal
-    (``training.losses.KLSchedule``: kind, maximum, start and length in steps); ``kl_free_nats`` is a per-agent
-    floor on the KL (AgentFormer uses 2.0). ``max_steps > 0`` caps the optimisation steps per epoch at
-    ``ceil(max_steps / epochs)`` (quick runs on large caches).
+    Paper defaults (Sec. V-B): 4 layers, 8 heads, embedding 64, hidden 256, latent 32, history 30 steps (3 s).
+    ``quick()`` is a CPU-sized variant. ``sigma`` is the decoder's std of ``p(u | s, z)`` (m/s^2): fixed, or the
+    initial value when ``learn_sigma`` (learned per axis, floored at ``SIGMA_FLOOR``). ``desired``: the desired
+    policy whose ``u_des`` the filter projects (the data's).
 
-    ``learn_sigma``: learn the decoder std per axis (initialised at ``sigma``, floored at ``SIGMA_FLOOR``) instead
-    of keeping it fixed. ``output_bias``: initial bias of the gamma head. With ``none``/``clip*`` activations and
-    ``desired="constant_acceleration"`` a large initial gamma starts the model at ``u ~= u_des`` (gamma 10:
-    ``u = 0.99 u_des``) instead of at constant velocity (gamma 0).
-
-    CBF gains: ``cbf_a1 = cbf_a2 = 4`` (1/s). Measured on the INTERACTION roundabout cache: with gains 1 the
-    recorded states violate the CBF in 39% of scenes and the filter changes 14% of recorded controls even at
-    gamma = 1000 (u MSE 0.097 vs 0.019 for u_des itself); with gains 4 it changes 0.1% (MSE 0.019), so the
-    filter binds only on genuinely closing pairs.
+    Filter (``filter``): CBF gains ``cbf_a1 = cbf_a2 = 4`` (1/s), no margin, 12 iterations. Measured on the
+    INTERACTION roundabout cache: with gains 1 the recorded states violate the CBF in 39% of scenes and the filter
+    changes 14% of recorded controls even at gamma = 1000 (u MSE 0.097 vs 0.019 for u_des itself); with gains 4 it
+    changes 0.1% (MSE 0.019), so the filter binds only on genuinely closing pairs.
     """
 
     n_layers: int = 4
@@ -81,25 +75,8 @@ class TransformerCVAEConfig(DictConfig):
     velocity_scale: float = 10.0
     control_scale: float = 1.0
     sigma: float = 0.5
-    beta_schedule: str = "linear"
-    beta_max: float = 1.0
-    beta_start: int = 0
-    beta_length: int = 2000
-    kl_free_nats: float = 0.0
-    batch_size: int = 32
-    learning_rate: float = 1e-3
-    epochs: int = 100
-    max_steps: int = 0  # 0: no cap beyond epochs
-    seed: int = 0
-    filter_beta1: float = FilterParams().beta1
-    filter_beta2: float = FilterParams().beta2
-    filter_solver: str = "structured"
-    filter_iterations: int = 12
-    cbf_a1: float = 4.0
-    cbf_a2: float = 4.0
-    cbf_margin: float = 0.0
     learn_sigma: bool = False
-    output_bias: float = 0.0
+    filter: FilterConfig = dataclasses.field(default_factory=lambda: TRANSFORMER_FILTER)
 
     def __post_init__(self) -> None:
         if self.activation not in ACTIVATIONS:
@@ -109,22 +86,10 @@ class TransformerCVAEConfig(DictConfig):
 
     @staticmethod
     def quick(**overrides: Any) -> "TransformerCVAEConfig":
-        """A configuration that trains in minutes on 2 CPU cores."""
-        base = dict(
-            n_layers=2, n_heads=4, embed=32, hidden=64, latent=8, history_steps=10, epochs=4, max_steps=800,
-            beta_length=400, learn_sigma=True, kl_free_nats=0.5,
-        )
+        """An architecture that trains in minutes on 2 CPU cores."""
+        base = dict(n_layers=2, n_heads=4, embed=32, hidden=64, latent=8, history_steps=10, learn_sigma=True)
         base.update(overrides)
         return TransformerCVAEConfig(**base)
-
-    def filter_params(self) -> FilterParams:
-        return FilterParams(
-            beta1=self.filter_beta1,
-            beta2=self.filter_beta2,
-            solver=self.filter_solver,
-            iterations=self.filter_iterations,
-            cbf=CBFParams(a1=self.cbf_a1, a2=self.cbf_a2, margin=self.cbf_margin),
-        )
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
@@ -141,14 +106,6 @@ class Context(eqx.Module):
     present: Bool[Array, "N"]
 
 
-class Prediction(eqx.Module):
-    """One decoded sample: ``gamma (N,)`` (NaN-free; 0 for ``direct_u``), ``u_hat (N, 2)``, ``slack ()``."""
-
-    gamma: Float[Array, "N"]
-    u_hat: Float[Array, "N 2"]
-    slack: Float[Array, ""]
-
-
 def time_encoding(n_steps: int, dim: int) -> np.ndarray:
     """Sinusoidal encoding of step offsets ``-(n_steps-1) .. 0`` (the conditioning time is 0): ``(n_steps, dim)``."""
     offsets = np.arange(n_steps, dtype=np.float64) - (n_steps - 1)
@@ -158,13 +115,6 @@ def time_encoding(n_steps: int, dim: int) -> np.ndarray:
     enc[:, 0::2] = np.sin(angles)
     enc[:, 1::2] = np.cos(angles)[:, : dim // 2]
     return enc.astype(np.float32)
-
-
-def gaussian_kl(q_mean: Array, q_log_var: Array, p_mean: Array, p_log_var: Array) -> Array:
-    """``KL(N(q) || N(p))`` of diagonal Gaussians, summed over the last axis: ``(..., Z) -> (...)``."""
-    return 0.5 * jnp.sum(
-        p_log_var - q_log_var + (jnp.exp(q_log_var) + (q_mean - p_mean) ** 2) / jnp.exp(p_log_var) - 1.0, axis=-1
-    )
 
 
 class _MLP(eqx.Module):
@@ -180,8 +130,11 @@ class _MLP(eqx.Module):
         return _dense(self.layers[-1], x)
 
 
-class TransformerCVAE(eqx.Module):
-    """The responsibility transformer CVAE (or its direct-u variant). Build with ``TransformerCVAE(config, key)``."""
+class TransformerCVAE(ResponsibilityModel):
+    """The responsibility transformer CVAE (or its direct-u variant). Build with ``TransformerCVAE(config, key)``;
+    ``output_bias`` is the initial bias of the gamma head (an initialisation choice of training, not part of the
+    architecture): with ``none``/``clip*`` activations and ``desired="constant_acceleration"`` a large initial
+    gamma starts the model at ``u ~= u_des`` (gamma 10: ``u = 0.99 u_des``) instead of at constant velocity."""
 
     token_embed: eqx.nn.Linear
     token_project: eqx.nn.Linear
@@ -200,7 +153,7 @@ class TransformerCVAE(eqx.Module):
 
     KIND: ClassVar[str] = "transformer_cvae"
 
-    def __init__(self, config: TransformerCVAEConfig, key: PRNGKeyArray):
+    def __init__(self, config: TransformerCVAEConfig, key: PRNGKeyArray, output_bias: float = 0.0):
         c = config
         keys = iter(jax.random.split(key, 16 + 3 * c.n_layers))
         d = c.embed
@@ -216,8 +169,8 @@ class TransformerCVAE(eqx.Module):
         self.decoder_layers = tuple(DecoderLayer(d, c.n_heads, c.hidden, key=next(keys)) for _ in range(c.n_layers))
         self.decoder_norm = eqx.nn.LayerNorm(d)
         head = _MLP([d, c.hidden, 2 if c.direct_u else 1], key=next(keys))
-        if not c.direct_u and c.output_bias:
-            head = eqx.tree_at(lambda m: m.layers[-1].bias, head, jnp.full((1,), c.output_bias, jnp.float32))
+        if not c.direct_u and output_bias:
+            head = eqx.tree_at(lambda m: m.layers[-1].bias, head, jnp.full((1,), output_bias, jnp.float32))
         self.output_head = head
         self.log_sigma = jnp.full((2,), np.log(max(c.sigma - SIGMA_FLOOR, 1e-3)), jnp.float32)
         self.config = config
@@ -226,6 +179,14 @@ class TransformerCVAE(eqx.Module):
     def from_config(cls, values: dict[str, Any], key: PRNGKeyArray) -> "TransformerCVAE":
         """Checkpoint protocol (``agents.checkpoint``): a fresh model from ``config.to_dict()`` output."""
         return cls(TransformerCVAEConfig.from_dict(values), key)
+
+    @property
+    def predicts_gamma(self) -> bool:
+        return not self.config.direct_u
+
+    @property
+    def history_steps(self) -> int:
+        return self.config.history_steps
 
     # -- encoder -----------------------------------------------------------------------------------------------
     def encode_context(self, sample: SceneSample) -> Context:
@@ -320,34 +281,47 @@ class TransformerCVAE(eqx.Module):
         return self.output_head(jax.vmap(self.decoder_norm)(x))
 
     def decode(self, ctx: Context, sample: SceneSample, z: Float[Array, "N Z"]) -> Prediction:
-        """``z -> gamma -> filter -> u_hat`` (or ``z -> u_hat`` for ``direct_u``). Absent agents get ``u_hat = 0``."""
+        """``z -> gamma -> filter -> u_hat`` (or ``z -> u_hat`` for ``direct_u``) for one z: a ``Prediction`` without
+        the sample axis (``gamma (N,)``, ``u_hat (N, 2)``, ``slack ()``). Absent agents get ``u_hat = 0``."""
         c = self.config
         raw = self.raw_output(ctx, sample, z)
         present = sample.present
         if c.direct_u:
             u_hat = jnp.where(present[:, None], raw * c.control_scale, 0.0)
             return Prediction(gamma=jnp.zeros(present.shape, u_hat.dtype), u_hat=u_hat, slack=jnp.zeros((), u_hat.dtype))
-        params = c.filter_params()
-        gamma = apply_activation(c.activation, raw[:, 0], present, params.beta1, params.gamma_margin)
+        gamma = self._gamma(raw, present)
         result: FilterResult = responsibility_filter(
-            jnp.where(present[:, None], sample.u_des, 0.0), sample.states, gamma, present, sample.radii, params
+            jnp.where(present[:, None], sample.u_des, 0.0), sample.states, gamma, present, sample.radii,
+            self.filter_params,
         )
         return Prediction(gamma=gamma, u_hat=result.u, slack=result.slack)
 
+    def _gamma(self, raw: Float[Array, "N 1"], present: Array) -> Float[Array, "N"]:
+        f = self.config.filter
+        return apply_activation(self.config.activation, raw[:, 0], present, f.beta1, f.gamma_margin)
+
+    @staticmethod
+    def _draw(key: PRNGKeyArray, mean: Array, log_var: Array, shape: tuple = ()) -> Array:
+        return mean + jnp.exp(0.5 * log_var) * jax.random.normal(key, shape + mean.shape, mean.dtype)
+
     # -- sampling ----------------------------------------------------------------------------------------------
-    def sample_controls(
-        self, sample: SceneSample, key: PRNGKeyArray, n_samples: int
-    ) -> tuple[Float[Array, "K N 2"], Float[Array, "K N"]]:
-        """Draw ``n_samples`` z from the prior (context encoded once) and decode each: ``(u_hat, gamma)``."""
+    def sample(self, key: PRNGKeyArray, sample: SceneSample, n: int) -> Prediction:
+        """Draw ``n`` z from the prior (context encoded once) and decode each: ``gamma (n, N)``, ``u_hat (n, N, 2)``,
+        ``slack (n,)``."""
         ctx = self.encode_context(sample)
-        mean, log_var = self.prior(ctx)
-        noise = jax.random.normal(key, (n_samples,) + mean.shape, mean.dtype)
-        z = mean + jnp.exp(0.5 * log_var) * noise
-        preds = jax.vmap(lambda zz: self.decode(ctx, sample, zz))(z)
-        return preds.u_hat, preds.gamma
+        z = self._draw(key, *self.prior(ctx), (n,))
+        return jax.vmap(lambda zz: self.decode(ctx, sample, zz))(z)
+
+    def sample_gamma(self, key: PRNGKeyArray, sample: SceneSample, posterior: bool = False) -> Float[Array, "N"]:
+        """One gamma draw ``(N,)`` (prior, or posterior given ``sample.u``) without solving the filter."""
+        if self.config.direct_u:
+            raise ValueError("a direct-u transformer predicts controls, not gamma")
+        ctx = self.encode_context(sample)
+        z = self._draw(key, *(self.posterior(ctx, sample) if posterior else self.prior(ctx)))
+        return self._gamma(self.raw_output(ctx, sample, z), sample.present)
 
     def prior_mean_prediction(self, sample: SceneSample) -> Prediction:
-        """Deterministic prediction at the prior mean (for tests and plots)."""
+        """Deterministic prediction at the prior mean (for tests and plots), without the sample axis."""
         ctx = self.encode_context(sample)
         mean, _ = self.prior(ctx)
         return self.decode(ctx, sample, mean)
@@ -359,12 +333,12 @@ class TransformerCVAE(eqx.Module):
             return (SIGMA_FLOOR + jnp.exp(self.log_sigma))[None, :]
         return jnp.full((1, 2), self.config.sigma)
 
-    def reconstruct(self, key: PRNGKeyArray, sample: SceneSample) -> tuple[Array, Array, Array]:
+    def reconstruct(self, key: PRNGKeyArray, sample: SceneSample, free_nats: float = 0.0) -> tuple[Array, Array, Array]:
         """Training path of ``training.losses``: z ~ q(z | s, u) -> u_hat. Returns ``(u_hat (N, 2), gamma (N,),
-        kl ())`` with the KL summed over present agents (each floored at ``kl_free_nats``)."""
+        kl ())`` with the KL summed over present agents (each floored at ``free_nats``)."""
         terms = self.training_terms(sample, key)
         kl = gaussian_kl(terms["posterior_mean"], terms["posterior_log_var"], terms["prior_mean"], terms["prior_log_var"])
-        kl = jnp.maximum(kl, self.config.kl_free_nats)
+        kl = jnp.maximum(kl, free_nats)
         return terms["u_hat"], terms["gamma"], jnp.sum(jnp.where(terms["present"], kl, 0.0))
 
     def training_terms(self, sample: SceneSample, key: PRNGKeyArray) -> dict[str, Array]:
@@ -376,7 +350,7 @@ class TransformerCVAE(eqx.Module):
         ctx = self.encode_context(sample)
         p_mean, p_log_var = self.prior(ctx)
         q_mean, q_log_var = self.posterior(ctx, sample)
-        z = q_mean + jnp.exp(0.5 * q_log_var) * jax.random.normal(key, q_mean.shape, q_mean.dtype)
+        z = self._draw(key, q_mean, q_log_var)
         pred = self.decode(ctx, sample, z)
         return dict(
             u_hat=pred.u_hat,
@@ -388,5 +362,3 @@ class TransformerCVAE(eqx.Module):
             present=ctx.present,
         )
 
-
-register_model_kind(TransformerCVAE.KIND, "agents.transformer_cvae:TransformerCVAE")

@@ -1,6 +1,6 @@
 """Inference latency of the transformer responsibility CVAE: 32 z samples through model + filter for one scene.
 
-Jit-warm timings (median and p90 over repeats) of ``TransformerCVAE.sample_controls`` for one scene, and scenes/s
+Jit-warm timings (median and p90 over repeats) of ``TransformerCVAE.sample`` for one scene, and scenes/s
 when ``--batch`` scenes are vmapped. The paper reports 0.463 s for 32 samples; the target here is <= 20 ms on 2
 CPU cores. Writes ``bench/results/inference.json`` with keys ``samples, latency_s, latency_p90_s, scenes_per_s,
 batch, device`` (plus the configuration). Scenes come from ``--data CACHE`` (test split) or, without it, from
@@ -58,8 +58,8 @@ def main() -> None:
     scenes = jax.tree_util.tree_map(jnp.asarray, scenes)
     one = jax.tree_util.tree_map(lambda x: x[0], scenes)
 
-    single = jax.jit(lambda s, k: model.sample_controls(s, k, args.samples))
-    batched = jax.jit(jax.vmap(lambda s, k: model.sample_controls(s, k, args.samples)))
+    single = jax.jit(lambda s, k: model.sample(k, s, args.samples))
+    batched = jax.jit(jax.vmap(lambda s, k: model.sample(k, s, args.samples)))
     keys = jax.random.split(jax.random.PRNGKey(1), args.batch)
     jax.block_until_ready(single(one, keys[0]))
     jax.block_until_ready(batched(scenes, keys))

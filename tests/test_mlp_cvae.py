@@ -32,12 +32,12 @@ def one(samples, i=0):
         ({"sigma": -0.1}, "sigma must be a positive number"),
         ({"hidden_width": 0}, "hidden_width must be a positive integer"),
         ({"latent": "discrete", "n_categories": 1}, "n_categories"),
-        ({"solver": "osqp"}, "solver must be one of"),
+        ({"filter": {"solver": "osqp"}}, "solver must be one of"),
     ],
 )
 def test_bad_config_values_are_rejected(values, message):
     with pytest.raises(ValueError, match=message):
-        MLPCVAEConfig(**values)
+        MLPCVAEConfig.from_dict(values)
 
 
 def test_from_dict_rejects_unknown_keys():
@@ -63,8 +63,9 @@ def test_both_paths_have_the_documented_shapes(samples, latent):
     assert u_hat.shape == (2, 2) and gamma.shape == (2,) and kl.shape == ()
     assert float(kl) >= -1e-6
     np.testing.assert_allclose(float(gamma.sum()), 1.0, atol=1e-5)  # softmax activation: gamma_1 + gamma_2 = 1
-    gamma_s, u_s = model.sample_controls(jax.random.PRNGKey(3), scene)
-    assert gamma_s.shape == (2,) and u_s.shape == (2, 2) and np.all(np.isfinite(u_s))
+    pred = model.sample(jax.random.PRNGKey(3), scene, 3)
+    assert pred.gamma.shape == (3, 2) and pred.u_hat.shape == (3, 2, 2) and pred.slack.shape == (3,)
+    assert np.all(np.isfinite(pred.u_hat))
     if latent == "discrete":
         z = model.sample_latent(model.prior_params(scene), jax.random.PRNGKey(4), relaxed=False)
         assert sorted(np.asarray(z).tolist()) == [0.0, 0.0, 1.0, 1.0]  # two one-hot blocks of two categories
@@ -109,7 +110,7 @@ def test_checkpoint_round_trip(samples, tmp_path):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     scene = one(samples, 3)
     np.testing.assert_allclose(
-        model.sample_controls(jax.random.PRNGKey(0), scene)[1], loaded.sample_controls(jax.random.PRNGKey(0), scene)[1]
+        model.sample(jax.random.PRNGKey(0), scene, 2).u_hat, loaded.sample(jax.random.PRNGKey(0), scene, 2).u_hat
     )
 
 
@@ -124,7 +125,7 @@ def test_bad_checkpoints_give_clear_errors(tmp_path):
     header = json.loads(stem.with_suffix(".json").read_text())
     header["config"]["hidden_width"] = 32  # leaves no longer match the config
     stem.with_suffix(".json").write_text(json.dumps(header))
-    with pytest.raises(ValueError, match="does not match its config"):
+    with pytest.raises(ValueError, match="does not match the mlp_cvae model of m.json"):
         load_model(stem)
 
 

@@ -11,7 +11,7 @@ import pytest
 from agents.transformer_cvae import TransformerCVAE, TransformerCVAEConfig
 from training.losses import masked_displacement
 from training.rollout import RolloutConfig
-from training.train_transformer import RolloutLoss, make_transformer_loss, synthetic_scene_samples
+from training.train_transformer import RolloutLoss, TransformerTrainConfig, make_transformer_loss, synthetic_scene_samples
 
 TINY = TransformerCVAEConfig(
     n_layers=1, n_heads=2, embed=8, hidden=16, latent=4, history_steps=4, activation="none",
@@ -35,8 +35,8 @@ def test_rollout_loss_finite_differentiable_and_decreasing():
         jnp.asarray, synthetic_scene_samples(1, 4, n_agents=4, history=4, horizon=HORIZON, n_present=3)
     )
     settings = RolloutLoss(weight=1.0, horizon=HORIZON, rollout=RolloutConfig(desired="constant_acceleration"))
-    loss_fn = make_transformer_loss(TINY, settings)
-    elbo_fn = make_transformer_loss(TINY)
+    loss_fn = make_transformer_loss(TINY, TransformerTrainConfig(), settings)
+    elbo_fn = make_transformer_loss(TINY, TransformerTrainConfig())
     model = TransformerCVAE(TINY, jax.random.PRNGKey(0))
     key, step = jax.random.PRNGKey(1), jnp.asarray(0, jnp.int32)
 
@@ -68,6 +68,6 @@ def test_rollout_loss_finite_differentiable_and_decreasing():
 
 def test_rollout_loss_rejects_bad_settings():
     with pytest.raises(ValueError, match="desired"):
-        make_transformer_loss(TINY, RolloutLoss(1.0, 2, RolloutConfig(desired="linear_feedback")))
+        make_transformer_loss(TINY, TransformerTrainConfig(), RolloutLoss(1.0, 2, RolloutConfig(desired="linear_feedback")))
     with pytest.raises(ValueError, match="horizon"):
-        make_transformer_loss(TINY, RolloutLoss(1.0, 0, RolloutConfig(desired="constant_acceleration")))
+        make_transformer_loss(TINY, TransformerTrainConfig(), RolloutLoss(1.0, 0, RolloutConfig(desired="constant_acceleration")))

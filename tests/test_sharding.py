@@ -15,13 +15,14 @@ PREAMBLE = textwrap.dedent(
     """
     import tempfile, jax, numpy as np, equinox as eqx
     from agents.transformer_cvae import TransformerCVAE, TransformerCVAEConfig
-    from training.train_transformer import synthetic_scene_samples, train_transformer, kl_schedule
+    from training.train_transformer import TransformerTrainConfig, synthetic_scene_samples, train_transformer, kl_schedule
     from training.losses import make_elbo_loss
     from training.sharding import data_mesh, replicate, shard_batch
     assert len(jax.devices()) == 2, jax.devices()
     data = synthetic_scene_samples(0, 16, n_agents=3, history=4, horizon=4)
     config = TransformerCVAEConfig(n_layers=1, n_heads=2, embed=8, hidden=16, latent=4, history_steps=4,
-                                   direct_u=True, batch_size=8, epochs=2, desired="constant_acceleration")
+                                   direct_u=True, desired="constant_acceleration")
+    training = TransformerTrainConfig(batch_size=8, epochs=2)
     def worst(a, b):
         return max(float(np.max(np.abs(np.asarray(x) - np.asarray(y))))
                    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
@@ -30,7 +31,7 @@ PREAMBLE = textwrap.dedent(
 
 GRADIENT = PREAMBLE + textwrap.dedent(
     """
-    loss_fn = make_elbo_loss(kl_schedule(config))
+    loss_fn = make_elbo_loss(kl_schedule(training))
     grad = eqx.filter_jit(eqx.filter_value_and_grad(loss_fn, has_aux=True))
     batch = jax.tree_util.tree_map(lambda x: x[:8], data)
     model = TransformerCVAE(config, jax.random.PRNGKey(0))
@@ -57,8 +58,8 @@ GRADIENT = PREAMBLE + textwrap.dedent(
 TRAINING = PREAMBLE + textwrap.dedent(
     """
     out = tempfile.mkdtemp()
-    one = train_transformer(config, data, out + "/one", devices=jax.devices()[:1], progress=False)
-    two = train_transformer(config, data, out + "/two", devices=jax.devices(), progress=False)
+    one = train_transformer(config, training, data, out + "/one", devices=jax.devices()[:1], progress=False)
+    two = train_transformer(config, training, data, out + "/two", devices=jax.devices(), progress=False)
     leaf = jax.tree_util.tree_leaves(two.model)[0]
     assert len(leaf.sharding.device_set) == 2, leaf.sharding
     assert one.steps == two.steps == 4

@@ -10,7 +10,7 @@ import pytest
 
 from agents.checkpoint import load_model, save_model
 from agents.transformer_cvae import TransformerCVAE, TransformerCVAEConfig
-from training.train_transformer import synthetic_scene_samples, train_transformer
+from training.train_transformer import TransformerTrainConfig, synthetic_scene_samples, train_transformer
 
 TINY = TransformerCVAEConfig(
     n_layers=1, n_heads=2, embed=8, hidden=16, latent=4, history_steps=4, activation="none",
@@ -102,8 +102,9 @@ def _overfit_data():
 
 def _overfit(tmp_path, epochs):
     data = _overfit_data()
-    config = dataclasses.replace(TINY, batch_size=8, learning_rate=1e-2, epochs=epochs, beta_max=0.0, sigma=0.1)
-    return data, train_transformer(config, data, tmp_path / "run", progress=False)
+    config = dataclasses.replace(TINY, sigma=0.1)
+    training = TransformerTrainConfig(batch_size=8, learning_rate=1e-2, epochs=epochs, beta_max=0.0)
+    return data, train_transformer(config, training, data, tmp_path / "run", progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -137,15 +138,16 @@ def test_absent_agents_and_unobserved_steps_give_finite_samples(model):
     sample = _scene(2, n_agents=4, n_present=2)
     # Agent 1 enters late: unobserved for the first three steps (its query rows only see themselves).
     sample = eqx.tree_at(lambda s: s.history_mask, sample, sample.history_mask.at[:3, 1].set(False))
-    u, gamma = eqx.filter_jit(lambda m, s, k: m.sample_controls(s, k, 3))(model, sample, jax.random.PRNGKey(1))
+    pred = eqx.filter_jit(lambda m, s, k: m.sample(k, s, 3))(model, sample, jax.random.PRNGKey(1))
+    u, gamma = pred.u_hat, pred.gamma
     assert u.shape == (3, 4, 2) and gamma.shape == (3, 4)
     assert np.all(np.isfinite(np.asarray(u))) and np.all(np.isfinite(np.asarray(gamma)))
     assert np.all(np.asarray(u)[:, 2:] == 0.0)
 
 
 def test_learned_sigma_and_output_bias(model):
-    config = dataclasses.replace(TINY, learn_sigma=True, sigma=0.3, output_bias=10.0)
-    m = TransformerCVAE(config, jax.random.PRNGKey(0))
+    config = dataclasses.replace(TINY, learn_sigma=True, sigma=0.3)
+    m = TransformerCVAE(config, jax.random.PRNGKey(0), output_bias=10.0)
     np.testing.assert_allclose(np.asarray(m.sigma()), 0.3, rtol=1e-5)
     np.testing.assert_array_equal(np.asarray(m.output_head.layers[-1].bias), 10.0)
     shifted = eqx.tree_at(lambda x: x.log_sigma, model, model.log_sigma + 1.0)
@@ -164,7 +166,9 @@ def test_config_validation_and_checkpoint_roundtrip(tmp_path, model):
     assert TransformerCVAEConfig.from_dict(TINY.to_dict()) == TINY
     paper = TransformerCVAEConfig()
     assert (paper.n_layers, paper.n_heads, paper.embed, paper.hidden, paper.latent) == (4, 8, 64, 256, 32)
-    assert (paper.batch_size, paper.learning_rate, paper.epochs, paper.history_steps) == (32, 1e-3, 100, 30)
+    assert paper.history_steps == 30
+    schedule = TransformerTrainConfig()
+    assert (schedule.batch_size, schedule.learning_rate, schedule.epochs) == (32, 1e-3, 100)
     save_model(tmp_path / "model", model)
     loaded = load_model(tmp_path / "model")
     assert loaded.config == model.config

@@ -10,8 +10,8 @@ Per bin of the agents' relative x-distance ``dx = |px_1 - px_2|`` (equal-width b
 - ``u_w1``: W1 between the model's u_x of agent 1 (each gamma sample through the filter) and the true u_x of agent
   1 (fresh gamma from the law for the same scenes, through the same filter), both ``samples_per_scene`` per scene.
 
-Headline numbers are means over bins (``gamma_w1_mean``, ``u_w1``) and the pooled ``mode_mass``. The model needs
-``sample_controls(key, sample) -> (gamma (N,), u_hat (N, 2))`` and ``config.filter_params()`` (both CVAEs).
+Headline numbers are means over bins (``gamma_w1_mean``, ``u_w1``) and the pooled ``mode_mass``. The model is any
+``agents.model.ResponsibilityModel`` (``sample`` and ``filter_params``).
 """
 
 from __future__ import annotations
@@ -103,9 +103,13 @@ def _in_chunks(fn, keys: jax.Array, samples: SceneSample, chunk: int):
 def sample_model(model, samples: SceneSample, key: jax.Array, k: int, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
     """``k`` draws per scene from the model's prior path: ``gamma (n, k, N)``, ``u_hat (n, k, N, 2)``."""
     n = dataset_size(samples)
-    fn = eqx.filter_jit(lambda keys, batch: jax.vmap(model.sample_controls)(keys, batch))
-    gamma, u = _in_chunks(fn, jax.random.split(key, n * k), _repeat(samples, k), chunk)
-    return gamma.reshape(n, k, -1), u.reshape(n, k, -1, 2)
+
+    @eqx.filter_jit
+    def fn(keys, batch):
+        prediction = jax.vmap(lambda kk, s: model.sample(kk, s, k))(keys, batch)
+        return prediction.gamma, prediction.u_hat
+
+    return _in_chunks(fn, jax.random.split(key, n), samples, max(1, chunk // k))
 
 
 def sample_truth(
@@ -138,7 +142,7 @@ def evaluate_synthetic(
     k = config.samples_per_scene
     key_model, key_true = jax.random.split(jax.random.PRNGKey(config.seed))
     gamma_m, u_m = sample_model(model, samples, key_model, k, config.chunk)
-    gamma_t, u_t = sample_truth(samples, law, model.config.filter_params(), key_true, k, config.chunk)
+    gamma_t, u_t = sample_truth(samples, law, model.filter_params, key_true, k, config.chunk)
     dx = np.asarray(corridor_relative_x(jnp.asarray(samples.states)))
     edges = bin_edges(dx, config.n_bins)
     which = np.clip(np.digitize(dx, edges) - 1, 0, config.n_bins - 1)

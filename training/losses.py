@@ -3,8 +3,8 @@
     loss = E_batch[ beta(step) * KL(q(z | s, u) || p(z | s)) - log N(u | proj(u_des; s, g(z)), sigma^2 I) ],
     z ~ q(z | s, u) (one reparameterised draw per scene)
 
-Any model with ``reconstruct(key, sample) -> (u_hat (N, 2), gamma (N,), kl ())`` and ``sigma() -> (N, 2)`` (both
-CVAEs) works with ``make_elbo_loss``; the result has the generic loss signature of ``training.train``.
+Any ``agents.model.ResponsibilityModel`` (``reconstruct(key, sample, free_nats) -> (u_hat (N, 2), gamma (N,), kl ())``
+and ``sigma()``) works with ``make_elbo_loss``; the result has the generic loss signature of ``training.train``.
 """
 
 from __future__ import annotations
@@ -67,13 +67,14 @@ def gaussian_nll(
 LossFn = Callable[[object, SceneSample, jax.Array, Array], tuple[Array, dict[str, Array]]]
 
 
-def make_elbo_loss(schedule: KLSchedule = KLSchedule()) -> LossFn:
-    """``loss_fn(model, batch, key, step) -> (loss (), aux)`` with aux ``nll``, ``kl``, ``beta``, ``mse``."""
+def make_elbo_loss(schedule: KLSchedule = KLSchedule(), free_nats: float = 0.0) -> LossFn:
+    """``loss_fn(model, batch, key, step) -> (loss (), aux)`` with aux ``nll``, ``kl``, ``beta``, ``mse``.
+    ``free_nats`` floors each KL term of the model (per agent for the transformer; AgentFormer uses 2.0)."""
 
     def loss_fn(model, batch: SceneSample, key: jax.Array, step: Array):
         batch_size = batch.states.shape[0]
         keys = jax.random.split(key, batch_size)
-        u_hat, _, kl = jax.vmap(model.reconstruct)(keys, batch)
+        u_hat, _, kl = jax.vmap(lambda k, s: model.reconstruct(k, s, free_nats))(keys, batch)
         sigma = model.sigma()
         nll = jax.vmap(gaussian_nll, in_axes=(0, 0, None, 0))(batch.u, u_hat, sigma, batch.present)
         beta = schedule.weight(step)

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from agents.transformer_cvae import TransformerCVAE
+from agents.model import ResponsibilityModel
 from resp_env.dynamics import DEFAULT_DT, step as dynamics_step
 from resp_env.features import HEADING_MIN_SPEED, observe_scene, rotate
 from resp_env.sample import SceneSample
@@ -51,12 +51,12 @@ class RolloutResult(eqx.Module):
     u: jax.Array
 
 
-def model_policy(model: TransformerCVAE) -> Policy:
-    """One prior sample of the CVAE per step: ``u_hat`` and ``gamma`` (zeros for direct-u)."""
+def model_policy(model: ResponsibilityModel) -> Policy:
+    """One prior sample of the model per step: ``u_hat`` and ``gamma`` (zeros for direct-u)."""
 
     def policy(sample: SceneSample, key: jax.Array):
-        u, gamma = model.sample_controls(sample, key, 1)
-        return u[0], gamma[0]
+        prediction = model.sample(key, sample, 1)
+        return prediction.u_hat[0], prediction.gamma[0]
 
     return policy
 

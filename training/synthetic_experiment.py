@@ -11,6 +11,7 @@ from pathlib import Path
 
 import jax
 
+from agents.config import FilterConfig
 from agents.mlp_cvae import MLPCVAE, MLPCVAEConfig
 from training.data.corridor import CorridorDataset, generate_corridor, save_corridor, to_scene_samples
 from training.eval_synthetic import EvalConfig, evaluate_synthetic
@@ -29,8 +30,7 @@ DEFAULT_BATCH_SIZE = 32
 
 def model_config_for(dataset: CorridorDataset, **overrides) -> MLPCVAEConfig:
     """An ``MLPCVAEConfig`` whose filter matches the one that made ``dataset`` (plus ``overrides``)."""
-    data = dataset.config
-    values = {"beta1": data.beta1, "beta2": data.beta2, "u_max": data.u_max, "solver": data.solver}
+    values = {"filter": FilterConfig.from_params(dataset.config.filter_params())}
     values.update(overrides)
     return MLPCVAEConfig(**values)
 

@@ -58,6 +58,7 @@ class TrainConfig:
     checkpoint_every: int = 1
     grad_clip: float | None = None
     progress: bool = True
+    max_steps: int = 0  # > 0: the exact number of optimisation steps of the whole run (may end mid-epoch)
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "max_bad_steps", "checkpoint_every"):
@@ -66,6 +67,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be a positive integer; got {value!r}")
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be > 0; got {self.learning_rate!r}")
+        if not isinstance(self.max_steps, int) or self.max_steps < 0:
+            raise ValueError(f"max_steps must be an integer >= 0; got {self.max_steps!r}")
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise ValueError(f"grad_clip must be > 0 or None; got {self.grad_clip!r}")
 
@@ -138,8 +141,9 @@ def _load_state(run_dir: Path, model, opt_state, config: TrainConfig):
     info = read_json(info_path)
     if info.get("format_version") != STATE_FORMAT_VERSION:
         raise ValueError(f"{info_path}: training-state version {info.get('format_version')!r}, expected {STATE_FORMAT_VERSION}")
-    saved = {k: v for k, v in info["train_config"].items() if k not in ("epochs", "progress")}
-    current = {k: v for k, v in dataclasses.asdict(config).items() if k not in ("epochs", "progress")}
+    lengths = ("epochs", "max_steps", "progress")  # a resumed run may be longer
+    saved = {k: v for k, v in info["train_config"].items() if k not in lengths}
+    current = {k: v for k, v in dataclasses.asdict(config).items() if k not in lengths}
     if saved != current:
         raise ValueError(f"cannot resume {run_dir}: its training config {saved} differs from {current}")
     try:
@@ -202,11 +206,17 @@ def train(
     step_root = jax.random.fold_in(root, 1)
     started = time.perf_counter()
     total_steps = config.epochs * steps_per_epoch
+    if config.max_steps:
+        total_steps = min(total_steps, config.max_steps)
     with tqdm(total=total_steps, initial=step, desc="train", unit="step", disable=not config.progress) as bar:
         for epoch in range(start_epoch, config.epochs):
+            if step >= total_steps:
+                break
             sums: dict[str, float] = {}
             good = 0
             for batch in batches(epoch):
+                if step >= total_steps:
+                    break
                 key = jax.random.fold_in(step_root, step)
                 model, opt_state, loss, aux, finite = train_step(model, opt_state, batch, key, jnp.int32(step))
                 step += 1
@@ -233,7 +243,7 @@ def train(
                 row.update(on_epoch_end(epoch + 1, model))
             history.append(row)
             write_jsonl(run_dir / "metrics.jsonl", history)
-            if (epoch + 1) % config.checkpoint_every == 0 or epoch + 1 == config.epochs:
+            if (epoch + 1) % config.checkpoint_every == 0 or epoch + 1 == config.epochs or step >= total_steps:
                 _save_state(run_dir, model, opt_state, {
                     "epochs_done": epoch + 1, "step": step, "bad_steps": bad_steps, "history": history,
                     "train_config": dataclasses.asdict(config), "wall_time_s": row["time_s"],

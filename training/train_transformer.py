@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Any, Callable, Iterator
 
 import jax
 import numpy as np
 
 from agents.checkpoint import load_model
+from agents.config import DictConfig
 from agents.transformer_cvae import TransformerCVAE, TransformerCVAEConfig
 from resp_env.desired import DesiredContext
 from resp_env.dynamics import DEFAULT_DT
@@ -28,12 +29,44 @@ from training.rollout import RolloutConfig, model_policy, rollout_scene
 from training.sharding import data_mesh, replicate, shard_batch
 from training.train import TrainConfig, TrainResult, epoch_batches, train
 
-# Config fields that only steer optimisation (or the initial gamma bias): a run initialised from another
-# (``init_from``) may change them; every other field fixes the architecture, filter or inputs and must match.
-TRAINING_ONLY_FIELDS = frozenset({
-    "epochs", "max_steps", "learning_rate", "batch_size", "seed", "beta_schedule", "beta_max", "beta_start",
-    "beta_length", "kl_free_nats", "output_bias",
-})
+@dataclasses.dataclass(frozen=True)
+class TransformerTrainConfig(DictConfig):
+    """How a ``TransformerCVAE`` is trained (the model itself is ``TransformerCVAEConfig``); recorded in
+    ``config.json``. Paper defaults (Sec. V-B): batch 32, lr 1e-3, 100 epochs, beta annealing.
+
+    ``beta_*`` define the KL anneal (``training.losses.KLSchedule``: kind, maximum, start and length in steps);
+    ``kl_free_nats`` is a per-agent floor on the KL (AgentFormer uses 2.0). ``max_steps > 0`` is the exact total
+    number of optimisation steps (the run stops there even mid-epoch). ``output_bias``: initial bias of the gamma
+    head (``TransformerCVAE``). ``quick()`` is the CPU-sized schedule that goes with ``TransformerCVAEConfig.quick``.
+    """
+
+    batch_size: int = 32
+    learning_rate: float = 1e-3
+    epochs: int = 100
+    max_steps: int = 0  # 0: no cap beyond epochs
+    seed: int = 0
+    beta_schedule: str = "linear"
+    beta_max: float = 1.0
+    beta_start: int = 0
+    beta_length: int = 2000
+    kl_free_nats: float = 0.0
+    output_bias: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("batch_size", "epochs"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive integer; got {getattr(self, name)!r}")
+        if not isinstance(self.max_steps, int) or self.max_steps < 0:
+            raise ValueError(f"max_steps must be an integer >= 0; got {self.max_steps!r}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate must be > 0; got {self.learning_rate!r}")
+
+    @staticmethod
+    def quick(**overrides: Any) -> "TransformerTrainConfig":
+        """A schedule that trains in minutes on 2 CPU cores."""
+        base = dict(epochs=4, max_steps=800, beta_length=400, kl_free_nats=0.5)
+        base.update(overrides)
+        return TransformerTrainConfig(**base)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,9 +95,11 @@ def rollout_positions(settings: RolloutLoss) -> RolloutFn:
     return rollout
 
 
-def make_transformer_loss(config: TransformerCVAEConfig, rollout_loss: RolloutLoss | None = None):
-    """The ELBO with ``config``'s KL schedule, plus the rollout term when ``rollout_loss`` is given."""
-    loss = make_elbo_loss(kl_schedule(config))
+def make_transformer_loss(
+    config: TransformerCVAEConfig, training: TransformerTrainConfig, rollout_loss: RolloutLoss | None = None
+):
+    """The ELBO with ``training``'s KL schedule, plus the rollout term when ``rollout_loss`` is given."""
+    loss = make_elbo_loss(kl_schedule(training), training.kl_free_nats)
     if rollout_loss is None:
         return loss
     if rollout_loss.rollout.desired != config.desired:
@@ -74,44 +109,41 @@ def make_transformer_loss(config: TransformerCVAEConfig, rollout_loss: RolloutLo
     return with_rollout_loss(loss, rollout_positions(rollout_loss), rollout_loss.weight, rollout_loss.horizon)
 
 
-def initial_model(config: TransformerCVAEConfig, init_from: str | Path | None) -> TransformerCVAE:
-    """A fresh model from ``config``, or the parameters of the run ``init_from`` carried into ``config`` (which
-    may differ from that run's only in ``TRAINING_ONLY_FIELDS``)."""
-    fresh = TransformerCVAE(config, jax.random.PRNGKey(config.seed))
+def initial_model(
+    config: TransformerCVAEConfig, training: TransformerTrainConfig, init_from: str | Path | None
+) -> TransformerCVAE:
+    """A fresh model from ``config`` (seed and output bias from ``training``), or the parameters of the run
+    ``init_from``, whose model config must equal ``config`` (the training settings may differ)."""
     if init_from is None:
-        return fresh
+        return TransformerCVAE(config, jax.random.PRNGKey(training.seed), training.output_bias)
     loaded = load_transformer(init_from)
     old, new = loaded.config.to_dict(), config.to_dict()
-    differ = sorted(k for k in new if k not in TRAINING_ONLY_FIELDS and old.get(k) != new[k])
+    differ = sorted(k for k in new if old.get(k) != new[k])
     if differ:
         raise ValueError(
             f"cannot initialise from {init_from}: its model differs in {', '.join(f'{k} ({old.get(k)!r} vs {new[k]!r})' for k in differ)}"
         )
-    return jax.tree.unflatten(jax.tree.structure(fresh), jax.tree.leaves(loaded))
+    return loaded
 
 
-def kl_schedule(config: TransformerCVAEConfig) -> KLSchedule:
+def kl_schedule(config: TransformerTrainConfig) -> KLSchedule:
     return KLSchedule(kind=config.beta_schedule, beta_max=config.beta_max, start=config.beta_start, length=config.beta_length)
 
 
-def train_config(config: TransformerCVAEConfig, progress: bool = True) -> TrainConfig:
+def train_config(config: TransformerTrainConfig, progress: bool = True) -> TrainConfig:
     return TrainConfig(
         epochs=config.epochs, batch_size=config.batch_size, learning_rate=config.learning_rate, seed=config.seed,
-        grad_clip=1.0, progress=progress,
+        grad_clip=1.0, progress=progress, max_steps=config.max_steps,
     )
 
 
-def sharded_batches(data: SceneSample, config: TransformerCVAEConfig, mesh) -> Callable[[int], Iterator[SceneSample]]:
+def sharded_batches(data: SceneSample, config: TransformerTrainConfig, mesh) -> Callable[[int], Iterator[SceneSample]]:
     """A ``training.train`` batch source: the shared shuffled full batches (``training.train.epoch_batches``), each
-    sharded over ``mesh`` along the batch axis; at most ``ceil(max_steps / epochs)`` per epoch when
-    ``config.max_steps > 0``."""
-    per_epoch = -(-config.max_steps // config.epochs) if config.max_steps > 0 else 0
+    sharded over ``mesh`` along the batch axis (the loop itself stops at ``max_steps``)."""
     source = epoch_batches(data, config.batch_size, config.seed)
 
     def batches(epoch: int) -> Iterator[SceneSample]:
-        for i, batch in enumerate(source(epoch)):
-            if per_epoch and i >= per_epoch:
-                return
+        for batch in source(epoch):
             yield shard_batch(batch, mesh)
 
     return batches
@@ -119,6 +151,7 @@ def sharded_batches(data: SceneSample, config: TransformerCVAEConfig, mesh) -> C
 
 def train_transformer(
     config: TransformerCVAEConfig,
+    training: TransformerTrainConfig,
     data: SceneSample,
     run_dir: str | Path,
     *,
@@ -127,29 +160,30 @@ def train_transformer(
     run_info: dict | None = None,
     rollout_loss: RolloutLoss | None = None,
     init_from: str | Path | None = None,
+    resume: bool = False,
 ) -> TrainResult:
     """Train a ``TransformerCVAE`` on a batched host ``SceneSample`` with the shared loop (``training.train``) and
     ELBO (``training.losses``), data-parallel over ``devices`` (default: all visible). Writes the run folder
     (``config.json``, ``metrics.jsonl``, ``loss.png``, ``model.eqx`` + ``model.json``) and returns the result.
 
-    ``config.batch_size`` must be a multiple of the device count. ``rollout_loss``: add the multi-step rollout
+    ``training.batch_size`` must be a multiple of the device count. ``rollout_loss``: add the multi-step rollout
     term (``RolloutLoss``; default: the ELBO alone). ``init_from``: start from that run's parameters
     (``initial_model``). Both are recorded in ``config.json``'s run info.
     """
     mesh = data_mesh(devices)
     n_devices = mesh.devices.size
-    if config.batch_size % n_devices:
-        raise ValueError(f"batch size {config.batch_size} is not a multiple of the {n_devices} devices")
-    loss = make_transformer_loss(config, rollout_loss)
-    model = replicate(initial_model(config, init_from), mesh)
-    info = {"n_devices": n_devices, **(run_info or {})}
+    if training.batch_size % n_devices:
+        raise ValueError(f"batch size {training.batch_size} is not a multiple of the {n_devices} devices")
+    loss = make_transformer_loss(config, training, rollout_loss)
+    model = replicate(initial_model(config, training, init_from), mesh)
+    info = {"n_devices": n_devices, "training": training.to_dict(), **(run_info or {})}
     if rollout_loss is not None:
         info["rollout_loss"] = rollout_loss.to_dict()
     if init_from is not None:
         info["init_from"] = str(Path(init_from).resolve())
     return train(
-        model, loss, data, train_config(config, progress), run_dir,
-        batches=sharded_batches(data, config, mesh), run_info=info,
+        model, loss, data, train_config(training, progress), run_dir,
+        batches=sharded_batches(data, training, mesh), run_info=info, resume=resume,
     )
 
 

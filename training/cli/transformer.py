@@ -50,23 +50,19 @@ def _train(args: argparse.Namespace) -> int:
     from agents.transformer_cvae import TransformerCVAEConfig
     from training.eval_transformer import load_split, rollout_config
     from training.train import describe
-    from training.train_transformer import RolloutLoss, train_transformer
+    from training.train_transformer import RolloutLoss, TransformerTrainConfig, train_transformer
     from training.data.cache import read_metadata
 
     metadata = read_metadata(args.data)
     desired = args.desired or metadata.get("config", {}).get("desired_policy", "linear_feedback")
-    overrides = dict(activation=args.activation, desired=desired, direct_u=args.direct_u, seed=args.seed)
-    if args.epochs is not None:
-        overrides["epochs"] = args.epochs
-    if args.max_steps is not None:
-        overrides["max_steps"] = args.max_steps
-    if args.output_bias is not None:
-        overrides["output_bias"] = args.output_bias
-    if args.learning_rate is not None:
-        overrides["learning_rate"] = args.learning_rate
-    if args.free_nats is not None:
-        overrides["kl_free_nats"] = args.free_nats
-    config = TransformerCVAEConfig.quick(**overrides) if args.quick else TransformerCVAEConfig(**overrides)
+    model_settings = dict(activation=args.activation, desired=desired, direct_u=args.direct_u)
+    config = TransformerCVAEConfig.quick(**model_settings) if args.quick else TransformerCVAEConfig(**model_settings)
+    overrides = {"seed": args.seed}
+    for flag, field in (("epochs", "epochs"), ("max_steps", "max_steps"), ("output_bias", "output_bias"),
+                        ("learning_rate", "learning_rate"), ("free_nats", "kl_free_nats")):
+        if getattr(args, flag) is not None:
+            overrides[field] = getattr(args, flag)
+    training = TransformerTrainConfig.quick(**overrides) if args.quick else TransformerTrainConfig(**overrides)
     if args.rollout_loss_weight < 0 or args.rollout_horizon < 1:
         raise ValueError("--rollout-loss-weight must be >= 0 and --rollout-horizon >= 1")
     samples, settings = load_split(args.data, "train", desired, args.max_scenes, args.seed)
@@ -74,7 +70,7 @@ def _train(args: argparse.Namespace) -> int:
     if args.rollout_loss_weight > 0:
         rollout_loss = RolloutLoss(args.rollout_loss_weight, args.rollout_horizon, rollout_config(settings, desired))
     result = train_transformer(
-        config, samples, args.out,
+        config, training, samples, args.out,
         run_info={"data": str(Path(args.data).resolve()), "data_settings": settings, "quick": args.quick},
         rollout_loss=rollout_loss, init_from=args.init_from,
     )
