@@ -1,7 +1,51 @@
-"""agents package of resp: policies and model architectures (Equinox modules); imports only resp_env.
+"""agents package of resp: model architectures (Equinox modules) and policies; imports only resp_env.
 
-- ``agents.mlp_cvae``: the MLP responsibility CVAE of the synthetic experiment.
-- ``agents.policies``: policies for the simulator (desired, fixed gamma, learned responsibility CVAE, direct
-  control) and the closed-loop rollout that carries their state.
-- ``agents.checkpoint``: save/load models (Equinox leaves + JSON config) without the training stack.
+Public names (imported on first use, so ``import agents`` is cheap):
+
+- models: ``ResponsibilityModel`` (the one interface), ``Prediction``, ``FilterConfig``, ``MLPCVAE`` /
+  ``MLPCVAEConfig`` (synthetic experiment), ``TransformerCVAE`` / ``TransformerCVAEConfig`` (sequence model and
+  its direct-u baseline);
+- checkpoints: ``save_model``, ``load_model``, ``MODEL_KINDS``;
+- policies: ``DesiredControlPolicy``, ``FixedGammaPolicy``, ``ResponsibilityCVAEPolicy``, ``DirectControlPolicy``,
+  ``GammaOverride``, ``History``, ``load_policy``, ``policy_from_model``.
+
+See docs/api.md.
 """
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "ResponsibilityModel": "agents.model",
+    "Prediction": "agents.model",
+    "FilterConfig": "agents.config",
+    "MLPCVAE": "agents.mlp_cvae",
+    "MLPCVAEConfig": "agents.mlp_cvae",
+    "TransformerCVAE": "agents.transformer_cvae",
+    "TransformerCVAEConfig": "agents.transformer_cvae",
+    "save_model": "agents.checkpoint",
+    "load_model": "agents.checkpoint",
+    "MODEL_KINDS": "agents.checkpoint",
+    "DesiredControlPolicy": "agents.policies",
+    "FixedGammaPolicy": "agents.policies",
+    "ResponsibilityCVAEPolicy": "agents.policies",
+    "DirectControlPolicy": "agents.policies",
+    "GammaOverride": "agents.policies",
+    "History": "agents.policies",
+    "load_policy": "agents.policies",
+    "policy_from_model": "agents.policies",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'agents' has no attribute {name!r}")
+    return getattr(importlib.import_module(_EXPORTS[name]), name)
+
+
+def __dir__() -> list[str]:
+    return __all__
