@@ -13,12 +13,14 @@ from __future__ import annotations
 import importlib
 import json
 import os
-from resp_env.atomic import atomic_open
 from pathlib import Path
 from typing import Any
 
 import equinox as eqx
 import jax
+
+from resp_env.atomic import atomic_open
+from resp_env.file_format import FileFormatError, check_header, check_readable
 
 FORMAT_NAME = "resp-model"
 # Version 2: the filter settings are one nested ``filter`` entry and training settings are not in the config.
@@ -60,16 +62,13 @@ def save_model(path: str | os.PathLike, model: Any, metadata: dict | None = None
 def read_header(path: str | os.PathLike) -> dict:
     """The JSON half of a checkpoint, validated."""
     _, config_path = checkpoint_paths(path)
-    if not config_path.exists():
-        raise FileNotFoundError(f"model checkpoint config {config_path} does not exist")
+    what = "resp model config"
+    check_readable(config_path, what)
     try:
         header = json.loads(config_path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{config_path} is not a resp model config: {_first_line(err)}") from None
-    if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
-        raise ValueError(f"{config_path} is not a resp model config")
-    if header.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{config_path} has model format version {header.get('format_version')!r}; expected {FORMAT_VERSION}")
+        raise FileFormatError(f"{config_path}: not a {what} ({_first_line(err)})") from None
+    check_header(config_path, header, FORMAT_NAME, FORMAT_VERSION, what, "retrain the model with this resp")
     if not isinstance(header.get("config"), dict):
         raise ValueError(f"{config_path} has no model config")
     if header.get("kind") not in MODEL_KINDS:
@@ -87,8 +86,7 @@ def load_model(path: str | os.PathLike) -> Any:
     ``ValueError`` with one line naming the file and what is wrong."""
     header = read_header(path)
     leaves_path, config_path = checkpoint_paths(path)
-    if not leaves_path.exists():
-        raise FileNotFoundError(f"model checkpoint leaves {leaves_path} do not exist")
+    check_readable(leaves_path, "resp model checkpoint (.eqx)")
     try:
         skeleton = model_class(header["kind"]).from_config(header["config"], jax.random.PRNGKey(0))
     except (TypeError, ValueError) as err:

@@ -36,6 +36,7 @@ from __future__ import annotations
 import abc
 
 import dataclasses
+from pathlib import Path
 from typing import Any, ClassVar, Protocol
 
 import equinox as eqx
@@ -324,7 +325,8 @@ def policy_from_model(model: Any, n_slots: int = DEFAULT_SLOTS, joint: bool = Fa
 
 
 def load_policy(spec: str, n_slots: int = DEFAULT_SLOTS, joint: bool = False) -> Policy:
-    """``"desired"``, ``"fixed:VALUE"`` or a checkpoint stem written by ``agents.checkpoint.save_model``."""
+    """``"desired"``, ``"fixed:VALUE"``, a training run folder (its ``model``) or a checkpoint stem written by
+    ``agents.checkpoint.save_model``."""
     if spec == "desired":
         return DesiredControlPolicy()
     if spec.startswith("fixed:"):
@@ -336,7 +338,10 @@ def load_policy(spec: str, n_slots: int = DEFAULT_SLOTS, joint: bool = False) ->
         if not jnp.isfinite(value):
             raise ValueError(f"--policy fixed:VALUE needs a finite number, got {text!r}")
         return FixedGammaPolicy(value)
-    return policy_from_model(load_model(spec), n_slots, joint)
+    path = Path(spec)
+    if path.is_dir():
+        path = path / "model"
+    return policy_from_model(load_model(path), n_slots, joint)
 
 
 def policy_filter_params(policy: Any, default):

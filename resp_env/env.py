@@ -177,7 +177,7 @@ def step(
     k_gamma, k_arrivals = jax.random.split(key)
     present = state.present
     if params.gamma.resample == "step":
-        state = eqx_replace(state, gamma=params.gamma.sample(k_gamma, state.states, present))
+        state = dataclasses.replace(state, gamma=params.gamma.sample(k_gamma, state.states, present))
     heading = target_heading(state.states[:, :2], state.route, state.target_index)
     if params.action_mode == "responsibility":
         gamma = _gamma_from_actions(jnp.asarray(actions, state.states.dtype), n)
@@ -210,14 +210,14 @@ def step(
     time = state.time + 1
     truncated = present & ~terminated & (time >= params.horizon)
 
-    stepped = eqx_replace(state, states=moved, target_index=target_index, time=time, key=key)
+    stepped = dataclasses.replace(state, states=moved, target_index=target_index, time=time, key=key)
     if params.arrivals is not None and params.arrivals.max_per_step > 0:
         combined, spawned = _admit_arrivals(k_arrivals, stepped, ~present, params)
     else:
         combined, spawned = stepped, jnp.zeros(n, bool)
     obs = observe(combined, params)
     still = (present & ~terminated) | spawned
-    next_state = eqx_replace(combined, present=still, agent_id=jnp.where(still, combined.agent_id, -1))
+    next_state = dataclasses.replace(combined, present=still, agent_id=jnp.where(still, combined.agent_id, -1))
     no_more = (~jnp.any(still)) & (params.arrivals is None)
     info = StepInfo(
         u_des=u_des,
@@ -236,11 +236,6 @@ def step(
     return next_state, obs, rewards, terminated, truncated, info
 
 
-def eqx_replace(state: EnvState, **changes) -> EnvState:
-    """A copy of ``state`` with some fields replaced (``EnvState`` is immutable)."""
-    return dataclasses.replace(state, **changes)
-
-
 def scene_of(state: EnvState) -> Scene:
     """The ``Scene`` an ``EnvState`` corresponds to (to restart an episode from it with ``reset``)."""
     return Scene(
@@ -256,5 +251,4 @@ def scene_of(state: EnvState) -> Scene:
 
 __all__ = [
     "NO_PAIR_DISTANCE", "desired_controls", "pad_scene", "pairwise_clearance", "reset", "scene_of", "step",
-    "eqx_replace",
 ]

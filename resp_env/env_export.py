@@ -11,8 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from resp_env.atomic import atomic_path
-from resp_env.render import SceneRenderer, extent_of
+from resp_env.render import SceneRenderer, extent_of, write_gif
 from resp_env.rollout import Trajectory
 
 
@@ -25,8 +24,6 @@ def export_gif(
     gamma_range: tuple[float, float] = (0.0, 1.0),
 ) -> Path:
     """Animate environment ``env_index`` (agents coloured by the gamma they acted with) as a GIF."""
-    import imageio.v2 as imageio
-
     path = Path(path)
     states = np.asarray(trajectory.states[:, env_index])
     present = np.asarray(trajectory.present[:, env_index])
@@ -41,6 +38,4 @@ def export_gif(
     for t in range(states.shape[0]):
         renderer.draw(states[t], present[t], radii[t], gamma[t], route[t], title=f"t = {t}")
         frames.append(renderer.rgb())
-    with atomic_path(path, suffix=path.suffix) as tmp:  # imageio picks the format from the extension
-        imageio.mimsave(tmp, frames, duration=1.0 / fps, loop=0)
-    return path
+    return write_gif(path, frames, 1.0 / fps)

@@ -1,10 +1,15 @@
 """Top-down drawing of a scene (matplotlib, Agg canvas: headless-safe).
 
 Agents are discs of their CBF radius coloured by gamma (viridis over ``gamma_range``), with velocity arrows and
-their remaining route drawn faintly. ``render_rgb`` returns an ``(H, W, 3)`` uint8 image.
+their remaining route drawn faintly. ``render_rgb`` returns an ``(H, W, 3)`` uint8 image; ``write_gif`` is the
+one GIF writer (atomic). Every frame carries its legend: disc colour = gamma (with the range), arrow = velocity.
 """
 
 from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -52,6 +57,9 @@ class SceneRenderer:
             )
         if title:
             ax.text(0.02, 0.97, title, transform=ax.transAxes, va="top", fontsize=9)
+        lo, hi = self.gamma_range
+        ax.text(0.02, 0.02, f"disc colour: gamma (viridis, {lo:g} to {hi:g});  red arrow: velocity (1 s)",
+                transform=ax.transAxes, va="bottom", fontsize=7, color="0.25")
 
     def rgb(self) -> np.ndarray:
         self.canvas.draw()
@@ -69,6 +77,18 @@ def render_rgb(states, present, radii, gamma, extent, route=None, title=None, si
     renderer = SceneRenderer(extent, size_px)
     renderer.draw(states, present, radii, gamma, route, title)
     return renderer.rgb()
+
+
+def write_gif(path: str | os.PathLike, frames: Sequence[np.ndarray], frame_s: float) -> Path:
+    """Write ``frames`` (``(H, W, 3)`` uint8 each) as a looping GIF showing each for ``frame_s`` seconds."""
+    import imageio.v2 as imageio
+
+    from resp_env.atomic import atomic_path
+
+    path = Path(path)
+    with atomic_path(path, suffix=".gif") as tmp:
+        imageio.mimsave(tmp, list(frames), duration=frame_s * 1000, loop=0)
+    return path
 
 
 def extent_of(route: np.ndarray, present: np.ndarray, pad: float = 2.0) -> tuple[float, float, float, float]:

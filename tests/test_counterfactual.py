@@ -12,14 +12,8 @@ import pytest
 
 from agents.policies import FixedGammaPolicy
 from training.cli import main
-from training.counterfactual import (
-    load_replay_scene,
-    load_scene_file,
-    replay_params,
-    run_counterfactual,
-    save_scene_file,
-    SELFISH_GAMMA,
-)
+from training.counterfactual import SELFISH_GAMMA, replay_params, run_counterfactual
+from training.replay_scene import load_replay_scene, load_scene_file, save_scene_file
 from training.data.cache import load_scene_set
 from training.data.export import export_rollout
 

@@ -17,21 +17,22 @@ other than the cache's, recomputes ``u_des`` from the stored desired context (``
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import time
 from pathlib import Path
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from agents.transformer_cvae import TransformerCVAE
 from resp_env.desired import DESIRED_POLICIES, desired_control
 from resp_env.sample import SceneSample
+from training.data.scenes import DT as SCENE_DT
 from training.baselines import KINEMATIC_BASELINES, kinematic_prediction
 from training.metrics import trajectory_metrics
 from training.rollout import RolloutConfig, follow_desired, model_policy, rollout_batch
+from training.progress import phase
 from training.run_folder import atomic_write_bytes, write_json
 
 CSV_COLUMNS = ("method", "activation", "desired", "horizon_s", "ade", "ade_se", "miss_rate", "miss_rate_se", "collision_rate", "k")
@@ -46,6 +47,7 @@ def cache_settings(metadata: dict) -> dict:
         "desired_gain": float(config.get("desired_gain", 0.5)),
         "recent_window": int(config.get("recent_window", 3)),
         "desired_speed": config.get("desired_speed"),
+        "dt": SCENE_DT,  # caches hold 10 Hz INTERACTION frames
     }
 
 
@@ -53,12 +55,7 @@ def with_desired(samples: SceneSample, desired: str, gain: float) -> SceneSample
     """The same samples with ``u_des`` recomputed for the desired policy ``desired`` (NumPy arrays)."""
     u_des = np.asarray(desired_control(desired, jnp.asarray(samples.states), jax.tree_util.tree_map(jnp.asarray, samples.desired), gain))
     u_des = np.where(np.asarray(samples.present)[..., None], u_des, 0.0).astype(samples.u_des.dtype)
-    return eqx_replace(samples, u_des=u_des)
-
-
-def eqx_replace(samples: SceneSample, **fields) -> SceneSample:
-    """A copy of ``samples`` with the named fields replaced."""
-    return eqx.tree_at(lambda s: tuple(getattr(s, k) for k in fields), samples, tuple(fields.values()))
+    return dataclasses.replace(samples, u_des=u_des)
 
 
 def load_split(
@@ -86,14 +83,17 @@ def load_split(
 
 
 def rollout_config(settings: dict, desired: str) -> RolloutConfig:
-    return RolloutConfig(desired=desired, desired_gain=settings["desired_gain"], recent_window=settings["recent_window"])
+    return RolloutConfig(desired=desired, desired_gain=settings["desired_gain"], recent_window=settings["recent_window"],
+                         dt=settings["dt"])
 
 
-def _rows_for(method: str, activation: str, desired: str, pred: np.ndarray, samples: SceneSample) -> list[dict]:
+def _rows_for(
+    method: str, activation: str, desired: str, pred: np.ndarray, samples: SceneSample, dt: float
+) -> list[dict]:
     rows = []
     k_total = pred.shape[1]
     for horizon_s in HORIZONS_S:
-        steps = int(round(horizon_s / 0.1))
+        steps = int(round(horizon_s / dt))
         reductions = ("mean", "best") if k_total > 1 else ("mean",)
         for reduction in reductions:
             m = trajectory_metrics(
@@ -131,13 +131,14 @@ def evaluate(
     from training.train_transformer import load_transformer
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    horizon = int(round(max(HORIZONS_S) / 0.1))
-    base_samples, settings = load_split(cache, "test", None, max_scenes, seed)
+    with phase("load test split", progress):
+        base_samples, settings = load_split(cache, "test", None, max_scenes, seed)
+    dt = settings["dt"]
+    horizon = int(round(max(HORIZONS_S) / dt))
     rows: list[dict] = []
     timings: dict[str, float] = {}
     for run in runs:
-        model: TransformerCVAE = load_transformer(run)
+        model = load_transformer(run)
         c = model.config
         samples = base_samples if c.desired == settings["desired"] else with_desired(base_samples, c.desired, settings["desired_gain"])
         started = time.perf_counter()
@@ -147,20 +148,27 @@ def evaluate(
         )
         timings[str(run)] = time.perf_counter() - started
         method = "direct_u" if c.direct_u else "responsibility"
-        rows += _rows_for(method, "" if c.direct_u else c.activation, c.desired, pred, samples)
+        rows += _rows_for(method, "" if c.direct_u else c.activation, c.desired, pred, samples, dt)
     if baselines:
-        for desired in DESIRED_POLICIES:
-            samples = base_samples if desired == settings["desired"] else with_desired(base_samples, desired, settings["desired_gain"])
-            pred = follow_desired(samples, horizon, rollout_config(settings, desired))
-            rows += _rows_for("u_des", "", desired, pred, samples)
-        for name in KINEMATIC_BASELINES:
-            rows += _rows_for(name, "", "", kinematic_prediction(name, base_samples, horizon), base_samples)
+        with phase("baselines (u_des and kinematic)", progress):
+            rows += _baseline_rows(base_samples, settings, horizon)
     write_results(rows, out)
     write_json(out / "eval.json", {
         "runs": [str(r) for r in runs], "cache": str(cache), "n_samples": n_samples, "max_scenes": max_scenes,
         "seed": seed, "settings": settings, "rollout_seconds": timings,
         "miss_definition": "max displacement over the horizon > 1 m (the paper's; not INTERPRET's)",
     })
+    return rows
+
+
+def _baseline_rows(base_samples: SceneSample, settings: dict, horizon: int) -> list[dict]:
+    dt, rows = settings["dt"], []
+    for desired in DESIRED_POLICIES:
+        samples = base_samples if desired == settings["desired"] else with_desired(base_samples, desired, settings["desired_gain"])
+        pred = follow_desired(samples, horizon, rollout_config(settings, desired))
+        rows += _rows_for("u_des", "", desired, pred, samples, dt)
+    for name in KINEMATIC_BASELINES:
+        rows += _rows_for(name, "", "", kinematic_prediction(name, base_samples, horizon, dt), base_samples, dt)
     return rows
 
 

@@ -10,15 +10,11 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from resp_env.gamma_laws import CorridorBimodalLaw, corridor_bimodal_density  # noqa: E402
-from training.eval_synthetic import EvalResult  # noqa: E402
-from training.run_folder import save_figure  # noqa: E402
+from resp_env.gamma_laws import CorridorBimodalLaw, corridor_bimodal_density
+from training.eval_synthetic import EvalResult
+from training.run_folder import new_figure, save_figure
 
 GAMMA_RANGE = (0.0, 1.0)
 N_DX, N_GAMMA = 12, 50
@@ -37,7 +33,8 @@ def _true_density_panel(ax, dx: np.ndarray, law: CorridorBimodalLaw) -> float:
     gamma_edges = np.linspace(*GAMMA_RANGE, N_GAMMA + 1)
     dx_mid, g_mid = 0.5 * (dx_edges[1:] + dx_edges[:-1]), 0.5 * (gamma_edges[1:] + gamma_edges[:-1])
     dens = _true_density(dx_mid, g_mid, law)
-    ax.pcolormesh(dx_edges, gamma_edges, dens.T, shading="flat", cmap="viridis", vmin=0.0, vmax=dens.max())
+    mesh = ax.pcolormesh(dx_edges, gamma_edges, dens.T, shading="flat", cmap="viridis", vmin=0.0, vmax=dens.max())
+    ax.figure.colorbar(mesh, ax=ax, label="density")
     ax.set_title("(a) true p($\\gamma_1$ | relative x)")
     return float(dens.max())
 
@@ -50,7 +47,8 @@ def _estimated_density_panel(ax, dx: np.ndarray, gamma1: np.ndarray, vmax: float
     hist, _, _ = np.histogram2d(np.repeat(dx, k), gamma1.reshape(-1), bins=[dx_edges, gamma_edges])
     width = gamma_edges[1] - gamma_edges[0]
     dens = hist / np.maximum(hist.sum(axis=1, keepdims=True), 1) / width
-    ax.pcolormesh(dx_edges, gamma_edges, dens.T, shading="flat", cmap="viridis", vmin=0.0, vmax=vmax)
+    mesh = ax.pcolormesh(dx_edges, gamma_edges, dens.T, shading="flat", cmap="viridis", vmin=0.0, vmax=vmax)
+    ax.figure.colorbar(mesh, ax=ax, label="density (scale of (a))")
     ax.set_title("(b) estimated p($\\gamma_1$ | relative x)")
 
 
@@ -77,20 +75,19 @@ def write_figures(result: EvalResult, out_dir: str | Path, law: CorridorBimodalL
     gamma1 = result.gamma_model[..., 0]
     u_true, u_model = result.u_true[..., 0, 0], result.u_model[..., 0, 0]
     files = {}
-    _, scratch = plt.subplots()
+    _, scratch = new_figure()
     vmax = _true_density_panel(scratch, result.dx, law)
-    plt.close(scratch.figure)
     for name, draw in (
         ("fig3a_true_gamma", lambda ax: (_true_density_panel(ax, result.dx, law), _label(ax))),
         ("fig3b_estimated_gamma", lambda ax: (_estimated_density_panel(ax, result.dx, gamma1, vmax), _label(ax))),
         ("fig3c_u_x1", lambda ax: _controls_panel(ax, u_true, u_model)),
     ):
-        fig, ax = plt.subplots(figsize=(5, 3.6))
+        fig, ax = new_figure(figsize=(5.6, 3.6))
         draw(ax)
         fig.tight_layout()
         save_figure(fig, out_dir / f"{name}.png")
         files[name] = f"{name}.png"
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    fig, axes = new_figure(1, 3, figsize=(16, 4))
     _true_density_panel(axes[0], result.dx, law)
     _label(axes[0])
     _estimated_density_panel(axes[1], result.dx, gamma1, vmax)

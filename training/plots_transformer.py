@@ -11,14 +11,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import jax
-import matplotlib
+import numpy as np
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from resp_env.sample import SceneSample  # noqa: E402
-from training.run_folder import save_figure  # noqa: E402
+from resp_env.sample import SceneSample
+from training.run_folder import new_figure, save_figure
 
 COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive")
 
@@ -49,7 +47,7 @@ def plot_gamma_density(
     present = np.asarray(sample.present)
     radii = np.asarray(sample.radii)
     agents = interacting_agents(positions, present, radii) if agents is None else list(agents)
-    fig, axes = plt.subplots(1, 1 + len(agents), figsize=(4.4 * (1 + len(agents)), 4.0), squeeze=False,
+    fig, axes = new_figure(1, 1 + len(agents), figsize=(4.4 * (1 + len(agents)), 4.0), squeeze=False,
                              layout="constrained")
     axes = axes[0]
     ax = axes[0]
@@ -61,12 +59,12 @@ def plot_gamma_density(
             ax.plot(positions[k, :, i, 0], positions[k, :, i, 1], color=c, lw=0.5, alpha=0.25, zorder=1)
         ax.plot(hist[mask[:, i], i, 1], hist[mask[:, i], i, 2], color=c, lw=2.5, zorder=2)
         ax.plot(future[future_mask[:, i], i, 0], future[future_mask[:, i], i, 1], "--", color="k", lw=1.2, zorder=3)
-        ax.add_patch(plt.Circle(states[i, :2], float(radii[i]), facecolor=c, edgecolor="k", zorder=4))
+        ax.add_patch(Circle(states[i, :2], float(radii[i]), facecolor=c, edgecolor="k", zorder=4))
         ax.annotate(str(i), states[i, :2], xytext=(4, 4), textcoords="offset points", fontsize=9,
                     weight="bold" if i in agents else "normal", zorder=5)
-    handles = [plt.Line2D([], [], color="grey", lw=2.5, label="history"),
-               plt.Line2D([], [], color="k", ls="--", lw=1.2, label="ground truth"),
-               plt.Line2D([], [], color="grey", lw=0.5, label=f"{positions.shape[0]} rollouts")]
+    handles = [Line2D([], [], color="grey", lw=2.5, label="history"),
+               Line2D([], [], color="k", ls="--", lw=1.2, label="ground truth"),
+               Line2D([], [], color="grey", lw=0.5, label=f"{positions.shape[0]} rollouts")]
     ax.legend(handles=handles, loc="best", fontsize=8)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m, ego frame)")

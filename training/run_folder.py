@@ -16,11 +16,6 @@ from typing import Any, Iterable
 
 from resp_env.atomic import atomic_path, atomic_write_bytes
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
 
 def _jsonable(value: Any) -> Any:
     if isinstance(value, dict):
@@ -53,30 +48,58 @@ def read_json(path: str | os.PathLike) -> Any:
         raise FileNotFoundError(f"{path} does not exist")
     try:
         return json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path} is not valid JSON: {err}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: not valid JSON ({' '.join(str(err).split())[:200]})") from None
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's bytes (identifies the data a run was trained on)."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def new_figure(nrows: int = 1, ncols: int = 1, figsize: tuple[float, float] = (6.0, 4.0), **subplots: Any):
+    """``(figure, axes)`` like ``plt.subplots`` but without pyplot: no global figure registry and no backend is
+    chosen or changed (importing resp never touches matplotlib's interactive state). Save with ``save_figure``."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(nrows, ncols, **subplots)
 
 
 def plot_loss_curves(history: list[dict], path: str | os.PathLike, keys: Iterable[str] = ("loss", "nll", "kl")) -> Path:
-    """One panel per loss term against the epoch (PNG)."""
+    """One panel per loss term against the epoch (PNG). A term that stays positive is drawn on a log scale, so
+    the first epoch's large value does not flatten the rest of the curve (the NLL can be negative: linear)."""
     keys = [k for k in keys if any(k in row for row in history)]
-    fig, axes = plt.subplots(1, max(len(keys), 1), figsize=(4 * max(len(keys), 1), 3), squeeze=False)
+    fig, axes = new_figure(1, max(len(keys), 1), figsize=(4 * max(len(keys), 1), 3), squeeze=False)
+    labels = {"loss": "loss (nats per scene)", "nll": "NLL (nats per scene)", "kl": "KL (nats per scene)"}
     for ax, key in zip(axes[0], keys):
         epochs = [row["epoch"] for row in history if row.get(key) is not None]
         values = [row[key] for row in history if row.get(key) is not None]
         ax.plot(epochs, values, marker="o", ms=3)
+        if values and min(values) > 0:
+            ax.set_yscale("log")
         ax.set_xlabel("epoch")
+        ax.set_ylabel(labels.get(key, key))
         ax.set_title(key)
-        ax.grid(alpha=0.3)
+        ax.grid(alpha=0.3, which="both")
     fig.tight_layout()
     return save_figure(fig, path)
 
 
 def save_figure(fig, path: str | os.PathLike, dpi: int = 110) -> Path:
-    """Save a matplotlib figure atomically as PNG and close it."""
+    """Save a matplotlib figure atomically as PNG (and close it if pyplot made it)."""
     try:
         with atomic_path(path, suffix=".png") as tmp:
             fig.savefig(tmp, dpi=dpi)
     finally:
-        plt.close(fig)
+        import sys
+
+        if "matplotlib.pyplot" in sys.modules:
+            sys.modules["matplotlib.pyplot"].close(fig)
     return Path(path)

@@ -123,9 +123,9 @@ def compute_metrics(traj: Trajectory, dt: float, responsibility: bool) -> dict:
 
 
 def plot_summary(path: Path, traj: Trajectory, series: dict, dt: float, responsibility: bool, title: str) -> None:
-    import matplotlib.pyplot as plt
+    from training.run_folder import new_figure
 
-    fig, axes = plt.subplots(2, 2, figsize=(10, 7))
+    fig, axes = new_figure(2, 2, figsize=(10, 7))
     t = (np.arange(series["min_distance"].shape[0]) + 1) * dt
     ax = axes[0, 0]
     with np.errstate(all="ignore"):
@@ -134,8 +134,18 @@ def plot_summary(path: Path, traj: Trajectory, series: dict, dt: float, responsi
     ax.axhline(0.0, color="crimson", lw=0.8)
     ax.set(xlabel="time (s)", ylabel="min clearance (m)", title="safety")
     ax.legend(fontsize=8)
-    axes[0, 1].hist(series["time_to_exit"], bins=20, color="C1")
-    axes[0, 1].set(xlabel="time to exit (s)", ylabel="agents", title=f"exited: {len(series['time_to_exit'])}")
+    exits = series["time_to_exit"]
+    if len(exits):
+        axes[0, 1].hist(exits, bins=20, color="C1")
+        axes[0, 1].set(xlabel="time to exit (s)", ylabel="agents", title=f"exited: {len(exits)}")
+    else:  # nobody reached the exit within the episodes: plot speed over time instead of an empty histogram
+        speeds = np.linalg.norm(np.asarray(traj.states)[..., 2:], axis=-1)
+        moving = np.where(np.asarray(traj.acted), speeds, np.nan)
+        with np.errstate(all="ignore"):
+            axes[0, 1].plot(t[: moving.shape[0]], np.nanmean(moving, axis=(1, 2))[: t.shape[0]], color="C1",
+                            label="mean over agents and episodes")
+        axes[0, 1].set(xlabel="time (s)", ylabel="speed (m/s)", title="no agent exited: speed over time")
+        axes[0, 1].legend(fontsize=8)
     axes[1, 0].hist(series["speed"], bins=30, color="C2")
     axes[1, 0].set(xlabel="speed (m/s)", ylabel="agent-steps", title="efficiency")
     if responsibility:
@@ -153,9 +163,7 @@ def plot_summary(path: Path, traj: Trajectory, series: dict, dt: float, responsi
 def animate_episode(path: Path, traj: Trajectory, episode_index: int, extent, dt: float, size_px: int = 320,
                     max_frames: int = 100) -> None:
     """GIF of one episode: discs coloured by the gamma applied at each step."""
-    import imageio.v2 as imageio
-
-    from resp_env.render import SceneRenderer
+    from resp_env.render import SceneRenderer, write_gif
 
     acted = np.asarray(traj.acted)[:, episode_index]
     gamma = np.asarray(traj.gamma)[:, episode_index]
@@ -168,8 +176,7 @@ def animate_episode(path: Path, traj: Trajectory, episode_index: int, extent, dt
         renderer.draw(np.asarray(traj.states)[t, episode_index], acted[t], np.asarray(traj.radii)[t, episode_index],
                       gamma[t], np.asarray(traj.route)[t, episode_index], title=f"t={t * dt:.1f}s")
         frames.append(renderer.rgb())
-    with atomic_path(path, suffix=".gif") as tmp:
-        imageio.mimsave(tmp, frames, duration=dt * stride * 1000, loop=0)
+    write_gif(path, frames, dt * stride)
 
 
 def simulate(scenario_name: str, policy_spec: str, episodes: int, seed: int, steps: int, out: str | Path,

@@ -18,6 +18,7 @@ from training.eval_synthetic import EvalConfig, evaluate_synthetic
 from training.losses import KLSchedule, make_elbo_loss
 from training.plots_synthetic import write_figures
 from training.run_folder import atomic_write_bytes, write_json
+from training.progress import phase
 from training.train import TrainConfig, TrainResult, train
 
 DEFAULT_EPOCHS = {"continuous": 40, "discrete": 20}  # the paper's
@@ -54,6 +55,7 @@ def train_mlp(
     schedule: KLSchedule,
     *,
     data_path: str | None = None,
+    data_sha256: str | None = None,
     resume: bool = False,
 ) -> TrainResult:
     """Train an ``MLPCVAE`` on ``dataset`` into ``run_dir`` (config.json, metrics.jsonl, loss.png, model.*)."""
@@ -61,13 +63,14 @@ def train_mlp(
     model = MLPCVAE(model_config, jax.random.PRNGKey(train_config.seed))
     run_info = {
         "kl_schedule": dataclasses.asdict(schedule),
-        "data": {"path": data_path, "n": len(dataset), "seed": dataset.seed, "config": dataclasses.asdict(dataset.config)},
+        "data": {"path": data_path, "sha256": data_sha256, "n": len(dataset), "seed": dataset.seed,
+                 "config": dataclasses.asdict(dataset.config)},
     }
     return train(model, make_elbo_loss(schedule), samples, train_config, run_dir, run_info=run_info, resume=resume)
 
 
 def evaluate_to_folder(model, dataset: CorridorDataset, out_dir: str | Path, config: EvalConfig = EvalConfig(),
-                       extra: dict | None = None) -> dict:
+                       extra: dict | None = None, progress: bool = True) -> dict:
     """Evaluate ``model`` on ``dataset``; writes ``metrics.json`` and the Fig. 3 PNGs into ``out_dir``.
 
     ``metrics.json`` has ``gamma_w1_mean``, ``mode_mass``, ``u_w1``, ``wall_time_s`` (this evaluation's, unless
@@ -75,8 +78,10 @@ def evaluate_to_folder(model, dataset: CorridorDataset, out_dir: str | Path, con
     """
     started = time.perf_counter()
     out_dir = Path(out_dir)
-    result = evaluate_synthetic(model, to_scene_samples(dataset), dataset.config.law_config(), config)
-    figures = write_figures(result, out_dir, dataset.config.law_config())
+    with phase("evaluate", progress):
+        result = evaluate_synthetic(model, to_scene_samples(dataset), dataset.config.law_config(), config)
+    with phase("plot Fig. 3", progress):
+        figures = write_figures(result, out_dir, dataset.config.law_config())
     metrics = {**result.metrics, "latent": model.config.latent, "figures": figures,
                "eval_config": dataclasses.asdict(config), "wall_time_s": time.perf_counter() - started}
     metrics.update(extra or {})
@@ -146,7 +151,8 @@ def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig()) -> dict:
     schedule = kl_schedule_for(train_config, len(train_set))
     result = train_mlp(train_set, out_dir, model_config_for(train_set), train_config, schedule,
                        data_path=str(out_dir / "data" / "corridor_train.npz"))
-    metrics = evaluate_to_folder(result.model, test_set, out_dir, EvalConfig(samples_per_scene=config.samples_per_scene))
+    metrics = evaluate_to_folder(result.model, test_set, out_dir, EvalConfig(samples_per_scene=config.samples_per_scene),
+                                 progress=config.progress)
     metrics["train_wall_time_s"] = result.wall_time_s
     metrics["wall_time_s"] = time.perf_counter() - started
     metrics["demo_config"] = dataclasses.asdict(config)

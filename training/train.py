@@ -37,9 +37,12 @@ from tqdm.auto import tqdm
 from agents.checkpoint import save_model
 from resp_env.sample import SceneSample
 from training.data.batching import SceneBatches, num_scenes
+from resp_env.file_format import FileFormatError, check_header, check_readable
 from training.run_folder import atomic_write_bytes, plot_loss_curves, read_json, write_json, write_jsonl
 
+STATE_FORMAT = "resp-train-state"
 STATE_FORMAT_VERSION = 1
+LENGTH_FIELDS = ("epochs", "max_steps", "progress")  # a resumed run may be longer (or show no bar)
 
 
 class TrainingDiverged(RuntimeError):
@@ -131,26 +134,45 @@ def _save_state(run_dir: Path, model, opt_state, info: dict) -> None:
     buffer = io.BytesIO()
     eqx.tree_serialise_leaves(buffer, (model, opt_state))
     atomic_write_bytes(leaves_path, buffer.getvalue())
-    write_json(info_path, {"format_version": STATE_FORMAT_VERSION, **info})
+    write_json(info_path, {"format": STATE_FORMAT, "format_version": STATE_FORMAT_VERSION, **info})
 
 
 def _load_state(run_dir: Path, model, opt_state, config: TrainConfig):
     leaves_path, info_path = _state_paths(run_dir)
     if not (leaves_path.exists() and info_path.exists()):
         raise FileNotFoundError(f"nothing to resume in {run_dir}: no checkpoints/state.eqx + state.json")
-    info = read_json(info_path)
-    if info.get("format_version") != STATE_FORMAT_VERSION:
-        raise ValueError(f"{info_path}: training-state version {info.get('format_version')!r}, expected {STATE_FORMAT_VERSION}")
-    lengths = ("epochs", "max_steps", "progress")  # a resumed run may be longer
-    saved = {k: v for k, v in info["train_config"].items() if k not in lengths}
-    current = {k: v for k, v in dataclasses.asdict(config).items() if k not in lengths}
-    if saved != current:
-        raise ValueError(f"cannot resume {run_dir}: its training config {saved} differs from {current}")
+    what = "resp training state"
+    check_readable(leaves_path, what)
+    info = check_header(info_path, read_json(info_path), STATE_FORMAT, STATE_FORMAT_VERSION, what)
     try:
         model, opt_state = eqx.tree_deserialise_leaves(leaves_path, (model, opt_state))
-    except Exception as err:
-        raise ValueError(f"{leaves_path} does not match this model/optimiser: {err}") from None
+    except Exception as err:  # equinox raises assorted errors for truncated or mismatched files
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
+        raise FileFormatError(f"{leaves_path}: truncated or not this run's model/optimiser ({first})") from None
     return model, opt_state, info
+
+
+def _differences(old: dict, new: dict, skip: tuple = ()) -> list[str]:
+    """``key (old -> new)`` for every top-level key whose value differs (values shortened to one line)."""
+    def short(value):
+        text = json.dumps(value, sort_keys=True, default=str)
+        return text if len(text) <= 80 else text[:77] + "..."
+
+    keys = sorted((set(old) | set(new)) - set(skip))
+    return [f"{k} ({short(old.get(k))} -> {short(new.get(k))})" for k in keys if old.get(k) != new.get(k)]
+
+
+def check_resumable(run_dir: Path, record: dict) -> None:
+    """Refuse to resume ``run_dir`` with other data or settings than it was started with: ``record`` (the
+    ``config.json`` this call would write) must equal the saved one except in the run lengths."""
+    saved = read_json(run_dir / "config.json")
+    if not isinstance(saved, dict):
+        raise FileFormatError(f"{run_dir / 'config.json'}: not a resp run config")
+    train_diff = _differences(saved.get("train") or {}, record["train"], LENGTH_FIELDS)
+    other_diff = _differences({k: v for k, v in saved.items() if k != "train"}, {k: v for k, v in record.items() if k != "train"})
+    differ = other_diff + [f"train.{d}" for d in train_diff]
+    if differ:
+        raise ValueError(f"cannot resume {run_dir}: it was started with other settings: {'; '.join(differ)}")
 
 
 def train(
@@ -186,7 +208,14 @@ def train(
     opt_state = optimizer.init(eqx.filter(model, eqx.is_inexact_array))
     history: list[dict] = []
     start_epoch, step, bad_steps, elapsed_before = 0, 0, 0, 0.0
+    model_config = model.config.to_dict() if hasattr(getattr(model, "config", None), "to_dict") else None
+    record = json.loads(json.dumps(
+        {"train": dataclasses.asdict(config), "model_kind": getattr(type(model), "KIND", type(model).__name__),
+         "model": model_config, "n_train": n, **(run_info or {})},
+        default=str,
+    ))
     if resume:
+        check_resumable(run_dir, record)
         model, opt_state, info = _load_state(run_dir, model, opt_state, config)
         history, start_epoch = info["history"], info["epochs_done"]
         step, bad_steps, elapsed_before = info["step"], info["bad_steps"], info.get("wall_time_s", 0.0)
@@ -195,12 +224,7 @@ def train(
     model_leaves = jax.tree.leaves(eqx.filter(model, eqx.is_array))
     if model_leaves:
         opt_state = jax.device_put(opt_state, model_leaves[0].sharding)
-    model_config = model.config.to_dict() if hasattr(getattr(model, "config", None), "to_dict") else None
-    write_json(
-        run_dir / "config.json",
-        {"train": dataclasses.asdict(config), "model_kind": getattr(type(model), "KIND", type(model).__name__),
-         "model": model_config, "n_train": n, **(run_info or {})},
-    )
+    write_json(run_dir / "config.json", record)
     train_step = make_train_step(loss_fn, optimizer)
     root = jax.random.PRNGKey(config.seed)
     step_root = jax.random.fold_in(root, 1)
@@ -208,46 +232,53 @@ def train(
     total_steps = config.epochs * steps_per_epoch
     if config.max_steps:
         total_steps = min(total_steps, config.max_steps)
-    with tqdm(total=total_steps, initial=step, desc="train", unit="step", disable=not config.progress) as bar:
-        for epoch in range(start_epoch, config.epochs):
-            if step >= total_steps:
-                break
-            sums: dict[str, float] = {}
-            good = 0
-            for batch in batches(epoch):
+    saved = f"nothing yet (no epoch finished); {run_dir / 'config.json'} records the settings"
+    if resume:
+        saved = f"the checkpoint of epoch {start_epoch} (step {step}) is unchanged in {run_dir / 'checkpoints'}"
+    try:
+        with tqdm(total=total_steps, initial=step, desc="train", unit="step", disable=not config.progress) as bar:
+            for epoch in range(start_epoch, config.epochs):
                 if step >= total_steps:
                     break
-                key = jax.random.fold_in(step_root, step)
-                model, opt_state, loss, aux, finite = train_step(model, opt_state, batch, key, jnp.int32(step))
-                step += 1
-                bar.update(1)
-                if not bool(finite):
-                    bad_steps += 1
-                    bar.set_postfix(bad=bad_steps)
-                    if bad_steps > config.max_bad_steps:
-                        raise TrainingDiverged(
-                            f"{bad_steps} steps with non-finite loss/gradient (limit {config.max_bad_steps}); "
-                            f"last good checkpoint in {run_dir / 'checkpoints'}"
-                        )
-                    continue
-                good += 1
-                terms = {"loss": float(loss), **{k: float(v) for k, v in aux.items()}}
-                for k, v in terms.items():
-                    sums[k] = sums.get(k, 0.0) + v
-                if good % 10 == 1:
-                    bar.set_postfix({k: f"{v / good:.3g}" for k, v in sums.items()} | {"ep": epoch + 1})
-            row = {"epoch": epoch + 1, "step": step, "bad_steps": bad_steps,
-                   "time_s": elapsed_before + time.perf_counter() - started}
-            row.update({k: v / max(good, 1) for k, v in sums.items()})
-            if on_epoch_end is not None:
-                row.update(on_epoch_end(epoch + 1, model))
-            history.append(row)
-            write_jsonl(run_dir / "metrics.jsonl", history)
-            if (epoch + 1) % config.checkpoint_every == 0 or epoch + 1 == config.epochs or step >= total_steps:
-                _save_state(run_dir, model, opt_state, {
-                    "epochs_done": epoch + 1, "step": step, "bad_steps": bad_steps, "history": history,
-                    "train_config": dataclasses.asdict(config), "wall_time_s": row["time_s"],
-                })
+                sums: dict[str, float] = {}
+                good = 0
+                for batch in batches(epoch):
+                    if step >= total_steps:
+                        break
+                    key = jax.random.fold_in(step_root, step)
+                    model, opt_state, loss, aux, finite = train_step(model, opt_state, batch, key, jnp.int32(step))
+                    step += 1
+                    bar.update(1)
+                    if not bool(finite):
+                        bad_steps += 1
+                        bar.set_postfix(bad=bad_steps)
+                        if bad_steps > config.max_bad_steps:
+                            raise TrainingDiverged(
+                                f"{bad_steps} steps with non-finite loss/gradient (limit {config.max_bad_steps}); "
+                                f"last good checkpoint in {run_dir / 'checkpoints'}"
+                            )
+                        continue
+                    good += 1
+                    terms = {"loss": float(loss), **{k: float(v) for k, v in aux.items()}}
+                    for k, v in terms.items():
+                        sums[k] = sums.get(k, 0.0) + v
+                    if good % 10 == 1:
+                        bar.set_postfix({k: f"{v / good:.3g}" for k, v in sums.items()} | {"ep": epoch + 1})
+                row = {"epoch": epoch + 1, "step": step, "bad_steps": bad_steps,
+                       "time_s": elapsed_before + time.perf_counter() - started}
+                row.update({k: v / max(good, 1) for k, v in sums.items()})
+                if on_epoch_end is not None:
+                    row.update(on_epoch_end(epoch + 1, model))
+                history.append(row)
+                write_jsonl(run_dir / "metrics.jsonl", history)
+                if (epoch + 1) % config.checkpoint_every == 0 or epoch + 1 == config.epochs or step >= total_steps:
+                    _save_state(run_dir, model, opt_state, {
+                        "epochs_done": epoch + 1, "step": step, "bad_steps": bad_steps, "history": history,
+                        "train_config": dataclasses.asdict(config), "wall_time_s": row["time_s"],
+                    })
+                    saved = f"the checkpoint of epoch {epoch + 1} (step {step}) in {run_dir / 'checkpoints'}"
+    except KeyboardInterrupt:
+        raise KeyboardInterrupt(f"training interrupted at step {step}; saved: {saved}; continue with --resume") from None
     wall = elapsed_before + time.perf_counter() - started
     if hasattr(type(model), "KIND"):
         save_model(run_dir / "model", model, {"steps": step, "epochs": config.epochs, "seed": config.seed})

@@ -1,63 +1,111 @@
 """The ``resp`` console script.
 
-Commands live in small modules under ``training/cli/``; each exposes ``register(cli: CommandLine)`` and adds its
-subcommands with ``cli.command(group, name, help)`` (``group`` is e.g. ``"data"``, ``"train"``, ``"eval"``, or
-``None`` for a top-level command such as ``demo``). Only commands that really work are registered.
+Commands live in small modules under ``training/cli/``. ``COMMANDS`` is the table of every command: its group
+(``"data"``, ``"train"``, ``"eval"``, or ``None`` for a top-level command such as ``demo``), name, module and
+one-line help. A module exposes ``register(cli: CommandLine)`` and fills in its commands' arguments with
+``cli.command(group, name)``. Only the module of the command being run is imported (with JAX), so
+``resp --help`` and ``resp data --help`` answer at once.
+
+Every user error (bad input file, refused output path, invalid option) ends with ONE line ``resp: error: ...``
+naming the file and exit code 2, never a traceback; Ctrl-C ends with one line saying what was saved (exit 130).
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 from typing import Callable, Sequence
 
-# Modules that register commands, in --help order.
-COMMAND_MODULES: list[str] = [
-    "training.cli.data",
-    "training.cli.synthetic",
-    "training.cli.transformer",
-    "training.cli.highway",
-    "training.cli.agents",
+ALL = "all"  # build_parser(ALL): every command's arguments (for tests and documentation)
+
+# (group, name, module, help), in --help order.
+COMMANDS: list[tuple[str | None, str, str, str]] = [
+    ("data", "corridor", "training.cli.synthetic", "generate the synthetic corridor dataset with ground-truth gamma"),
+    ("data", "interaction", "training.cli.data", "turn INTERACTION track files into a cache of fixed-shape training scenes"),
+    ("data", "stats", "training.cli.data", "print and plot the distributions of a scene cache, and its agent ids"),
+    ("data", "scene", "training.cli.agents", "save one scene of a cache (CACHE:INDEX) as a scene file for `resp counterfactual`"),
+    ("data", "highway", "training.cli.highway",
+     "record highway-env intersection-v0 traffic (10 Hz, every vehicle) as INTERACTION track files"),
+    ("train", "mlp", "training.cli.synthetic", "train the MLP responsibility CVAE on a corridor dataset"),
+    ("train", "transformer", "training.cli.transformer", "train the transformer responsibility CVAE on a scene cache"),
+    ("eval", "mlp", "training.cli.synthetic", "evaluate an MLP CVAE against the corridor ground truth (metrics.json, Fig. 3)"),
+    ("eval", "transformer", "training.cli.transformer",
+     "roll out transformer runs and the baselines on the test split (Table I)"),
+    (None, "demo", "training.cli.synthetic", "end-to-end synthetic experiment: data, training, evaluation, report"),
+    (None, "simulate", "training.cli.agents", "run a policy in closed loop on a scenario: safety, efficiency, gamma"),
+    (None, "counterfactual", "training.cli.agents", "replay a recorded scene with some agents' responsibility altered"),
 ]
 
 
 class CommandLine:
-    """Builds the argparse tree; groups (``resp data ...``) are created on first use."""
+    """Builds the argparse tree from ``COMMANDS``. ``selected`` is the ``(group, name)`` being run: only its
+    parser is handed to its module's ``register``; the other commands keep their one-line help."""
 
-    def __init__(self) -> None:
-        from importlib.metadata import PackageNotFoundError, version
-
-        try:
-            ver = version("resp")
-        except PackageNotFoundError:
-            ver = "unknown"
+    def __init__(self, selected: tuple[str | None, str] | str | None = None) -> None:
         self.parser = argparse.ArgumentParser(
             prog="resp", description="Learn and simulate probabilistic responsibility allocations."
         )
-        self.parser.add_argument("--version", action="version", version=f"resp {ver}")
+        self.parser.add_argument("--version", action="version", version=f"resp {_version()}")
         self._top = self.parser.add_subparsers(dest="command", metavar="COMMAND")
         self._groups: dict[str, argparse._SubParsersAction] = {}
+        self._parsers: dict[tuple[str | None, str], argparse.ArgumentParser] = {}
+        self.selected = selected
+        for group, name, _, help in COMMANDS:
+            if group is None:
+                parser = self._top.add_parser(name, help=help, description=help)
+            else:
+                if group not in self._groups:
+                    group_parser = self._top.add_parser(group, help=f"{group} commands")
+                    self._groups[group] = group_parser.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
+                parser = self._groups[group].add_parser(name, help=help, description=help)
+            self._parsers[(group, name)] = parser
 
-    def command(self, group: str | None, name: str, help: str) -> argparse.ArgumentParser:
-        """A parser for ``resp [group] name``; set its handler with ``parser.set_defaults(func=...)``."""
-        if group is None:
-            return self._top.add_parser(name, help=help, description=help)
-        if group not in self._groups:
-            group_parser = self._top.add_parser(group, help=f"{group} commands")
-            self._groups[group] = group_parser.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
-        return self._groups[group].add_parser(name, help=help, description=help)
+    def command(self, group: str | None, name: str) -> argparse.ArgumentParser:
+        """The parser of ``resp [group] name`` (a detached one for commands not being run); set its handler with
+        ``parser.set_defaults(func=...)``."""
+        if self.selected == ALL or (group, name) == self.selected:
+            return self._parsers[(group, name)]
+        return argparse.ArgumentParser(add_help=False)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    cli = CommandLine()
-    for module_name in COMMAND_MODULES:
-        importlib.import_module(module_name).register(cli)
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("resp")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def _selected(argv: Sequence[str]) -> tuple[str | None, str] | None:
+    words = [a for a in argv if not a.startswith("-")]
+    for group, name, _, _ in COMMANDS:
+        if (group is None and words[:1] == [name]) or (group is not None and words[:2] == [group, name]):
+            return group, name
+    return None
+
+
+def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
+    """The parser with the arguments of the command ``argv`` selects (of every command if ``argv`` is ``ALL``)."""
+    import importlib
+
+    selected = ALL if argv == ALL else _selected(argv)
+    cli = CommandLine(selected)
+    modules = [m for g, n, m, _ in COMMANDS if selected == ALL or (g, n) == selected]
+    for module in dict.fromkeys(modules):
+        importlib.import_module(module).register(cli)
     return cli.parser
 
 
+def _user_errors() -> tuple[type[BaseException], ...]:
+    import zipfile
+
+    return (ValueError, OSError, EOFError, zipfile.BadZipFile)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     func: Callable[[argparse.Namespace], int | None] | None = getattr(args, "func", None)
     if func is None:
@@ -65,8 +113,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return int(func(args) or 0)
-    except (ValueError, FileNotFoundError) as err:  # user errors: a message, not a traceback
-        print(f"resp: error: {err}", file=sys.stderr)
+    except KeyboardInterrupt as err:
+        what = str(err) or "nothing more was saved (files already written are complete: every write is atomic)"
+        print(f"resp: interrupted: {what}", file=sys.stderr)
+        return 130
+    except _user_errors() as err:  # user errors: one line, not a traceback
+        text = " ".join(str(err).split()) or type(err).__name__
+        if isinstance(err, OSError) and err.filename is not None and str(err.filename) not in text:
+            text = f"{err.filename}: {text}"
+        print(f"resp: error: {text}", file=sys.stderr)
         return 2
 
 

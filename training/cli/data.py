@@ -11,10 +11,11 @@ from pathlib import Path
 import numpy as np
 
 from resp_env.desired import DESIRED_POLICIES
+from training.cli.outputs import add_overwrite_flag, output_dir, output_file
 
 
 def register(cli) -> None:
-    p = cli.command("data", "interaction", "Turn INTERACTION track files into a cache of fixed-shape training scenes.")
+    p = cli.command("data", "interaction")
     p.add_argument("--root", required=True, help="dataset root holding recorded_trackfiles/")
     p.add_argument("--scenario", required=True, help="scenario directory name under recorded_trackfiles/")
     p.add_argument("--files", nargs="+", default=None, help="track file names to use (default: all in the scenario)")
@@ -29,11 +30,14 @@ def register(cli) -> None:
     p.add_argument("--test-fraction", type=float, default=0.2)
     p.add_argument("--block-frames", type=int, default=300, help="split block length (frames)")
     p.add_argument("--seed", type=int, default=0, help="seed of the split")
+    add_overwrite_flag(p)
     p.set_defaults(func=run_interaction)
 
-    s = cli.command("data", "stats", "Print and plot the distributions of a scene cache.")
+    s = cli.command("data", "stats")
     s.add_argument("cache", help="cache written by `resp data interaction`")
-    s.add_argument("--plots", default=None, help="directory for the PNGs and stats.json (default: CACHE_stats/)")
+    s.add_argument("--plots", "--out", dest="plots", default=None,
+                   help="directory for the PNGs, stats.json and scenes.csv (default: CACHE_stats/)")
+    add_overwrite_flag(s)
     s.set_defaults(func=run_stats)
 
 
@@ -43,6 +47,7 @@ def run_interaction(args: argparse.Namespace) -> int:
     from training.data.scenes import SceneConfig, build_scene_set
     from training.data.split import SplitConfig
 
+    output_file(args.out, overwrite=args.overwrite, suffix=".npz")
     config = SceneConfig(n_max=args.n_max, history=args.history, horizon=args.horizon,
                          accel_window=args.accel_window, radius_mode=args.radius_mode,
                          desired_policy=args.desired, desired_speed=args.desired_speed)
@@ -82,22 +87,25 @@ def _percentiles(values: np.ndarray) -> dict:
     return {"n": int(values.size), "mean": float(values.mean()), **{f"p{q}": float(np.percentile(values, q)) for q in qs}}
 
 
+def _scene_agents(scene_set) -> list[list[str]]:
+    """Recorded track ids of every scene's agent slots (ego first), the names ``resp counterfactual`` takes."""
+    return [[label for label in scene_set.agent_labels(i) if label] for i in range(scene_set.n_scenes)]
+
+
 def run_stats(args: argparse.Namespace) -> int:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from resp_env.atomic import atomic_write_bytes
     from resp_env.features import rotate
     from training.data.cache import load_scene_set
-    from training.run_folder import save_figure
+    from training.run_folder import new_figure, save_figure
+
+    from training.progress import phase
 
     cache = Path(args.cache)
-    scene_set = load_scene_set(cache)
-    table = scene_set.table
     plots = Path(args.plots) if args.plots else cache.with_name(cache.stem + "_stats")
-    plots.mkdir(parents=True, exist_ok=True)
+    output_dir(plots, overwrite=args.overwrite, flag="--plots")
+    with phase("load cache"):
+        scene_set = load_scene_set(cache)
+    table = scene_set.table
     # Accelerations in each agent's own frame (longitudinal along psi, lateral to its left).
     local = rotate(scene_set.control, -table.psi)
     speed = np.hypot(table.vx, table.vy)
@@ -125,21 +133,29 @@ def run_stats(args: argparse.Namespace) -> int:
         fig.tight_layout()
         save_figure(fig, plots / name, dpi=120)
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = new_figure(figsize=(6, 4))
     bins = np.linspace(-4, 4, 161)
     ax.hist(np.clip(local[:, 0], -4, 4), bins=bins, alpha=0.6, label="longitudinal")
     ax.hist(np.clip(local[:, 1], -4, 4), bins=bins, alpha=0.6, label="lateral")
     ax.set(xlabel="acceleration (m/s$^2$, clipped to ±4)", ylabel="rows", title="Accelerations (agent frame)")
     ax.legend()
     save(fig, "acceleration.png")
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = new_figure(figsize=(6, 4))
     ax.hist(speed, bins=80)
     ax.set(xlabel="speed (m/s)", ylabel="rows", title="Speeds")
     save(fig, "speed.png")
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = new_figure(figsize=(6, 4))
     ax.hist(agents_per_frame, bins=np.arange(agents_per_frame.max() + 2) - 0.5)
     ax.set(xlabel="agents in the frame", ylabel="frames", title="Agents per frame")
     save(fig, "agents_per_frame.png")
     atomic_write_bytes(plots / "stats.json", json.dumps(stats, indent=2).encode())
-    print(f"wrote {plots}/acceleration.png, speed.png, agents_per_frame.png, stats.json")
+    agents = _scene_agents(scene_set)
+    lines = ["scene,split,agent_ids"] + [f"{i},{'test' if split else 'train'},{' '.join(ids)}"
+                                         for i, (split, ids) in enumerate(zip(ego_split, agents))]
+    atomic_write_bytes(plots / "scenes.csv", ("\n".join(lines) + "\n").encode())
+    print(f"{'agent ids':>20}: (recorded track ids, ego first; for `resp counterfactual --scene {cache}:INDEX --agent ID`)")
+    for i, ids in enumerate(agents[:5]):
+        print(f"{'scene ' + str(i):>20}: {' '.join(ids)}")
+    print(f"wrote {plots}/acceleration.png, speed.png, agents_per_frame.png, stats.json, scenes.csv "
+          f"(agent ids of all {len(agents)} scenes)")
     return 0

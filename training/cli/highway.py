@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 
+from training.cli.outputs import add_overwrite_flag, output_dir
 from training.data.highway import SUMMARY_NAME, HighwayConfig, record_dataset, scenario_dir
 
 
 def _run(args: argparse.Namespace) -> int:
+    output_dir(scenario_dir(args.out, args.scenario), overwrite=args.overwrite)
     config = HighwayConfig(duration_s=args.duration, scenario=args.scenario, drop_incidents=args.drop_incidents)
     summary = record_dataset(args.out, args.episodes, args.seed, config, progress=not args.quiet)
     totals = summary["totals"]
@@ -19,8 +21,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(cli) -> None:
-    parser = cli.command("data", "highway", "Record highway-env intersection-v0 traffic (10 Hz, every vehicle) "
-                                            "as INTERACTION track files, with crash and gridlock detection.")
+    parser = cli.command("data", "highway")
     parser.add_argument("--episodes", type=int, required=True, help="number of episodes (one track file each)")
     parser.add_argument("--seed", type=int, default=0, help="seed; episode i's reset seed derives from it (default 0)")
     parser.add_argument("--out", required=True, help="dataset root: files go to ROOT/recorded_trackfiles/<scenario>/")
@@ -31,4 +32,5 @@ def register(cli) -> None:
     parser.add_argument("--scenario", default=HighwayConfig.scenario,
                         help=f"scenario directory name (default {HighwayConfig.scenario})")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_overwrite_flag(parser)
     parser.set_defaults(func=_run)

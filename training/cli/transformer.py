@@ -8,21 +8,24 @@ from pathlib import Path
 
 from resp_env.activations import ACTIVATIONS
 from resp_env.desired import DESIRED_POLICIES
+from training.cli.outputs import add_overwrite_flag, output_dir
 
 
 def register(cli) -> None:
-    p = cli.command("train", "transformer", "Train the transformer responsibility CVAE on a scene cache.")
+    p = cli.command("train", "transformer")
     p.add_argument("--data", required=True, help="scene cache (.npz from `resp data interaction`)")
     p.add_argument("--activation", default="tanh", choices=ACTIVATIONS, help="gamma output activation")
     p.add_argument("--desired", default=None, choices=DESIRED_POLICIES, help="desired policy (default: the cache's)")
     p.add_argument("--direct-u", action="store_true", help="baseline: predict u directly (no filter)")
     p.add_argument("--quick", action="store_true", help="small CPU configuration (minutes)")
     p.add_argument("--epochs", type=int, default=None, help="override the configuration's epochs")
-    p.add_argument("--max-steps", type=int, default=None, help="cap on optimisation steps (0: none)")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="exact number of optimisation steps of the run (stops mid-epoch if needed; 0: epochs only)")
     p.add_argument("--max-scenes", type=int, default=0, help="train on a random subset of this many scenes (0: all)")
     p.add_argument("--output-bias", type=float, default=None,
                    help="initial bias of the gamma head (e.g. 10 with --activation none and constant_acceleration)")
-    p.add_argument("--learning-rate", type=float, default=None, help="override the configuration's Adam step size")
+    p.add_argument("--learning-rate", "--lr", dest="learning_rate", type=float, default=None,
+                   help="override the configuration's Adam step size")
     p.add_argument("--free-nats", type=float, default=None, help="per-agent KL floor (free bits), nats")
     p.add_argument("--rollout-loss-weight", type=float, default=0.0,
                    help="weight (per metre) of a multi-step rollout displacement loss added to the ELBO (0: off)")
@@ -31,18 +34,23 @@ def register(cli) -> None:
                    help="start from this run's parameters (same architecture, activation, desired and filter)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run folder to write")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its checkpoint (same data and settings; --epochs may grow)")
+    add_overwrite_flag(p)
     p.set_defaults(func=_train)
 
-    p = cli.command("eval", "transformer", "Roll out transformer runs and the baselines on the test split (Table I).")
-    p.add_argument("--run", required=True, help="a run folder, or a folder of run folders")
+    p = cli.command("eval", "transformer")
+    p.add_argument("--run", "--model", dest="run", required=True, help="a run folder, or a folder of run folders")
     p.add_argument("--data", required=True, help="scene cache (.npz)")
-    p.add_argument("--table", action="store_true", help="write results.csv and results.md (Table I)")
+    p.add_argument("--table", action=argparse.BooleanOptionalAction, default=True,
+                   help="write results.csv and results.md (Table I; default on)")
     p.add_argument("--samples", type=int, default=8, help="z samples K per scene")
     p.add_argument("--max-scenes", type=int, default=0, help="evaluate a random subset of test scenes (0: all)")
     p.add_argument("--no-baselines", action="store_true", help="skip the u_des and kinematic baselines")
     p.add_argument("--plot", action="store_true", help="also draw the gamma-density figure for one test scene")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output folder")
+    add_overwrite_flag(p)
     p.set_defaults(func=_eval)
 
 
@@ -52,7 +60,9 @@ def _train(args: argparse.Namespace) -> int:
     from training.train import describe
     from training.train_transformer import RolloutLoss, TransformerTrainConfig, train_transformer
     from training.data.cache import read_metadata
+    from training.run_folder import file_sha256
 
+    output_dir(args.out, overwrite=args.overwrite, resume=args.resume)
     metadata = read_metadata(args.data)
     desired = args.desired or metadata.get("config", {}).get("desired_policy", "linear_feedback")
     model_settings = dict(activation=args.activation, desired=desired, direct_u=args.direct_u)
@@ -71,8 +81,9 @@ def _train(args: argparse.Namespace) -> int:
         rollout_loss = RolloutLoss(args.rollout_loss_weight, args.rollout_horizon, rollout_config(settings, desired))
     result = train_transformer(
         config, training, samples, args.out,
-        run_info={"data": str(Path(args.data).resolve()), "data_settings": settings, "quick": args.quick},
-        rollout_loss=rollout_loss, init_from=args.init_from,
+        run_info={"data": str(Path(args.data).resolve()), "data_sha256": file_sha256(args.data),
+                  "data_settings": settings, "quick": args.quick},
+        rollout_loss=rollout_loss, init_from=args.init_from, resume=args.resume,
     )
     print(describe(result))
     return 0
@@ -81,11 +92,13 @@ def _train(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     from training.eval_transformer import evaluate, find_runs, markdown_table
 
-    if not args.table:
-        raise ValueError("nothing to do: pass --table to write results.csv / results.md")
+    if not args.table and not args.plot:
+        raise ValueError("nothing to do: --no-table without --plot writes nothing")
+    output_dir(args.out, overwrite=args.overwrite)
     runs = find_runs(args.run)
-    rows = evaluate(runs, args.data, args.out, args.samples, args.max_scenes, args.seed, not args.no_baselines)
-    print(markdown_table(rows))
+    if args.table:
+        rows = evaluate(runs, args.data, args.out, args.samples, args.max_scenes, args.seed, not args.no_baselines)
+        print(markdown_table(rows))
     if args.plot:
         from training.plots_transformer import plot_first_run
 

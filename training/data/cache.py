@@ -19,8 +19,10 @@ from __future__ import annotations
 import datetime
 import json
 import os
-from resp_env.atomic import atomic_open
 from pathlib import Path
+
+from resp_env.atomic import atomic_open
+from resp_env.file_format import FileFormatError, check_header, json_entry, read_npz, require_keys
 
 import numpy as np
 
@@ -54,37 +56,34 @@ def save_scene_set(scene_set: SceneSet, path: str | Path) -> Path:
     return path
 
 
+WHAT = "resp scene cache"
+ARRAYS = ("control", "radius", "scene_rows", "split")
+
+
 def read_metadata(path: str | Path) -> dict:
     """The cache's metadata JSON, without loading its arrays."""
-    with np.load(Path(path), allow_pickle=False) as data:
-        return _check_metadata(path, data)
+    return _check_metadata(path, read_npz(path, WHAT, keys=("metadata",)))
 
 
-def _check_metadata(path, data) -> dict:
-    if "metadata" not in data.files:
-        raise ValueError(f"{path}: not a resp scene cache (no metadata entry)")
-    metadata = json.loads(str(data["metadata"]))
-    if metadata.get("format") != CACHE_FORMAT:
-        raise ValueError(f"{path}: not a resp scene cache (format {metadata.get('format')!r})")
-    if metadata.get("format_version") != CACHE_FORMAT_VERSION:
-        raise ValueError(
-            f"{path}: cache format version {metadata.get('format_version')} but this resp reads "
-            f"{CACHE_FORMAT_VERSION}; rebuild it with `resp data interaction`"
-        )
-    return metadata
+def _check_metadata(path, arrays: dict) -> dict:
+    require_keys(path, arrays, ("metadata",), WHAT)
+    metadata = json_entry(path, arrays["metadata"], WHAT)
+    return check_header(path, metadata, CACHE_FORMAT, CACHE_FORMAT_VERSION, WHAT, "rebuild it with `resp data interaction`")
 
 
 def load_scene_set(path: str | Path) -> SceneSet:
-    """Load a cache written by ``save_scene_set``."""
+    """Load a cache written by ``save_scene_set``; a malformed file raises ``FileFormatError`` (one line)."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such cache file")
-    with np.load(path, allow_pickle=False) as data:
-        metadata = _check_metadata(path, data)
-        arrays = {name: data[name] for name in data.files}
-    config = SceneConfig(**metadata["config"])
+    arrays = read_npz(path, WHAT)
+    metadata = _check_metadata(path, arrays)
+    require_keys(path, arrays, ARRAYS, WHAT)
+    try:
+        config = SceneConfig(**metadata["config"])
+        table = TrackTable.from_arrays(arrays)
+    except (KeyError, TypeError, ValueError) as err:
+        raise FileFormatError(f"{path}: inconsistent {WHAT} ({type(err).__name__}: {err})") from None
     return SceneSet(
-        table=TrackTable.from_arrays(arrays),
+        table=table,
         control=arrays["control"],
         radius=arrays["radius"],
         scene_rows=arrays["scene_rows"],

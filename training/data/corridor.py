@@ -18,8 +18,6 @@ import dataclasses
 import functools
 import json
 import os
-from resp_env.atomic import atomic_open
-import zipfile
 from pathlib import Path
 
 import jax
@@ -27,8 +25,10 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from resp_env.atomic import atomic_open
 from resp_env.desired import DesiredContext
 from resp_env.dynamics import step as dynamics_step
+from resp_env.file_format import FileFormatError, check_header, json_entry, read_npz, require_keys
 from resp_env.filter import FilterParams, batched_filter, default_bounds
 from resp_env.gamma_laws import CorridorBimodalLaw, sample_corridor_bimodal
 from resp_env.sample import AGENT_TYPE_VEHICLE, SceneSample
@@ -183,32 +183,18 @@ def save_corridor(path: str | os.PathLike, dataset: CorridorDataset) -> Path:
 
 def load_corridor(path: str | os.PathLike) -> CorridorDataset:
     """Read a file written by ``save_corridor``; clear errors for missing, unreadable or wrong-version files."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"corridor dataset {path} does not exist")
+    what = "resp corridor dataset"
+    contents = read_npz(path, what)
+    require_keys(path, contents, ("header",), what)
+    header = check_header(path, json_entry(path, contents.pop("header"), what), FORMAT_NAME, FORMAT_VERSION, what,
+                          "regenerate it with `resp data corridor`")
+    require_keys(path, contents, ARRAY_FIELDS, what)
     try:
-        with np.load(path, allow_pickle=False) as data:
-            contents = {k: data[k] for k in data.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
-        raise ValueError(f"{path} is not a readable resp corridor dataset (.npz): {err}") from None
-    if "header" not in contents:
-        raise ValueError(f"{path} is not a resp corridor dataset: no header")
-    try:
-        header = json.loads(contents.pop("header").tobytes().decode())
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{path}: corrupt dataset header ({err})") from None
-    if header.get("format") != FORMAT_NAME:
-        raise ValueError(f"{path} is not a resp corridor dataset (format {header.get('format')!r})")
-    if header.get("format_version") != FORMAT_VERSION:
-        raise ValueError(
-            f"{path} has corridor format version {header.get('format_version')!r}; this resp reads version "
-            f"{FORMAT_VERSION}: regenerate it with `resp data corridor`"
-        )
-    missing = [k for k in ARRAY_FIELDS if k not in contents]
-    if missing:
-        raise ValueError(f"{path}: corridor dataset lacks arrays {missing}")
-    config = CorridorDataConfig(**header["config"])
-    return CorridorDataset({k: contents[k] for k in ARRAY_FIELDS}, config, int(header["seed"]))
+        config = CorridorDataConfig(**header["config"])
+        seed = int(header["seed"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise FileFormatError(f"{path}: inconsistent {what} header ({type(err).__name__}: {err})") from None
+    return CorridorDataset({k: contents[k] for k in ARRAY_FIELDS}, config, seed)
 
 
 def to_scene_samples(dataset: CorridorDataset, dtype=np.float32) -> SceneSample:

@@ -351,12 +351,9 @@ def scenario_dir(root: str | Path, scenario: str) -> Path:
 
 def plot_recording(path: Path, first: EpisodeRecording, results: list[dict], vehicles_per_frame: list[np.ndarray]) -> None:
     """PNG: the first episode's paths with its crashes, and vehicles on the road per episode with its windows."""
-    import matplotlib
+    from training.run_folder import new_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_map, ax_count) = plt.subplots(1, 2, figsize=(12, 5.5))
+    fig, (ax_map, ax_count) = new_figure(1, 2, figsize=(12, 5.5))
     bounds = np.flatnonzero(np.diff(first.track_id)) + 1
     for start, stop in zip(np.r_[0, bounds], np.r_[bounds, first.track_id.size]):
         ax_map.plot(first.x[start:stop], first.y[start:stop], lw=0.8, color="0.55")
@@ -377,7 +374,6 @@ def plot_recording(path: Path, first: EpisodeRecording, results: list[dict], veh
     fig.tight_layout()
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=110)
-    plt.close(fig)
     atomic_write_bytes(path, buffer.getvalue())
 
 

@@ -217,7 +217,12 @@ def read_track_file(path: str | Path, source_index: int = 0, summary: ReadSummar
     raw_bytes = path.read_bytes()
     if not raw_bytes.strip():
         raise _error(path, None, "empty file (no header, no rows)")
-    text = raw_bytes.decode("utf-8-sig")
+    try:
+        text = raw_bytes.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        raise _error(path, None, f"not a UTF-8 text CSV file (byte {err.start} is {raw_bytes[err.start]:#04x}: binary?)") from None
+    if "\x00" in text:
+        raise _error(path, None, "not a text CSV file (NUL bytes: binary?)")
     ends_with_newline = text.endswith("\n") or text.endswith("\r")
     rows = list(csv.reader(io.StringIO(text)))
     header = [h.strip() for h in rows[0]]
@@ -245,6 +250,8 @@ def read_track_file(path: str | Path, source_index: int = 0, summary: ReadSummar
             raise _error(path, line, f"{len(row)} fields, expected {n_fields} ({','.join(header)}){hint}")
         data.append(row)
         data_lines.append(line)
+    if not data:
+        raise _error(path, None, "header only: no data rows")
     summary.skip("blank_line", len(blank_lines), (f"{path}:{ln}" for ln in blank_lines))
     lines = np.asarray(data_lines, dtype=np.int64)
     columns = {name: [r[i].strip() for r in data] for i, name in enumerate(header) if name in required + OPTIONAL_COLUMNS}

@@ -134,6 +134,12 @@ class SceneSet:
     def n_scenes(self) -> int:
         return int(self.scene_rows.shape[0])
 
+    def agent_labels(self, index: int) -> list[str]:
+        """The recorded track id of each agent slot of scene ``index`` (ego first; ``""`` for empty slots): the
+        names ``resp counterfactual --agent`` takes."""
+        table = self.table
+        return [str(table.track_id[table.track[r]]) if r >= 0 else "" for r in self.scene_rows[index]]
+
     def indices(self, split: str | None = None) -> np.ndarray:
         """Scene indices of ``"train"``, ``"test"`` or all (``None``)."""
         if split is None:
