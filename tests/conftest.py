@@ -16,3 +16,24 @@ def _module_precision(request):
             yield
     else:
         yield
+
+
+@pytest.fixture(scope="session")
+def demo_run(tmp_path_factory):
+    """A tiny ``resp demo`` run folder (1 epoch on 128 scenes), shared by the CLI tests of a session."""
+    from training.cli import main
+
+    demo = tmp_path_factory.mktemp("demo") / "run"
+    assert main(["demo", "--out", str(demo), "--n-train", "128", "--n-test", "64", "--epochs", "1"]) == 0
+    return demo
+
+
+def assert_pngs(folder, names) -> None:
+    """Every PNG a command promises exists in ``folder`` and is a non-empty PNG image."""
+    from pathlib import Path
+
+    for name in names:
+        path = Path(folder) / name
+        assert path.is_file(), f"{path} was not written"
+        head = path.read_bytes()[:8]
+        assert head == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 1000, f"{path} is not a non-empty PNG"

@@ -2,15 +2,19 @@
 
 import json
 
+from conftest import assert_pngs
 from training.cli import main
 from training.data.corridor import load_corridor
 
 HEADLINE = ("gamma_w1_mean", "mode_mass", "u_w1", "wall_time_s")
 
 
-def test_demo_data_and_eval_commands(tmp_path, capsys):
-    demo = tmp_path / "demo"
-    assert main(["demo", "--out", str(demo), "--n-train", "128", "--n-test", "64", "--epochs", "1"]) == 0
+FIG3 = ("fig3.png", "fig3a_true_gamma.png", "fig3b_estimated_gamma.png", "fig3c_u_x1.png")
+
+
+def test_demo_data_and_eval_commands(demo_run, tmp_path, capsys):
+    demo = demo_run
+    assert_pngs(demo, FIG3 + ("loss.png",))
     metrics = json.loads((demo / "metrics.json").read_text())
     assert all(k in metrics for k in HEADLINE) and len(metrics["mode_mass"]) == 2
     report = (demo / "report.md").read_text()
@@ -28,11 +32,12 @@ def test_demo_data_and_eval_commands(tmp_path, capsys):
                  "--samples-per-scene", "2"]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert all(k in metrics for k in HEADLINE) and len(metrics["per_bin"]) == 2
+    assert_pngs(out, FIG3)
 
     bad = tmp_path / "bad.npz"
     bad.write_text("not a dataset")
     capsys.readouterr()
-    assert main(["eval", "mlp", "--model", str(demo), "--data", str(bad)]) == 2
+    assert main(["eval", "mlp", "--run", str(demo), "--data", str(bad), "--out", str(tmp_path / "eval2")]) == 2
     assert "not a readable resp corridor dataset" in capsys.readouterr().err
     assert main(["train", "mlp", "--data", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "r")]) == 2
-    assert "does not exist" in capsys.readouterr().err
+    assert "no such resp corridor dataset" in capsys.readouterr().err

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from agents.policies import FixedGammaPolicy
+from conftest import assert_pngs
 from training.cli import main
 from training.counterfactual import SELFISH_GAMMA, replay_params, run_counterfactual
 from training.replay_scene import load_replay_scene, load_scene_file, save_scene_file
@@ -106,6 +107,7 @@ def test_counterfactual_cli_writes_summary_plot_and_animation(fixture_cache, tmp
     out = tmp_path / "cf"
     assert main(["counterfactual", "--scene", f"{cache}:{index}", "--agent", "1", "--gamma", "10", "--out", str(out)]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["comparison.png", "counterfactual.gif", "summary.json"]
+    assert_pngs(out, ["comparison.png"])
     summary = json.loads((out / "summary.json").read_text())
     agent = summary["agents"]["1"]
     assert agent["altered"] and agent["counterfactual"]["gamma_mean"] == pytest.approx(10.0)
@@ -148,3 +150,15 @@ def test_bad_input_gets_clear_errors(fixture_cache, replay, tmp_path, capsys):
     np.savez(tmp_path / "short.npz", **data)
     with pytest.raises(ValueError, match="route has shape"):
         load_scene_file(tmp_path / "short.npz")
+
+
+def test_data_scene_writes_the_file_counterfactual_reads(fixture_cache, replay, tmp_path, capsys):
+    cache, index = fixture_cache
+    path = tmp_path / "scene.npz"
+    assert main(["data", "scene", f"{cache}:{index}", "--out", str(path)]) == 0
+    assert "agent ids" in capsys.readouterr().out
+    loaded = load_scene_file(path)
+    np.testing.assert_array_equal(loaded.scene.states, replay.scene.states)
+    before = path.read_bytes()
+    assert main(["data", "scene", f"{cache}:{index}", "--out", str(path)]) == 2  # exists: needs --overwrite
+    assert "already exists" in capsys.readouterr().err and path.read_bytes() == before

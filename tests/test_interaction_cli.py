@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 
+from conftest import assert_pngs
 from training.cli import main
 from training.data.cache import read_metadata
 from training.data.export import export_rollout
@@ -32,7 +33,11 @@ def test_cli_builds_a_cache_and_plots_its_stats(tmp_path, capsys):
     assert f"scenes: {meta['scenes']['total']} (train {meta['split']['n_train']}" in text
     assert main(["data", "stats", str(out), "--plots", str(tmp_path / "plots")]) == 0
     names = sorted(p.name for p in (tmp_path / "plots").iterdir())
-    assert names == ["acceleration.png", "agents_per_frame.png", "speed.png", "stats.json"]
+    assert names == ["acceleration.png", "agents_per_frame.png", "scenes.csv", "speed.png", "stats.json"]
+    assert_pngs(tmp_path / "plots", ["acceleration.png", "agents_per_frame.png", "speed.png"])
+    scenes = (tmp_path / "plots" / "scenes.csv").read_text().splitlines()
+    assert scenes[0] == "scene,split,agent_ids" and len(scenes) == 1 + meta["scenes"]["total"]
+    assert "agent ids" in capsys.readouterr().out
     stats = json.loads((tmp_path / "plots" / "stats.json").read_text())
     assert abs(stats["accel_longitudinal"]["p50"] - 0.5) < 1e-3  # dv = 0.05 per 0.1 s
 

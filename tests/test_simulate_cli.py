@@ -5,6 +5,7 @@ import json
 import numpy as np
 
 from resp_env.rollout import Trajectory
+from conftest import assert_pngs
 from training.cli import main
 from training.simulate import agent_episodes
 
@@ -15,6 +16,7 @@ def test_simulate_writes_metrics_plots_and_animation(tmp_path, capsys):
                  "--steps", "40", "--seed", "1", "--out", str(out)])
     assert code == 0
     assert sorted(p.name for p in out.iterdir()) == ["episode.gif", "metrics.json", "summary.png"]
+    assert_pngs(out, ["summary.png"])
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["config"]["seed"] == 1 and metrics["config"]["episodes"] == 3
     assert metrics["config"]["action_mode"] == "responsibility"
@@ -30,7 +32,7 @@ def test_simulate_rejects_bad_policies(tmp_path, capsys):
     assert main(["simulate", "--policy", "fixed:x", "--out", str(tmp_path)]) == 2
     assert "needs a number" in capsys.readouterr().err
     assert main(["simulate", "--policy", str(tmp_path / "nope"), "--out", str(tmp_path)]) == 2
-    assert "does not exist" in capsys.readouterr().err
+    assert "no such resp model config" in capsys.readouterr().err
 
 
 def test_agent_episodes_follow_agents_across_reused_slots():

@@ -6,32 +6,46 @@ from __future__ import annotations
 
 import contextlib
 import threading
+import time
 from typing import Iterator
 
 from tqdm.auto import tqdm
 
 REFRESH_S = 0.5
+SHOW_AFTER_S = 2.0  # a phase that ends sooner prints nothing (quick commands and one-line errors stay clean)
 
 
 @contextlib.contextmanager
 def phase(description: str, enabled: bool = True) -> Iterator[None]:
-    """``with phase("evaluate"):`` shows ``evaluate: 00:03`` on stderr, ticking until the block ends."""
+    """``with phase("evaluate"):`` shows ``evaluate: 00:03`` on stderr once the block has run ``SHOW_AFTER_S``,
+    ticking until it ends."""
     if not enabled:
         yield
         return
-    bar = tqdm(total=None, desc=description, bar_format="{desc}: {elapsed}", leave=True)
+    bar = tqdm(total=None, desc=description, bar_format="{desc}: {elapsed}", leave=True, delay=SHOW_AFTER_S)
     stop = threading.Event()
+    started = time.monotonic()
 
     def tick() -> None:
         while not stop.wait(REFRESH_S):
-            bar.refresh()
+            if time.monotonic() - started >= SHOW_AFTER_S:
+                bar.refresh()
 
     thread = threading.Thread(target=tick, daemon=True)
     thread.start()
     try:
         yield
+    except BaseException:
+        bar.leave = False  # the error (or interrupt) line is the last word
+        raise
     finally:
         stop.set()
         thread.join()
-        bar.refresh()
         bar.close()
+
+
+def progress_bar(iterable=None, **kwargs) -> tqdm:
+    """A tqdm bar that appears only once its work has run ``SHOW_AFTER_S`` (so a command that fails at once
+    prints its one error line and nothing else)."""
+    kwargs.setdefault("delay", SHOW_AFTER_S)
+    return tqdm(iterable, **kwargs)

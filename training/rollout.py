@@ -23,7 +23,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
+from training.progress import progress_bar
 
 from agents.model import ResponsibilityModel
 from resp_env.dynamics import DEFAULT_DT, step as dynamics_step
@@ -139,7 +139,7 @@ def rollout_batch(
     scene_keys = jax.random.split(key, max(n, 1))
     size = min(chunk, n)
     positions, gammas = [], []
-    for start in tqdm(range(0, n, size), desc="rollout", disable=not progress):
+    for start in progress_bar(range(0, n, size), desc="rollout", disable=not progress):
         index = np.arange(start, start + size) % n
         part = jax.tree_util.tree_map(lambda x: jnp.asarray(x[index]), samples)
         out = run(part, scene_keys[index])

@@ -63,12 +63,13 @@ def file_sha256(path: str | os.PathLike) -> str:
     return digest.hexdigest()
 
 
-def new_figure(nrows: int = 1, ncols: int = 1, figsize: tuple[float, float] = (6.0, 4.0), **subplots: Any):
+def new_figure(nrows: int = 1, ncols: int = 1, figsize: tuple[float, float] = (6.0, 4.0), layout: str | None = None,
+               **subplots: Any):
     """``(figure, axes)`` like ``plt.subplots`` but without pyplot: no global figure registry and no backend is
     chosen or changed (importing resp never touches matplotlib's interactive state). Save with ``save_figure``."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=figsize)
+    fig = Figure(figsize=figsize, layout=layout)
     return fig, fig.subplots(nrows, ncols, **subplots)
 
 

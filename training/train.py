@@ -20,6 +20,7 @@ so a resumed run repeats an uninterrupted one); a resumable checkpoint after eve
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import io
 import json
@@ -38,6 +39,7 @@ from agents.checkpoint import save_model
 from resp_env.sample import SceneSample
 from training.data.batching import SceneBatches, num_scenes
 from resp_env.file_format import FileFormatError, check_header, check_readable
+from training.progress import phase
 from training.run_folder import atomic_write_bytes, plot_loss_curves, read_json, write_json, write_jsonl
 
 STATE_FORMAT = "resp-train-state"
@@ -153,13 +155,19 @@ def _load_state(run_dir: Path, model, opt_state, config: TrainConfig):
 
 
 def _differences(old: dict, new: dict, skip: tuple = ()) -> list[str]:
-    """``key (old -> new)`` for every top-level key whose value differs (values shortened to one line)."""
+    """``key (old -> new)`` for every leaf whose value differs, nested keys joined by dots (values shortened)."""
     def short(value):
         text = json.dumps(value, sort_keys=True, default=str)
-        return text if len(text) <= 80 else text[:77] + "..."
+        return text if len(text) <= 40 else text[:37] + "..."
 
-    keys = sorted((set(old) | set(new)) - set(skip))
-    return [f"{k} ({short(old.get(k))} -> {short(new.get(k))})" for k in keys if old.get(k) != new.get(k)]
+    out = []
+    for k in sorted((set(old) | set(new)) - set(skip)):
+        a, b = old.get(k), new.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += [f"{k}.{d}" for d in _differences(a, b)]
+        elif a != b:
+            out.append(f"{k} ({short(a)} -> {short(b)})")
+    return out
 
 
 def check_resumable(run_dir: Path, record: dict) -> None:
@@ -236,7 +244,8 @@ def train(
     if resume:
         saved = f"the checkpoint of epoch {start_epoch} (step {step}) is unchanged in {run_dir / 'checkpoints'}"
     try:
-        with tqdm(total=total_steps, initial=step, desc="train", unit="step", disable=not config.progress) as bar:
+        with contextlib.ExitStack() as stack:
+            bar = None  # made after the first step: that step compiles, and its time must not set the rate or ETA
             for epoch in range(start_epoch, config.epochs):
                 if step >= total_steps:
                     break
@@ -246,9 +255,14 @@ def train(
                     if step >= total_steps:
                         break
                     key = jax.random.fold_in(step_root, step)
-                    model, opt_state, loss, aux, finite = train_step(model, opt_state, batch, key, jnp.int32(step))
+                    with phase("compile the training step", config.progress) if bar is None else contextlib.nullcontext():
+                        model, opt_state, loss, aux, finite = train_step(model, opt_state, batch, key, jnp.int32(step))
                     step += 1
-                    bar.update(1)
+                    if bar is None:
+                        bar = stack.enter_context(tqdm(total=total_steps, initial=step, desc="train", unit="step",
+                                                       disable=not config.progress))
+                    else:
+                        bar.update(1)
                     if not bool(finite):
                         bad_steps += 1
                         bar.set_postfix(bad=bad_steps)

@@ -23,7 +23,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
+from training.progress import progress_bar
 
 from resp_env.atomic import atomic_open
 from resp_env.desired import DesiredContext
@@ -147,7 +147,7 @@ def generate_corridor(
     root = jax.random.PRNGKey(seed)
     chunk = config.chunk
     parts: list[dict] = []
-    with tqdm(total=n, desc="corridor scenes", unit="scene", disable=not progress) as bar:
+    with progress_bar(total=n, desc="corridor scenes", unit="scene", disable=not progress) as bar:
         for start in range(0, n, chunk):
             count = min(chunk, n - start)
             # Every chunk has the compiled size (the last one is padded with extra scenes, then trimmed).

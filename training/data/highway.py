@@ -387,7 +387,7 @@ def record_dataset(root: str | Path, episodes: int, seed: int, config: HighwayCo
     """
     from importlib.metadata import version
 
-    from tqdm.auto import tqdm
+    from training.progress import progress_bar
 
     if episodes < 1:
         raise ValueError(f"episodes must be at least 1, got {episodes}")
@@ -403,7 +403,7 @@ def record_dataset(root: str | Path, episodes: int, seed: int, config: HighwayCo
     results: list[dict] = []
     vehicles_per_frame: list[np.ndarray] = []
     first: EpisodeRecording | None = None
-    bar = tqdm(total=episodes * config.n_frames, unit="frame", desc="highway", disable=not progress)
+    bar = progress_bar(total=episodes * config.n_frames, unit="frame", desc="highway", disable=not progress)
     try:
         for episode, episode_seed in enumerate(seeds):
             bar.set_postfix(episode=f"{episode + 1}/{episodes}")

@@ -379,11 +379,11 @@ def read_scenario(
     Vehicle and pedestrian files of the same recording number are one recording (they share frames); the
     ``source`` of a track is its file, the recording is ``recording_of_file``.
     """
-    from tqdm.auto import tqdm
+    from training.progress import progress_bar
 
     paths = scenario_files(root, scenario, files)
     summary = ReadSummary()
-    tables = [read_track_file(p, 0, summary) for p in tqdm(paths, desc="read", disable=not progress)]
+    tables = [read_track_file(p, 0, summary) for p in progress_bar(paths, desc="read", disable=not progress)]
     return TrackTable.concatenate(tables), summary
 
 

@@ -27,7 +27,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from tqdm.auto import tqdm
+from training.progress import progress_bar
 
 from resp_env.desired import DESIRED_POLICIES
 from resp_env.features import nearest_slots, observe_scene
@@ -160,7 +160,7 @@ class SceneSet:
         leading scene axis (float32 / bool)."""
         idx = self.indices(split) if indices is None else np.asarray(indices)
         parts = [materialize(self, idx[i:i + chunk]) for i in
-                 tqdm(range(0, max(len(idx), 1), chunk), desc="scenes", disable=not progress)]
+                 progress_bar(range(0, max(len(idx), 1), chunk), desc="scenes", disable=not progress)]
         return concatenate_samples(parts)
 
 
@@ -231,7 +231,7 @@ def scene_index(table: TrackTable, radius: np.ndarray, n_max: int, progress: boo
     beyond = 0
     overlapping = 0
     agents_per_frame = np.zeros(len(starts), np.int64)
-    for g, (start, stop) in enumerate(tqdm(zip(starts, stops), total=len(starts), desc="scenes", disable=not progress)):
+    for g, (start, stop) in enumerate(progress_bar(zip(starts, stops), total=len(starts), desc="scenes", disable=not progress)):
         rows = order[start:stop]
         m = len(rows)
         agents_per_frame[g] = m
