@@ -52,7 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from resp_env.cbf import PairRows, pair_indices
+from resp_env.cbf import PairRows
 
 ITERATIONS_FLOAT32 = 10
 ITERATIONS_FLOAT64 = 20

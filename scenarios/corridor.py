@@ -3,9 +3,9 @@
 Agents come from both ends: by default they alternate (even slots start at ``x < 0`` heading +x, odd slots at
 ``x > 0`` heading -x); ``n_left`` instead puts the first ``n_left`` slots on the left end and the rest on the
 right. Agents on the same end queue ``spacing`` apart. A small lateral offset gives the pair constraint a
-well-defined normal. Queued agents start ``spacing`` behind the first agent of their end. Each agent's desired control is a constant acceleration drawn per scene (the paper's
-"constant acceleration" desired policy); its route runs from its start to the exit at the far end. With two agents
-this is the scene of the synthetic experiment.
+well-defined normal. Queued agents start ``spacing`` behind the first agent of their end. Each agent's desired
+control is a constant acceleration drawn per scene (the paper's "constant acceleration" desired policy); its route
+runs from its start to the exit at the far end. With two agents this is the scene of the synthetic experiment.
 """
 
 from __future__ import annotations

@@ -1,6 +1,5 @@
 """Pairwise CBF rows: the paper's G layout, the HOCBF formula, normalisation and inert padding."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 

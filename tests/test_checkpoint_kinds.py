@@ -47,7 +47,8 @@ def test_every_kind_loads_in_a_fresh_process(saved):
         out = {}
         for stem in sys.argv[1:]:
             model = load_model(stem)
-            out[stem] = [type(model).KIND, float(sum(np.abs(np.asarray(x)).sum() for x in jax.tree_util.tree_leaves(eqx.filter(model, eqx.is_array))))]
+            leaves = jax.tree_util.tree_leaves(eqx.filter(model, eqx.is_array))
+            out[stem] = [type(model).KIND, float(sum(np.abs(np.asarray(x)).sum() for x in leaves))]
         print(json.dumps(out))
         """
     )

@@ -1,6 +1,5 @@
 """Double-integrator dynamics: exact zero-order hold, inverse, bounds, rollout."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 

@@ -36,7 +36,7 @@ def test_two_agent_corridor_matches_the_original_sampler():
     np.testing.assert_allclose(scene.states[:, 1], py)
     np.testing.assert_allclose(scene.states[:, 2], [speed[0], -speed[1]])
     np.testing.assert_allclose(scene.u_des[:, 0], [accel[0], -accel[1]])
-    np.testing.assert_allclose(scene.route[:, 1], [[-(-12.0), py[0]], [-12.0, py[1]]])
+    np.testing.assert_allclose(scene.route[:, 1], [[12.0, py[0]], [-12.0, py[1]]])
 
 
 @pytest.mark.parametrize("n_left", [None, 1, 4])

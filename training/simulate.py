@@ -31,7 +31,6 @@ import numpy as np
 from training.progress import progress_bar
 
 from agents.policies import DirectControlPolicy, load_policy, policy_filter_params
-from resp_env.atomic import atomic_path
 from resp_env.rollout import Trajectory, rollout_episodes
 from scenarios.registry import make_scenario
 from training.run_folder import save_figure, write_json

@@ -31,7 +31,6 @@ from typing import Any, Callable, Iterable, Iterator
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from tqdm.auto import tqdm
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import datetime
 import json
-import os
 from pathlib import Path
 
 from resp_env.atomic import atomic_open
