@@ -19,6 +19,7 @@ A memoryless policy runs as a stateful one with the carry ``()``, so both kinds 
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Callable, Protocol, runtime_checkable
 
 import equinox as eqx
@@ -98,6 +99,33 @@ class Trajectory(eqx.Module):
         return self.u_safe.shape[1]
 
 
+class StepRecord(eqx.Module):
+    """What the loop records at one step of one environment (``lax.scan`` stacks it over time): the state before
+    the step (``states``, ``present``, ``agent_id``, ``radii``, ``route``), the filter's inputs and outputs
+    (``u_des``, ``u_safe``, ``gamma``, ``slack``, ``min_distance``), the step's outcome (``rewards``,
+    ``terminated``, ``truncated``, ``collided``, ``arrived``, ``acted``, ``episode_done``) and ``final_states``
+    (positions right after the move). Shapes as in ``Trajectory`` without the time axis."""
+
+    states: Array
+    present: Array
+    agent_id: Array
+    radii: Array
+    route: Array
+    u_des: Array
+    u_safe: Array
+    gamma: Array
+    slack: Array
+    min_distance: Array
+    rewards: Array
+    terminated: Array
+    truncated: Array
+    collided: Array
+    arrived: Array
+    acted: Array
+    episode_done: Array
+    final_states: Array
+
+
 def step_key_stream(episode_key: jax.Array) -> jax.Array:
     """Base of an episode's step keys: step t uses ``fold_in(step_key_stream(k), t)``, split into
     ``(policy key, env key)``. Reset consumes the episode key itself. The PettingZoo wrapper follows the same
@@ -129,15 +157,17 @@ def _start(env_key: jax.Array, params: EnvParams, scenario: ScenarioLike, init, 
 
 
 def _advance(loop, stream: jax.Array, t: Array, params: EnvParams, act):
-    """One step of one environment: ``(loop, record)``, the record in ``Trajectory`` field order (minus the last
-    states, which ``_scan`` appends)."""
+    """One step of one environment: ``(loop, StepRecord)``."""
     s, o, c = loop
     k_policy, k_step = jax.random.split(jax.random.fold_in(stream, t))
     actions, c = act(k_policy, o, s, c)
     s_next, o_next, rewards, terminated, truncated, info = step(k_step, s, actions, params)
-    record = (s.states, s.present, s.agent_id, s.radii, s.route, info.u_des, info.u_safe, info.gamma, info.slack,
-              info.min_distance, rewards, terminated, truncated, info.collided, info.arrived, info.acted,
-              info.episode_done, _positions_after(s, info, s_next))
+    record = StepRecord(
+        states=s.states, present=s.present, agent_id=s.agent_id, radii=s.radii, route=s.route, u_des=info.u_des,
+        u_safe=info.u_safe, gamma=info.gamma, slack=info.slack, min_distance=info.min_distance, rewards=rewards,
+        terminated=terminated, truncated=truncated, collided=info.collided, arrived=info.arrived, acted=info.acted,
+        episode_done=info.episode_done, final_states=_positions_after(s, info, s_next),
+    )
     return (s_next, o_next, c), record
 
 
@@ -149,16 +179,11 @@ def _positions_after(before: EnvState, info, after: EnvState) -> Array:
 def _scan(advance, loop, streams, n_steps: int) -> tuple[EnvState, Trajectory]:
     """THE rollout loop: ``advance`` (one environment's step, or a vmap of it over a batch) scanned over time."""
     (final, _, _), out = jax.lax.scan(lambda carry, t: advance(carry, streams, t), loop, jnp.arange(n_steps))
-    states, present, agent_id, radii, route, *per_step = out
-
-    def append(history, last):
-        return jnp.concatenate([history, last[None]], axis=0)
-
-    trajectory = Trajectory(
-        append(states, final.states), append(present, final.present), append(agent_id, final.agent_id),
-        append(radii, final.radii), append(route, final.route), *per_step,
-    )
-    return final, trajectory
+    # The state fields get the final state appended (T + 1 entries); the others are per step (T entries).
+    fields = {f.name: getattr(out, f.name) for f in dataclasses.fields(StepRecord)}
+    for name in ("states", "present", "agent_id", "radii", "route"):
+        fields[name] = jnp.concatenate([fields[name], getattr(final, name)[None]], axis=0)
+    return final, Trajectory(**fields)
 
 
 def episode(
