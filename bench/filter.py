@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 jax.config.update("jax_enable_x64", True)
 
-from resp_env import FilterParams, batched_filter, build_qp, dense_inequalities  # noqa: E402
+from resp_env.filter import FilterParams, batched_filter, build_qp, dense_inequalities  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 SEED = 0

@@ -1,48 +1,70 @@
-"""resp_env: the functional JAX core of resp (dynamics, pairwise CBF rows, the responsibility filter, env)."""
+"""resp_env: the functional JAX core of resp (dynamics, pairwise CBF rows, the responsibility filter, env).
 
-from resp_env.activations import ACTIVATIONS, apply_activation, convexity_floor
-from resp_env.cbf import CBFParams, PairRows, dense_constraint_matrix, pair_indices, pair_rows
-from resp_env.desired import DESIRED_POLICIES, DesiredContext, desired_control
-from resp_env.dynamics import DEFAULT_DT, clip_control, control_from_states, step
-from resp_env.filter import (
-    FilterDiagnostics,
-    FilterParams,
-    FilterQP,
-    FilterResult,
-    batched_filter,
-    build_qp,
-    dense_inequalities,
-    kkt_residual,
-    responsibility_filter,
-)
+The names a user needs, imported on first use (``import resp_env`` itself loads nothing heavy); everything else
+stays in its module (``resp_env.filter.build_qp``, ``resp_env.cbf.pair_rows``, ...). See docs/api.md.
 
-from resp_env.env import desired_controls, pad_scene, pairwise_clearance, reset, scene_of
-from resp_env.env import step as env_step
-from resp_env.env_types import ArrivalProcess, EnvParams, EnvState, RewardWeights, StepInfo
-from resp_env.gamma_sampler import GammaSampler
-from resp_env.observation import observation_size, observe
-from resp_env.rollout import (
-    StatefulPolicy,
-    Trajectory,
-    default_policy,
-    desired_control_policy,
-    episode,
-    rollout,
-    rollout_episodes,
-    rollout_jit,
-    sampled_gamma_policy,
-)
+- filter: ``responsibility_filter``, ``batched_filter``, ``FilterParams``, ``FilterResult``, ``FilterDiagnostics``,
+  ``CBFParams``;
+- scenes: ``Scene`` (what ``reset`` starts from), ``SceneSample`` (what models condition on);
+- env: ``reset``, ``env_step``, ``desired_controls``, ``observe``, ``EnvParams``, ``EnvState``, ``StepInfo``,
+  ``ArrivalProcess``, ``RewardWeights``, ``GammaSampler``, ``RespParallelEnv`` (PettingZoo), ``VectorEnv``,
+  ``NumpyVectorEnv`` (versioned environments: ``resp_env.envs.corridor_v0`` / ``intersection_v0``);
+- rollouts: ``rollout``, ``rollout_jit``, ``rollout_episodes``, ``episode``, ``Trajectory``, ``StatefulPolicy``,
+  ``default_policy``, ``sampled_gamma_policy``, ``desired_control_policy``, ``export_gif``;
+- constants: ``DEFAULT_DT``, ``ACTIVATIONS``, ``DESIRED_POLICIES``.
+"""
 
-__all__ = [
-    "desired_controls", "pad_scene", "pairwise_clearance", "reset", "scene_of", "env_step",
-    "ArrivalProcess", "EnvParams", "EnvState", "RewardWeights", "StepInfo", "GammaSampler",
-    "observation_size", "observe",
-    "StatefulPolicy", "Trajectory", "default_policy", "desired_control_policy", "episode", "rollout",
-    "rollout_episodes", "rollout_jit", "sampled_gamma_policy",
-    "ACTIVATIONS", "apply_activation", "convexity_floor",
-    "CBFParams", "PairRows", "dense_constraint_matrix", "pair_indices", "pair_rows",
-    "DESIRED_POLICIES", "DesiredContext", "desired_control",
-    "DEFAULT_DT", "clip_control", "control_from_states", "step",
-    "FilterDiagnostics", "FilterParams", "FilterQP", "FilterResult", "batched_filter", "build_qp",
-    "dense_inequalities", "kkt_residual", "responsibility_filter",
-]
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "responsibility_filter": "resp_env.filter",
+    "batched_filter": "resp_env.filter",
+    "FilterParams": "resp_env.filter",
+    "FilterResult": "resp_env.filter",
+    "FilterDiagnostics": "resp_env.filter",
+    "CBFParams": "resp_env.cbf",
+    "Scene": "resp_env.types",
+    "SceneSample": "resp_env.sample",
+    "reset": "resp_env.env",
+    "env_step": "resp_env.env:step",
+    "desired_controls": "resp_env.env",
+    "observe": "resp_env.observation",
+    "EnvParams": "resp_env.env_types",
+    "EnvState": "resp_env.env_types",
+    "StepInfo": "resp_env.env_types",
+    "ArrivalProcess": "resp_env.env_types",
+    "RewardWeights": "resp_env.env_types",
+    "GammaSampler": "resp_env.gamma_sampler",
+    "RespParallelEnv": "resp_env.pettingzoo_env",
+    "VectorEnv": "resp_env.vector",
+    "NumpyVectorEnv": "resp_env.vector",
+    "rollout": "resp_env.rollout",
+    "rollout_jit": "resp_env.rollout",
+    "rollout_episodes": "resp_env.rollout",
+    "episode": "resp_env.rollout",
+    "Trajectory": "resp_env.rollout",
+    "StatefulPolicy": "resp_env.rollout",
+    "default_policy": "resp_env.rollout",
+    "sampled_gamma_policy": "resp_env.rollout",
+    "desired_control_policy": "resp_env.rollout",
+    "export_gif": "resp_env.env_export",
+    "DEFAULT_DT": "resp_env.dynamics",
+    "ACTIVATIONS": "resp_env.activations",
+    "DESIRED_POLICIES": "resp_env.desired",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'resp_env' has no attribute {name!r} (internals live in their modules)")
+    module, _, attribute = _EXPORTS[name].partition(":")
+    return getattr(importlib.import_module(module), attribute or name)
+
+
+def __dir__() -> list[str]:
+    return __all__

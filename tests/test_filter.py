@@ -12,7 +12,8 @@ import osqp
 import pytest
 from scipy import sparse
 
-from resp_env import FilterParams, batched_filter, build_qp, dense_inequalities, responsibility_filter
+from resp_env import FilterParams, batched_filter, responsibility_filter
+from resp_env.filter import build_qp, dense_inequalities
 from resp_env.cbf import pair_indices
 from resp_env.desired import DesiredContext, linear_feedback
 from resp_env.dynamics import step
