@@ -86,4 +86,4 @@ def check_header(
 def require_keys(path: str | os.PathLike, arrays: dict, keys: Iterable[str], what: str) -> None:
     missing = [k for k in keys if k not in arrays]
     if missing:
-        raise FileFormatError(f"{path}: {what} lacks {', '.join(missing)}")
+        raise FileFormatError(f"{path}: not a {what} (it lacks {', '.join(missing)})")

@@ -23,6 +23,7 @@ from typing import Sequence
 import numpy as np
 
 from resp_env.atomic import atomic_open
+from resp_env.dynamics import DEFAULT_DT
 from resp_env.features import heading_from_velocity
 from resp_env.rollout import Trajectory
 from resp_env.sample import AGENT_TYPE_PEDESTRIAN
@@ -161,6 +162,9 @@ def export_trajectory(trajectory: Trajectory, root: str | os.PathLike, scene_nam
     return paths
 
 
+ROUTE_LENGTH = 1000.0  # m: far enough that no fixture agent reaches its route's end
+
+
 def filtered_rollout(
     initial_states: np.ndarray,
     gamma: np.ndarray,
@@ -170,49 +174,42 @@ def filtered_rollout(
     present: np.ndarray | None = None,
     desired_policy: str = "linear_feedback",
     desired_speed: float = 8.0,
-    dt: float = 0.1,
+    dt: float = DEFAULT_DT,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """A small closed-loop rollout through the responsibility filter (fixtures and demos; not the env).
+    """A small closed-loop scene for fixtures: the env's own rollout (``resp_env.rollout.episode``, the one loop)
+    of agents that keep the fixed ``gamma (N,)`` and head along their initial velocity (a straight 1 km route, so
+    nobody exits), with ``desired_speed``, the default filter, no arrivals and no removal after collisions.
 
-    Each step: ``u_des = desired_control(desired_policy, x, DesiredContext.from_states(x, desired_speed))``,
-    ``u = responsibility_filter(u_des, x, gamma, present_t, radii).u``, ``x <- dynamics.step(x, u, dt)``. Agents
-    absent at a step get ``u = 0`` from the filter and coast. ``initial_states (N, 4)``, ``gamma, radii (N,)``,
-    ``present (n_steps, N)`` (all present if ``None``) -> ``states (n_steps, N, 4)`` (step t's state) and
-    ``controls (n_steps, N, 2)`` (the control applied at step t).
+    ``initial_states (N, 4)``, ``radii (N,)``; ``present (n_steps, N)`` only says which rows will be written (every
+    agent drives in the simulation). Returns ``states (n_steps, N, 4)`` (the state at step t) and
+    ``controls (n_steps, N, 2)`` (the filtered control applied at step t).
     """
     import jax
 
-    n_agents = initial_states.shape[0]
-    present = np.ones((n_steps, n_agents), bool) if present is None else np.asarray(present, bool)
-    step_fn = _filtered_step(desired_policy, float(desired_speed), float(dt))
-    x = np.asarray(initial_states)
-    states, controls = [], []
-    for t in range(n_steps):
-        u, nxt = step_fn(x, np.asarray(gamma), np.asarray(radii), present[t])
-        states.append(np.asarray(x))
-        controls.append(np.asarray(u))
-        x = nxt
-    jax.block_until_ready(x)
-    return np.stack(states), np.stack(controls)
+    from resp_env.env_types import EnvParams
+    from resp_env.filter import FilterParams
+    from resp_env.rollout import episode
+    from resp_env.types import Scene
+
+    x0 = np.asarray(initial_states, np.float32)
+    n_agents = x0.shape[0]
+    if present is not None and np.asarray(present).shape != (n_steps, n_agents):
+        raise ValueError(f"present must have shape {(n_steps, n_agents)}; got {np.asarray(present).shape}")
+    heading = np.arctan2(x0[:, 3], x0[:, 2])
+    direction = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+    route = np.stack([x0[:, :2], x0[:, :2] + ROUTE_LENGTH * direction], axis=1).astype(np.float32)
+    scene = Scene(
+        states=x0, present=np.ones(n_agents, bool), radii=np.asarray(radii, np.float32), route=route,
+        desired_speed=np.full(n_agents, desired_speed, np.float32), u_des=np.zeros((n_agents, 2), np.float32),
+        agent_id=np.arange(n_agents, dtype=np.int32),
+    )
+    params = EnvParams(
+        dt=float(dt), horizon=n_steps, max_agents=n_agents, filter=FilterParams(), action_mode="responsibility",
+        desired_policy=desired_policy, terminate_on_collision=False, arrivals=None,
+    )
+    gammas = jax.numpy.asarray(gamma, jax.numpy.float32)
+    _, traj = episode(jax.random.PRNGKey(0), params, jax.tree_util.tree_map(jax.numpy.asarray, scene),
+                      lambda key, obs, state, p: gammas, n_steps)
+    return np.asarray(traj.states[:-1], np.float64), np.asarray(traj.u_safe, np.float64)
 
 
-_STEP_CACHE: dict = {}
-
-
-def _filtered_step(desired_policy: str, desired_speed: float, dt: float):
-    """One jitted closed-loop step per (policy, speed, dt), so repeated fixtures compile once."""
-    key = (desired_policy, desired_speed, dt)
-    if key not in _STEP_CACHE:
-        import jax
-
-        from resp_env.desired import DesiredContext, desired_control
-        from resp_env.dynamics import step
-        from resp_env.filter import responsibility_filter
-
-        def one_step(x, gamma, radii, present_t):
-            u_des = desired_control(desired_policy, x, DesiredContext.from_states(x, desired_speed))
-            u = responsibility_filter(u_des, x, gamma, present_t, radii).u
-            return u, step(x, u, dt)
-
-        _STEP_CACHE[key] = jax.jit(one_step)
-    return _STEP_CACHE[key]
