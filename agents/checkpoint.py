@@ -28,6 +28,7 @@ FORMAT_VERSION = 2
 MODEL_KINDS: dict[str, str] = {
     "mlp_cvae": "agents.mlp_cvae:MLPCVAE",
     "transformer_cvae": "agents.transformer_cvae:TransformerCVAE",  # also the direct-u baseline (config.direct_u)
+    "desired_mlp": "agents.desired_model:DesiredModel",  # the learned desired policy (not a responsibility model)
 }
 
 

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from agents.checkpoint import MODEL_KINDS, load_model, save_model
+from agents.desired_model import DesiredModel, DesiredModelConfig
 from agents.mlp_cvae import MLPCVAE, MLPCVAEConfig
 from agents.model import ResponsibilityModel
 from agents.transformer_cvae import TransformerCVAE, TransformerCVAEConfig
@@ -28,6 +29,7 @@ def _models() -> dict[str, ResponsibilityModel]:
         "mlp_cvae": MLPCVAE(MLPCVAEConfig(), key),
         "transformer_cvae": TransformerCVAE(TransformerCVAEConfig(**TINY), key),
         "direct_u": TransformerCVAE(TransformerCVAEConfig(direct_u=True, **TINY), key),
+        "desired": DesiredModel(DesiredModelConfig(hidden=8), key),
     }
 
 
@@ -66,6 +68,8 @@ def test_every_kind_loads_in_a_fresh_process(saved):
 
 def test_loaded_models_share_one_interface(saved):
     for name, (stem, model) in saved.items():
+        if name == "desired":
+            continue  # a desired policy, not a responsibility model
         loaded = load_model(stem)
         assert isinstance(loaded, ResponsibilityModel) and loaded.config == model.config
         assert loaded.predicts_gamma == (name != "direct_u")

@@ -34,6 +34,7 @@ from training.metrics import trajectory_metrics
 from training.rollout import RolloutConfig, follow_desired, model_policy, rollout_batch
 from training.progress import phase
 from training.run_folder import atomic_write_bytes, write_json
+from training.train_desired import is_learned, learned_u_des, load_desired
 
 CSV_COLUMNS = ("method", "activation", "desired", "horizon_s", "ade", "ade_se", "miss_rate", "miss_rate_se", "collision_rate", "k")
 HORIZONS_S = (1.0, 3.0)
@@ -52,8 +53,12 @@ def cache_settings(metadata: dict) -> dict:
 
 
 def with_desired(samples: SceneSample, desired: str, gain: float) -> SceneSample:
-    """The same samples with ``u_des`` recomputed for the desired policy ``desired`` (NumPy arrays)."""
-    u_des = np.asarray(desired_control(desired, jnp.asarray(samples.states), jax.tree_util.tree_map(jnp.asarray, samples.desired), gain))
+    """The same samples with ``u_des`` recomputed for the desired policy ``desired`` (NumPy arrays); ``learned:RUN``
+    applies that ego-only model to each agent's own history (``training.train_desired``)."""
+    if is_learned(desired):
+        u_des = np.asarray(learned_u_des(load_desired(desired), samples))
+    else:
+        u_des = np.asarray(desired_control(desired, jnp.asarray(samples.states), jax.tree_util.tree_map(jnp.asarray, samples.desired), gain))
     u_des = np.where(np.asarray(samples.present)[..., None], u_des, 0.0).astype(samples.u_des.dtype)
     return dataclasses.replace(samples, u_des=u_des)
 
@@ -137,8 +142,10 @@ def evaluate(
     horizon = int(round(max(HORIZONS_S) / dt))
     rows: list[dict] = []
     timings: dict[str, float] = {}
+    models_desired: list[str] = []
     for run in runs:
         model = load_transformer(run)
+        models_desired.append(model.config.desired)
         c = model.config
         samples = base_samples if c.desired == settings["desired"] else with_desired(base_samples, c.desired, settings["desired_gain"])
         started = time.perf_counter()
@@ -150,8 +157,9 @@ def evaluate(
         method = "direct_u" if c.direct_u else "responsibility"
         rows += _rows_for(method, "" if c.direct_u else c.activation, c.desired, pred, samples, dt)
     if baselines:
+        learned = sorted({m for m in models_desired if is_learned(m)})
         with phase("baselines (u_des and kinematic)", progress):
-            rows += _baseline_rows(base_samples, settings, horizon)
+            rows += _baseline_rows(base_samples, settings, horizon, DESIRED_POLICIES + tuple(learned))
     write_results(rows, out)
     write_json(out / "eval.json", {
         "runs": [str(r) for r in runs], "cache": str(cache), "n_samples": n_samples, "max_scenes": max_scenes,
@@ -161,9 +169,9 @@ def evaluate(
     return rows
 
 
-def _baseline_rows(base_samples: SceneSample, settings: dict, horizon: int) -> list[dict]:
+def _baseline_rows(base_samples: SceneSample, settings: dict, horizon: int, desired_policies: tuple[str, ...]) -> list[dict]:
     dt, rows = settings["dt"], []
-    for desired in DESIRED_POLICIES:
+    for desired in desired_policies:
         samples = base_samples if desired == settings["desired"] else with_desired(base_samples, desired, settings["desired_gain"])
         pred = follow_desired(samples, horizon, rollout_config(settings, desired))
         rows += _rows_for("u_des", "", desired, pred, samples, dt)

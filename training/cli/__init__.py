@@ -28,6 +28,8 @@ COMMANDS: list[tuple[str | None, str, str, str]] = [
      "record highway-env intersection-v0 traffic (10 Hz, every vehicle) as INTERACTION track files"),
     ("train", "mlp", "training.cli.synthetic", "train the MLP responsibility CVAE on a corridor dataset"),
     ("train", "transformer", "training.cli.transformer", "train the transformer responsibility CVAE on a scene cache"),
+    ("train", "desired", "training.cli.desired",
+     "train the ego-only desired policy (free motion, no neighbours) on a cache (use it as --desired learned:RUN)"),
     ("eval", "mlp", "training.cli.synthetic", "evaluate an MLP CVAE against the corridor ground truth (metrics.json, Fig. 3)"),
     ("eval", "transformer", "training.cli.transformer",
      "roll out transformer runs and the baselines on the test split (Table I)"),
