@@ -38,7 +38,8 @@ def test_cli_builds_a_cache_and_plots_its_stats(tmp_path, capsys):
     assert_pngs(tmp_path / "plots", ["acceleration.png", "agents_per_frame.png", "speed.png"])
     scenes = (tmp_path / "plots" / "scenes.csv").read_text().splitlines()
     assert scenes[0] == "scene,split,agent_ids" and len(scenes) == 1 + meta["scenes"]["total"]
-    assert "agent ids" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "agent ids" in printed
     stats = json.loads((tmp_path / "plots" / "stats.json").read_text())
     assert abs(stats["accel_longitudinal"]["p50"] - 0.5) < 1e-3  # dv = 0.05 per 0.1 s
     activity = stats["constraint_activity"]
@@ -47,7 +48,7 @@ def test_cli_builds_a_cache_and_plots_its_stats(tmp_path, capsys):
         entry = activity[key]
         assert entry["pairs"] > 0 and 0.0 <= entry["scene_violation"] <= 1.0 and 0.0 <= entry["changed_controls"] <= 1.0
     assert activity["distance@4"]["pair_violation"] == 0.0 and activity["distance@4"]["changed_controls"] == 0.0
-    assert "| collision_cone | 1 |" in capsys.readouterr().out
+    assert "| collision_cone | 1 |" in printed
     assert main(["data", "stats", str(out), "--families", "cone@1"]) == 2
 
 

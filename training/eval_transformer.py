@@ -58,7 +58,8 @@ def with_desired(samples: SceneSample, desired: str, gain: float) -> SceneSample
     if is_learned(desired):
         u_des = np.asarray(learned_u_des(load_desired(desired), samples))
     else:
-        u_des = np.asarray(desired_control(desired, jnp.asarray(samples.states), jax.tree_util.tree_map(jnp.asarray, samples.desired), gain))
+        context = jax.tree_util.tree_map(jnp.asarray, samples.desired)
+        u_des = np.asarray(desired_control(desired, jnp.asarray(samples.states), context, gain))
     u_des = np.where(np.asarray(samples.present)[..., None], u_des, 0.0).astype(samples.u_des.dtype)
     return dataclasses.replace(samples, u_des=u_des)
 

@@ -55,8 +55,8 @@ class SceneConfig:
     default), else a fixed value in m/s. ``agent_types``: who may be an ego and who is read at all -
     ``"vehicle_egos"`` (default: scenes only for vehicle egos; pedestrians and bicycles stay in the scenes as
     neighbours, because a car yielding to a pedestrian is part of the interaction), ``"vehicles_only"``
-    (pedestrian/bicycle rows dropped entirely, counted as skipped ``agent_type_excluded``) or ``"all"``. ``recent_window``: steps used for the recent acceleration / yaw rate of
-    the desired context.
+    (pedestrian/bicycle rows dropped entirely, counted as skipped ``agent_type_excluded``) or ``"all"``.
+    ``recent_window``: steps used for the recent acceleration / yaw rate of the desired context.
     """
 
     n_max: int = 6
