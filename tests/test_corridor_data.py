@@ -86,7 +86,7 @@ def test_scene_samples_are_ego_centred_with_one_step_history(dataset):
 
 
 def test_unreadable_and_wrong_version_files_give_clear_errors(dataset, tmp_path):
-    with pytest.raises(FileNotFoundError, match="does not exist"):
+    with pytest.raises(FileNotFoundError, match="no such resp corridor dataset"):
         load_corridor(tmp_path / "missing.npz")
     garbage = tmp_path / "garbage.npz"
     garbage.write_bytes(b"this is not a zip file")

@@ -146,7 +146,7 @@ def test_cli_records_and_refuses_to_overwrite(tmp_path, capsys):
     summary = json.loads((out_dir / SUMMARY_NAME).read_text())
     assert summary["episodes"] == 2 and [f["frames"] for f in summary["files"]] == [5, 5]
     before = (out_dir / "vehicle_tracks_000.csv").read_bytes()
-    assert main(args) == 2 and "already holds a recording" in capsys.readouterr().err
+    assert main(args) == 2 and "already holds" in capsys.readouterr().err
     assert (out_dir / "vehicle_tracks_000.csv").read_bytes() == before
     assert main(["data", "highway", "--episodes", "1", "--out", str(tmp_path / "x"), "--duration", "0.01"]) == 2
     assert "duration must be at least" in capsys.readouterr().err

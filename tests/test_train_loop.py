@@ -79,7 +79,7 @@ def test_resume_repeats_an_uninterrupted_run(tmp_path):
     assert resumed.steps == full.steps == 12
     for a, b in zip(jax.tree.leaves(full.model), jax.tree.leaves(resumed.model)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
-    with pytest.raises(ValueError, match="differs"):
+    with pytest.raises(ValueError, match="started with other settings: train.learning_rate"):
         train(toy_model(), toy_loss, toy_samples(), TrainConfig(epochs=4, **{**base, "learning_rate": 0.1}),
               tmp_path / "split", resume=True)
     with pytest.raises(FileNotFoundError, match="nothing to resume"):

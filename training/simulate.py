@@ -138,7 +138,7 @@ def plot_summary(path: Path, traj: Trajectory, series: dict, dt: float, responsi
         axes[0, 1].hist(exits, bins=20, color="C1")
         axes[0, 1].set(xlabel="time to exit (s)", ylabel="agents", title=f"exited: {len(exits)}")
     else:  # nobody reached the exit within the episodes: plot speed over time instead of an empty histogram
-        speeds = np.linalg.norm(np.asarray(traj.states)[..., 2:], axis=-1)
+        speeds = np.linalg.norm(np.asarray(traj.states)[:-1, ..., 2:], axis=-1)  # the state each step acts from
         moving = np.where(np.asarray(traj.acted), speeds, np.nan)
         with np.errstate(all="ignore"):
             axes[0, 1].plot(t[: moving.shape[0]], np.nanmean(moving, axis=(1, 2))[: t.shape[0]], color="C1",

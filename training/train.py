@@ -224,6 +224,9 @@ def train(
     if resume:
         check_resumable(run_dir, record)
         model, opt_state, info = _load_state(run_dir, model, opt_state, config)
+    else:  # a fresh run (into a new or --overwrite folder): an older run's state must never be resumed with it
+        for stale in _state_paths(run_dir):
+            stale.unlink(missing_ok=True)
         history, start_epoch = info["history"], info["epochs_done"]
         step, bad_steps, elapsed_before = info["step"], info["bad_steps"], info.get("wall_time_s", 0.0)
     # Commit the optimiser state to the model's placement: an uncommitted leaf (Adam's step count) comes back

@@ -11,7 +11,8 @@ from training.data.highway import SUMMARY_NAME, HighwayConfig, record_dataset, s
 def _run(args: argparse.Namespace) -> int:
     output_dir(scenario_dir(args.out, args.scenario), overwrite=args.overwrite)
     config = HighwayConfig(duration_s=args.duration, scenario=args.scenario, drop_incidents=args.drop_incidents)
-    summary = record_dataset(args.out, args.episodes, args.seed, config, progress=not args.quiet)
+    summary = record_dataset(args.out, args.episodes, args.seed, config, progress=not args.quiet,
+                             overwrite=args.overwrite)
     totals = summary["totals"]
     out_dir = scenario_dir(args.out, args.scenario)
     print(f"wrote {args.episodes} track file(s) and {SUMMARY_NAME} to {out_dir}")

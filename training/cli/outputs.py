@@ -43,10 +43,11 @@ def _writable_ancestor(path: Path, flag: str) -> None:
     os.unlink(probe)
 
 
-def output_dir(path: str | os.PathLike, *, overwrite: bool = False, resume: bool = False, flag: str = "--out",
+def output_dir(path: str | os.PathLike, *, overwrite: bool = False, resume: bool | None = None, flag: str = "--out",
                outputs: tuple[str, ...] | None = None) -> Path:
-    """Check a folder the command will write. ``outputs``: when given, only these names inside it count as
-    existing work (a command writing into another run's folder); else any entry does."""
+    """Check a folder the command will write. ``resume``: ``None`` for commands that cannot resume, else the
+    flag's value. ``outputs``: when given, only these names inside it count as existing work (a command writing
+    into another run's folder); else any entry does."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise OutputPathError(f"{flag} {path}: exists and is a file, not a folder")
@@ -57,7 +58,7 @@ def output_dir(path: str | os.PathLike, *, overwrite: bool = False, resume: bool
         existing = sorted(p.name for p in path.iterdir() if outputs is None or p.name in outputs)
         if existing:
             shown = ", ".join(existing[:4]) + (", ..." if len(existing) > 4 else "")
-            again = "--resume to continue it or --overwrite" if outputs is None else "--overwrite"
+            again = "--overwrite" if resume is None else "--resume to continue it or --overwrite"
             raise OutputPathError(f"{flag} {path} already holds {shown}: pass {again} to replace its files")
     _writable_ancestor(path / "x", flag)
     return path

@@ -378,7 +378,7 @@ def plot_recording(path: Path, first: EpisodeRecording, results: list[dict], veh
 
 
 def record_dataset(root: str | Path, episodes: int, seed: int, config: HighwayConfig = HighwayConfig(),
-                   progress: bool = True) -> dict:
+                   progress: bool = True, overwrite: bool = False) -> dict:
     """Record ``episodes`` episodes into ``ROOT/recorded_trackfiles/<scenario>/`` and return the summary.
 
     Refuses a scenario directory that already holds track files (nothing is overwritten). The summary (also
@@ -394,9 +394,11 @@ def record_dataset(root: str | Path, episodes: int, seed: int, config: HighwayCo
     config.validate()
     out_dir = scenario_dir(root, config.scenario)
     existing = sorted(out_dir.glob("*_tracks_*.csv")) if out_dir.is_dir() else []
-    if existing or (out_dir / SUMMARY_NAME).exists():
+    if (existing or (out_dir / SUMMARY_NAME).exists()) and not overwrite:
         raise ValueError(f"{out_dir} already holds a recording ({existing[0].name if existing else SUMMARY_NAME}); "
                          "choose another --out or scenario")
+    for stale in existing:  # overwrite: a shorter recording must not leave the old one's extra files behind
+        stale.unlink()
     env = make_env(config)
     seeds = episode_seeds(seed, episodes)
     width = max(3, len(str(episodes - 1)))
