@@ -5,7 +5,7 @@ Public names (imported on first use, so ``import agents`` is cheap):
 - models: ``ResponsibilityModel`` (the one interface), ``Prediction``, ``FilterConfig``, ``MLPCVAE`` /
   ``MLPCVAEConfig`` (synthetic experiment), ``TransformerCVAE`` / ``TransformerCVAEConfig`` (sequence model and
   its direct-u baseline);
-- checkpoints: ``save_model``, ``load_model``, ``MODEL_KINDS``;
+- checkpoints: ``save_model``, ``load_model``, ``load_run_model``, ``MODEL_KINDS``;
 - policies: ``DesiredControlPolicy``, ``FixedGammaPolicy``, ``ResponsibilityCVAEPolicy``, ``DirectControlPolicy``,
   ``GammaOverride``, ``History``, ``load_policy``, ``policy_from_model``.
 
@@ -14,8 +14,7 @@ See docs/api.md.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from resp_env.lazy import lazy_exports
 
 _EXPORTS = {
     "ResponsibilityModel": "agents.model",
@@ -27,6 +26,7 @@ _EXPORTS = {
     "TransformerCVAEConfig": "agents.transformer_cvae",
     "save_model": "agents.checkpoint",
     "load_model": "agents.checkpoint",
+    "load_run_model": "agents.checkpoint",
     "MODEL_KINDS": "agents.checkpoint",
     "DesiredControlPolicy": "agents.policies",
     "FixedGammaPolicy": "agents.policies",
@@ -38,14 +38,4 @@ _EXPORTS = {
     "policy_from_model": "agents.policies",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'agents' has no attribute {name!r}")
-    return getattr(importlib.import_module(_EXPORTS[name]), name)
-
-
-def __dir__() -> list[str]:
-    return __all__
+__all__, __getattr__, __dir__ = lazy_exports("agents", _EXPORTS)

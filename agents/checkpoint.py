@@ -101,6 +101,19 @@ def load_model(path: str | os.PathLike) -> Any:
         ) from None
 
 
+def load_run_model(run: str | os.PathLike, expected: type | None = None, command: str = "a resp training") -> Any:
+    """The final model of a training run folder (``RUN/model.eqx`` + ``model.json``), or of a checkpoint stem;
+    with ``expected``, it must be an instance of that class (``command`` names the run kind in the error)."""
+    run = Path(run)
+    stem = run / "model" if run.is_dir() else run
+    if run.is_dir() and not (run / "model.json").exists():
+        raise FileNotFoundError(f"{run / 'model.json'} not found: is {run} a finished {command} run?")
+    model = load_model(stem)
+    if expected is not None and not isinstance(model, expected):
+        raise ValueError(f"{checkpoint_paths(stem)[1]} holds a {type(model).__name__}, not a {expected.__name__}")
+    return model
+
+
 def _first_line(err: Exception) -> str:
     text = str(err).strip().splitlines()
     return text[0][:200] if text else type(err).__name__

@@ -36,7 +36,6 @@ from __future__ import annotations
 import abc
 
 import dataclasses
-from pathlib import Path
 from typing import Any, ClassVar, Protocol
 
 import equinox as eqx
@@ -44,7 +43,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from agents.checkpoint import load_model
+from agents.checkpoint import load_run_model
 from agents.model import ResponsibilityModel
 from resp_env.env import desired_controls
 from resp_env.env_routes import target_heading
@@ -338,10 +337,7 @@ def load_policy(spec: str, n_slots: int = DEFAULT_SLOTS, joint: bool = False) ->
         if not jnp.isfinite(value):
             raise ValueError(f"--policy fixed:VALUE needs a finite number, got {text!r}")
         return FixedGammaPolicy(value)
-    path = Path(spec)
-    if path.is_dir():
-        path = path / "model"
-    return policy_from_model(load_model(path), n_slots, joint)
+    return policy_from_model(load_run_model(spec), n_slots, joint)
 
 
 def policy_filter_params(policy: Any, default):

@@ -16,8 +16,7 @@ stays in its module (``resp_env.filter.build_qp``, ``resp_env.cbf.pair_rows``, .
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from resp_env.lazy import lazy_exports
 
 _EXPORTS = {
     "responsibility_filter": "resp_env.filter",
@@ -56,15 +55,4 @@ _EXPORTS = {
     "DESIRED_POLICIES": "resp_env.desired",
 }
 
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'resp_env' has no attribute {name!r} (internals live in their modules)")
-    module, _, attribute = _EXPORTS[name].partition(":")
-    return getattr(importlib.import_module(module), attribute or name)
-
-
-def __dir__() -> list[str]:
-    return __all__
+__all__, __getattr__, __dir__ = lazy_exports("resp_env", _EXPORTS)

@@ -14,7 +14,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from agents.checkpoint import load_model
+from agents.checkpoint import load_run_model
 from agents.desired_model import DesiredModel, DesiredModelConfig
 from resp_env.sample import SceneSample
 from training.train import TrainConfig, TrainResult, epoch_batches, train
@@ -75,13 +75,7 @@ def load_desired(desired: str) -> DesiredModel:
     """The model of ``learned:RUN`` (cached per run folder)."""
     run = desired[len(LEARNED_PREFIX):]
     if run not in _LOADED:
-        path = Path(run) / "model.json"
-        if not path.exists():
-            raise FileNotFoundError(f"{path} not found: is {run} a finished `resp train desired` run?")
-        model = load_model(Path(run) / "model")
-        if not isinstance(model, DesiredModel):
-            raise ValueError(f"{path} holds a {type(model).__name__}, not a desired model")
-        _LOADED[run] = model
+        _LOADED[run] = load_run_model(run, DesiredModel, "`resp train desired`")
     return _LOADED[run]
 
 

@@ -18,7 +18,7 @@ from typing import Any, Callable, Iterator
 import jax
 import numpy as np
 
-from agents.checkpoint import load_model
+from agents.checkpoint import load_run_model
 from agents.config import DictConfig
 from agents.transformer_cvae import TransformerCVAE, TransformerCVAEConfig
 from resp_env.desired import DesiredContext
@@ -189,13 +189,7 @@ def train_transformer(
 
 def load_transformer(run_dir: str | Path) -> TransformerCVAE:
     """The final model of a training run folder (``<run>/model.eqx`` + ``model.json``)."""
-    path = Path(run_dir) / "model.json"
-    if not path.exists():
-        raise FileNotFoundError(f"{path} not found: is {run_dir} a finished transformer training run?")
-    model = load_model(Path(run_dir) / "model")
-    if not isinstance(model, TransformerCVAE):
-        raise ValueError(f"{path} holds a {type(model).__name__}, not a TransformerCVAE")
-    return model
+    return load_run_model(run_dir, TransformerCVAE, "transformer training")
 
 
 # ---------------------------------------------------------------------------------------------------------------
