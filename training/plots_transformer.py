@@ -15,6 +15,7 @@ import numpy as np
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
 
+from resp_env.dynamics import DEFAULT_DT
 from resp_env.sample import SceneSample
 from training.run_folder import new_figure, save_figure
 
@@ -36,7 +37,7 @@ def interacting_agents(positions: np.ndarray, present: np.ndarray, radii: np.nda
 
 def plot_gamma_density(
     sample: SceneSample, positions: np.ndarray, gammas: np.ndarray, path: str | Path, agents: list[int] | None = None,
-    dt: float = 0.1, title: str = "", bins: int = 24,
+    dt: float = DEFAULT_DT, title: str = "", bins: int = 24,
 ) -> Path:
     """``sample``: one scene (NumPy, no batch axis); ``positions (K, H, N, 2)``, ``gammas (K, H, N)``.
 

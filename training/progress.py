@@ -49,3 +49,15 @@ def progress_bar(iterable=None, **kwargs) -> tqdm:
     prints its one error line and nothing else)."""
     kwargs.setdefault("delay", SHOW_AFTER_S)
     return tqdm(iterable, **kwargs)
+
+
+def first_compiles(items, description: str, enabled: bool = True):
+    """Iterate ``items`` (a sized iterable of jitted work units): the first runs under ``phase("compile ...")``
+    (it compiles), the rest under a bar that starts after it, so its rate and ETA are those of compiled work."""
+    items = list(items)
+    if not items:
+        return
+    with phase(f"{description}: compiling", enabled):
+        yield items[0]
+    if len(items) > 1:
+        yield from progress_bar(items[1:], desc=description, total=len(items) - 1, disable=not enabled)

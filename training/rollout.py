@@ -23,7 +23,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from training.progress import progress_bar
+from training.progress import first_compiles
 
 from agents.model import ResponsibilityModel
 from resp_env.dynamics import DEFAULT_DT, step as dynamics_step
@@ -145,7 +145,7 @@ def rollout_batch(
     scene_keys = jax.random.split(key, max(n, 1))
     size = min(chunk, n)
     positions, gammas = [], []
-    for start in progress_bar(range(0, n, size), desc="rollout", disable=not progress):
+    for start in first_compiles(range(0, n, size), "rollout", progress):
         index = np.arange(start, start + size) % n
         part = jax.tree_util.tree_map(lambda x: jnp.asarray(x[index]), samples)
         out = run(part, scene_keys[index])

@@ -28,7 +28,7 @@ from pathlib import Path
 import equinox as eqx
 import jax
 import numpy as np
-from training.progress import progress_bar
+from training.progress import first_compiles
 
 from agents.policies import DirectControlPolicy, load_policy, policy_filter_params
 from resp_env.rollout import Trajectory, rollout_episodes
@@ -49,7 +49,7 @@ def run_episodes(params, scenario, policy, episodes: int, seed: int, steps: int,
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
     size = min(batch, episodes)
     parts = []
-    for start in progress_bar(range(0, episodes, size), desc="episodes", disable=not progress):
+    for start in first_compiles(range(0, episodes, size), "episodes", progress):
         index = np.arange(start, start + size) % episodes
         traj = _run_chunk(keys[index], params, scenario, policy, steps)
         valid = min(size, episodes - start)

@@ -27,7 +27,7 @@ from training.progress import progress_bar
 
 from resp_env.atomic import atomic_open
 from resp_env.desired import DesiredContext
-from resp_env.dynamics import step as dynamics_step
+from resp_env.dynamics import DEFAULT_DT, step as dynamics_step
 from resp_env.file_format import FileFormatError, check_header, json_entry, read_npz, require_keys
 from resp_env.filter import FilterParams, batched_filter, default_bounds
 from resp_env.gamma_laws import CorridorBimodalLaw, sample_corridor_bimodal
@@ -37,7 +37,7 @@ from scenarios.corridor import CorridorConfig, corridor_scene
 FORMAT_NAME = "resp-corridor"
 FORMAT_VERSION = 1
 ARRAY_FIELDS = ("states", "present", "radii", "u_des", "u", "gamma", "mode", "desired_speed", "slack", "converged", "active")
-FUTURE_DT = 0.1  # the one-step future stored in SceneSample.future (s)
+FUTURE_DT = DEFAULT_DT  # the one-step future stored in SceneSample.future (s)
 
 
 @dataclasses.dataclass(frozen=True)
