@@ -172,6 +172,8 @@ def _differences(old: dict, new: dict, skip: tuple = ()) -> list[str]:
 def check_resumable(run_dir: Path, record: dict) -> None:
     """Refuse to resume ``run_dir`` with other data or settings than it was started with: ``record`` (the
     ``config.json`` this call would write) must equal the saved one except in the run lengths."""
+    if not (run_dir / "config.json").is_file():
+        raise FileNotFoundError(f"nothing to resume in {run_dir}: no config.json")
     saved = read_json(run_dir / "config.json")
     if not isinstance(saved, dict):
         raise FileFormatError(f"{run_dir / 'config.json'}: not a resp run config")
@@ -224,11 +226,11 @@ def train(
     if resume:
         check_resumable(run_dir, record)
         model, opt_state, info = _load_state(run_dir, model, opt_state, config)
+        history, start_epoch = info["history"], info["epochs_done"]
+        step, bad_steps, elapsed_before = info["step"], info["bad_steps"], info.get("wall_time_s", 0.0)
     else:  # a fresh run (into a new or --overwrite folder): an older run's state must never be resumed with it
         for stale in _state_paths(run_dir):
             stale.unlink(missing_ok=True)
-        history, start_epoch = info["history"], info["epochs_done"]
-        step, bad_steps, elapsed_before = info["step"], info["bad_steps"], info.get("wall_time_s", 0.0)
     # Commit the optimiser state to the model's placement: an uncommitted leaf (Adam's step count) comes back
     # committed from the first step, which would make the jitted step compile a second time.
     model_leaves = jax.tree.leaves(eqx.filter(model, eqx.is_array))
