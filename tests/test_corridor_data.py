@@ -94,7 +94,7 @@ def test_unreadable_and_wrong_version_files_give_clear_errors(dataset, tmp_path)
         load_corridor(garbage)
     no_header = tmp_path / "plain.npz"
     np.savez(no_header, states=np.zeros(3))
-    with pytest.raises(ValueError, match="no header"):
+    with pytest.raises(ValueError, match="it lacks header"):
         load_corridor(no_header)
     path = save_corridor(tmp_path / "old.npz", dataset.subset(np.arange(5)))
     with np.load(path) as data:
