@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, TypeVar
 
-from resp_env.cbf import CBFParams
+from resp_env.cbf import CBF_KINDS, CBFParams
 from resp_env.filter import SOLVERS, FilterParams
 
 ConfigT = TypeVar("ConfigT", bound="DictConfig")
@@ -71,8 +71,13 @@ class FilterConfig(DictConfig):
     cbf_a1: float = _DEFAULT.cbf.a1
     cbf_a2: float = _DEFAULT.cbf.a2
     cbf_margin: float = _DEFAULT.cbf.margin
+    cbf_kind: str = _DEFAULT.cbf.kind
+    cbf_alpha: float = _DEFAULT.cbf.alpha
+    cbf_horizon_s: float = _DEFAULT.cbf.horizon_s
 
     def __post_init__(self) -> None:
+        if self.cbf_kind not in CBF_KINDS:
+            raise ValueError(f"cbf_kind must be one of {', '.join(CBF_KINDS)}; got {self.cbf_kind!r}")
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}; got {self.solver!r}")
         for name in ("beta1", "beta2", "u_max", "cbf_a1", "cbf_a2"):
@@ -91,7 +96,8 @@ class FilterConfig(DictConfig):
             u_max=self.u_max,
             solver=self.solver,
             iterations=self.iterations,
-            cbf=CBFParams(a1=self.cbf_a1, a2=self.cbf_a2, margin=self.cbf_margin),
+            cbf=CBFParams(a1=self.cbf_a1, a2=self.cbf_a2, margin=self.cbf_margin, kind=self.cbf_kind,
+                          alpha=self.cbf_alpha, horizon_s=self.cbf_horizon_s),
         )
 
     @classmethod
@@ -100,5 +106,6 @@ class FilterConfig(DictConfig):
         return cls(
             beta1=params.beta1, beta2=params.beta2, gamma_margin=params.gamma_margin, u_max=params.u_max,
             solver=params.solver, iterations=params.iterations,
-            cbf_a1=params.cbf.a1, cbf_a2=params.cbf.a2, cbf_margin=params.cbf.margin,
+            cbf_a1=params.cbf.a1, cbf_a2=params.cbf.a2, cbf_margin=params.cbf.margin, cbf_kind=params.cbf.kind,
+            cbf_alpha=params.cbf.alpha, cbf_horizon_s=params.cbf.horizon_s,
         )

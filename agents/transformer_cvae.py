@@ -59,7 +59,9 @@ class TransformerCVAEConfig(DictConfig):
     Filter (``filter``): CBF gains ``cbf_a1 = cbf_a2 = 4`` (1/s), no margin, 12 iterations. Measured on the
     INTERACTION roundabout cache: with gains 1 the recorded states violate the CBF in 39% of scenes and the filter
     changes 14% of recorded controls even at gamma = 1000 (u MSE 0.097 vs 0.019 for u_des itself); with gains 4 it
-    changes 0.1% (MSE 0.019), so the filter binds only on genuinely closing pairs.
+    changes 0.1% (MSE 0.019), so the filter binds only on genuinely closing pairs. ``filter.cbf_kind`` /
+    ``cbf_alpha`` / ``cbf_horizon_s`` choose the constraint family of ``resp_env.cbf`` (the cone kinds bind where
+    somebody must yield).
     """
 
     n_layers: int = 4
@@ -317,7 +319,8 @@ class TransformerCVAE(ResponsibilityModel):
         if self.config.direct_u:
             raise ValueError("a direct-u transformer predicts controls, not gamma")
         ctx = self.encode_context(sample)
-        z = self._draw(key, *(self.posterior(ctx, sample) if posterior else self.prior(ctx)))
+        # The same draw as ``sample(key, sample, 1)``: gamma alone equals that prediction's gamma.
+        z = self._draw(key, *(self.posterior(ctx, sample) if posterior else self.prior(ctx)), (1,))[0]
         return self._gamma(self.raw_output(ctx, sample, z), sample.present)
 
     def prior_mean_prediction(self, sample: SceneSample) -> Prediction:

@@ -62,6 +62,20 @@ def model_policy(model: ResponsibilityModel) -> Policy:
     return policy
 
 
+def model_no_filter_policy(model: ResponsibilityModel) -> Policy:
+    """The ``responsibility_no_filter`` ablation: the model's gamma (one prior sample per step, as in
+    ``model_policy``) with the filter removed, ``u = gamma / (gamma + beta1) * u_des`` (the filter's
+    unconstrained optimum; gamma floored at the filter's convexity floor)."""
+    params = model.filter_params
+
+    def policy(sample: SceneSample, key: jax.Array):
+        gamma = jnp.maximum(model.sample_gamma(key, sample), params.gamma_floor)
+        u = gamma[:, None] / (gamma[:, None] + params.beta1) * sample.u_des
+        return jnp.where(sample.present[:, None], u, 0.0), gamma
+
+    return policy
+
+
 def desired_policy(sample: SceneSample, key: jax.Array):
     """Follow ``u_des`` (recomputed each step by ``observe_scene``); gamma reported as zeros."""
     return sample.u_des, jnp.zeros(sample.present.shape, sample.u_des.dtype)

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
 from resp_env.activations import ACTIVATIONS
+from resp_env.cbf import CBF_KINDS
 from resp_env.desired import DESIRED_POLICIES
 from training.cli.outputs import add_overwrite_flag, output_dir
 from training.cli.desired import desired_choice
@@ -15,11 +17,16 @@ from training.cli.desired import desired_choice
 def register(cli) -> None:
     p = cli.command("train", "transformer")
     p.add_argument("--data", required=True, help="scene cache (.npz from `resp data interaction`)")
-    p.add_argument("--activation", default="tanh", choices=ACTIVATIONS, help="gamma output activation")
+    p.add_argument("--paper", action="store_true",
+                   help="the paper's configuration (4 layers, tanh, the cache's desired policy) instead of the "
+                        "recommended one (training.train_transformer.RECOMMENDED)")
+    p.add_argument("--activation", default=None, choices=ACTIVATIONS,
+                   help="gamma output activation (default: exp; tanh with --paper / --quick)")
     p.add_argument("--desired", default=None, type=desired_choice,
                    help=f"desired policy: {', '.join(DESIRED_POLICIES)} or learned:RUN (default: the cache's)")
     p.add_argument("--direct-u", action="store_true", help="baseline: predict u directly (no filter)")
-    p.add_argument("--quick", action="store_true", help="small CPU configuration (minutes)")
+    p.add_argument("--quick", action="store_true",
+                   help="the small CPU configuration of Table I (minutes; tanh and the cache's desired by default)")
     p.add_argument("--epochs", type=int, default=None, help="override the configuration's epochs")
     p.add_argument("--max-steps", type=int, default=None,
                    help="exact number of optimisation steps of the run (stops mid-epoch if needed; 0: epochs only)")
@@ -34,6 +41,9 @@ def register(cli) -> None:
     p.add_argument("--rollout-horizon", type=int, default=10, help="steps of the training rollout (with the weight)")
     p.add_argument("--init-from", default=None,
                    help="start from this run's parameters (same architecture, activation, desired and filter)")
+    p.add_argument("--cbf-kind", default=None, choices=CBF_KINDS, help="constraint family (resp_env.cbf)")
+    p.add_argument("--cbf-gain", type=float, default=None,
+                   help="a1 = a2 of the distance HOCBF, alpha of the cone kinds")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run folder to write")
     p.add_argument("--resume", action="store_true",
@@ -44,12 +54,14 @@ def register(cli) -> None:
     p = cli.command("eval", "transformer")
     p.add_argument("--run", "--model", dest="run", required=True, help="a run folder, or a folder of run folders")
     p.add_argument("--data", required=True, help="scene cache (.npz)")
-    p.add_argument("--table", action=argparse.BooleanOptionalAction, default=True,
-                   help="write results.csv and results.md (Table I; default on)")
+    p.add_argument("--table", action="store_true",
+                   help="write results.csv and results.md (Table I); with neither --table nor --yield: both")
     p.add_argument("--samples", type=int, default=8, help="z samples K per scene")
     p.add_argument("--max-scenes", type=int, default=0, help="evaluate a random subset of test scenes (0: all)")
     p.add_argument("--no-baselines", action="store_true", help="skip the u_des and kinematic baselines")
     p.add_argument("--plot", action="store_true", help="also draw the gamma-density figure for one test scene")
+    p.add_argument("--yield", dest="yield_test", action="store_true",
+                   help="the yield test: does gamma rank the agent that gave way as more responsible (yield.json)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output folder")
     add_overwrite_flag(p)
@@ -58,23 +70,40 @@ def register(cli) -> None:
 
 def _train(args: argparse.Namespace) -> int:
     from agents.transformer_cvae import TransformerCVAEConfig
+    from training.data.cache import read_metadata
     from training.eval_transformer import load_split, rollout_config
     from training.train import describe
-    from training.train_transformer import RolloutLoss, TransformerTrainConfig, train_transformer
-    from training.data.cache import read_metadata
     from training.run_folder import file_sha256
+    from training.train_transformer import (
+        RECOMMENDED,
+        RolloutLoss,
+        TransformerTrainConfig,
+        split_settings,
+        train_default_desired,
+        train_transformer,
+    )
 
     output_dir(args.out, overwrite=args.overwrite, resume=args.resume)
     metadata = read_metadata(args.data)
+    recommended = not (args.paper or args.quick)
     desired = args.desired or metadata.get("config", {}).get("desired_policy", "linear_feedback")
-    model_settings = dict(activation=args.activation, desired=desired, direct_u=args.direct_u)
-    config = TransformerCVAEConfig.quick(**model_settings) if args.quick else TransformerCVAEConfig(**model_settings)
-    overrides = {"seed": args.seed}
+    overrides = dict(RECOMMENDED) if recommended else {}
+    if recommended and args.desired is None:  # the recommended desired policy: learned, trained first
+        desired = train_default_desired(args.data, Path(args.out) / "desired", args.seed)
+    overrides.update(activation=args.activation or overrides.get("activation", "tanh"), desired=desired,
+                     direct_u=args.direct_u, seed=args.seed)
     for flag, field in (("epochs", "epochs"), ("max_steps", "max_steps"), ("output_bias", "output_bias"),
-                        ("learning_rate", "learning_rate"), ("free_nats", "kl_free_nats")):
+                        ("learning_rate", "learning_rate"), ("free_nats", "kl_free_nats"), ("cbf_kind", "cbf_kind")):
         if getattr(args, flag) is not None:
             overrides[field] = getattr(args, flag)
-    training = TransformerTrainConfig.quick(**overrides) if args.quick else TransformerTrainConfig(**overrides)
+    if args.cbf_gain is not None:
+        kind = args.cbf_kind or "distance"
+        overrides.update({"cbf_a1": args.cbf_gain, "cbf_a2": args.cbf_gain} if kind == "distance" else {"cbf_alpha": args.cbf_gain})
+    model_settings, filter_settings, train_settings = split_settings(overrides)
+    make_model = TransformerCVAEConfig if args.paper else TransformerCVAEConfig.quick
+    config = make_model(**model_settings)
+    config = dataclasses.replace(config, filter=dataclasses.replace(config.filter, **filter_settings))
+    training = (TransformerTrainConfig if args.paper else TransformerTrainConfig.quick)(**train_settings)
     if args.rollout_loss_weight < 0 or args.rollout_horizon < 1:
         raise ValueError("--rollout-loss-weight must be >= 0 and --rollout-horizon >= 1")
     samples, settings = load_split(args.data, "train", desired, args.max_scenes, args.seed)
@@ -94,13 +123,17 @@ def _train(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     from training.eval_transformer import evaluate, find_runs, markdown_table
 
-    if not args.table and not args.plot:
-        raise ValueError("nothing to do: --no-table without --plot writes nothing")
+    if not args.table and not args.yield_test and not args.plot:  # none asked for: the table and the yield test
+        args.table = args.yield_test = True
     output_dir(args.out, overwrite=args.overwrite)
     runs = find_runs(args.run)
     if args.table:
         rows = evaluate(runs, args.data, args.out, args.samples, args.max_scenes, args.seed, not args.no_baselines)
         print(markdown_table(rows))
+    if args.yield_test:
+        from training.yield_eval import evaluate_yield
+
+        print(json.dumps(evaluate_yield(runs, args.data, args.out, args.samples, args.max_scenes, args.seed), indent=1))
     if args.plot:
         from training.plots_transformer import plot_first_run
 
