@@ -35,7 +35,7 @@ SLOT_COLUMNS = (
     "reward", "terminated", "truncated", "acted", "spawned", "acted_id", "spawned_id", "collided", "arrived",
     "gamma", "u_des_x", "u_des_y", "u_safe_x", "u_safe_y", "present",
 )
-SCALAR_COLUMNS = ("slack", "min_distance", "episode_done", "time", "filter_ok")
+SCALAR_COLUMNS = ("slack", "min_distance", "episode_done", "time", "filter_ok", "filter_resolved", "filter_fallback")
 
 
 def action_size(params: EnvParams) -> int:
@@ -67,11 +67,13 @@ class _Reported(NamedTuple):
     slack: Array
     min_distance: Array
     filter_ok: Array
+    filter_resolved: Array
+    filter_fallback: Array
 
     @classmethod
     def of(cls, info: StepInfo) -> _Reported:
         return cls(info.gamma, info.u_des, info.u_safe, info.collided, info.arrived, info.slack, info.min_distance,
-                   info.filter_ok)
+                   info.filter_ok, info.filter_resolved, info.filter_fallback)
 
 
 def _pack(obs, rewards, terminated, truncated, acted, spawned, acted_id, spawned_id, info: _Reported, present,
@@ -87,7 +89,7 @@ def _pack(obs, rewards, terminated, truncated, acted, spawned, acted_id, spawned
         per_slot.append(obs_arrived.astype(f))
     rows = jnp.concatenate(per_slot, axis=-1)
     scalars = jnp.stack([info.slack.astype(f), info.min_distance.astype(f), episode_done.astype(f), time.astype(f),
-                         info.filter_ok.astype(f)])
+                         info.filter_ok.astype(f), info.filter_resolved.astype(f), info.filter_fallback.astype(f)])
     last = jnp.zeros((rows.shape[1],), f).at[: scalars.shape[0]].set(scalars)
     return jnp.concatenate([rows, last[None]], axis=0)
 
@@ -151,7 +153,8 @@ def reset_packed(
     ids = jnp.where(state.present, state.agent_id, -1)
     zeros2 = jnp.zeros((n, 2), jnp.float32)
     info = _Reported(gamma=state.gamma, u_des=zeros2, u_safe=zeros2, collided=zeros_n, arrived=zeros_n,
-                     slack=jnp.zeros((), jnp.float32), min_distance=min_distance, filter_ok=jnp.ones((), bool))
+                     slack=jnp.zeros((), jnp.float32), min_distance=min_distance, filter_ok=jnp.ones((), bool),
+                     filter_resolved=jnp.zeros((), bool), filter_fallback=jnp.zeros((), bool))
     packed = _pack(obs, jnp.zeros(n), zeros_n, zeros_n, zeros_n, state.present, jnp.full(n, -1), ids, info,
                    state.present, obs, jnp.zeros((), bool), state.time, fast_forward)
     return state, stream, packed

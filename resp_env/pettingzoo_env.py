@@ -32,7 +32,9 @@ Each ``step`` is one compiled call and one device -> host copy (``resp_env.env_h
 Reward: ``resp_env.rewards`` (progress along the route, minus filter deviation and collision penalties, plus an
 arrival bonus; ``RewardWeights.shared`` for the cooperative team reward). Infos per agent: ``u_des (2,)``,
 ``u_safe (2,)``, ``gamma``, ``slack``, ``min_distance`` (scene's smallest pairwise clearance, m), ``collision``,
-``arrived``, ``active``, ``slot``, ``agent_id``, ``agent_terminated``, ``agent_truncated``, ``filter_ok``.
+``arrived``, ``active``, ``slot``, ``agent_id``, ``agent_terminated``, ``agent_truncated``, ``filter_ok``,
+``filter_resolved``, ``filter_fallback`` (the step's filter solve was re-solved / replaced by the filter's safe
+fallback, ``resp_env.filter``). Gamma actions are clipped into ``EnvParams.gamma_action_range`` by the core.
 
 ``reset(seed, options)`` accepts ``options={"scene": Scene}`` (start from that scene: replays, counterfactuals)
 and ``options={"key": k}`` (``k`` is the episode key, so the episode replays environment b of
@@ -252,6 +254,8 @@ class RespParallelEnv(ParallelEnv):
             "agent_terminated": agent_terminated,
             "agent_truncated": agent_truncated,
             "filter_ok": bool(scalars[4] > 0.5),
+            "filter_resolved": bool(scalars[5] > 0.5),
+            "filter_fallback": bool(scalars[6] > 0.5),
         }
 
     def _fill_actions(self, actions: dict[str, Any]) -> None:

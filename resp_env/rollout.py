@@ -63,7 +63,8 @@ class Trajectory(eqx.Module):
     - ``states (T+1, B, N, 4)``, ``present (T+1, B, N)``, ``agent_id (T+1, B, N)``, ``radii (T+1, B, N)``,
       ``route (T+1, B, N, W, 2)``: the state before each step and after the last one (index 0 = reset).
     - ``u_des, u_safe (T, B, N, 2)``, ``gamma (T, B, N)``, ``slack (T, B)``, ``min_distance (T, B)``: the filter's
-      inputs and outputs at each step (``StepInfo``).
+      inputs and outputs at each step (``StepInfo``); ``filter_resolved, filter_fallback (T, B)``: the step's
+      solve was re-solved / replaced by the filter's safe fallback.
     - ``rewards (T, B, N)``, ``terminated, truncated, collided, arrived, acted (T, B, N)``, ``episode_done (T, B)``.
     - ``final_states (T, B, N, 4)``: positions after each step including agents that terminated in it (the
       next ``states`` entry has already freed their slots).
@@ -80,6 +81,8 @@ class Trajectory(eqx.Module):
     u_safe: Float[Array, "T B N 2"]
     gamma: Float[Array, "T B N"]
     slack: Float[Array, "T B"]
+    filter_resolved: Bool[Array, "T B"]
+    filter_fallback: Bool[Array, "T B"]
     min_distance: Float[Array, "T B"]
     rewards: Float[Array, "T B N"]
     terminated: Bool[Array, "T B N"]
@@ -102,7 +105,8 @@ class Trajectory(eqx.Module):
 class StepRecord(eqx.Module):
     """What the loop records at one step of one environment (``lax.scan`` stacks it over time): the state before
     the step (``states``, ``present``, ``agent_id``, ``radii``, ``route``), the filter's inputs and outputs
-    (``u_des``, ``u_safe``, ``gamma``, ``slack``, ``min_distance``), the step's outcome (``rewards``,
+    (``u_des``, ``u_safe``, ``gamma``, ``slack``, ``filter_resolved``, ``filter_fallback``, ``min_distance``), the
+    step's outcome (``rewards``,
     ``terminated``, ``truncated``, ``collided``, ``arrived``, ``acted``, ``episode_done``) and ``final_states``
     (positions right after the move). Shapes as in ``Trajectory`` without the time axis."""
 
@@ -115,6 +119,8 @@ class StepRecord(eqx.Module):
     u_safe: Array
     gamma: Array
     slack: Array
+    filter_resolved: Array
+    filter_fallback: Array
     min_distance: Array
     rewards: Array
     terminated: Array
@@ -164,7 +170,8 @@ def _advance(loop, stream: jax.Array, t: Array, params: EnvParams, act):
     s_next, o_next, rewards, terminated, truncated, info = step(k_step, s, actions, params)
     record = StepRecord(
         states=s.states, present=s.present, agent_id=s.agent_id, radii=s.radii, route=s.route, u_des=info.u_des,
-        u_safe=info.u_safe, gamma=info.gamma, slack=info.slack, min_distance=info.min_distance, rewards=rewards,
+        u_safe=info.u_safe, gamma=info.gamma, slack=info.slack, filter_resolved=info.filter_resolved,
+        filter_fallback=info.filter_fallback, min_distance=info.min_distance, rewards=rewards,
         terminated=terminated, truncated=truncated, collided=info.collided, arrived=info.arrived, acted=info.acted,
         episode_done=info.episode_done, final_states=_positions_after(s, info, s_next),
     )
