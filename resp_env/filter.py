@@ -195,23 +195,6 @@ def dense_inequalities(qp: FilterQP) -> tuple[Array, Array]:
     return a, c
 
 
-def kkt_residual(qp: FilterQP, x: Float[Array, "n"], duals: Float[Array, "m"]) -> Float[Array, ""]:
-    """Max-norm KKT residual of ``x`` with inequality multipliers ``duals`` (ordered as ``dense_inequalities``)."""
-    a, c = dense_inequalities(qp)
-    stationarity = qp.hess_diag * x + qp.linear + a.T @ duals
-    gap = c - a @ x
-    return jnp.max(
-        jnp.stack(
-            [
-                jnp.max(jnp.abs(stationarity)),
-                jnp.max(jnp.maximum(-gap, 0.0)),
-                jnp.max(jnp.abs(duals * gap)),
-                jnp.max(jnp.maximum(-duals, 0.0)),
-            ]
-        )
-    )
-
-
 def _solve_qpax(qp: FilterQP, params: FilterParams) -> tuple[Array, Array, Array, Array]:
     a, c = dense_inequalities(qp)
     n = qp.hess_diag.shape[0]

@@ -616,7 +616,7 @@ def solve_structured(qp, params) -> tuple[jax.Array, jax.Array, jax.Array, jax.A
 
 
 def structured_kkt_residual(qp, x: jax.Array, duals: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """For one scene: the absolute max-norm KKT residual (same quantity as ``filter.kkt_residual``, computed from
+    """For one scene: the absolute max-norm KKT residual (the one KKT residual of the filter, computed from
     the pair structure, no dense A; ``inf`` when not finite) and the scale-relative ``scaled_residual``."""
     dtype = qp.hess_diag.dtype
     c = _constraint_rhs(jax.tree_util.tree_map(lambda a: a[None], qp.rows), qp.lower[None], qp.upper[None])[0]

@@ -19,7 +19,7 @@ def test_every_public_name_resolves_and_internals_are_not_exported():
             assert getattr(package, name) is not None, name
     for needed in ("Scene", "SceneSample", "RespParallelEnv", "responsibility_filter", "rollout", "reset"):
         assert needed in resp_env.__all__
-    for internal in ("build_qp", "dense_inequalities", "kkt_residual", "pair_rows", "pad_scene"):
+    for internal in ("build_qp", "dense_inequalities", "pair_rows", "pad_scene"):
         with pytest.raises(AttributeError, match="internals"):
             getattr(resp_env, internal)
     assert {"ResponsibilityModel", "MLPCVAE", "TransformerCVAE", "load_model", "load_policy"} <= set(agents.__all__)
