@@ -3,8 +3,9 @@
 ``save_model(path, model)`` writes ``<path>.eqx`` (``eqx.tree_serialise_leaves``) and ``<path>.json``
 (``{"format", "format_version", "kind", "config", "metadata"}``), both atomically. ``load_model(path)`` rebuilds
 the skeleton from the JSON and reads the leaves. A model class takes part by having ``KIND`` (a string),
-``config.to_dict()`` and a classmethod ``from_config(values: dict, key) -> model``, and by being listed in
-``MODEL_KINDS`` (``"kind": "module:Class"``, imported on load) or added with ``register_model_kind``.
+``config.to_dict()`` and a classmethod ``from_config(values: dict, key) -> model`` (``agents.model``'s
+``ResponsibilityModel``), and by being listed in ``MODEL_KINDS``, the one table of checkpoint kinds
+(``"kind": "module:Class"``, imported on load, so a fresh process can load every kind).
 """
 
 from __future__ import annotations
@@ -12,21 +13,23 @@ from __future__ import annotations
 import importlib
 import json
 import os
-from resp_env.atomic import atomic_open
 from pathlib import Path
 from typing import Any
 
 import equinox as eqx
 import jax
 
+from resp_env.atomic import atomic_open
+from resp_env.file_format import FileFormatError, check_header, check_readable
+
 FORMAT_NAME = "resp-model"
-FORMAT_VERSION = 1
-MODEL_KINDS: dict[str, str] = {"mlp_cvae": "agents.mlp_cvae:MLPCVAE"}
-
-
-def register_model_kind(kind: str, target: str) -> None:
-    """Make ``load_model`` able to rebuild models of ``kind``; ``target`` is ``"package.module:ClassName"``."""
-    MODEL_KINDS[kind] = target
+# Version 2: the filter settings are one nested ``filter`` entry and training settings are not in the config.
+FORMAT_VERSION = 2
+MODEL_KINDS: dict[str, str] = {
+    "mlp_cvae": "agents.mlp_cvae:MLPCVAE",
+    "transformer_cvae": "agents.transformer_cvae:TransformerCVAE",  # also the direct-u baseline (config.direct_u)
+    "desired_mlp": "agents.desired_model:DesiredModel",  # the learned desired policy (not a responsibility model)
+}
 
 
 def checkpoint_paths(path: str | os.PathLike) -> tuple[Path, Path]:
@@ -60,16 +63,15 @@ def save_model(path: str | os.PathLike, model: Any, metadata: dict | None = None
 def read_header(path: str | os.PathLike) -> dict:
     """The JSON half of a checkpoint, validated."""
     _, config_path = checkpoint_paths(path)
-    if not config_path.exists():
-        raise FileNotFoundError(f"model checkpoint config {config_path} does not exist")
+    what = "resp model config"
+    check_readable(config_path, what)
     try:
         header = json.loads(config_path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{config_path} is not a resp model config: {err}") from None
-    if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
-        raise ValueError(f"{config_path} is not a resp model config")
-    if header.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{config_path} has model format version {header.get('format_version')!r}; expected {FORMAT_VERSION}")
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise FileFormatError(f"{config_path}: not a {what} ({_first_line(err)})") from None
+    check_header(config_path, header, FORMAT_NAME, FORMAT_VERSION, what, "retrain the model with this resp")
+    if not isinstance(header.get("config"), dict):
+        raise ValueError(f"{config_path} has no model config")
     if header.get("kind") not in MODEL_KINDS:
         raise ValueError(f"{config_path}: unknown model kind {header.get('kind')!r}; known: {sorted(MODEL_KINDS)}")
     return header
@@ -81,13 +83,37 @@ def model_class(kind: str) -> type:
 
 
 def load_model(path: str | os.PathLike) -> Any:
-    """Rebuild the model saved at checkpoint stem ``path`` (or either of its files)."""
+    """Rebuild the model saved at checkpoint stem ``path`` (or either of its files). A malformed checkpoint raises
+    ``ValueError`` with one line naming the file and what is wrong."""
     header = read_header(path)
-    leaves_path, _ = checkpoint_paths(path)
-    if not leaves_path.exists():
-        raise FileNotFoundError(f"model checkpoint leaves {leaves_path} do not exist")
-    skeleton = model_class(header["kind"]).from_config(header["config"], jax.random.PRNGKey(0))
+    leaves_path, config_path = checkpoint_paths(path)
+    check_readable(leaves_path, "resp model checkpoint (.eqx)")
+    try:
+        skeleton = model_class(header["kind"]).from_config(header["config"], jax.random.PRNGKey(0))
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{config_path}: invalid {header['kind']} config: {_first_line(err)}") from None
     try:
         return eqx.tree_deserialise_leaves(leaves_path, skeleton)
     except Exception as err:  # equinox raises assorted errors for truncated or mismatched files
-        raise ValueError(f"{leaves_path} does not match its config {header['config']}: {err}") from None
+        raise ValueError(
+            f"{leaves_path} is truncated or does not match the {header['kind']} model of {config_path.name} "
+            f"({type(err).__name__}: {_first_line(err)})"
+        ) from None
+
+
+def load_run_model(run: str | os.PathLike, expected: type | None = None, command: str = "a resp training") -> Any:
+    """The final model of a training run folder (``RUN/model.eqx`` + ``model.json``), or of a checkpoint stem;
+    with ``expected``, it must be an instance of that class (``command`` names the run kind in the error)."""
+    run = Path(run)
+    stem = run / "model" if run.is_dir() else run
+    if run.is_dir() and not (run / "model.json").exists():
+        raise FileNotFoundError(f"{run / 'model.json'} not found: is {run} a finished {command} run?")
+    model = load_model(stem)
+    if expected is not None and not isinstance(model, expected):
+        raise ValueError(f"{checkpoint_paths(stem)[1]} holds a {type(model).__name__}, not a {expected.__name__}")
+    return model
+
+
+def _first_line(err: Exception) -> str:
+    text = str(err).strip().splitlines()
+    return text[0][:200] if text else type(err).__name__

@@ -22,7 +22,6 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
-from agents.checkpoint import register_model_kind
 from agents.config import DictConfig
 from resp_env.dynamics import DEFAULT_DT
 from resp_env.dynamics import step as dynamics_step
@@ -131,5 +130,3 @@ class DesiredModel(eqx.Module):
         _, positions = jax.lax.scan(body, (hist, mask[-hist.shape[0]:]), None, length=horizon)
         return positions
 
-
-register_model_kind(DesiredModel.KIND, "agents.desired_model:DesiredModel")

@@ -38,7 +38,6 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 import qpax
 from jaxtyping import Array, Bool, Float, Int
 
@@ -87,7 +86,8 @@ class FilterQP(eqx.Module):
     """Problem 2 in structured form for one scene (or a batch, on leading axes).
 
     Variables ``x = [u_1x, u_1y, ..., u_Nx, u_Ny, eps]`` (n = 2N + 1). Objective ``0.5 x'Hx + f'x`` with diagonal
-    ``H = hess_diag (n,)`` (agents' entries normalised by ``W``, module docstring); pair constraints ``normal_p.(u_i - u_j) + h_p + eps >= 0``; ``lower <= u <= upper``
+    ``H = hess_diag (n,)`` (agents' entries normalised by ``W``, module docstring); pair constraints
+    ``normal_p.(u_i - u_j) + h_p + eps >= 0``; ``lower <= u <= upper``
     (``(N, 2)`` each); ``eps >= 0``.
     """
 
@@ -195,23 +195,6 @@ def dense_inequalities(qp: FilterQP) -> tuple[Array, Array]:
     return a, c
 
 
-def kkt_residual(qp: FilterQP, x: Float[Array, "n"], duals: Float[Array, "m"]) -> Float[Array, ""]:
-    """Max-norm KKT residual of ``x`` with inequality multipliers ``duals`` (ordered as ``dense_inequalities``)."""
-    a, c = dense_inequalities(qp)
-    stationarity = qp.hess_diag * x + qp.linear + a.T @ duals
-    gap = c - a @ x
-    return jnp.max(
-        jnp.stack(
-            [
-                jnp.max(jnp.abs(stationarity)),
-                jnp.max(jnp.maximum(-gap, 0.0)),
-                jnp.max(jnp.abs(duals * gap)),
-                jnp.max(jnp.maximum(-duals, 0.0)),
-            ]
-        )
-    )
-
-
 def _solve_qpax(qp: FilterQP, params: FilterParams) -> tuple[Array, Array, Array, Array]:
     a, c = dense_inequalities(qp)
     n = qp.hess_diag.shape[0]
@@ -317,8 +300,8 @@ def _result(
     u_des: Array, params: FilterParams,
 ) -> FilterResult:
     """Controls, slack and diagnostics of one solved scene (the safe fallback where it did not converge)."""
-    n_agents = present.shape[0]
     diagnostics = _diagnostics(qp, clamped, x, duals, iters, resolved, params, jnp.asarray(params.safe_fallback))
+    n_agents = present.shape[0]
     u = x[: 2 * n_agents].reshape(n_agents, 2)
     u = jnp.where(present[:, None], u, 0.0)
     slack = x[-1]
@@ -333,7 +316,6 @@ def _result(
 
 def _unconstrained(qp: FilterQP, clamped: Array, present: Array, u_des: Array, params: FilterParams) -> FilterResult:
     """Exact solution without pair rows (N = 1): the unconstrained optimum clipped into the box, eps = 0."""
-    n_agents = present.shape[0]
     u = jnp.clip(-qp.linear[:-1] / qp.hess_diag[:-1], qp.lower.reshape(-1), qp.upper.reshape(-1))
     x = jnp.concatenate([u, jnp.zeros((1,), u.dtype)])
     # Box multipliers from stationarity (H u + f + z_up - z_lo = 0).

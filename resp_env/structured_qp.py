@@ -54,7 +54,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from resp_env.cbf import PairRows, pair_indices
+from resp_env.cbf import PairRows
 
 ITERATIONS_FLOAT32 = 10
 ITERATIONS_FLOAT64 = 20
@@ -385,7 +385,8 @@ def scaled_residual(prob: _Problem, x: jax.Array, z: jax.Array) -> jax.Array:
     bounds the error the residual can cause, at any size of the data and for tiny weights alike:
     stationarity row by row, ``|r_k| / (H_k (1 + |x_k|) + |f_k| + (|A|' |z|)_k)`` (in an unconstrained direction
     the error of ``x_k`` is ``r_k / H_k``; ``|A|' |z|`` is the size of the terms that cancel in ``A' z``, so
-    round-off in large opposing multipliers is not mistaken for an error); each inequality's violation against ``1 + |c_r|``; complementarity as
+    round-off in large opposing multipliers is not mistaken for an error); each inequality's violation against
+    ``1 + |c_r|``; complementarity as
     ``min(z_r / (kappa_r (1 + max |x_u|)), gap_r / (1 + |c_r|))`` with ``kappa_r`` the row's smallest Hessian
     entry (a row is either slack with a multiplier too small to move ``x``, or tight); negative multipliers
     on the same scale.
@@ -626,7 +627,7 @@ def solve_structured(qp, params) -> tuple[jax.Array, jax.Array, jax.Array, jax.A
 
 
 def structured_kkt_residual(qp, x: jax.Array, duals: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """For one scene: the absolute max-norm KKT residual (same quantity as ``filter.kkt_residual``, computed from
+    """For one scene: the absolute max-norm KKT residual (the one KKT residual of the filter, computed from
     the pair structure, no dense A; ``inf`` when not finite) and the scale-relative ``scaled_residual``."""
     dtype = qp.hess_diag.dtype
     c = _constraint_rhs(jax.tree_util.tree_map(lambda a: a[None], qp.rows), qp.lower[None], qp.upper[None])[0]

@@ -1,7 +1,8 @@
 """An independent float64 reference for the filter QP, and the scene generators of the property suite.
 
 The reference rebuilds the dense problem from ``build_qp`` (whose rows ``tests/test_cbf.py`` checks against the
-formulas) and solves it with Clarabel at the tightest of 1e-12 / 1e-10 / 1e-8 that it reports solved, then polishes it on Clarabel's active set (an exact
+formulas) and solves it with Clarabel at the tightest of 1e-12 / 1e-10 / 1e-8 that it reports solved, then
+polishes it on Clarabel's active set (an exact
 equality-constrained KKT solve, kept only if it is feasible with non-negative multipliers).
 """
 

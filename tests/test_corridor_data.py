@@ -86,7 +86,7 @@ def test_scene_samples_are_ego_centred_with_one_step_history(dataset):
 
 
 def test_unreadable_and_wrong_version_files_give_clear_errors(dataset, tmp_path):
-    with pytest.raises(FileNotFoundError, match="does not exist"):
+    with pytest.raises(FileNotFoundError, match="no such resp corridor dataset"):
         load_corridor(tmp_path / "missing.npz")
     garbage = tmp_path / "garbage.npz"
     garbage.write_bytes(b"this is not a zip file")
@@ -94,7 +94,7 @@ def test_unreadable_and_wrong_version_files_give_clear_errors(dataset, tmp_path)
         load_corridor(garbage)
     no_header = tmp_path / "plain.npz"
     np.savez(no_header, states=np.zeros(3))
-    with pytest.raises(ValueError, match="no header"):
+    with pytest.raises(ValueError, match="it lacks header"):
         load_corridor(no_header)
     path = save_corridor(tmp_path / "old.npz", dataset.subset(np.arange(5)))
     with np.load(path) as data:

@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 
+from conftest import assert_pngs
 from training.cli import main
 from training.data.cache import read_metadata
 from training.data.export import export_rollout
@@ -33,7 +34,12 @@ def test_cli_builds_a_cache_and_plots_its_stats(tmp_path, capsys):
     assert main(["data", "stats", str(out), "--plots", str(tmp_path / "plots"), "--activity-split", "train",
                  "--families", "distance@4,collision_cone@1", "--geometry", "discs2"]) == 0
     names = sorted(p.name for p in (tmp_path / "plots").iterdir())
-    assert names == ["acceleration.png", "agents_per_frame.png", "speed.png", "stats.json"]
+    assert names == ["acceleration.png", "agents_per_frame.png", "scenes.csv", "speed.png", "stats.json"]
+    assert_pngs(tmp_path / "plots", ["acceleration.png", "agents_per_frame.png", "speed.png"])
+    scenes = (tmp_path / "plots" / "scenes.csv").read_text().splitlines()
+    assert scenes[0] == "scene,split,agent_ids" and len(scenes) == 1 + meta["scenes"]["total"]
+    printed = capsys.readouterr().out
+    assert "agent ids" in printed
     stats = json.loads((tmp_path / "plots" / "stats.json").read_text())
     assert abs(stats["accel_longitudinal"]["p50"] - 0.5) < 1e-3  # dv = 0.05 per 0.1 s
     activity = stats["constraint_activity"]
@@ -42,7 +48,7 @@ def test_cli_builds_a_cache_and_plots_its_stats(tmp_path, capsys):
         entry = activity[key]
         assert entry["pairs"] > 0 and 0.0 <= entry["scene_violation"] <= 1.0 and 0.0 <= entry["changed_controls"] <= 1.0
     assert activity["distance@4"]["pair_violation"] == 0.0 and activity["distance@4"]["changed_controls"] == 0.0
-    assert "| collision_cone | 1 |" in capsys.readouterr().out
+    assert "| collision_cone | 1 |" in printed
     assert main(["data", "stats", str(out), "--families", "cone@1"]) == 2
 
 

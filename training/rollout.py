@@ -23,12 +23,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
+from training.progress import first_compiles
 
-from agents.transformer_cvae import TransformerCVAE
-from resp_env.activations import apply_activation
-from resp_env.dynamics import DEFAULT_DT
-from resp_env.dynamics import step as dynamics_step
+from agents.model import ResponsibilityModel
+from resp_env.dynamics import DEFAULT_DT, step as dynamics_step
 from resp_env.features import HEADING_MIN_SPEED, observe_scene, rotate
 from resp_env.sample import SceneSample
 from training.train_desired import is_learned, load_desired
@@ -54,29 +52,24 @@ class RolloutResult(eqx.Module):
     u: jax.Array
 
 
-def model_policy(model: TransformerCVAE) -> Policy:
-    """One prior sample of the CVAE per step: ``u_hat`` and ``gamma`` (zeros for direct-u)."""
+def model_policy(model: ResponsibilityModel) -> Policy:
+    """One prior sample of the model per step: ``u_hat`` and ``gamma`` (zeros for direct-u)."""
 
     def policy(sample: SceneSample, key: jax.Array):
-        u, gamma = model.sample_controls(sample, key, 1)
-        return u[0], gamma[0]
+        prediction = model.sample(key, sample, 1)
+        return prediction.u_hat[0], prediction.gamma[0]
 
     return policy
 
 
-def model_no_filter_policy(model: TransformerCVAE) -> Policy:
+def model_no_filter_policy(model: ResponsibilityModel) -> Policy:
     """The ``responsibility_no_filter`` ablation: the model's gamma (one prior sample per step, as in
     ``model_policy``) with the filter removed, ``u = gamma / (gamma + beta1) * u_des`` (the filter's
     unconstrained optimum; gamma floored at the filter's convexity floor)."""
-    params = model.config.filter_params()
+    params = model.filter_params
 
     def policy(sample: SceneSample, key: jax.Array):
-        ctx = model.encode_context(sample)
-        mean, log_var = model.prior(ctx)
-        z = mean + jnp.exp(0.5 * log_var) * jax.random.normal(key, mean.shape, mean.dtype)
-        raw = model.raw_output(ctx, sample, z)
-        gamma = apply_activation(model.config.activation, raw[:, 0], sample.present, params.beta1, params.gamma_margin)
-        gamma = jnp.maximum(gamma, params.gamma_floor)
+        gamma = jnp.maximum(model.sample_gamma(key, sample), params.gamma_floor)
         u = gamma[:, None] / (gamma[:, None] + params.beta1) * sample.u_des
         return jnp.where(sample.present[:, None], u, 0.0), gamma
 
@@ -166,7 +159,7 @@ def rollout_batch(
     scene_keys = jax.random.split(key, max(n, 1))
     size = min(chunk, n)
     positions, gammas = [], []
-    for start in tqdm(range(0, n, size), desc="rollout", disable=not progress):
+    for start in first_compiles(range(0, n, size), "rollout", progress):
         index = np.arange(start, start + size) % n
         part = jax.tree_util.tree_map(lambda x: jnp.asarray(x[index]), samples)
         out = run(part, scene_keys[index])

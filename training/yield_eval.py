@@ -168,7 +168,7 @@ def yield_test(model, scene_set, samples_fn, config: YieldConfig = YieldConfig()
         prior, posterior, arrival = [], [], []
         if keep:
             samples = samples_fn(np.array([h[0] for _, h in keep]))
-            for k, (c, (s, sy, sp)) in enumerate(keep):
+            for k, (c, (_, sy, sp)) in enumerate(keep):
                 one = jax.tree_util.tree_map(lambda x, k=k: jnp.asarray(x[k]), samples)
                 g_prior, g_post = (np.asarray(g) for g in gammas(one))
                 prior.append((g_prior[sy], g_prior[sp]))
@@ -254,7 +254,7 @@ def evaluate_yield(runs, cache, out, n_samples: int = 8, max_scenes: int = 0, se
 
         report = yield_test(model, scene_set, samples_fn, config)
         test, _ = load_split(cache, "test", desired, max_scenes or 200, seed)
-        draw = jax.jit(jax.vmap(lambda s, k, model=model: model.sample_controls(s, k, n_samples)[1]))
+        draw = jax.jit(jax.vmap(lambda s, k, model=model: model.sample(k, s, n_samples).gamma))
         keys = jax.random.split(jax.random.PRNGKey(seed), test.present.shape[0])
         gamma = np.concatenate([np.asarray(draw(jax.tree_util.tree_map(lambda x, i=i: jnp.asarray(x[i:i + 256]), test),
                                                 keys[i:i + 256])) for i in range(0, test.present.shape[0], 256)])

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from resp_env.desired import DESIRED_POLICIES
+from training.cli.outputs import add_overwrite_flag, output_dir
 
 
 def desired_choice(value: str) -> str:
@@ -21,7 +22,7 @@ def desired_choice(value: str) -> str:
 
 
 def register(cli) -> None:
-    p = cli.command("train", "desired", "Train the ego-only desired policy (free motion, no neighbours) on a cache.")
+    p = cli.command("train", "desired")
     p.add_argument("--data", required=True, help="scene cache (.npz from `resp data interaction`)")
     p.add_argument("--out", required=True, help="run folder to write")
     p.add_argument("--max-steps", type=int, default=None, help="optimisation steps (default: the config's 800)")
@@ -29,6 +30,7 @@ def register(cli) -> None:
     p.add_argument("--rollout-horizon", type=int, default=None, help="free-motion rollout steps of the loss (30)")
     p.add_argument("--batch-size", type=int, default=None, help="scenes per step (default: the config's)")
     p.add_argument("--seed", type=int, default=0)
+    add_overwrite_flag(p)
     p.set_defaults(func=_train)
 
 
@@ -38,8 +40,7 @@ def _train(args: argparse.Namespace) -> int:
     from training.train import describe
     from training.train_desired import train_desired
 
-    if Path(args.out).exists() and any(Path(args.out).iterdir()):
-        raise ValueError(f"--out {args.out} exists and is not empty; choose a new run folder")
+    output_dir(args.out, overwrite=args.overwrite)
     overrides = {"seed": args.seed}
     if args.max_steps is not None:
         overrides["max_steps"] = args.max_steps

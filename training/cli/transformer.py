@@ -3,17 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
 from resp_env.activations import ACTIVATIONS
 from resp_env.cbf import CBF_KINDS
 from resp_env.desired import DESIRED_POLICIES
+from training.cli.outputs import add_overwrite_flag, output_dir
 from training.cli.desired import desired_choice
 
 
 def register(cli) -> None:
-    p = cli.command("train", "transformer", "Train the transformer responsibility CVAE on a scene cache.")
+    p = cli.command("train", "transformer")
     p.add_argument("--data", required=True, help="scene cache (.npz from `resp data interaction`)")
     p.add_argument("--paper", action="store_true",
                    help="the paper's configuration (4 layers, tanh, the cache's desired policy) instead of the "
@@ -26,11 +28,13 @@ def register(cli) -> None:
     p.add_argument("--quick", action="store_true",
                    help="the small CPU configuration of Table I (minutes; tanh and the cache's desired by default)")
     p.add_argument("--epochs", type=int, default=None, help="override the configuration's epochs")
-    p.add_argument("--max-steps", type=int, default=None, help="cap on optimisation steps (0: none)")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="exact number of optimisation steps of the run (stops mid-epoch if needed; 0: epochs only)")
     p.add_argument("--max-scenes", type=int, default=0, help="train on a random subset of this many scenes (0: all)")
     p.add_argument("--output-bias", type=float, default=None,
                    help="initial bias of the gamma head (e.g. 10 with --activation none and constant_acceleration)")
-    p.add_argument("--learning-rate", type=float, default=None, help="override the configuration's Adam step size")
+    p.add_argument("--learning-rate", "--lr", dest="learning_rate", type=float, default=None,
+                   help="override the configuration's Adam step size")
     p.add_argument("--free-nats", type=float, default=None, help="per-agent KL floor (free bits), nats")
     p.add_argument("--rollout-loss-weight", type=float, default=0.0,
                    help="weight (per metre) of a multi-step rollout displacement loss added to the ELBO (0: off)")
@@ -42,10 +46,13 @@ def register(cli) -> None:
                    help="a1 = a2 of the distance HOCBF, alpha of the cone kinds")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run folder to write")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its checkpoint (same data and settings; --epochs may grow)")
+    add_overwrite_flag(p)
     p.set_defaults(func=_train)
 
-    p = cli.command("eval", "transformer", "Roll out transformer runs and the baselines on the test split (Table I).")
-    p.add_argument("--run", required=True, help="a run folder, or a folder of run folders")
+    p = cli.command("eval", "transformer")
+    p.add_argument("--run", "--model", dest="run", required=True, help="a run folder, or a folder of run folders")
     p.add_argument("--data", required=True, help="scene cache (.npz)")
     p.add_argument("--table", action="store_true",
                    help="write results.csv and results.md (Table I); with neither --table nor --yield: both")
@@ -57,6 +64,7 @@ def register(cli) -> None:
                    help="the yield test: does gamma rank the agent that gave way as more responsible (yield.json)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output folder")
+    add_overwrite_flag(p)
     p.set_defaults(func=_eval)
 
 
@@ -65,13 +73,17 @@ def _train(args: argparse.Namespace) -> int:
     from training.data.cache import read_metadata
     from training.eval_transformer import load_split, rollout_config
     from training.train import describe
+    from training.run_folder import file_sha256
     from training.train_transformer import (
         RECOMMENDED,
         RolloutLoss,
+        TransformerTrainConfig,
+        split_settings,
         train_default_desired,
         train_transformer,
     )
 
+    output_dir(args.out, overwrite=args.overwrite, resume=args.resume)
     metadata = read_metadata(args.data)
     recommended = not (args.paper or args.quick)
     desired = args.desired or metadata.get("config", {}).get("desired_policy", "linear_feedback")
@@ -80,22 +92,18 @@ def _train(args: argparse.Namespace) -> int:
         desired = train_default_desired(args.data, Path(args.out) / "desired", args.seed)
     overrides.update(activation=args.activation or overrides.get("activation", "tanh"), desired=desired,
                      direct_u=args.direct_u, seed=args.seed)
-    if args.epochs is not None:
-        overrides["epochs"] = args.epochs
-    if args.max_steps is not None:
-        overrides["max_steps"] = args.max_steps
-    if args.output_bias is not None:
-        overrides["output_bias"] = args.output_bias
-    if args.learning_rate is not None:
-        overrides["learning_rate"] = args.learning_rate
-    if args.free_nats is not None:
-        overrides["kl_free_nats"] = args.free_nats
-    if args.cbf_kind is not None:
-        overrides["cbf_kind"] = args.cbf_kind
+    for flag, field in (("epochs", "epochs"), ("max_steps", "max_steps"), ("output_bias", "output_bias"),
+                        ("learning_rate", "learning_rate"), ("free_nats", "kl_free_nats"), ("cbf_kind", "cbf_kind")):
+        if getattr(args, flag) is not None:
+            overrides[field] = getattr(args, flag)
     if args.cbf_gain is not None:
         kind = args.cbf_kind or "distance"
         overrides.update({"cbf_a1": args.cbf_gain, "cbf_a2": args.cbf_gain} if kind == "distance" else {"cbf_alpha": args.cbf_gain})
-    config = TransformerCVAEConfig(**overrides) if args.paper else TransformerCVAEConfig.quick(**overrides)
+    model_settings, filter_settings, train_settings = split_settings(overrides)
+    make_model = TransformerCVAEConfig if args.paper else TransformerCVAEConfig.quick
+    config = make_model(**model_settings)
+    config = dataclasses.replace(config, filter=dataclasses.replace(config.filter, **filter_settings))
+    training = (TransformerTrainConfig if args.paper else TransformerTrainConfig.quick)(**train_settings)
     if args.rollout_loss_weight < 0 or args.rollout_horizon < 1:
         raise ValueError("--rollout-loss-weight must be >= 0 and --rollout-horizon >= 1")
     samples, settings = load_split(args.data, "train", desired, args.max_scenes, args.seed)
@@ -103,9 +111,10 @@ def _train(args: argparse.Namespace) -> int:
     if args.rollout_loss_weight > 0:
         rollout_loss = RolloutLoss(args.rollout_loss_weight, args.rollout_horizon, rollout_config(settings, desired))
     result = train_transformer(
-        config, samples, args.out,
-        run_info={"data": str(Path(args.data).resolve()), "data_settings": settings, "quick": args.quick},
-        rollout_loss=rollout_loss, init_from=args.init_from,
+        config, training, samples, args.out,
+        run_info={"data": str(Path(args.data).resolve()), "data_sha256": file_sha256(args.data),
+                  "data_settings": settings, "quick": args.quick},
+        rollout_loss=rollout_loss, init_from=args.init_from, resume=args.resume,
     )
     print(describe(result))
     return 0
@@ -114,8 +123,9 @@ def _train(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     from training.eval_transformer import evaluate, find_runs, markdown_table
 
-    if not args.table and not args.yield_test:  # neither asked for: both (the table and the yield test)
+    if not args.table and not args.yield_test and not args.plot:  # none asked for: the table and the yield test
         args.table = args.yield_test = True
+    output_dir(args.out, overwrite=args.overwrite)
     runs = find_runs(args.run)
     if args.table:
         rows = evaluate(runs, args.data, args.out, args.samples, args.max_scenes, args.seed, not args.no_baselines)

@@ -351,12 +351,9 @@ def scenario_dir(root: str | Path, scenario: str) -> Path:
 
 def plot_recording(path: Path, first: EpisodeRecording, results: list[dict], vehicles_per_frame: list[np.ndarray]) -> None:
     """PNG: the first episode's paths with its crashes, and vehicles on the road per episode with its windows."""
-    import matplotlib
+    from training.run_folder import new_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_map, ax_count) = plt.subplots(1, 2, figsize=(12, 5.5))
+    fig, (ax_map, ax_count) = new_figure(1, 2, figsize=(12, 5.5))
     bounds = np.flatnonzero(np.diff(first.track_id)) + 1
     for start, stop in zip(np.r_[0, bounds], np.r_[bounds, first.track_id.size]):
         ax_map.plot(first.x[start:stop], first.y[start:stop], lw=0.8, color="0.55")
@@ -377,12 +374,11 @@ def plot_recording(path: Path, first: EpisodeRecording, results: list[dict], veh
     fig.tight_layout()
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=110)
-    plt.close(fig)
     atomic_write_bytes(path, buffer.getvalue())
 
 
 def record_dataset(root: str | Path, episodes: int, seed: int, config: HighwayConfig = HighwayConfig(),
-                   progress: bool = True) -> dict:
+                   progress: bool = True, overwrite: bool = False) -> dict:
     """Record ``episodes`` episodes into ``ROOT/recorded_trackfiles/<scenario>/`` and return the summary.
 
     Refuses a scenario directory that already holds track files (nothing is overwritten). The summary (also
@@ -391,23 +387,25 @@ def record_dataset(root: str | Path, episodes: int, seed: int, config: HighwayCo
     """
     from importlib.metadata import version
 
-    from tqdm.auto import tqdm
+    from training.progress import progress_bar
 
     if episodes < 1:
         raise ValueError(f"episodes must be at least 1, got {episodes}")
     config.validate()
     out_dir = scenario_dir(root, config.scenario)
     existing = sorted(out_dir.glob("*_tracks_*.csv")) if out_dir.is_dir() else []
-    if existing or (out_dir / SUMMARY_NAME).exists():
+    if (existing or (out_dir / SUMMARY_NAME).exists()) and not overwrite:
         raise ValueError(f"{out_dir} already holds a recording ({existing[0].name if existing else SUMMARY_NAME}); "
                          "choose another --out or scenario")
+    for stale in existing:  # overwrite: a shorter recording must not leave the old one's extra files behind
+        stale.unlink()
     env = make_env(config)
     seeds = episode_seeds(seed, episodes)
     width = max(3, len(str(episodes - 1)))
     results: list[dict] = []
     vehicles_per_frame: list[np.ndarray] = []
     first: EpisodeRecording | None = None
-    bar = tqdm(total=episodes * config.n_frames, unit="frame", desc="highway", disable=not progress)
+    bar = progress_bar(total=episodes * config.n_frames, unit="frame", desc="highway", disable=not progress)
     try:
         for episode, episode_seed in enumerate(seeds):
             bar.set_postfix(episode=f"{episode + 1}/{episodes}")

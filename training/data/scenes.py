@@ -28,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from tqdm.auto import tqdm
+from training.progress import progress_bar
 
 from resp_env.desired import DESIRED_POLICIES
 from resp_env.features import nearest_slots, observe_scene
@@ -55,8 +55,8 @@ class SceneConfig:
     default), else a fixed value in m/s. ``agent_types``: who may be an ego and who is read at all -
     ``"vehicle_egos"`` (default: scenes only for vehicle egos; pedestrians and bicycles stay in the scenes as
     neighbours, because a car yielding to a pedestrian is part of the interaction), ``"vehicles_only"``
-    (pedestrian/bicycle rows dropped entirely, counted as skipped ``agent_type_excluded``) or ``"all"``. ``recent_window``: steps used for the recent acceleration / yaw rate of
-    the desired context.
+    (pedestrian/bicycle rows dropped entirely, counted as skipped ``agent_type_excluded``) or ``"all"``.
+    ``recent_window``: steps used for the recent acceleration / yaw rate of the desired context.
     """
 
     n_max: int = 6
@@ -145,6 +145,12 @@ class SceneSet:
     def n_scenes(self) -> int:
         return int(self.scene_rows.shape[0])
 
+    def agent_labels(self, index: int) -> list[str]:
+        """The recorded track id of each agent slot of scene ``index`` (ego first; ``""`` for empty slots): the
+        names ``resp counterfactual --agent`` takes."""
+        table = self.table
+        return [str(table.track_id[table.track[r]]) if r >= 0 else "" for r in self.scene_rows[index]]
+
     def indices(self, split: str | None = None) -> np.ndarray:
         """Scene indices of ``"train"``, ``"test"`` or all (``None``)."""
         if split is None:
@@ -165,7 +171,7 @@ class SceneSet:
         leading scene axis (float32 / bool)."""
         idx = self.indices(split) if indices is None else np.asarray(indices)
         parts = [materialize(self, idx[i:i + chunk]) for i in
-                 tqdm(range(0, max(len(idx), 1), chunk), desc="scenes", disable=not progress)]
+                 progress_bar(range(0, max(len(idx), 1), chunk), desc="scenes", disable=not progress)]
         return concatenate_samples(parts)
 
 
@@ -236,7 +242,7 @@ def scene_index(table: TrackTable, radius: np.ndarray, n_max: int, progress: boo
     beyond = 0
     overlapping = 0
     agents_per_frame = np.zeros(len(starts), np.int64)
-    for g, (start, stop) in enumerate(tqdm(zip(starts, stops), total=len(starts), desc="scenes", disable=not progress)):
+    for g, (start, stop) in enumerate(progress_bar(zip(starts, stops), total=len(starts), desc="scenes", disable=not progress)):
         rows = order[start:stop]
         m = len(rows)
         agents_per_frame[g] = m
