@@ -38,6 +38,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import qpax
 from jaxtyping import Array, Bool, Float, Int
 

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
-from resp_env import FilterParams, build_qp, dense_inequalities
+from resp_env.filter import FilterParams, build_qp, dense_inequalities
 
 
 def _polish(hess, lin, a, c, x):

@@ -19,7 +19,7 @@ def _two(gamma, u_des=((0.5, 0.2), (-0.3, 0.1)), states=((0.0, 0.0, 2.0, 0.0), (
 
 
 def _row_values(res, args, params=FilterParams()):
-    from resp_env import build_qp
+    from resp_env.filter import build_qp
     from resp_env.filter import pair_values
 
     qp, _ = build_qp(*args, params)
