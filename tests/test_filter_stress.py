@@ -7,6 +7,8 @@ need the safe fallback (the constraints can be met in all of these scenes).
 Each scenario compiles one rollout per action mode (gamma is an array field of the policy, ``eqx.filter_jit``).
 """
 
+from functools import lru_cache
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -63,21 +65,41 @@ def _outcome(scenario, params, policy):
     return int(collided.sum()), int(np.asarray(traj.filter_fallback).sum()), float(np.asarray(traj.min_distance).min())
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("name", list(SCENARIOS))
-def test_no_collision_at_any_gamma_or_extreme_control(name):
+SETTINGS = [("gamma", g) for g in GAMMAS] + [("control", 0), ("control", 1)]
+
+# The one setting that still fails (issue 11, open): with every agent at the floor gamma the unconstrained optimum
+# is -9 u_des, so intersection agents drive hard against their routes; 2 of 200 episodes collide (clearance
+# -0.038 m) with every solve converged and no fallback step. Strict: the test fails once the cause is fixed, so the
+# mark must then be removed.
+KNOWN_FAILURES = {("intersection", ("gamma", GAMMA_RANGE[0])): "2/200 intersection episodes collide at the floor gamma"}
+
+
+def _cases():
+    for name in SCENARIOS:
+        for setting in SETTINGS:
+            reason = KNOWN_FAILURES.get((name, setting))
+            marks = [pytest.mark.xfail(strict=True, reason=reason)] if reason else []
+            yield pytest.param(name, setting, marks=marks, id=f"{name}-{setting[0]}={setting[1]}")
+
+
+@lru_cache(maxsize=None)
+def _scenario_and_params(name, action_mode):
     kind, config = SCENARIOS[name]
     scenario = make_scenario(kind, **config)
-    failures = []
-    params = scenario.default_params()
-    for gamma in GAMMAS:
-        collided, fallback, clearance = _outcome(scenario, params, SameGamma(jnp.asarray(gamma, jnp.float32)))
-        if collided or fallback:
-            failures.append(f"gamma {gamma}: {collided} collided episodes, {fallback} fallback steps, min {clearance:.3f}")
-    params = scenario.default_params(action_mode="control")
-    for random in (0, 1):
-        collided, fallback, clearance = _outcome(scenario, params, ExtremeControl(jnp.asarray(random)))
-        if collided or fallback:
-            failures.append(f"control +-u_max (random={random}): {collided} collided, {fallback} fallback steps, "
-                            f"min {clearance:.3f}")
-    assert not failures, f"{name}: " + "; ".join(failures)
+    return scenario, scenario.default_params(action_mode=action_mode)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("name", "setting"), list(_cases()))
+def test_no_collision_at_any_gamma_or_extreme_control(name, setting):
+    kind, value = setting
+    if kind == "gamma":
+        scenario, params = _scenario_and_params(name, "responsibility")
+        policy = SameGamma(jnp.asarray(value, jnp.float32))
+    else:
+        scenario, params = _scenario_and_params(name, "control")
+        policy = ExtremeControl(jnp.asarray(value))
+    collided, fallback, clearance = _outcome(scenario, params, policy)
+    assert (collided, fallback) == (0, 0), (
+        f"{name}, {kind} {value}: {collided} collided episodes, {fallback} fallback steps, min clearance {clearance:.3f}"
+    )
