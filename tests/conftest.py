@@ -16,6 +16,9 @@ def _module_precision(request):
             yield
     else:
         yield
+    # One process compiles hundreds of XLA executables over the suite; keeping them all aborted LLVM inside a
+    # late compile (memory maps). Each module's executables are dropped when the module ends.
+    jax.clear_caches()
 
 
 @pytest.fixture(scope="session")
