@@ -7,8 +7,8 @@ stays in its module (``resp_env.filter.build_qp``, ``resp_env.cbf.pair_rows``, .
   ``CBFParams``;
 - scenes: ``Scene`` (what ``reset`` starts from), ``SceneSample`` (what models condition on);
 - env: ``reset``, ``env_step``, ``desired_controls``, ``observe``, ``EnvParams``, ``EnvState``, ``StepInfo``,
-  ``ArrivalProcess``, ``RewardWeights``, ``GammaSampler``, ``RespParallelEnv`` (PettingZoo), ``VectorEnv``,
-  ``NumpyVectorEnv`` (versioned environments: ``resp_env.envs.corridor_v0`` / ``intersection_v0``);
+  ``ArrivalProcess``, ``RewardWeights``, ``GammaSampler``, ``VectorEnv`` (the pure JAX vector env; the host
+  adapters, PettingZoo, Gymnasium and numpy vector envs, live in the ``wrappers`` package);
 - rollouts: ``rollout``, ``rollout_jit``, ``rollout_episodes``, ``episode``, ``Trajectory``, ``StatefulPolicy``,
   ``default_policy``, ``sampled_gamma_policy``, ``desired_control_policy``, ``export_gif``;
 - constants: ``DEFAULT_DT``, ``ACTIVATIONS``, ``DESIRED_POLICIES``.
@@ -37,9 +37,7 @@ _EXPORTS = {
     "ArrivalProcess": "resp_env.env_types",
     "RewardWeights": "resp_env.env_types",
     "GammaSampler": "resp_env.gamma_sampler",
-    "RespParallelEnv": "resp_env.pettingzoo_env",
     "VectorEnv": "resp_env.vector",
-    "NumpyVectorEnv": "resp_env.vector",
     "rollout": "resp_env.rollout",
     "rollout_jit": "resp_env.rollout",
     "rollout_episodes": "resp_env.rollout",

@@ -1,8 +1,10 @@
 """Top-down drawing of a scene (matplotlib, Agg canvas: headless-safe).
 
-Agents are discs of their CBF radius coloured by gamma (viridis over ``gamma_range``), with velocity arrows and
-their remaining route drawn faintly. ``render_rgb`` returns an ``(H, W, 3)`` uint8 image; ``write_gif`` is the
-one GIF writer (atomic). Every frame carries its legend: disc colour = gamma (with the range), arrow = velocity.
+Agents are discs of their CBF radius coloured by gamma on a log scale (viridis over ``log(gamma + offset)``,
+``offset`` = the filter's ``beta1``, so the colour follows the agent's filter weight ``gamma + beta1`` and gammas
+0.5 and 1 differ as much as 5 and 10), with velocity arrows and their remaining route drawn faintly.
+``render_rgb`` returns an ``(H, W, 3)`` uint8 image; ``write_gif`` is the one GIF writer (atomic). Every frame
+carries its legend: a colorbar of gamma at the right, arrow = velocity.
 """
 
 from __future__ import annotations
@@ -14,20 +16,41 @@ from typing import Sequence
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import PatchCollection
+from matplotlib.colorbar import ColorbarBase
+from matplotlib.colors import LogNorm
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
+
+GAMMA_OFFSET = 0.1  # the filter's default beta1: gamma + beta1 is the agent's weight (resp_env.filter)
 
 
 class SceneRenderer:
     """Reusable figure for drawing frames; ``extent = (xmin, xmax, ymin, ymax)`` in m."""
 
-    def __init__(self, extent: tuple[float, float, float, float], size_px: int = 480, gamma_range=(0.0, 1.0)):
+    def __init__(self, extent: tuple[float, float, float, float], size_px: int = 480, gamma_range=(0.0, 1.0),
+                 offset: float = GAMMA_OFFSET):
         self.extent = extent
         self.gamma_range = gamma_range
+        self.offset = offset
+        lo, hi = gamma_range
+        self.norm = LogNorm(vmin=max(lo + offset, 1e-6), vmax=max(hi + offset, lo + offset + 1e-6))
         dpi = 80
         self.figure = Figure(figsize=(size_px / dpi, size_px / dpi), dpi=dpi)
         self.canvas = FigureCanvasAgg(self.figure)
-        self.axes = self.figure.add_axes([0.0, 0.0, 1.0, 1.0])
+        self.axes = self.figure.add_axes([0.0, 0.0, 0.86, 1.0])
+        self._colorbar(self.figure.add_axes([0.89, 0.08, 0.03, 0.84]))
+
+    def _colorbar(self, cax) -> None:
+        """The gamma colorbar: viridis on the log weight, ticks labelled with gamma."""
+        from matplotlib import colormaps
+
+        bar = ColorbarBase(cax, cmap=colormaps["viridis"], norm=self.norm, orientation="vertical")
+        lo, hi = self.gamma_range
+        ticks = [g for g in (lo, 0.0, 0.1, 1.0, 10.0, 100.0, 1e3, 1e4) if lo <= g <= hi]
+        bar.set_ticks([g + self.offset for g in ticks])
+        bar.set_ticklabels([f"{g:g}" for g in ticks])
+        bar.ax.tick_params(labelsize=7)
+        bar.set_label("gamma (log scale)", fontsize=7)
 
     def draw(self, states, present, radii, gamma, route=None, title: str | None = None) -> None:
         """Draw one frame: ``states (N, 4)``, ``present (N,)``, ``radii (N,)``, ``gamma (N,)``, ``route (N, W, 2)``."""
@@ -47,8 +70,7 @@ class SceneRenderer:
             for i in idx:
                 ax.plot(route[i, :, 0], route[i, :, 1], color="0.75", lw=1.0, zorder=1)
         if idx.size:
-            lo, hi = self.gamma_range
-            colours = _viridis((gamma[idx] - lo) / max(hi - lo, 1e-9))
+            colours = _viridis(self.colour_value(gamma[idx]))
             discs = [Circle((states[i, 0], states[i, 1]), radii[i]) for i in idx]
             ax.add_collection(PatchCollection(discs, facecolors=colours, edgecolors="k", linewidths=0.8, zorder=2))
             ax.quiver(
@@ -57,9 +79,13 @@ class SceneRenderer:
             )
         if title:
             ax.text(0.02, 0.97, title, transform=ax.transAxes, va="top", fontsize=9)
-        lo, hi = self.gamma_range
-        ax.text(0.02, 0.02, f"disc colour: gamma (viridis, {lo:g} to {hi:g});  red arrow: velocity (1 s)",
+        ax.text(0.02, 0.02, "disc colour: gamma (log scale, colorbar);  red arrow: velocity (1 s)",
                 transform=ax.transAxes, va="bottom", fontsize=7, color="0.25")
+
+    def colour_value(self, gamma: np.ndarray) -> np.ndarray:
+        """Position in ``[0, 1]`` on the colour map of each gamma: ``log(gamma + offset)`` over the range."""
+        lo, hi = self.gamma_range
+        return np.asarray(self.norm(np.clip(np.asarray(gamma, np.float64), lo, hi) + self.offset))
 
     def rgb(self) -> np.ndarray:
         self.canvas.draw()
@@ -72,9 +98,10 @@ def _viridis(values: np.ndarray) -> np.ndarray:
     return colormaps["viridis"](np.clip(values, 0.0, 1.0))
 
 
-def render_rgb(states, present, radii, gamma, extent, route=None, title=None, size_px: int = 480) -> np.ndarray:
+def render_rgb(states, present, radii, gamma, extent, route=None, title=None, size_px: int = 480,
+               gamma_range=(0.0, 1.0)) -> np.ndarray:
     """One-off frame as an ``(size_px, size_px, 3)`` uint8 array."""
-    renderer = SceneRenderer(extent, size_px)
+    renderer = SceneRenderer(extent, size_px, gamma_range)
     renderer.draw(states, present, radii, gamma, route, title)
     return renderer.rgb()
 

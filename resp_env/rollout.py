@@ -139,6 +139,14 @@ def step_key_stream(episode_key: jax.Array) -> jax.Array:
     return jax.random.fold_in(episode_key, 1)
 
 
+def step_keys(stream: jax.Array, t: Array) -> tuple[jax.Array, jax.Array]:
+    """THE step-key rule: ``(policy key, env key)`` of step ``t`` of the episode whose step-key stream is
+    ``stream`` (``step_key_stream``). Every loop over the env (rollouts, the host wrappers, the vector env) uses
+    it, so one episode key gives one episode on every face."""
+    policy_key, env_key = jax.random.split(jax.random.fold_in(stream, t))
+    return policy_key, env_key
+
+
 def _check_steps(n_steps: int, n_envs: int = 1) -> None:
     if n_envs < 1 or n_steps < 1:
         raise ValueError(f"n_envs and n_steps must be >= 1, got {n_envs}, {n_steps}")
@@ -165,7 +173,7 @@ def _start(env_key: jax.Array, params: EnvParams, scenario: ScenarioLike, init, 
 def _advance(loop, stream: jax.Array, t: Array, params: EnvParams, act):
     """One step of one environment: ``(loop, StepRecord)``."""
     s, o, c = loop
-    k_policy, k_step = jax.random.split(jax.random.fold_in(stream, t))
+    k_policy, k_step = step_keys(stream, t)
     actions, c = act(k_policy, o, s, c)
     s_next, o_next, rewards, terminated, truncated, info = step(k_step, s, actions, params)
     record = StepRecord(

@@ -2,10 +2,10 @@
 
 from scenarios.corridor import CorridorConfig, CorridorScenario, corridor_scene
 from scenarios.intersection import IntersectionArrivals, IntersectionConfig, IntersectionScenario, intersection_scene
-from scenarios.registry import SCENARIOS, make_parallel_env, make_scenario
+from scenarios.registry import SCENARIOS, make_scenario
 
 __all__ = [
     "CorridorConfig", "CorridorScenario", "corridor_scene",
     "IntersectionArrivals", "IntersectionConfig", "IntersectionScenario", "intersection_scene",
-    "SCENARIOS", "make_parallel_env", "make_scenario",
+    "SCENARIOS", "make_scenario",
 ]

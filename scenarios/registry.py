@@ -26,10 +26,3 @@ def make_scenario(name: str, **config):
         raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(sorted(SCENARIOS))}") from None
     return scenario_cls(config=config_cls(**config))
 
-
-def make_parallel_env(name: str, render_mode: str | None = None, fixed_roster: bool = False, params=None, **config):
-    """A PettingZoo ``RespParallelEnv`` on the named scenario (``params`` default to its ``default_params()``)."""
-    from resp_env.pettingzoo_env import RespParallelEnv
-
-    scenario = make_scenario(name, **config)
-    return RespParallelEnv(scenario, params=params, render_mode=render_mode, fixed_roster=fixed_roster)

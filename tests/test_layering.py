@@ -1,4 +1,5 @@
-"""Dependencies point one way: resp_env imports none of the others; scenarios and agents import only resp_env."""
+"""Dependencies point one way: resp_env imports none of the others; scenarios and agents import only resp_env;
+wrappers (the host adapters) import resp_env, scenarios and agents, never training."""
 
 import ast
 from pathlib import Path
@@ -6,18 +7,16 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("resp_env", "scenarios", "agents", "training")
+PACKAGES = ("resp_env", "scenarios", "agents", "wrappers", "training")
 ALLOWED = {
     "resp_env": {"resp_env"},
     "scenarios": {"resp_env", "scenarios"},
     "agents": {"resp_env", "agents"},
+    "wrappers": {"resp_env", "scenarios", "agents", "wrappers"},
     "training": set(PACKAGES),
 }
-# The versioned PettingZoo modules (PettingZoo naming puts them at resp_env.envs.*) wire a registered scenario into
-# the wrapper: the one subpackage of resp_env that may import scenarios. Nothing else in resp_env imports it.
-SUBPACKAGE_ALLOWED = {"resp_env/envs": {"resp_env", "scenarios"}}
-# The model architectures must load without the training stack.
-FORBIDDEN_THIRD_PARTY = {"agents": {"optax"}, "resp_env": {"optax"}}
+# The model architectures and the host adapters must load without the training stack; the core hosts no adapter.
+FORBIDDEN_THIRD_PARTY = {"agents": {"optax"}, "resp_env": {"optax", "pettingzoo"}, "wrappers": {"optax"}}
 
 
 def imported_top_levels(path: Path) -> set[str]:
@@ -37,9 +36,6 @@ def test_package_imports_point_one_way(package):
     for path in sorted((ROOT / package).rglob("*.py")):
         imported = imported_top_levels(path)
         allowed = ALLOWED[package]
-        for folder, extra in SUBPACKAGE_ALLOWED.items():
-            if path.relative_to(ROOT).as_posix().startswith(folder + "/"):
-                allowed = extra
         bad = (imported & set(PACKAGES)) - allowed
         bad |= imported & FORBIDDEN_THIRD_PARTY.get(package, set())
         if bad:
@@ -53,16 +49,7 @@ def test_the_checker_sees_a_violation(tmp_path):
     assert {"optax", "training"} <= imported_top_levels(module)
 
 
-def test_only_the_versioned_modules_reach_scenarios():
-    """The core never imports ``resp_env.envs`` (that would pull ``scenarios`` into it)."""
-    offenders = []
-    for path in sorted((ROOT / "resp_env").rglob("*.py")):
-        if path.relative_to(ROOT).as_posix().startswith("resp_env/envs/"):
-            continue
-        tree = ast.parse(path.read_text(), filename=str(path))
-        for node in ast.walk(tree):
-            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
-                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
-            if any(n == "resp_env.envs" or n.startswith("resp_env.envs.") for n in names):
-                offenders.append(str(path.relative_to(ROOT)))
-    assert not offenders, offenders
+def test_the_core_holds_no_host_adapter():
+    """The PettingZoo/Gymnasium shells and the versioned modules live in ``wrappers``, not in ``resp_env``."""
+    for moved in ("pettingzoo_env.py", "env_host.py", "envs"):
+        assert not (ROOT / "resp_env" / moved).exists(), moved

@@ -1,4 +1,5 @@
-"""The PettingZoo wrapper: official API/seed/render tests, late arrivals, scene resets, agreement with the core."""
+"""The PettingZoo wrapper (``wrappers.pettingzoo_env``): official API/seed/render tests, late arrivals, scene
+resets, agreement with the core."""
 
 import warnings
 
@@ -8,8 +9,9 @@ import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test, render_test
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from resp_env.observation import OBS_OWN
-from resp_env.pettingzoo_env import RespParallelEnv
+from resp_env.observation import OBS_OWN, OWN_FEATURES
+from resp_env.spaces import action_of_gamma
+from wrappers.pettingzoo_env import RespParallelEnv
 from resp_env.rollout import rollout_jit
 from scenarios import make_scenario
 
@@ -121,8 +123,11 @@ def test_wrapper_and_batched_core_agree_step_by_step():
         assert set(env.agents) == set(names)
         for a, s in names.items():
             np.testing.assert_allclose(obs[a][:4], states[t, s], atol=1e-4)
-        # The rollout's default policy acts with the sampled gamma, which the observation carries.
-        obs, rew, terms, truncs, infos = env.step({a: obs[a][10:11] for a in env.agents})
+        # The rollout's default policy acts with the sampled gamma, which the observation carries; the action is
+        # that gamma on the normalised scale (resp_env.spaces), so this also checks the scale's round trip.
+        gamma = OWN_FEATURES.index("gamma")
+        obs, rew, terms, truncs, infos = env.step(
+            {a: np.asarray(action_of_gamma(obs[a][gamma:gamma + 1], CORRIDOR_PARAMS)) for a in env.agents})
         for a, s in names.items():
             np.testing.assert_allclose(infos[a]["u_safe"], u_safe[t, s], atol=1e-4)
             np.testing.assert_allclose(rew[a], rewards[t, s], atol=1e-4)
@@ -146,7 +151,7 @@ SMALL_INTERSECTION = dict(max_agents=6, arrival_rate=0.5)
 
 
 def test_versioned_modules_metadata_and_factories():
-    from resp_env.envs import corridor_v0, intersection_v0
+    from wrappers.envs import corridor_v0, intersection_v0
 
     for module, name, kw in ((corridor_v0, "corridor_v0", SMALL_CORRIDOR),
                              (intersection_v0, "intersection_v0", SMALL_INTERSECTION)):
@@ -166,7 +171,7 @@ def test_versioned_modules_metadata_and_factories():
 def test_max_cycles_and_aec_api(which):
     from pettingzoo.test import api_test, max_cycles_test
 
-    from resp_env.envs import corridor_v0, intersection_v0
+    from wrappers.envs import corridor_v0, intersection_v0
 
     module, kw = (corridor_v0, SMALL_CORRIDOR) if which == "corridor" else (intersection_v0, SMALL_INTERSECTION)
     max_cycles_test(small(module, **kw))
@@ -176,13 +181,13 @@ def test_max_cycles_and_aec_api(which):
 def test_aec_api_with_arrivals_and_departures():
     from pettingzoo.test import api_test
 
-    from resp_env.envs import intersection_v0
+    from wrappers.envs import intersection_v0
 
     api_test(intersection_v0.env(fixed_roster=False, max_cycles=120, **SMALL_INTERSECTION), num_cycles=150)
 
 
 def test_intersection_v0_possible_agents_are_bounded_and_never_reused_within_an_episode():
-    from resp_env.envs import intersection_v0
+    from wrappers.envs import intersection_v0
 
     env = intersection_v0.parallel_env(fixed_roster=False, max_cycles=120, **SMALL_INTERSECTION)
     assert len(env.possible_agents) == 8 * 6  # EPISODE_AGENTS_PER_SLOT * max_agents, not 6 + 4 * horizon
@@ -246,7 +251,7 @@ def test_fixed_roster_flags_each_occupants_last_step():
 
 
 def test_shared_reward_gives_every_agent_the_team_mean():
-    from resp_env.envs import corridor_v0
+    from wrappers.envs import corridor_v0
 
     env = corridor_v0.parallel_env(max_cycles=120, shared_reward=True, fixed_roster=False, **SMALL_CORRIDOR)
     own = corridor_env()
@@ -259,7 +264,7 @@ def test_shared_reward_gives_every_agent_the_team_mean():
 
 
 def test_ego_frame_rotates_vectors_and_keeps_distances():
-    from resp_env.envs import corridor_v0
+    from wrappers.envs import corridor_v0
     from resp_env.observation import OBS_NEIGHBOUR
 
     ego = corridor_v0.parallel_env(max_cycles=120, observation_frame="ego", fixed_roster=False, **SMALL_CORRIDOR)
@@ -278,7 +283,7 @@ def test_ego_frame_rotates_vectors_and_keeps_distances():
 def test_bounded_box_samples_like_gymnasium_box():
     import gymnasium
 
-    from resp_env.pettingzoo_env import BoundedBox
+    from resp_env.spaces import BoundedBox
 
     ours, theirs = BoundedBox(-2.0, 3.0, (3,), np.float32), gymnasium.spaces.Box(-2.0, 3.0, (3,), np.float32)
     ours.seed(7)

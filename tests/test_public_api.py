@@ -9,16 +9,18 @@ import pytest
 
 import agents
 import resp_env
+import wrappers
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def test_every_public_name_resolves_and_internals_are_not_exported():
-    for package in (resp_env, agents):
+    for package in (resp_env, agents, wrappers):
         for name in package.__all__:
             assert getattr(package, name) is not None, name
-    for needed in ("Scene", "SceneSample", "RespParallelEnv", "responsibility_filter", "rollout", "reset"):
+    for needed in ("Scene", "SceneSample", "VectorEnv", "responsibility_filter", "rollout", "reset"):
         assert needed in resp_env.__all__
+    assert {"RespParallelEnv", "RespGymEnv", "RespVectorEnv", "EgoVectorEnv"} <= set(wrappers.__all__)
     for internal in ("build_qp", "dense_inequalities", "pair_rows", "pad_scene"):
         with pytest.raises(AttributeError, match="internals"):
             getattr(resp_env, internal)
@@ -30,8 +32,8 @@ def test_imports_are_cheap_and_leave_matplotlib_alone():
     script = textwrap.dedent(
         """
         import sys
-        import resp_env, agents, training.cli
-        assert "jax" not in sys.modules, "import resp_env/agents/training.cli loaded jax"
+        import resp_env, agents, training.cli, wrappers
+        assert "jax" not in sys.modules, "import resp_env/agents/training.cli/wrappers loaded jax"
         import training.train, training.run_folder, training.simulate, training.counterfactual
         assert "matplotlib.pyplot" not in sys.modules, "pyplot imported at import time"
         import matplotlib

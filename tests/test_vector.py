@@ -1,15 +1,19 @@
 """The vectorised API: the first episode of each environment is the rollout's, auto-reset starts the next one in
-the same step, the numpy wrapper returns the functional env's numbers, and observations lie in the spaces."""
+the same step, the gymnasium vector env (``wrappers.vector.RespVectorEnv``) returns the functional env's numbers
+with per-env seeds, and observations lie in the spaces."""
 
 import jax
 import numpy as np
+import pytest
 
 from resp_env.env import reset
 from resp_env.rollout import rollout_jit
-from resp_env.vector import NumpyVectorEnv, VectorEnv, compiled_vector
+from resp_env.vector import VectorEnv, compiled_vector
 from scenarios import make_scenario
+from wrappers.host import INFO_KEYS, episode_keys_of_seeds
+from wrappers.vector import RespVectorEnv
 
-# The rollout of tests/test_env.py (equal params hash equal: compiled once per session).
+# The rollout of tests/test_env.py (equal params hash equal, so compiled functions are reused within the module).
 CORRIDOR = make_scenario("corridor", n_agents=3)
 CORRIDOR_PARAMS = CORRIDOR.default_params(horizon=120)
 N_ENVS, N_STEPS = 16, 120
@@ -18,7 +22,7 @@ N_ENVS, N_STEPS = 16, 120
 def test_vector_env_replays_the_rollout_and_autoresets_in_the_same_step():
     key = jax.random.PRNGKey(0)
     _, traj = rollout_jit(key, CORRIDOR_PARAMS, CORRIDOR, None, N_ENVS, N_STEPS)
-    venv = VectorEnv(scenario=CORRIDOR, params=CORRIDOR_PARAMS, n_envs=N_ENVS)
+    venv = VectorEnv(scenario=CORRIDOR, params=CORRIDOR_PARAMS, n_envs=N_ENVS, action_scale="gamma")
     v_reset, v_step = compiled_vector(venv)
     vstate, obs = v_reset(key)
     assert venv.observation_space.contains(np.asarray(obs))
@@ -48,14 +52,25 @@ def test_vector_env_replays_the_rollout_and_autoresets_in_the_same_step():
     assert ended.all() and n_reset == N_ENVS  # every env finished its first episode within the horizon
 
 
-def test_numpy_vector_env_matches_the_functional_env():
+def test_gymnasium_vector_env_matches_the_functional_env():
+    import gymnasium
+    from gymnasium.vector import AutoresetMode
+
     n_envs = 4
-    np_env = NumpyVectorEnv(CORRIDOR, CORRIDOR_PARAMS, n_envs=n_envs)
+    np_env = RespVectorEnv(CORRIDOR, CORRIDOR_PARAMS, n_envs=n_envs)
+    assert isinstance(np_env, gymnasium.vector.VectorEnv)
+    assert np_env.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+    assert np_env.single_action_space == gymnasium.spaces.Box(-1.0, 1.0, (CORRIDOR_PARAMS.max_agents,), np.float32)
     venv = VectorEnv(scenario=CORRIDOR, params=CORRIDOR_PARAMS, n_envs=n_envs)
-    v_reset, v_step = compiled_vector(venv)
-    obs, infos = np_env.reset(seed=3)
-    vstate, vobs = v_reset(jax.random.PRNGKey(3))
+    v_step = jax.jit(venv.step)
+    seeds = [3, 9, 4, 7]
+    obs, infos = np_env.reset(seed=seeds)
+    vstate, vobs = jax.jit(venv.reset_from)(episode_keys_of_seeds(seeds)[1])
     np.testing.assert_array_equal(obs, np.asarray(vobs))
+    again, _ = np_env.reset(seed=3)  # an int seed gives environment b the seed 3 + b
+    np.testing.assert_array_equal(again[0], obs[0])
+    np.testing.assert_array_equal(again[1], np_env.reset(seed=[4, 0, 0, 0])[0][0])
+    obs, infos = np_env.reset(seed=seeds)
     assert infos["active"].shape == (n_envs, CORRIDOR_PARAMS.max_agents) and infos["active"].all()
     for _ in range(5):
         actions = np_env.action_space.sample()
@@ -65,3 +80,7 @@ def test_numpy_vector_env_matches_the_functional_env():
         np.testing.assert_allclose(rewards, np.asarray(vrewards), atol=1e-6)
         assert rewards.shape == terminated.shape == truncated.shape == (n_envs, CORRIDOR_PARAMS.max_agents)
         assert np_env.observation_space.contains(obs)
+    assert set(INFO_KEYS) <= set(infos) and {"final_obs", "_final_obs", "done"} <= set(infos)
+    assert infos["collision"].shape == (n_envs, CORRIDOR_PARAMS.max_agents) and infos["min_distance"].shape == (n_envs,)
+    with pytest.raises(ValueError, match="unknown reset option"):
+        np_env.reset(seed=0, options={"scene": None})

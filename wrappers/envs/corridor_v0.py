@@ -3,8 +3,8 @@
 ``parallel_env(n_agents=6)``, ``env(...)`` (AEC), ``raw_env``; keywords in ``raw_env``'s docstring.
 """
 
-from resp_env.envs._versioned import versioned
+from wrappers.envs._versioned import versioned
 
-raw_env, parallel_env, env = versioned("corridor", 0)
+raw_env, parallel_env, env, configure = versioned("corridor", 0)
 
-__all__ = ["env", "parallel_env", "raw_env"]
+__all__ = ["configure", "env", "parallel_env", "raw_env"]

@@ -5,12 +5,12 @@ version caps an episode at ``8 * max_agents`` agents (``EnvParams.max_episode_ag
 ``possible_agents`` stays bounded; pass ``params=`` to change it.
 """
 
-from resp_env.envs._versioned import versioned
+from wrappers.envs._versioned import versioned
 
 EPISODE_AGENTS_PER_SLOT = 8
 
-raw_env, parallel_env, env = versioned(
+raw_env, parallel_env, env, configure = versioned(
     "intersection", 0, lambda scenario: {"max_episode_agents": EPISODE_AGENTS_PER_SLOT * scenario.max_agents}
 )
 
-__all__ = ["env", "parallel_env", "raw_env"]
+__all__ = ["configure", "env", "parallel_env", "raw_env"]

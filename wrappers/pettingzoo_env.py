@@ -1,6 +1,6 @@
 """PettingZoo ``ParallelEnv`` over the functional core (``resp_env.env``): dicts keyed by agent exist only here.
 
-Versioned factories (``resp_env.envs.corridor_v0``, ``intersection_v0``: ``parallel_env()``, ``env()``,
+Versioned factories (``wrappers.envs.corridor_v0``, ``intersection_v0``: ``parallel_env()``, ``env()``,
 ``raw_env``) wrap this class; it also takes any scenario (a seeded generator ``key -> Scene``).
 
 Rosters:
@@ -11,7 +11,7 @@ Rosters:
   with the flag set, then leaves ``agents``. ``possible_agents`` has ``EnvParams.max_episode_agents`` names when
   that cap is set (arrivals stop at the cap), else ``max_agents + arrivals.max_per_step * horizon``. While the
   scene is empty but arrivals are still due the env advances to the next arrival inside the same step, so an
-  episode runs until the horizon (``resp_env.env_host``).
+  episode runs until the horizon (``wrappers.host``).
 - fixed (``fixed_roster=True``): one agent per slot, ``slot_<i>``, from reset to the end of the episode (for
   vectorising wrappers that reject late arrivals). ``infos[slot]["active"]`` and the observation's ``active``
   entry say whether the slot holds an agent; ``infos[slot]["agent_terminated"]`` / ``["agent_truncated"]`` flag
@@ -21,20 +21,23 @@ Rosters:
 
 Spaces (cached, one object per agent, each seeded with ``reset seed + index``, the index being the agent id or
 slot): observation ``Box(low, high, (12 + 6 k,), float32)`` with the finite bounds and layout of
-``resp_env.observation``; action ``Box(gamma_lo, gamma_hi, (1,))`` (``EnvParams.gamma_action_range``) in
-``responsibility`` mode or ``Box(-u_max, u_max, (2,))`` in ``control`` mode. An active agent missing from the
-actions dict acts with its sampled gamma (or its desired control). ``state()`` is the global state
+``resp_env.observation``; action (``resp_env.spaces``) on ``action_scale``: ``"normalised"`` (default)
+``Box(-1, 1, (1,))`` mapped to the agent's filter weight ``gamma + beta1`` on a log scale over the supported
+range (``Box(-1, 1, (2,))`` of accelerations / ``u_max`` in ``control`` mode), or ``"gamma"``:
+``Box(gamma_lo, gamma_hi, (1,))`` (``EnvParams.gamma_action_range``) / ``Box(-u_max, u_max, (2,))``. An active
+agent missing from the actions dict acts with its sampled gamma (or its desired control). ``state()`` is the global state
 (``resp_env.observation.global_state``, ``(N * 12,)``) in ``state_space``; the core's ``EnvState`` is
 ``core_state``.
 
-Each ``step`` is one compiled call and one device -> host copy (``resp_env.env_host``); ``reset`` likewise.
+Each ``step`` is one compiled call and one device -> host copy (``wrappers.host``); ``reset`` likewise.
 
 Reward: ``resp_env.rewards`` (progress along the route, minus filter deviation and collision penalties, plus an
 arrival bonus; ``RewardWeights.shared`` for the cooperative team reward). Infos per agent: ``u_des (2,)``,
 ``u_safe (2,)``, ``gamma``, ``slack``, ``min_distance`` (scene's smallest pairwise clearance, m), ``collision``,
 ``arrived``, ``active``, ``slot``, ``agent_id``, ``agent_terminated``, ``agent_truncated``, ``filter_ok``,
 ``filter_resolved``, ``filter_fallback`` (the step's filter solve was re-solved / replaced by the filter's safe
-fallback, ``resp_env.filter``). Gamma actions are clipped into ``EnvParams.gamma_action_range`` by the core.
+fallback, ``resp_env.filter``): ``wrappers.host.INFO_KEYS``, the same on every face. Gamma actions are clipped
+into ``EnvParams.gamma_action_range`` by the core.
 
 ``reset(seed, options)`` accepts ``options={"scene": Scene}`` (start from that scene: replays, counterfactuals)
 and ``options={"key": k}`` (``k`` is the episode key, so the episode replays environment b of
@@ -53,44 +56,28 @@ import jax.numpy as jnp
 import numpy as np
 from pettingzoo import ParallelEnv
 
-from resp_env.env_host import (
-    action_size,
-    columns,
+from resp_env.env_types import EnvParams, EnvState
+from resp_env.observation import global_state
+from resp_env.spaces import action_size, check_action_scale, global_state_space
+from resp_env.spaces import action_space as make_action_space
+from resp_env.spaces import observation_space as make_observation_space
+from resp_env.types import Scene
+from wrappers.host import (
+    HostRecord,
+    agent_info,
     compiled_reset,
     compiled_step,
+    fresh_seed,
     next_episode_key_jit,
+    pettingzoo_layout,
 )
-from resp_env.env_types import EnvParams, EnvState
-from resp_env.observation import (
-    global_state,
-    observation_bounds,
-    observation_size,
-    state_bounds,
-)
-from resp_env.render import SceneRenderer, extent_of
-from resp_env.types import Scene
+from wrappers.rendering import RENDER_MODES, HostRenderer, check_render_mode
 
 RESET_OPTIONS = ("scene", "key")
 # PettingZoo's api_test / parallel_api_test call reset(options={"options": 1}) to check that reset takes options;
 # that probe is accepted (and ignored) so the conformance tests run. Every other unknown key is refused.
 PETTINGZOO_PROBE_OPTION = "options"
 _global_state_jit = jax.jit(global_state, static_argnums=(1,))
-_NON_INTERACTIVE_BACKENDS = ("agg", "pdf", "ps", "svg", "cairo", "template")
-
-
-class BoundedBox(gymnasium.spaces.Box):
-    """A ``Box`` whose ``sample()`` takes the short path for a fully bounded float box: the same draw from the
-    same generator as ``Box.sample`` (``np_random.uniform(low, high)``), without its per-interval bookkeeping,
-    which costs ~30 us per call (six agents sampling spent more than the compiled step)."""
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self._short_path = self.dtype.kind == "f" and self.is_bounded("both")
-
-    def sample(self, mask=None, probability=None):
-        if mask is None and probability is None and self._short_path:
-            return self.np_random.uniform(low=self.low, high=self.high, size=self.shape).astype(self.dtype)
-        return super().sample(mask, probability)
 
 
 def roster_size(params: EnvParams) -> int:
@@ -105,18 +92,18 @@ def roster_size(params: EnvParams) -> int:
 class RespParallelEnv(ParallelEnv):
     """Parallel multi-agent env over ``scenario`` (a seeded generator ``key -> Scene``, e.g. ``make_scenario``)."""
 
-    metadata = {"render_modes": ["rgb_array", "human"], "name": "resp_v0", "render_fps": 10, "is_parallelizable": True}
+    metadata = {"render_modes": RENDER_MODES, "name": "resp_v0", "render_fps": 10, "is_parallelizable": True}
 
     def __init__(self, scenario, params: EnvParams | None = None, render_mode: str | None = None,
-                 fixed_roster: bool = False):
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"unknown render_mode {render_mode!r}; choose one of {self.metadata['render_modes']}")
+                 fixed_roster: bool = False, action_scale: str = "normalised"):
+        check_render_mode(render_mode)
         if params is None:
             params = scenario.default_params() if hasattr(scenario, "default_params") else EnvParams()
         self.scenario = scenario
         self.params = params
         self.render_mode = render_mode
         self.fixed_roster = fixed_roster
+        self.action_scale = check_action_scale(action_scale)
         n = params.max_agents
         self.possible_agents = [f"slot_{i}" for i in range(n)] if fixed_roster else \
             [f"agent_{i}" for i in range(roster_size(params))]
@@ -124,10 +111,8 @@ class RespParallelEnv(ParallelEnv):
         self._fast_forward = (not fixed_roster) and params.arrivals is not None
         self._reset_fn = compiled_reset(params, scenario, self._fast_forward)
         self._step_fn = None  # compiled_step for the state's tree structure, set at the first reset
-        self._obs_dim = observation_size(params)
-        self._cols = columns(params)
-        self._obs_low, self._obs_high = observation_bounds(params)
-        self.state_space = BoundedBox(*state_bounds(params), dtype=np.float32)
+        self._layout = pettingzoo_layout(params, self._fast_forward)
+        self.state_space = global_state_space(params)
         self._values = np.zeros((n, action_size(params)), np.float32)
         self._given = np.zeros(n, bool)
         self._obs_spaces: dict[str, gymnasium.spaces.Box] = {}
@@ -138,9 +123,8 @@ class RespParallelEnv(ParallelEnv):
         self._state_leaves: tuple | None = None
         self._state_treedef = None
         self._slot_of: dict[str, int] = {}
-        self._renderer: SceneRenderer | None = None
-        self._human_figure = None
-        self._warned_headless = False
+        self._renderer = HostRenderer(scenario, params.gamma_action_range, self.metadata["render_fps"],
+                                      params.filter.beta1)
         self._gamma_shown: np.ndarray | None = None
         self._spawned: np.ndarray | None = None
 
@@ -156,7 +140,7 @@ class RespParallelEnv(ParallelEnv):
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
         space = self._obs_spaces.get(agent)
         if space is None:
-            space = BoundedBox(self._obs_low, self._obs_high, (self._obs_dim,), np.float32)
+            space = make_observation_space(self.params)
             self._seed_space(space, agent)
             self._obs_spaces[agent] = space
         return space
@@ -164,12 +148,7 @@ class RespParallelEnv(ParallelEnv):
     def action_space(self, agent: str) -> gymnasium.spaces.Box:
         space = self._action_spaces.get(agent)
         if space is None:
-            if self.params.action_mode == "responsibility":
-                lo, hi = self.params.gamma_action_range
-                space = BoundedBox(lo, hi, (1,), np.float32)
-            else:
-                u = self.params.filter.u_max
-                space = BoundedBox(-u, u, (2,), np.float32)
+            space = make_action_space(self.params, self.action_scale)
             self._seed_space(space, agent)
             self._action_spaces[agent] = space
         return space
@@ -202,7 +181,7 @@ class RespParallelEnv(ParallelEnv):
             for name, space in list(self._obs_spaces.items()) + list(self._action_spaces.items()):
                 self._seed_space(space, name)
         elif self._key is None:
-            self._key = jax.random.PRNGKey(np.random.SeedSequence().entropy % (2**31))
+            self._key = jax.random.PRNGKey(fresh_seed())
         self._key, episode_key = next_episode_key_jit(self._key)
         if options.get("key") is not None:
             episode_key = jnp.asarray(options["key"])
@@ -210,21 +189,19 @@ class RespParallelEnv(ParallelEnv):
         leaves, treedef = jax.tree_util.tree_flatten(state)
         if self._state_treedef is None or treedef != self._state_treedef:
             self._state_treedef = treedef
-            self._step_fn = compiled_step(self.params, self._fast_forward, treedef)
+            self._step_fn = compiled_step(self.params, self._fast_forward, treedef, self.action_scale)
         self._state_leaves = tuple(leaves)
-        rows, scalars = self._unpack(packed)
-        c = self._cols
-        present = rows[:, c["present"]] > 0.5
-        ids = rows[:, c["spawned_id"]].astype(np.int64)
-        obs = rows[:, : self._obs_dim]
-        self._gamma_shown = rows[:, c["gamma"]]
+        rec = self._unpack(packed)
+        present = rec.flag("present")
+        ids = rec["spawned_id"].astype(np.int64)
+        obs = rec["obs"]
+        self._gamma_shown = rec["gamma"]
         self._spawned = np.zeros_like(present)
         slots = range(self.params.max_agents) if self.fixed_roster else np.nonzero(present)[0]
         self._slot_of = {self._name(int(s), int(ids[s])): int(s) for s in slots}
         self.agents = list(self._slot_of)
         observations = {a: obs[s] for a, s in self._slot_of.items()}
-        infos = {a: self._info(rows, scalars, s, int(ids[s]), bool(present[s]), False, False)
-                 for a, s in self._slot_of.items()}
+        infos = {a: agent_info(rec, s, s, int(ids[s]), bool(present[s]), False, False) for a, s in self._slot_of.items()}
         if self.render_mode == "human":
             self.render()
         return observations, infos
@@ -232,31 +209,8 @@ class RespParallelEnv(ParallelEnv):
     def _name(self, slot: int, agent_id: int) -> str:
         return f"slot_{slot}" if self.fixed_roster else f"agent_{agent_id}"
 
-    @staticmethod
-    def _unpack(packed) -> tuple[np.ndarray, np.ndarray]:
-        host = np.asarray(packed)  # the one device -> host copy of the call
-        return host[:-1], host[-1]
-
-    def _info(self, rows, scalars, slot, agent_id, active, agent_terminated, agent_truncated) -> dict:
-        c = self._cols
-        row = rows[slot]
-        return {
-            "u_des": row[c["u_des_x"]: c["u_des_y"] + 1].copy(),
-            "u_safe": row[c["u_safe_x"]: c["u_safe_y"] + 1].copy(),
-            "gamma": float(row[c["gamma"]]),
-            "slack": float(scalars[0]),
-            "min_distance": float(scalars[1]),
-            "collision": bool(row[c["collided"]] > 0.5),
-            "arrived": bool(row[c["arrived"]] > 0.5),
-            "active": active,
-            "slot": slot,
-            "agent_id": agent_id,
-            "agent_terminated": agent_terminated,
-            "agent_truncated": agent_truncated,
-            "filter_ok": bool(scalars[4] > 0.5),
-            "filter_resolved": bool(scalars[5] > 0.5),
-            "filter_fallback": bool(scalars[6] > 0.5),
-        }
+    def _unpack(self, packed) -> HostRecord:
+        return self._layout.unpack(np.asarray(packed))  # the one device -> host copy of the call
 
     def _fill_actions(self, actions: dict[str, Any]) -> None:
         values, given = self._values, self._given
@@ -279,52 +233,49 @@ class RespParallelEnv(ParallelEnv):
             return {}, {}, {}, {}, {}
         self._fill_actions(actions)
         self._state_leaves, packed = self._step_fn(self._stream, self._state_leaves, self._values, self._given)
-        rows, scalars = self._unpack(packed)
-        c = self._cols
-        d = self._obs_dim
-        acted = rows[:, c["acted"]] > 0.5
-        spawned = rows[:, c["spawned"]] > 0.5
-        terminated = rows[:, c["terminated"]] > 0.5
-        truncated = rows[:, c["truncated"]] > 0.5
-        episode_done = bool(scalars[2] > 0.5)
-        self._gamma_shown = rows[:, c["gamma"]]
+        rec = self._unpack(packed)
+        acted, spawned = rec.flag("acted"), rec.flag("spawned")
+        terminated, truncated = rec.flag("terminated"), rec.flag("truncated")
+        obs, reward, acted_id, spawned_id = rec["obs"], rec["reward"], rec["acted_id"], rec["spawned_id"]
+        episode_done = bool(rec["episode_done"] > 0.5)
+        self._gamma_shown = rec["gamma"]
         self._spawned = spawned
         observations, rewards, terminations, truncations, infos = {}, {}, {}, {}, {}
         if self.fixed_roster:
-            time_up = scalars[3] >= self.params.horizon
-            present_after = rows[:, c["present"]] > 0.5
+            time_up = rec["time"] >= self.params.horizon
+            present_after = rec.flag("present")
             for s in range(self.params.max_agents):
                 name = f"slot_{s}"
-                observations[name] = rows[s, :d]
-                rewards[name] = float(rows[s, c["reward"]]) if acted[s] else 0.0
+                observations[name] = obs[s]
+                rewards[name] = float(reward[s]) if acted[s] else 0.0
                 terminations[name] = bool(episode_done and not time_up)
                 truncations[name] = bool(time_up)
-                agent_id = int(rows[s, c["acted_id"] if acted[s] else c["spawned_id"]])
-                infos[name] = self._info(rows, scalars, s, agent_id, bool(present_after[s] or acted[s]),
+                agent_id = int(acted_id[s] if acted[s] else spawned_id[s])
+                infos[name] = agent_info(rec, s, s, agent_id, bool(present_after[s] or acted[s]),
                                          bool(terminated[s]), bool(truncated[s]))
             self._slot_of = {} if episode_done else {f"slot_{s}": s for s in range(self.params.max_agents)}
         else:
             next_slots = {}
             for s in np.nonzero(acted)[0]:
-                name = f"agent_{int(rows[s, c['acted_id']])}"
+                name = f"agent_{int(acted_id[s])}"
                 term = bool(terminated[s])
                 trunc = bool(truncated[s]) or (episode_done and not term)
-                observations[name] = rows[s, :d]
-                rewards[name] = float(rows[s, c["reward"]])
+                observations[name] = obs[s]
+                rewards[name] = float(reward[s])
                 terminations[name] = term
                 truncations[name] = trunc
-                infos[name] = self._info(rows, scalars, int(s), int(rows[s, c["acted_id"]]), True, term, trunc)
+                infos[name] = agent_info(rec, s, int(s), int(acted_id[s]), True, term, trunc)
                 if not (term or trunc):
                     next_slots[name] = int(s)
-            obs_arrived = c["obs_arrived"] if self._fast_forward else 0
+            arrived_obs = rec["obs_arrived"] if self._fast_forward else obs
             for s in np.nonzero(spawned)[0]:
-                agent_id = int(rows[s, c["spawned_id"]])
+                agent_id = int(spawned_id[s])
                 name = f"agent_{agent_id}"
-                observations[name] = rows[s, obs_arrived: obs_arrived + d]
+                observations[name] = arrived_obs[s]
                 rewards[name] = 0.0
                 terminations[name] = False
                 truncations[name] = episode_done
-                infos[name] = self._info(rows, scalars, int(s), agent_id, True, False, episode_done)
+                infos[name] = agent_info(rec, s, int(s), agent_id, True, False, episode_done)
                 if not episode_done:
                     next_slots[name] = int(s)
             self._slot_of = next_slots
@@ -341,49 +292,13 @@ class RespParallelEnv(ParallelEnv):
         if self.core_state is None:
             raise RuntimeError("call reset() before render()")
         state = self.core_state
-        if self._renderer is None:
-            extent = getattr(self.scenario, "extent", None)
-            if extent is None:
-                extent = extent_of(np.asarray(state.route), np.asarray(state.present))
-            self._renderer = SceneRenderer(extent, gamma_range=self.params.gamma_action_range)
         # Slots that acted show the gamma they used; fresh arrivals the gamma they drew.
         gamma = np.where(self._spawned, np.asarray(state.gamma), self._gamma_shown)
-        self._renderer.draw(
-            state.states, state.present, state.radii, gamma, np.asarray(state.route), title=f"t = {int(state.time)}"
-        )
-        frame = self._renderer.rgb()
+        frame = self._renderer.frame(state, gamma, title=f"t = {int(state.time)}")
         if self.render_mode == "rgb_array":
             return frame
-        self._show(frame)
+        self._renderer.show(frame)
         return None
 
-    def _show(self, frame: np.ndarray) -> None:
-        """Display in a window when an interactive matplotlib backend is available; else warn once and draw only."""
-        import matplotlib
-
-        backend = matplotlib.get_backend().lower()
-        if backend in _NON_INTERACTIVE_BACKENDS or "inline" in backend:
-            if not self._warned_headless:
-                gymnasium.logger.warn(
-                    f"render_mode='human' cannot open a window: matplotlib backend {backend!r} is non-interactive "
-                    "(no display?); frames are drawn but not shown. Use render_mode='rgb_array' to get them."
-                )
-                self._warned_headless = True
-            return
-        import matplotlib.pyplot as plt
-
-        if self._human_figure is None:
-            self._human_figure = plt.figure("resp")
-            self._human_image = self._human_figure.add_subplot(111).imshow(frame)
-            self._human_figure.axes[0].set_axis_off()
-        else:
-            self._human_image.set_data(frame)
-        plt.pause(1.0 / self.metadata["render_fps"])
-
     def close(self):
-        if self._human_figure is not None:
-            import matplotlib.pyplot as plt
-
-            plt.close(self._human_figure)
-            self._human_figure = None
-        self._renderer = None
+        self._renderer.close()

@@ -1,0 +1,189 @@
+"""A single-agent ``gymnasium.Env`` over the functional core: one controlled ego among a population.
+
+Registered as ``resp/Corridor-v0`` and ``resp/Intersection-v0`` (``wrappers.registration``)::
+
+    import gymnasium, wrappers
+    env = gymnasium.make("resp/Intersection-v0", max_agents=6, others="law", render_mode="rgb_array")
+
+The episode's logic is ``wrappers.ego.EgoCore`` (the ego, the population, ``terminated`` / ``truncated``);
+this class jits its ``start`` / ``step`` for one environment (one compiled call and one device -> host copy a
+step) and ``wrappers.vector.EgoVectorEnv`` vmaps the same functions (``gymnasium.make_vec``).
+
+- observation: the ego's observation row, ``Box (D,)`` (``resp_env.observation``);
+- action: ``Box(-1, 1, (1,))`` on the normalised scale (``resp_env.spaces``; ``action_scale="gamma"`` for the
+  raw gamma), the same space as each agent of the PettingZoo envs;
+- reward: the ego's (``shared_reward=True``: the team's);
+- ``terminated``: the ego arrived, or collided (``terminate_on_collision``); ``truncated``: the time limit
+  (``max_cycles``), or the env's episode ended while the ego was in it;
+- ``info``: the keys of the PettingZoo env's infos (``wrappers.host.INFO_KEYS``) for the ego;
+- ``reset(seed=, options=)``: ``seed`` gives the episode key ``wrappers.host.episode_keys_of_seeds`` (the same
+  episode as the PettingZoo env reset with that seed); ``options={"scene": Scene}`` starts from a scene,
+  ``options={"key": k}`` from an episode key; other keys are refused.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from resp_env.env_types import EnvParams
+from resp_env.spaces import action_space, check_action_scale, observation_space
+from resp_env.types import Scene
+from wrappers.ego import EgoCore, ego_layout
+from wrappers.host import agent_info, cache_key, fresh_seed, next_episode_key_jit
+from wrappers.population import LAW, load_population
+from wrappers.rendering import RENDER_MODES, HostRenderer, check_render_mode
+
+RESET_OPTIONS = ("scene", "key")
+
+
+_COMPILED: dict = {}
+
+
+def compiled_ego(core: EgoCore):
+    """``(start(key, scene), step(state, action))`` of ``core`` jitted, each returning the packed ego record
+    (``ego_layout``); cached by configuration (a population holding arrays by identity)."""
+    key = cache_key(core)
+    if key not in _COMPILED:
+        _COMPILED[key] = _compile(core)
+    return _COMPILED[key]
+
+
+def _compile(core: EgoCore):
+    layout = ego_layout(core.params)
+
+    def start(key, scene=None):
+        state, rows, scalars = core.start(key, scene)
+        return state, layout.pack(rows, scalars)
+
+    def step(state, action):
+        state, rows, scalars, _ = core.step(state, action)
+        return state, layout.pack(rows, scalars)
+
+    return jax.jit(start), jax.jit(step)
+
+
+class RespGymEnv(gymnasium.Env):
+    """The single-agent view of ``scenario`` (module docstring). ``ego_slot``: the slot whose agent at reset is
+    the ego (``None``: the first arrival); ``others``: the population's gamma source (``wrappers.population``:
+    ``"law"``, ``"fixed:VALUE"``, a run folder, or a policy)."""
+
+    metadata = {"render_modes": RENDER_MODES, "render_fps": 10}
+
+    def __init__(self, scenario, params: EnvParams | None = None, ego_slot: int | None = None, others: Any = LAW,
+                 render_mode: str | None = None, action_scale: str = "normalised"):
+        if params is None:
+            params = scenario.default_params() if hasattr(scenario, "default_params") else EnvParams()
+        self.scenario = scenario
+        self.params = params
+        self.render_mode = check_render_mode(render_mode)
+        self.action_scale = check_action_scale(action_scale)
+        self.core = EgoCore(scenario=scenario, params=params, population=load_population(others, params),
+                            ego_slot=ego_slot, action_scale=action_scale)
+        self.observation_space = observation_space(params)
+        self.action_space = action_space(params, action_scale)
+        self._layout = ego_layout(params)
+        self._start, self._step = compiled_ego(self.core)
+        self._key = None
+        self._state = None
+        self._done = False
+        self._renderer = HostRenderer(scenario, params.gamma_action_range, self.metadata["render_fps"],
+                                      params.filter.beta1)
+        self._ego = (0, 0.0, -1)  # (slot, gamma used, agent id) of the ego, from the last record
+
+    @property
+    def core_state(self):
+        """The core's ``EnvState`` of the running episode (None before the first reset)."""
+        return None if self._state is None else self._state.env
+
+    def _observe(self, packed, agent_id: int | None = None):
+        rec = self._layout.unpack(np.asarray(packed))  # the one device -> host copy of the call
+        slot = int(rec["ego_slot"])
+        self._ego = (slot, float(rec["gamma"][0]), self._ego[2] if agent_id is None else agent_id)
+        return rec, slot
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        unknown = sorted(set(options) - set(RESET_OPTIONS))
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {unknown}; this env accepts {list(RESET_OPTIONS)}")
+        scene = options.get("scene")
+        if scene is not None and not isinstance(scene, Scene):
+            raise TypeError(f"options['scene'] must be a resp_env.types.Scene, got {type(scene).__name__}")
+        if seed is not None:
+            self._key = jax.random.PRNGKey(seed)
+            self.action_space.seed(int(seed))
+        elif self._key is None:
+            self._key = jax.random.PRNGKey(fresh_seed())
+        self._key, episode_key = next_episode_key_jit(self._key)
+        if options.get("key") is not None:
+            episode_key = jnp.asarray(options["key"])
+        self._state, packed = self._start(episode_key, scene)
+        self._done = False
+        rec = self._layout.unpack(np.asarray(packed))
+        rec, slot = self._observe(packed, int(rec["spawned_id"][0]))
+        info = agent_info(rec, 0, slot, self._ego[2], bool(rec.flag("present")[0]), False, False)
+        if self.render_mode == "human":
+            self.render()
+        return rec["obs"][0].copy(), info
+
+    def step(self, action):
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        if self._done:
+            raise RuntimeError("the ego's episode is over: call reset()")
+        action = np.asarray(action, np.float32).reshape(self.action_space.shape)
+        if not np.isfinite(action).all():
+            raise ValueError(f"non-finite action {action!r}")
+        self._state, packed = self._step(self._state, action)
+        rec, slot = self._observe(packed)
+        terminated, truncated = bool(rec.flag("terminated")[0]), bool(rec.flag("truncated")[0])
+        self._done = terminated or truncated
+        acted = bool(rec.flag("acted")[0])
+        info = agent_info(rec, 0, slot, self._ego[2], acted and not self._done, terminated, truncated)
+        if self.render_mode == "human":
+            self.render()
+        return rec["obs"][0].copy(), float(rec["reward"][0]) if acted else 0.0, terminated, truncated, info
+
+    def render(self):
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        if self._state is None:
+            raise RuntimeError("call reset() before render()")
+        state = self._state.env
+        slot, ego_gamma, _ = self._ego
+        gamma = np.asarray(state.gamma).copy()  # the ego shows the gamma it acted with
+        gamma[slot] = ego_gamma
+        frame = self._renderer.frame(state, gamma, title=f"t = {int(state.time)}")
+        if self.render_mode == "rgb_array":
+            return frame
+        self._renderer.show(frame)
+        return None
+
+    def close(self):
+        self._renderer.close()
+
+
+# ----- the registered ids' entry points -----------------------------------------------------------------------------
+def make_env(version: str, render_mode: str | None = None, ego_slot: int | None = None, others: Any = LAW,
+             action_scale: str = "normalised", **keywords) -> RespGymEnv:
+    """``RespGymEnv`` of the versioned module ``wrappers.envs.<version>`` (``corridor_v0``, ``intersection_v0``);
+    ``keywords``: that module's scenario and params keywords (``max_cycles``, ``shared_reward``,
+    ``observation_frame``, ``params``, the scenario's config)."""
+    scenario, params = versioned_config(version, **keywords)
+    return RespGymEnv(scenario, params, ego_slot=ego_slot, others=others, render_mode=render_mode,
+                      action_scale=action_scale)
+
+
+def versioned_config(version: str, **keywords):
+    """``(scenario, params)`` of ``wrappers.envs.<version>.configure(**keywords)``."""
+    import importlib
+
+    module = importlib.import_module(f"wrappers.envs.{version}")
+    return module.configure(**keywords)

@@ -1,0 +1,48 @@
+"""The Gymnasium ids of resp, registered by ``register_envs`` (run on ``import wrappers``, and by the
+``gymnasium.envs`` entry point that pyproject declares for Gymnasium versions that load plugins).
+
+Gymnasium >= 1.0 loads no plugins: in a fresh interpreter use ``gymnasium.make("wrappers:resp/Corridor-v0")``
+(Gymnasium imports ``wrappers`` first) or ``import wrappers`` before ``gymnasium.make("resp/Corridor-v0")``.
+
+Each id is a versioned module of ``wrappers.envs`` seen through the single-agent view
+(``wrappers.gymnasium_env.make_env``); its vector entry point is ``wrappers.vector.EgoVectorEnv``
+(``make_vector_env``), so ``gymnasium.make_vec(id, num_envs=n, vectorization_mode="vector_entry_point")`` is one
+compiled step for all n environments.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+ENV_IDS = {
+    "resp/Corridor-v0": "corridor_v0",
+    "resp/Intersection-v0": "intersection_v0",
+}
+
+
+def register_envs() -> None:
+    """Register every id of ``ENV_IDS`` with Gymnasium (again registering is a no-op)."""
+    import gymnasium
+
+    for env_id, version in ENV_IDS.items():
+        if env_id in gymnasium.registry:
+            continue
+        gymnasium.register(
+            id=env_id,
+            entry_point="wrappers.gymnasium_env:make_env",
+            vector_entry_point="wrappers.registration:make_vector_env",
+            kwargs={"version": version},
+        )
+
+
+def make_vector_env(num_envs: int, version: str, ego_slot: int | None = None, others: Any = "law",
+                    action_scale: str = "normalised", render_mode: str | None = None, **keywords):
+    """The vector entry point: ``EgoVectorEnv`` of ``num_envs`` copies of ``make_env(version, **keywords)``."""
+    if render_mode is not None:
+        raise ValueError("the JAX vector env does not render; use vectorization_mode='sync' to render each env")
+    from wrappers.gymnasium_env import versioned_config
+    from wrappers.vector import EgoVectorEnv
+
+    scenario, params = versioned_config(version, **keywords)
+    return EgoVectorEnv(scenario, params, n_envs=num_envs, ego_slot=ego_slot, others=others,
+                        action_scale=action_scale)

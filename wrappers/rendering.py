@@ -1,0 +1,74 @@
+"""Rendering of the host faces (PettingZoo and Gymnasium envs): ``rgb_array`` frames and the ``human`` window."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+
+from resp_env.env_types import EnvState
+from resp_env.render import SceneRenderer, extent_of
+
+RENDER_MODES = ["rgb_array", "human"]
+_NON_INTERACTIVE_BACKENDS = ("agg", "pdf", "ps", "svg", "cairo", "template")
+
+
+def check_render_mode(render_mode: str | None) -> str | None:
+    if render_mode is not None and render_mode not in RENDER_MODES:
+        raise ValueError(f"unknown render_mode {render_mode!r}; choose one of {RENDER_MODES}")
+    return render_mode
+
+
+class HostRenderer:
+    """Draws the core state of one environment (discs coloured by gamma on a log scale, ``resp_env.render``) and,
+    in ``human`` mode, shows the frame in a matplotlib window (or warns once where no window can open)."""
+
+    def __init__(self, scenario, gamma_range: tuple[float, float], render_fps: int, offset: float):
+        self.scenario = scenario
+        self.gamma_range = gamma_range
+        self.offset = offset
+        self.render_fps = render_fps
+        self._renderer: SceneRenderer | None = None
+        self._figure = None
+        self._image = None
+        self._warned_headless = False
+
+    def frame(self, state: EnvState, gamma: np.ndarray, title: str) -> np.ndarray:
+        """``(H, W, 3)`` uint8 frame of ``state`` with each slot's disc coloured by ``gamma (N,)``."""
+        if self._renderer is None:
+            extent = getattr(self.scenario, "extent", None)
+            if extent is None:
+                extent = extent_of(np.asarray(state.route), np.asarray(state.present))
+            self._renderer = SceneRenderer(extent, gamma_range=self.gamma_range, offset=self.offset)
+        self._renderer.draw(state.states, state.present, state.radii, gamma, np.asarray(state.route), title=title)
+        return self._renderer.rgb()
+
+    def show(self, frame: np.ndarray) -> None:
+        """Display in a window when an interactive matplotlib backend is available; else warn once and draw only."""
+        import matplotlib
+
+        backend = matplotlib.get_backend().lower()
+        if backend in _NON_INTERACTIVE_BACKENDS or "inline" in backend:
+            if not self._warned_headless:
+                gymnasium.logger.warn(
+                    f"render_mode='human' cannot open a window: matplotlib backend {backend!r} is non-interactive "
+                    "(no display?); frames are drawn but not shown. Use render_mode='rgb_array' to get them."
+                )
+                self._warned_headless = True
+            return
+        import matplotlib.pyplot as plt
+
+        if self._figure is None:
+            self._figure = plt.figure("resp")
+            self._image = self._figure.add_subplot(111).imshow(frame)
+            self._figure.axes[0].set_axis_off()
+        else:
+            self._image.set_data(frame)
+        plt.pause(1.0 / self.render_fps)
+
+    def close(self) -> None:
+        if self._figure is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._figure)
+            self._figure = None
+        self._renderer = None

@@ -1,0 +1,242 @@
+"""Gymnasium vector envs over the JAX core: numpy in, numpy out, one compiled step for all environments.
+
+- ``RespVectorEnv``: every agent of ``n_envs`` environments (``resp_env.vector.VectorEnv``): observations
+  ``(B, N, D)``, actions ``(B, N)`` (``(B, N, 2)`` in ``control`` mode), rewards / flags ``(B, N)``.
+- ``EgoVectorEnv``: ``n_envs`` copies of the single-agent view (``wrappers.ego.EgoCore`` vmapped; what
+  ``gymnasium.make_vec(id, num_envs=n, vectorization_mode="vector_entry_point")`` returns): observations
+  ``(B, D)``, actions ``(B, 1)``, rewards / flags ``(B,)``; environment b matches ``gymnasium.make(id)`` reset
+  with seed ``seed + b``.
+
+Both are ``gymnasium.vector.VectorEnv`` subclasses with ``single_observation_space`` / ``single_action_space``,
+``reset(seed=int | list[int], options=)`` (environment b gets ``seed + b`` for an int, ``seeds[b]`` for a list;
+each seed gives the episode key of ``wrappers.host.episode_keys_of_seeds``, as the single-env faces do;
+``options={"keys": (B,) episode keys}`` replaces them) and ``metadata["autoreset_mode"] = AutoresetMode.SAME_STEP``:
+where an episode ends, the returned observation is the next episode's first one and ``infos["final_obs"]``
+(with the mask ``infos["_final_obs"]``) holds the last one of the ended episode. Every step is one jitted call
+and one device -> host copy (``wrappers.host.HostLayout``). ``infos`` has the keys of the single-env faces
+(``wrappers.host.INFO_KEYS``) with a batch axis, plus ``final_obs``, ``_final_obs`` and ``done``.
+
+Subprocess vector envs and SuperSuit: XLA's runtime threads do not survive ``fork``; a child forked from a
+process that has started JAX deadlocks in its first JAX call. ``check_fork_safe`` (``wrappers.multiprocess``)
+turns that into a clear error; use ``context="spawn"`` / ``"forkserver"`` (``gymnasium.vector.AsyncVectorEnv``)
+or one process with these vector envs (one compiled step already runs every environment).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium
+import jax
+import jax.numpy as jnp
+import numpy as np
+from gymnasium.vector import AutoresetMode
+
+from resp_env.env_types import EnvParams
+from resp_env.observation import observation_size
+from resp_env.spaces import batched, check_action_scale
+from resp_env.spaces import action_space as make_action_space
+from resp_env.spaces import observation_space as make_observation_space
+from resp_env.vector import VectorEnv, autoreset, first_carry
+from wrappers.ego import EgoCore, ego_layout
+from wrappers.host import HostLayout, cache_key, episode_keys_of_seeds, fresh_seed, step_fields, vector_infos
+from wrappers.population import LAW, load_population
+
+VECTOR_SCALARS = ("done",)
+RESET_OPTIONS = ("keys",)
+
+
+def _seeds(seed, n_envs: int) -> list[int]:
+    if seed is None:
+        seed = fresh_seed()
+    if isinstance(seed, (int, np.integer)):
+        return [int(seed) + b for b in range(n_envs)]
+    seeds = [int(s) for s in seed]
+    if len(seeds) != n_envs:
+        raise ValueError(f"{len(seeds)} seeds for {n_envs} environments")
+    return seeds
+
+
+class _HostVectorEnv(gymnasium.vector.VectorEnv):
+    """Shared host side: seeding, options and the one-copy unpacking."""
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+
+    def _episode_keys(self, seed, options) -> jax.Array:
+        options = options or {}
+        unknown = sorted(set(options) - set(RESET_OPTIONS))
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {unknown}; this vector env accepts {list(RESET_OPTIONS)}")
+        seeds = _seeds(seed, self.num_envs)
+        self._np_random_seed = seeds[0]
+        self.action_space.seed(seeds[0])
+        if options.get("keys") is not None:
+            keys = jnp.asarray(options["keys"])
+            if keys.shape[0] != self.num_envs:
+                raise ValueError(f"options['keys'] has {keys.shape[0]} keys for {self.num_envs} environments")
+            return keys
+        return episode_keys_of_seeds(seeds)[1]
+
+    def _check_actions(self, actions) -> np.ndarray:
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        actions = np.asarray(actions, np.float32)
+        if not np.isfinite(actions).all():
+            raise ValueError("non-finite actions")
+        return actions
+
+    def close_extras(self, **kwargs):
+        self._state = None
+
+
+class RespVectorEnv(_HostVectorEnv):
+    """Every agent of ``n_envs`` environments of ``scenario`` (module docstring)."""
+
+    def __init__(self, scenario, params: EnvParams | None = None, n_envs: int = 16, action_scale: str = "normalised"):
+        if params is None:
+            params = scenario.default_params() if hasattr(scenario, "default_params") else EnvParams()
+        self.venv = VectorEnv(scenario=scenario, params=params, n_envs=n_envs, action_scale=action_scale)
+        self.params = params
+        self.num_envs = n_envs
+        self.single_observation_space = self.venv.single_observation_space
+        self.single_action_space = self.venv.single_action_space
+        self.observation_space = self.venv.observation_space
+        self.action_space = self.venv.action_space
+        self._layout = HostLayout(observation_size(params), ("final_obs",), VECTOR_SCALARS)
+        self._reset, self._step = _compiled_vector(self.venv, self._layout)
+        self._state = None
+
+    def reset(self, *, seed=None, options: dict | None = None):
+        self._state, obs = self._reset(self._episode_keys(seed, options))
+        obs = np.asarray(obs)
+        active = obs[..., 11] > 0.5  # the observation's ``active`` entry (resp_env.observation)
+        n = self.params.max_agents
+        return obs, {"active": active, "slot": np.broadcast_to(np.arange(n), active.shape)}
+
+    def step(self, actions):
+        actions = self._check_actions(actions)
+        self._state, packed = self._step(self._state, actions)
+        rec = self._layout.unpack(np.asarray(packed))
+        acted = rec.flag("acted")
+        terminated, truncated = rec.flag("terminated"), rec.flag("truncated")
+        slot = np.broadcast_to(np.arange(self.params.max_agents), acted.shape)
+        agent_id = np.where(acted, rec["acted_id"], rec["spawned_id"]).astype(np.int64)
+        infos = vector_infos(rec, slot, agent_id, rec.flag("present"), terminated, truncated)
+        done = rec.flag("done")
+        infos.update(final_obs=rec["final_obs"], _final_obs=done, done=done)
+        return rec["obs"], rec["reward"], terminated, truncated, infos
+
+
+_VECTOR: dict = {}
+
+
+def _compiled_vector(venv: VectorEnv, layout: HostLayout):
+    """``(reset(episode_keys), step(vstate, actions) -> (vstate, packed (B, N + 1, C)))`` of ``venv``, jitted."""
+    if venv in _VECTOR:
+        return _VECTOR[venv]
+
+    def step(vstate, actions):
+        vstate, obs, rewards, terminated, truncated, info = venv.step(vstate, actions)
+        step_info = info.step
+
+        def pack(obs, final_obs, rewards, terminated, truncated, step_info, active, done, time):
+            rows, scalars = step_fields(obs, rewards, terminated, truncated, step_info, active, time, done)
+            rows["final_obs"] = final_obs
+            scalars["done"] = done
+            return layout.pack(rows, scalars)
+
+        packed = jax.vmap(pack)(obs, info.final_obs, rewards, terminated, truncated, step_info, info.active,
+                                info.done, vstate.env.time)
+        return vstate, packed
+
+    _VECTOR[venv] = (jax.jit(venv.reset_from), jax.jit(step))
+    return _VECTOR[venv]
+
+
+class EgoVectorEnv(_HostVectorEnv):
+    """``n_envs`` copies of the single-agent view (module docstring; keywords as ``RespGymEnv``)."""
+
+    def __init__(self, scenario, params: EnvParams | None = None, n_envs: int = 16, ego_slot: int | None = None,
+                 others: Any = LAW, action_scale: str = "normalised"):
+        if params is None:
+            params = scenario.default_params() if hasattr(scenario, "default_params") else EnvParams()
+        check_action_scale(action_scale)
+        self.params = params
+        self.num_envs = n_envs
+        self.core = EgoCore(scenario=scenario, params=params, population=load_population(others, params),
+                            ego_slot=ego_slot, action_scale=action_scale)
+        self.single_observation_space = make_observation_space(params)
+        self.single_action_space = make_action_space(params, action_scale)
+        self.observation_space = batched(self.single_observation_space, n_envs)
+        self.action_space = batched(self.single_action_space, n_envs)
+        self._layout = ego_layout(params, ("final_obs",), VECTOR_SCALARS)
+        self._reset, self._step = _compiled_ego_vector(self.core, self._layout)
+        self._state = None
+
+    def reset(self, *, seed=None, options: dict | None = None):
+        keys = self._episode_keys(seed, options)
+        self._state, packed = self._reset(keys)
+        rec = self._layout.unpack(np.asarray(packed))
+        return rec["obs"][:, 0], self._infos(rec, rec["spawned_id"][:, 0], np.zeros(self.num_envs, bool))
+
+    def _infos(self, rec, agent_id, done) -> dict:
+        infos = vector_infos(rec, rec["ego_slot"].astype(np.int64), agent_id.astype(np.int64),
+                             rec.flag("present")[:, 0], rec.flag("terminated")[:, 0], rec.flag("truncated")[:, 0])
+        for name in ("u_des", "u_safe", "gamma", "collision", "arrived"):
+            infos[name] = infos[name][:, 0]
+        infos.update(final_obs=rec["final_obs"][:, 0], _final_obs=done, done=done)
+        return infos
+
+    def step(self, actions):
+        actions = self._check_actions(actions).reshape(self.action_space.shape)
+        self._state, packed = self._step(self._state, actions)
+        rec = self._layout.unpack(np.asarray(packed))
+        done = rec.flag("done")
+        infos = self._infos(rec, rec["acted_id"][:, 0], done)
+        infos["active"] = rec.flag("acted")[:, 0] & ~done
+        reward = np.where(rec.flag("acted")[:, 0], rec["reward"][:, 0], 0.0).astype(np.float32)
+        return rec["obs"][:, 0], reward, rec.flag("terminated")[:, 0], rec.flag("truncated")[:, 0], infos
+
+
+_EGO_VECTOR: dict = {}
+
+
+def _compiled_ego_vector(core: EgoCore, layout: HostLayout):
+    """``(reset(episode_keys), step(state, actions))`` of ``core`` vmapped over environments with same-step
+    autoreset (``resp_env.vector.autoreset``), each returning ``(state, packed (B, 2, C))``; jitted, cached."""
+    key = (cache_key(core), layout)
+    if key in _EGO_VECTOR:
+        return _EGO_VECTOR[key]
+
+    start_batch = jax.vmap(core.start)
+
+    def reset(episode_keys):
+        state, rows, scalars = start_batch(episode_keys)
+        rows["final_obs"] = rows["obs"]
+        scalars["done"] = jnp.zeros(episode_keys.shape[0], bool)
+        return (state, first_carry(episode_keys)), jax.vmap(layout.pack)(rows, scalars)
+
+    def step(vstate, actions):
+        state, carry = vstate
+        nxt, rows, scalars, done = jax.vmap(core.step)(state, actions)
+        final_obs = rows["obs"]
+        (nxt, fresh_rows, fresh_scalars), carry = _restart(done, start_batch, nxt, rows, scalars, carry)
+        fresh_rows["final_obs"] = final_obs
+        fresh_scalars["done"] = done
+        return (nxt, carry), jax.vmap(layout.pack)(fresh_rows, fresh_scalars)
+
+    _EGO_VECTOR[key] = (jax.jit(reset), jax.jit(step))
+    return _EGO_VECTOR[key]
+
+
+def _restart(done, start_batch, nxt, rows, scalars, carry):
+    """The ego vector env's autoreset: where ``done``, the next episode's state, its first observation and
+    ego slot replace the ended episode's (the step's other outputs stay those of the step just taken)."""
+
+    def start(keys):
+        fresh, fresh_rows, fresh_scalars = start_batch(keys)
+        return fresh, fresh_rows["obs"], fresh_scalars["ego_slot"]
+
+    (state, obs, ego_slot), carry = autoreset(done, start, (nxt, rows["obs"], scalars["ego_slot"]), carry)
+    return (state, dict(rows, obs=obs), dict(scalars, ego_slot=ego_slot)), carry
+
