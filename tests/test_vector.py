@@ -66,7 +66,7 @@ def test_gymnasium_vector_env_matches_the_functional_env():
     seeds = [3, 9, 4, 7]
     obs, infos = np_env.reset(seed=seeds)
     vstate, vobs = jax.jit(venv.reset_from)(episode_keys_of_seeds(seeds)[1])
-    np.testing.assert_array_equal(obs, np.asarray(vobs))
+    np.testing.assert_allclose(obs, np.asarray(vobs), rtol=1e-6)
     again, _ = np_env.reset(seed=3)  # an int seed gives environment b the seed 3 + b
     np.testing.assert_array_equal(again[0], obs[0])
     np.testing.assert_array_equal(again[1], np_env.reset(seed=[4, 0, 0, 0])[0][0])

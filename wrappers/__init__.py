@@ -7,7 +7,8 @@ Importing the package registers the Gymnasium ids (``wrappers.registration``: ``
   ``wrappers.envs.corridor_v0`` / ``intersection_v0``;
 - ``RespGymEnv`` (``wrappers.gymnasium_env``): the single-agent ``gymnasium.Env`` (one ego among a population);
 - ``RespVectorEnv``, ``EgoVectorEnv`` (``wrappers.vector``): gymnasium ``VectorEnv``s over the JAX vector env;
-- ``wrappers.host``: the one host record (packing layout, info keys) and the compiled single-env calls.
+- ``wrappers.host``: the one host record (packing layout, info keys) and the compiled single-env calls;
+- ``wrappers.multiprocess``: a clear error instead of a deadlock in a process forked from one running JAX.
 
 Layering: ``wrappers`` may import ``resp_env``, ``scenarios`` and ``agents``, never ``training``.
 """
@@ -15,6 +16,7 @@ Layering: ``wrappers`` may import ``resp_env``, ``scenarios`` and ``agents``, ne
 from __future__ import annotations
 
 from resp_env.lazy import lazy_exports
+from wrappers.multiprocess import install_fork_hook
 from wrappers.registration import register_envs
 
 _EXPORTS = {
@@ -27,4 +29,5 @@ _EXPORTS = {
 
 __all__, __getattr__, __dir__ = lazy_exports("wrappers", _EXPORTS)
 
+install_fork_hook()
 register_envs()

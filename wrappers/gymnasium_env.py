@@ -36,6 +36,7 @@ from resp_env.types import Scene
 from wrappers.ego import EgoCore, ego_layout
 from wrappers.host import agent_info, cache_key, fresh_seed, next_episode_key_jit
 from wrappers.population import LAW, load_population
+from wrappers.multiprocess import check_fork_safe
 from wrappers.rendering import RENDER_MODES, HostRenderer, check_render_mode
 
 RESET_OPTIONS = ("scene", "key")
@@ -76,6 +77,7 @@ class RespGymEnv(gymnasium.Env):
 
     def __init__(self, scenario, params: EnvParams | None = None, ego_slot: int | None = None, others: Any = LAW,
                  render_mode: str | None = None, action_scale: str = "normalised"):
+        check_fork_safe("RespGymEnv")
         if params is None:
             params = scenario.default_params() if hasattr(scenario, "default_params") else EnvParams()
         self.scenario = scenario
@@ -107,6 +109,7 @@ class RespGymEnv(gymnasium.Env):
         return rec, slot
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        check_fork_safe()
         super().reset(seed=seed)
         options = options or {}
         unknown = sorted(set(options) - set(RESET_OPTIONS))
@@ -133,6 +136,7 @@ class RespGymEnv(gymnasium.Env):
         return rec["obs"][0].copy(), info
 
     def step(self, action):
+        check_fork_safe()
         if self._state is None:
             raise RuntimeError("call reset() before step()")
         if self._done:
@@ -145,7 +149,7 @@ class RespGymEnv(gymnasium.Env):
         terminated, truncated = bool(rec.flag("terminated")[0]), bool(rec.flag("truncated")[0])
         self._done = terminated or truncated
         acted = bool(rec.flag("acted")[0])
-        info = agent_info(rec, 0, slot, self._ego[2], acted and not self._done, terminated, truncated)
+        info = agent_info(rec, 0, slot, self._ego[2], acted, terminated, truncated)
         if self.render_mode == "human":
             self.render()
         return rec["obs"][0].copy(), float(rec["reward"][0]) if acted else 0.0, terminated, truncated, info

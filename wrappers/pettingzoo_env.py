@@ -71,6 +71,7 @@ from wrappers.host import (
     next_episode_key_jit,
     pettingzoo_layout,
 )
+from wrappers.multiprocess import check_fork_safe
 from wrappers.rendering import RENDER_MODES, HostRenderer, check_render_mode
 
 RESET_OPTIONS = ("scene", "key")
@@ -96,6 +97,7 @@ class RespParallelEnv(ParallelEnv):
 
     def __init__(self, scenario, params: EnvParams | None = None, render_mode: str | None = None,
                  fixed_roster: bool = False, action_scale: str = "normalised"):
+        check_fork_safe("RespParallelEnv")
         check_render_mode(render_mode)
         if params is None:
             params = scenario.default_params() if hasattr(scenario, "default_params") else EnvParams()
@@ -168,6 +170,7 @@ class RespParallelEnv(ParallelEnv):
 
     # ----- episode ----------------------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
+        check_fork_safe()
         options = options or {}
         unknown = sorted(set(options) - set(RESET_OPTIONS) - {PETTINGZOO_PROBE_OPTION})
         if unknown:
@@ -227,6 +230,7 @@ class RespParallelEnv(ParallelEnv):
             given[slot] = True
 
     def step(self, actions: dict[str, Any]):
+        check_fork_safe()
         if self._state_leaves is None:
             raise RuntimeError("call reset() before step()")
         if not self.agents:

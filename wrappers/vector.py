@@ -40,6 +40,7 @@ from resp_env.spaces import observation_space as make_observation_space
 from resp_env.vector import VectorEnv, autoreset, first_carry
 from wrappers.ego import EgoCore, ego_layout
 from wrappers.host import HostLayout, cache_key, episode_keys_of_seeds, fresh_seed, step_fields, vector_infos
+from wrappers.multiprocess import check_fork_safe
 from wrappers.population import LAW, load_population
 
 VECTOR_SCALARS = ("done",)
@@ -63,6 +64,7 @@ class _HostVectorEnv(gymnasium.vector.VectorEnv):
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
 
     def _episode_keys(self, seed, options) -> jax.Array:
+        check_fork_safe()
         options = options or {}
         unknown = sorted(set(options) - set(RESET_OPTIONS))
         if unknown:
@@ -78,6 +80,7 @@ class _HostVectorEnv(gymnasium.vector.VectorEnv):
         return episode_keys_of_seeds(seeds)[1]
 
     def _check_actions(self, actions) -> np.ndarray:
+        check_fork_safe()
         if self._state is None:
             raise RuntimeError("call reset() before step()")
         actions = np.asarray(actions, np.float32)
@@ -93,6 +96,7 @@ class RespVectorEnv(_HostVectorEnv):
     """Every agent of ``n_envs`` environments of ``scenario`` (module docstring)."""
 
     def __init__(self, scenario, params: EnvParams | None = None, n_envs: int = 16, action_scale: str = "normalised"):
+        check_fork_safe("RespVectorEnv")
         if params is None:
             params = scenario.default_params() if hasattr(scenario, "default_params") else EnvParams()
         self.venv = VectorEnv(scenario=scenario, params=params, n_envs=n_envs, action_scale=action_scale)
@@ -158,6 +162,7 @@ class EgoVectorEnv(_HostVectorEnv):
 
     def __init__(self, scenario, params: EnvParams | None = None, n_envs: int = 16, ego_slot: int | None = None,
                  others: Any = LAW, action_scale: str = "normalised"):
+        check_fork_safe("EgoVectorEnv")
         if params is None:
             params = scenario.default_params() if hasattr(scenario, "default_params") else EnvParams()
         check_action_scale(action_scale)
@@ -193,7 +198,7 @@ class EgoVectorEnv(_HostVectorEnv):
         rec = self._layout.unpack(np.asarray(packed))
         done = rec.flag("done")
         infos = self._infos(rec, rec["acted_id"][:, 0], done)
-        infos["active"] = rec.flag("acted")[:, 0] & ~done
+        infos["active"] = rec.flag("acted")[:, 0]
         reward = np.where(rec.flag("acted")[:, 0], rec["reward"][:, 0], 0.0).astype(np.float32)
         return rec["obs"][:, 0], reward, rec.flag("terminated")[:, 0], rec.flag("truncated")[:, 0], infos
 

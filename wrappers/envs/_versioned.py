@@ -10,6 +10,7 @@ from pettingzoo.utils import wrappers as pz_wrappers
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from resp_env.env_types import EnvParams, RewardWeights
+from wrappers.multiprocess import check_fork_safe
 from wrappers.pettingzoo_env import RespParallelEnv
 from scenarios import make_scenario
 
@@ -65,6 +66,7 @@ def configured(scenario_name: str, env_defaults, max_cycles: int | None = None, 
                observation_frame: str | None = None, params: EnvParams | None = None, **config):
     """``(scenario, params)`` of a versioned env's keywords (``raw_env``'s docstring): the one place where the
     PettingZoo and Gymnasium faces turn their keywords into a scenario and ``EnvParams``."""
+    check_fork_safe(f"{scenario_name} env")
     scenario = make_scenario(scenario_name, **config)
     fields = dict(env_defaults(scenario)) if env_defaults is not None else {}
     base = params if params is not None else scenario.default_params(**fields)
