@@ -8,9 +8,14 @@ Records (``what``):
   minus a timed call.
 - ``vector``: the vectorised API (``resp_env.vector.VectorEnv``, one jitted ``step`` per call from Python, with
   auto-reset) at 6 agents x 1,024 envs, with ``ratio_vs_core`` against the core row of the same configuration;
-  ``vector_numpy`` the same through ``NumpyVectorEnv`` (numpy in and out).
-- ``wrapper``: the PettingZoo ``ParallelEnv`` (``resp_env.envs.corridor_v0``, filter on), one env, actions
+  ``vector_numpy`` the same through ``wrappers.vector.RespVectorEnv`` (the gymnasium vector env, numpy in and
+  out).
+- ``wrapper``: the PettingZoo ``ParallelEnv`` (``wrappers.envs.corridor_v0``, filter on), one env, actions
   sampled from the action spaces, with ``reset_ms`` (median ``reset(seed)``).
+- ``gym_vector`` / ``gym_sync`` (``--gym-vector``, a separate mode run alone, written to
+  ``bench/results/env_gymnasium.json``): env-steps/s of ``gymnasium.make_vec("resp/Corridor-v0", num_envs=1024,
+  vectorization_mode="vector_entry_point")`` against ``vectorization_mode="sync"`` with 16 envs, same run,
+  actions sampled from the action space, with ``ratio_vs_sync``.
 
 Peers: MPE2 ``simple_spread_v4`` (PettingZoo parallel API, discrete actions sampled the same way) at the same
 agent count, agent-steps/s; highway-env ``intersection-v0``, counted in **vehicle-steps per policy step** (each
@@ -20,6 +25,7 @@ simulation frames; ``highway_vehicle_frames_per_s`` gives the per-frame count to
 
     python bench/env.py            # full: agents 2, 6, 12, 24, 50
     python bench/env.py --quick    # a few minutes: agents 2, 6, 12, short timings
+    python bench/env.py --gym-vector   # only the Gymnasium make_vec rows
 """
 
 from __future__ import annotations
@@ -35,12 +41,14 @@ import jax
 import numpy as np
 
 from resp_env.atomic import atomic_write_bytes
-from resp_env.envs import corridor_v0
 from resp_env.rollout import rollout_jit
-from resp_env.vector import NumpyVectorEnv, VectorEnv, compiled_vector
+from resp_env.vector import VectorEnv, compiled_vector
 from scenarios import make_scenario
+from wrappers.envs import corridor_v0
+from wrappers.vector import RespVectorEnv
 
 RESULTS = Path(__file__).parent / "results" / "env.json"
+GYM_RESULTS = Path(__file__).parent / "results" / "env_gymnasium.json"
 JAXMARL = ("not measured: `pip install jaxmarl` (0.2.0) would keep jax 0.10.2 but replace gymnasium 1.4.0 with "
            "1.3.0 and add flax/orbax/gcsfs/tensorstore to the shared environment; its MPE needs flax, so a "
            "--no-deps install does not import either")
@@ -71,9 +79,9 @@ def time_core(n_agents: int, n_envs: int, n_steps: int, repeats: int) -> tuple[f
 
 
 def time_vector(n_agents: int, n_envs: int, n_steps: int, repeats: int) -> tuple[float, float, dict]:
-    """Agent-steps/s of ``VectorEnv`` (functional) and ``NumpyVectorEnv`` over ``n_steps`` steps."""
+    """Agent-steps/s of ``VectorEnv`` (functional) and ``RespVectorEnv`` over ``n_steps`` steps."""
     scenario, params = corridor(n_agents, n_steps)
-    venv = VectorEnv(scenario=scenario, params=params, n_envs=n_envs)
+    venv = VectorEnv(scenario=scenario, params=params, n_envs=n_envs, action_scale="gamma")
     v_reset, v_step = compiled_vector(venv)
     start = time.perf_counter()
     vstate, _ = v_reset(jax.random.PRNGKey(0))
@@ -90,7 +98,7 @@ def time_vector(n_agents: int, n_envs: int, n_steps: int, repeats: int) -> tuple
             agent_steps += active  # device arrays: summed once at the end, no per-step sync
         jax.block_until_ready(vstate)
         best = max(best, float(np.asarray(agent_steps).sum()) / (time.perf_counter() - start))
-    np_env = NumpyVectorEnv(scenario, params, n_envs=n_envs)
+    np_env = RespVectorEnv(scenario, params, n_envs=n_envs)
     np_env.reset(seed=0)
     np_env.step(np_env.action_space.sample())
     np_best = 0.0
@@ -160,13 +168,62 @@ def time_mpe(n_agents: int, seconds: float) -> float:
     return agent_steps / (time.perf_counter() - start)
 
 
+def time_gym_vector(mode: str, num_envs: int, seconds: float, config: dict) -> tuple[float, dict]:
+    """Env-steps/s of ``gymnasium.make_vec("resp/Corridor-v0", num_envs, vectorization_mode=mode, **config)``."""
+    import gymnasium
+
+    import wrappers  # noqa: F401  (registers the ids)
+
+    env = gymnasium.make_vec("resp/Corridor-v0", num_envs=num_envs, vectorization_mode=mode, **config)
+    start = time.perf_counter()
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+    compile_s = time.perf_counter() - start
+    env.reset(seed=1)
+    steps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        env.step(env.action_space.sample())
+        steps += 1
+    rate = steps * num_envs / (time.perf_counter() - start)
+    env.close()
+    return rate, {"vectorization_mode": mode, "vector_class": type(env).__name__, "compile_s": compile_s,
+                  "steps": steps}
+
+
+def gym_vector_main(args) -> None:
+    """The ``--gym-vector`` mode: make_vec's JAX vector env (1,024 envs) against sync (16 envs), same run."""
+    seconds = 3.0 if args.quick else 10.0
+    config = {"n_agents": 6, "max_cycles": 100}
+    out = args.out if args.out != RESULTS else GYM_RESULTS
+    common = {"id": "resp/Corridor-v0", "env_config": config, "seed": 0, "jax": jax.__version__,
+              "platform": platform.platform(), "backend": jax.default_backend(), "cpu_count": os.cpu_count(),
+              "command": "python bench/env.py --gym-vector" + (" --quick" if args.quick else "")}
+    sync, sync_extra = time_gym_vector("sync", 16, seconds, config)
+    vector, vector_extra = time_gym_vector("vector_entry_point", 1024, seconds, config)
+    records = [
+        {"what": "gym_sync", "num_envs": 16, "env_steps_per_s": sync, **sync_extra, "config": common},
+        {"what": "gym_vector", "num_envs": 1024, "env_steps_per_s": vector, "ratio_vs_sync": vector / sync,
+         **vector_extra, "config": common},
+    ]
+    for row in records:
+        print(f"{row['what']:10s} num_envs={row['num_envs']:5d}: {row['env_steps_per_s']:12,.0f} env-steps/s"
+              + (f"  x{row['ratio_vs_sync']:.1f} sync" if "ratio_vs_sync" in row else ""), flush=True)
+    atomic_write_bytes(out, json.dumps(records, indent=2).encode())
+    print(f"wrote {out}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="short timings, agents 2, 6, 12 (a few minutes)")
     parser.add_argument("--agents", type=str, default=None, help="comma-separated agent counts of the sweep")
     parser.add_argument("--sweep-envs", type=int, default=None, help="envs per sweep row (full 1024, quick 64)")
+    parser.add_argument("--gym-vector", action="store_true",
+                        help="only the Gymnasium make_vec rows (vector_entry_point x1024 vs sync x16)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
+    if args.gym_vector:
+        gym_vector_main(args)
+        return
     seconds = 2.0 if args.quick else 8.0
     n_steps, repeats = (30, 1) if args.quick else (100, 2)
     agents = [int(a) for a in (args.agents or ("2,6,12" if args.quick else "2,6,12,24,50")).split(",")]

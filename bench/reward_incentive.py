@@ -30,7 +30,7 @@ def mean_returns(shared: bool, n_episodes: int, seed: int) -> dict[float, tuple[
     scenario = make_scenario("corridor", n_agents=2)
     params = scenario.default_params()
     params = dataclasses.replace(params, rewards=dataclasses.replace(params.rewards, shared=shared))
-    venv = VectorEnv(scenario=scenario, params=params, n_envs=n_episodes)
+    venv = VectorEnv(scenario=scenario, params=params, n_envs=n_episodes, action_scale="gamma")
     v_reset, v_step = compiled_vector(venv)
     out = {}
     for g in GAMMAS:

@@ -68,8 +68,9 @@ def test_gymnasium_vector_env_matches_the_functional_env():
     vstate, vobs = jax.jit(venv.reset_from)(episode_keys_of_seeds(seeds)[1])
     np.testing.assert_allclose(obs, np.asarray(vobs), rtol=1e-6)
     again, _ = np_env.reset(seed=3)  # an int seed gives environment b the seed 3 + b
-    np.testing.assert_array_equal(again[0], obs[0])
-    np.testing.assert_array_equal(again[1], np_env.reset(seed=[4, 0, 0, 0])[0][0])
+    # (allclose: XLA's CPU kernels may round a batch's lanes differently in the last bit)
+    np.testing.assert_allclose(again[0], obs[0], rtol=1e-6)
+    np.testing.assert_allclose(again[1], np_env.reset(seed=[4, 0, 0, 0])[0][0], rtol=1e-6)
     obs, infos = np_env.reset(seed=seeds)
     assert infos["active"].shape == (n_envs, CORRIDOR_PARAMS.max_agents) and infos["active"].all()
     for _ in range(5):
