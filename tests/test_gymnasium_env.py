@@ -194,3 +194,23 @@ def test_fork_after_jax_is_a_clear_error_not_a_deadlock():
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=REPO, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.splitlines() == ["no error", "ForkedJaxError: the child's env cannot run"]
+
+
+@pytest.mark.slow
+def test_others_act_with_a_trained_responsibility_policy(tmp_path):
+    import jax
+
+    from agents.checkpoint import save_model
+    from agents.policies import ResponsibilityCVAEPolicy
+    from agents.transformer_cvae import TransformerCVAE, TransformerCVAEConfig
+
+    tiny = dict(n_layers=1, n_heads=1, embed=8, hidden=8, latent=2, history_steps=3)
+    stem = save_model(tmp_path / "run", TransformerCVAE(TransformerCVAEConfig(**tiny), jax.random.PRNGKey(0)))
+    learned = gymnasium.make(CORRIDOR, others=str(stem), **CONFIGS[CORRIDOR])
+    assert isinstance(learned.unwrapped.core.population, ResponsibilityCVAEPolicy)
+    law = gymnasium.make(CORRIDOR, **CONFIGS[CORRIDOR])
+    actions = np.zeros((20, 1), np.float32)
+    ours, theirs = run(learned, 1, 20, actions), run(law, 1, 20, actions)
+    assert all(np.isfinite(step[0]).all() for step in ours)
+    np.testing.assert_array_equal(ours[0][0][:10], theirs[0][0][:10])  # the same scene ...
+    assert any(not np.allclose(a[3]["u_safe"], b[3]["u_safe"]) for a, b in zip(ours, theirs))  # ... other gammas
