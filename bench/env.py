@@ -15,7 +15,8 @@ Records (``what``):
 - ``gym_vector`` / ``gym_sync`` (``--gym-vector``, a separate mode run alone, written to
   ``bench/results/env_gymnasium.json``): env-steps/s of ``gymnasium.make_vec("resp/Corridor-v0", num_envs=1024,
   vectorization_mode="vector_entry_point")`` against ``vectorization_mode="sync"`` with 16 envs, same run,
-  actions sampled from the action space, with ``ratio_vs_sync``.
+  actions sampled from the action space, with ``ratio_vs_sync``; for the id's default configuration (2 agents)
+  and for 6 agents.
 
 Peers: MPE2 ``simple_spread_v4`` (PettingZoo parallel API, discrete actions sampled the same way) at the same
 agent count, agent-steps/s; highway-env ``intersection-v0``, counted in **vehicle-steps per policy step** (each
@@ -193,22 +194,26 @@ def time_gym_vector(mode: str, num_envs: int, seconds: float, config: dict) -> t
 def gym_vector_main(args) -> None:
     """The ``--gym-vector`` mode: make_vec's JAX vector env (1,024 envs) against sync (16 envs), same run."""
     seconds = 3.0 if args.quick else 10.0
-    config = {"n_agents": 6, "max_cycles": 100}
     out = args.out if args.out != RESULTS else GYM_RESULTS
-    common = {"id": "resp/Corridor-v0", "env_config": config, "seed": 0, "jax": jax.__version__,
-              "platform": platform.platform(), "backend": jax.default_backend(), "cpu_count": os.cpu_count(),
+    common = {"id": "resp/Corridor-v0", "seed": 0, "jax": jax.__version__, "platform": platform.platform(),
+              "backend": jax.default_backend(), "cpu_count": os.cpu_count(),
               "command": "python bench/env.py --gym-vector" + (" --quick" if args.quick else "")}
-    sync, sync_extra = time_gym_vector("sync", 16, seconds, config)
-    vector, vector_extra = time_gym_vector("vector_entry_point", 1024, seconds, config)
-    records = [
-        {"what": "gym_sync", "num_envs": 16, "env_steps_per_s": sync, **sync_extra, "config": common},
-        {"what": "gym_vector", "num_envs": 1024, "env_steps_per_s": vector, "ratio_vs_sync": vector / sync,
-         **vector_extra, "config": common},
-    ]
-    for row in records:
-        print(f"{row['what']:10s} num_envs={row['num_envs']:5d}: {row['env_steps_per_s']:12,.0f} env-steps/s"
-              + (f"  x{row['ratio_vs_sync']:.1f} sync" if "ratio_vs_sync" in row else ""), flush=True)
-    atomic_write_bytes(out, json.dumps(records, indent=2).encode())
+    records = []
+    # The id's default configuration (2 agents), then 6 agents (the filter's share of a step grows with N).
+    for env_config in ({}, {"n_agents": 6, "max_cycles": 100}):
+        sync, sync_extra = time_gym_vector("sync", 16, seconds, env_config)
+        vector, vector_extra = time_gym_vector("vector_entry_point", 1024, seconds, env_config)
+        config = dict(common, env_config=env_config)
+        rows = [
+            {"what": "gym_sync", "num_envs": 16, "env_steps_per_s": sync, **sync_extra, "config": config},
+            {"what": "gym_vector", "num_envs": 1024, "env_steps_per_s": vector, "ratio_vs_sync": vector / sync,
+             **vector_extra, "config": config},
+        ]
+        for row in rows:
+            print(f"{row['what']:10s} {env_config} num_envs={row['num_envs']:5d}: {row['env_steps_per_s']:12,.0f} "
+                  "env-steps/s" + (f"  x{row['ratio_vs_sync']:.1f} sync" if "ratio_vs_sync" in row else ""), flush=True)
+        records += rows
+        atomic_write_bytes(out, json.dumps(records, indent=2).encode())
     print(f"wrote {out}")
 
 

@@ -65,6 +65,7 @@ def test_gymnasium_vector_env_matches_the_functional_env():
     v_step = jax.jit(venv.step)
     seeds = [3, 9, 4, 7]
     obs, infos = np_env.reset(seed=seeds)
+    assert set(INFO_KEYS) <= set(infos) and infos["active"].all() and (infos["agent_id"] >= 0).all()
     vstate, vobs = jax.jit(venv.reset_from)(episode_keys_of_seeds(seeds)[1])
     np.testing.assert_allclose(obs, np.asarray(vobs), rtol=1e-6)
     again, _ = np_env.reset(seed=3)  # an int seed gives environment b the seed 3 + b

@@ -102,10 +102,12 @@ class RespGymEnv(gymnasium.Env):
         """The core's ``EnvState`` of the running episode (None before the first reset)."""
         return None if self._state is None else self._state.env
 
-    def _observe(self, packed, agent_id: int | None = None):
+    def _observe(self, packed, reset: bool = False):
+        """The ego's record of a call; keeps ``(slot, gamma, agent id)`` of the ego for ``render`` and infos."""
         rec = self._layout.unpack(np.asarray(packed))  # the one device -> host copy of the call
         slot = int(rec["ego_slot"])
-        self._ego = (slot, float(rec["gamma"][0]), self._ego[2] if agent_id is None else agent_id)
+        agent_id = int(rec["spawned_id"][0]) if reset else self._ego[2]
+        self._ego = (slot, float(rec["gamma"][0]), agent_id)
         return rec, slot
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -128,8 +130,7 @@ class RespGymEnv(gymnasium.Env):
             episode_key = jnp.asarray(options["key"])
         self._state, packed = self._start(episode_key, scene)
         self._done = False
-        rec = self._layout.unpack(np.asarray(packed))
-        rec, slot = self._observe(packed, int(rec["spawned_id"][0]))
+        rec, slot = self._observe(packed, reset=True)
         info = agent_info(rec, 0, slot, self._ego[2], bool(rec.flag("present")[0]), False, False)
         if self.render_mode == "human":
             self.render()

@@ -107,11 +107,11 @@ class HostRecord:
 
     def __getitem__(self, name: str) -> np.ndarray:
         span = self.layout.columns.get(name)
-        if span is not None:
-            value = self.host[..., :-1, span]
-            return value[..., 0] if span.stop - span.start == 1 and name not in ("obs",) + self.layout.extra_obs \
-                else value
-        return self.host[..., -1, self.layout.scalars.index(name)]
+        if span is None:
+            return self.host[..., -1, self.layout.scalars.index(name)]
+        value = self.host[..., :-1, span]
+        is_block = name == "obs" or name in self.layout.extra_obs
+        return value if is_block or span.stop - span.start > 1 else value[..., 0]
 
     def flag(self, name: str) -> np.ndarray:
         return self[name] > 0.5

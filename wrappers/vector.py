@@ -39,7 +39,15 @@ from resp_env.spaces import action_space as make_action_space
 from resp_env.spaces import observation_space as make_observation_space
 from resp_env.vector import VectorEnv, autoreset, first_carry
 from wrappers.ego import EgoCore, ego_layout
-from wrappers.host import HostLayout, cache_key, episode_keys_of_seeds, fresh_seed, step_fields, vector_infos
+from wrappers.host import (
+    HostLayout,
+    cache_key,
+    episode_keys_of_seeds,
+    fresh_seed,
+    reset_fields,
+    step_fields,
+    vector_infos,
+)
 from wrappers.multiprocess import check_fork_safe
 from wrappers.population import LAW, load_population
 
@@ -111,24 +119,25 @@ class RespVectorEnv(_HostVectorEnv):
         self._state = None
 
     def reset(self, *, seed=None, options: dict | None = None):
-        self._state, obs = self._reset(self._episode_keys(seed, options))
-        obs = np.asarray(obs)
-        active = obs[..., 11] > 0.5  # the observation's ``active`` entry (resp_env.observation)
-        n = self.params.max_agents
-        return obs, {"active": active, "slot": np.broadcast_to(np.arange(n), active.shape)}
+        self._state, packed = self._reset(self._episode_keys(seed, options))
+        rec = self._layout.unpack(np.asarray(packed))
+        return rec["obs"], self._infos(rec, rec["spawned_id"])
+
+    def _infos(self, rec, agent_id) -> dict:
+        present = rec.flag("present")
+        slot = np.broadcast_to(np.arange(self.params.max_agents), present.shape)
+        infos = vector_infos(rec, slot, agent_id.astype(np.int64), present, rec.flag("terminated"),
+                             rec.flag("truncated"))
+        done = rec.flag("done")
+        infos.update(final_obs=rec["final_obs"], _final_obs=done, done=done)
+        return infos
 
     def step(self, actions):
         actions = self._check_actions(actions)
         self._state, packed = self._step(self._state, actions)
         rec = self._layout.unpack(np.asarray(packed))
-        acted = rec.flag("acted")
-        terminated, truncated = rec.flag("terminated"), rec.flag("truncated")
-        slot = np.broadcast_to(np.arange(self.params.max_agents), acted.shape)
-        agent_id = np.where(acted, rec["acted_id"], rec["spawned_id"]).astype(np.int64)
-        infos = vector_infos(rec, slot, agent_id, rec.flag("present"), terminated, truncated)
-        done = rec.flag("done")
-        infos.update(final_obs=rec["final_obs"], _final_obs=done, done=done)
-        return rec["obs"], rec["reward"], terminated, truncated, infos
+        infos = self._infos(rec, np.where(rec.flag("acted"), rec["acted_id"], rec["spawned_id"]))
+        return rec["obs"], rec["reward"], rec.flag("terminated"), rec.flag("truncated"), infos
 
 
 _VECTOR: dict = {}
@@ -153,7 +162,18 @@ def _compiled_vector(venv: VectorEnv, layout: HostLayout):
                                 info.done, vstate.env.time)
         return vstate, packed
 
-    _VECTOR[venv] = (jax.jit(venv.reset_from), jax.jit(step))
+    def reset(episode_keys):
+        vstate, obs = venv.reset_from(episode_keys)
+
+        def pack(state, obs):
+            rows, scalars = reset_fields(state, obs)
+            rows["final_obs"] = obs
+            scalars["done"] = jnp.zeros((), bool)
+            return layout.pack(rows, scalars)
+
+        return vstate, jax.vmap(pack)(vstate.env, obs)
+
+    _VECTOR[venv] = (jax.jit(reset), jax.jit(step))
     return _VECTOR[venv]
 
 
