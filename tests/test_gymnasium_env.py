@@ -1,8 +1,8 @@
 """The Gymnasium face (``wrappers.gymnasium_env``, ``wrappers.registration``): registered ids pass ``check_env``, a
 seed gives one episode, the single-agent view is the PettingZoo env's ego step by step, ``make_vec`` is ``make``,
-and ``gymnasium.make`` works in a fresh interpreter. ``check_env`` runs each id with the filter on; the other tests
-share one small corridor with the filter off (the wiring they check is the same; its step compiles in seconds),
-so the module compiles each configuration's single and vector step once."""
+and ``gymnasium.make`` works in a fresh interpreter. ``check_env`` runs the corridor with the filter on and the
+intersection (arrivals) with it off; the other tests share one small corridor with the filter off (the wiring they
+check is the same; its step compiles in seconds), so the module compiles each configuration's steps once."""
 
 import subprocess
 import sys
@@ -21,9 +21,12 @@ from scenarios import make_scenario
 from wrappers.pettingzoo_env import RespParallelEnv
 
 REPO = Path(__file__).resolve().parents[1]
+INTERSECTION = dict(max_agents=4, arrival_rate=0.5)
 CONFIGS = {
     "resp/Corridor-v0": dict(n_agents=3, max_cycles=60),
-    "resp/Intersection-v0": dict(max_agents=4, arrival_rate=0.5, max_cycles=40),
+    # Arrivals and the fast-forward to the first one are what the intersection adds; its filter is the corridor's.
+    "resp/Intersection-v0": dict(INTERSECTION, params=make_scenario("intersection", **INTERSECTION).default_params(
+        horizon=40, use_filter=False, max_episode_agents=32)),
 }
 CORRIDOR = "resp/Corridor-v0"
 FAST = dict(n_agents=3, params=make_scenario("corridor", n_agents=3).default_params(horizon=60, use_filter=False))

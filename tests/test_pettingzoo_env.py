@@ -15,7 +15,7 @@ from wrappers.pettingzoo_env import RespParallelEnv
 from resp_env.rollout import rollout_jit
 from scenarios import make_scenario
 
-# Same objects as tests/test_env.py (equal params hash equal, so compiled functions are reused).
+# The configurations of tests/test_env.py; equal params hash equal, so envs of this module share compiled steps.
 CORRIDOR = make_scenario("corridor", n_agents=3)
 CORRIDOR_PARAMS = CORRIDOR.default_params(horizon=120)
 INTERSECTION = make_scenario("intersection", max_agents=6, arrival_rate=0.5)
