@@ -1,23 +1,21 @@
 """Does gamma mean responsibility? The yield test of ``resp eval transformer --yield`` (``yield.json``).
 
-Conflicts (over the whole test-split tracks of a cache, every recording file pooled): for two tracks of the same
-recording, the closest approach of their *paths*, ``min_{ta, tb} |p_A(ta) - p_B(tb)|``, at the points
-``(ta*, tb*)``. The pair crosses when that distance is below ``conflict_distance`` (2 m), the two points are
-reached at least ``min_time_gap`` (1 s) apart (not side by side) and the headings there differ by at least
-``min_heading_deg`` (30 degrees: not following in one lane). The agent that reaches the conflict point later
-yielded; ``t_pass = min(ta*, tb*)`` is when the first one passes.
-
-At each lead time L (2 s and 4 s) the pair is scored in a test scene at frame ``t_pass - L`` that holds both
-agents (ego = the yielder if the passer is among its nearest slots, else the other way round):
+Conflicts and their labels are ``training.conflicts`` (one definition, shared with ``resp eval oracle``): the
+crossing pairs of the test split that pass the label rules, and their pair scenes at each lead ``t_pass - L``
+(a cached scene holding both agents, else one built for the pair). ``yield.json`` records the label rules and
+the count each removes (``labels``), then per lead L (1, 2, 3, 4 s) and for the window ``window_1_4`` (gamma
+averaged over the leads 1-4 s at which the pair is observed):
 
 - ``auc_prior``: AUC with which the model's gamma at the prior mean ranks the yielder as the more responsible
   (lower gamma): ``P(gamma_yielder < gamma_passer)``, ties 1/2; ``auc_posterior``: the same at the posterior
   mean (which sees the recorded control at that time);
 - ``auc_cv_arrival``: the kinematic heuristic "the later constant-velocity arrival yields" on the same pairs
-  (arrival time = distance to the conflict point / current speed; never for an agent slower than 0.1 m/s);
+  (arrival time = distance to the conflict point / current speed; inf below 0.1 m/s; in the window the
+  arrivals, capped at ``ARRIVAL_CAP_S``, are averaged over the leads);
 - ``ci_low, ci_high``: bootstrap 95% interval of ``auc_prior`` (resampled pairs);
 - genuine conflicts: pairs whose constant-velocity arrival times are within ``genuine_window`` (1 s):
-  ``n_genuine``, ``auc_prior_genuine``, ``auc_cv_arrival_genuine``.
+  ``n_genuine``, ``auc_prior_genuine``, ``auc_cv_arrival_genuine``;
+- ``n_built``: pair scenes built because no cached scene held both agents.
 
 ``gamma_spread`` reports the standard deviation of gamma across scenes (of the scene-mean), across agents within
 a scene (of the z-mean) and across z samples (per agent), on random test scenes.
@@ -31,112 +29,29 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from training.data.interaction import recording_of_file
+from training.conflicts import ConflictRules, cv_arrival, find_candidates, pair_samples, yield_conflicts
 
 FRAMES_PER_S = 10
+WINDOW = "window_1_4"
+WINDOW_LEADS_S = (1.0, 2.0, 3.0, 4.0)
+ARRIVAL_CAP_S = 60.0
 
 
 @dataclasses.dataclass(frozen=True)
 class YieldConfig:
-    leads_s: tuple[float, ...] = (2.0, 4.0)
-    conflict_distance: float = 2.0
-    min_time_gap: float = 1.0
-    min_heading_deg: float = 30.0
+    rules: ConflictRules = ConflictRules()
     genuine_window: float = 1.0
     bootstrap: int = 1000
     seed: int = 0
-    stride: int = 2  # path points every `stride` frames for the closest-approach search
+
+    @property
+    def leads_s(self) -> tuple[float, ...]:
+        return self.rules.leads_s
 
 
-@dataclasses.dataclass(frozen=True)
-class Conflict:
-    yielder: int  # track index
-    passer: int
-    t_pass: int  # frame the passer reaches the conflict point
-    point: np.ndarray  # (2,) conflict point (midpoint of the two path points)
-
-
-def _split_rows(scene_set, split: str | None) -> np.ndarray:
-    """Rows of the table that are egos of ``split``'s scenes (that split's part of every track)."""
-    return np.unique(scene_set.scene_rows[scene_set.indices(split), 0])
-
-
-def find_conflicts(scene_set, config: YieldConfig = YieldConfig(), split: str | None = "test") -> list[Conflict]:
-    """Crossing pairs of the tracks' ``split`` part (module docstring; ``None``: whole tracks)."""
-    table = scene_set.table
-    rows = _split_rows(scene_set, split)
-    recording = recording_of_file(table.files)[table.row_source]
-    by_track: dict[int, np.ndarray] = {}
-    for track in np.unique(table.track[rows]):
-        r = rows[table.track[rows] == track]
-        by_track[int(track)] = r[:: config.stride]
-    tracks = sorted(by_track)
-    out = []
-    cos_min = np.cos(np.radians(config.min_heading_deg))
-    for a_i, a in enumerate(tracks):
-        ra = by_track[a]
-        pa = np.stack([table.x[ra], table.y[ra]], -1)
-        for b in tracks[a_i + 1:]:
-            rb = by_track[b]
-            if recording[ra[0]] != recording[rb[0]]:
-                continue
-            # Only pairs present within 10 s of each other can be in one scene at a lead time.
-            if table.frame[rb].min() > table.frame[ra].max() + 100 or table.frame[ra].min() > table.frame[rb].max() + 100:
-                continue
-            pb = np.stack([table.x[rb], table.y[rb]], -1)
-            d = np.linalg.norm(pa[:, None] - pb[None], axis=-1)
-            ia, ib = np.unravel_index(np.argmin(d), d.shape)
-            if d[ia, ib] >= config.conflict_distance:
-                continue
-            fa, fb = int(table.frame[ra[ia]]), int(table.frame[rb[ib]])
-            if abs(fa - fb) < config.min_time_gap * FRAMES_PER_S:
-                continue
-            va = np.array([table.vx[ra[ia]], table.vy[ra[ia]]])
-            vb = np.array([table.vx[rb[ib]], table.vy[rb[ib]]])
-            na, nb = np.linalg.norm(va), np.linalg.norm(vb)
-            if na < 0.1 or nb < 0.1 or va @ vb / (na * nb) > cos_min:
-                continue
-            point = 0.5 * (pa[ia] + pb[ib])
-            yielder, passer = (a, b) if fa > fb else (b, a)
-            out.append(Conflict(yielder=yielder, passer=passer, t_pass=min(fa, fb), point=point))
-    return out
-
-
-def cv_arrival(state: np.ndarray, point: np.ndarray) -> float:
-    """Constant-speed arrival time (s) at ``point`` of ``state [x, y, vx, vy]``: distance / speed (the path to a
-    conflict point bends for turning agents, so the distance is not projected on the velocity); inf below
-    0.1 m/s."""
-    speed = float(np.hypot(state[2], state[3]))
-    if speed < 0.1:
-        return float("inf")
-    return float(np.hypot(*(point - state[:2]))) / speed
-
-
-def _pair_scenes(scene_set, conflicts: list[Conflict], lead_frames: int):
-    """For each conflict: (scene index, yielder slot, passer slot) at ``t_pass - lead``, or None."""
-    table = scene_set.table
-    test = scene_set.indices("test")
-    ego_rows = scene_set.scene_rows[test, 0]
-    row_of = {(int(table.track[r]), int(table.frame[r])): int(r) for r in ego_rows}
-    scene_of_ego_row = {int(r): int(s) for r, s in zip(ego_rows, test)}
-    found = []
-    for c in conflicts:
-        frame = c.t_pass - lead_frames
-        hit = None
-        for ego, other in ((c.yielder, c.passer), (c.passer, c.yielder)):
-            r = row_of.get((ego, frame))
-            r_other = row_of.get((other, frame))
-            if r is None or r_other is None:
-                continue
-            s = scene_of_ego_row[r]
-            slots = scene_set.scene_rows[s]
-            where = np.flatnonzero(slots == r_other)
-            if where.size:
-                slot_y, slot_p = (0, int(where[0])) if ego == c.yielder else (int(where[0]), 0)
-                hit = (s, slot_y, slot_p)
-                break
-        found.append(hit)
-    return found
+def find_conflicts(scene_set, config: YieldConfig = YieldConfig(), split: str | None = "test"):
+    """The crossing candidates of ``split`` before the label rules (``training.conflicts.find_candidates``)."""
+    return find_candidates(scene_set, config.rules, split)
 
 
 def auc(lower_is_positive: np.ndarray, other: np.ndarray) -> float:
@@ -146,12 +61,64 @@ def auc(lower_is_positive: np.ndarray, other: np.ndarray) -> float:
     return float(np.mean((lower_is_positive < other) + 0.5 * (lower_is_positive == other)))
 
 
-def yield_test(model, scene_set, samples_fn, config: YieldConfig = YieldConfig()) -> dict:
-    """``yield.json``'s content for ``model`` (module docstring). ``samples_fn(indices) -> SceneSample`` gives
-    the scenes with the model's ``u_des``."""
-    conflicts = find_conflicts(scene_set, config)
-    table = scene_set.table
+def _null_nan(d: dict) -> dict:
+    """JSON has no NaN: an AUC over no pair is null."""
+    return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in d.items()}
+
+
+def score_pairs(per_lead: dict, n_conflicts: int, config: YieldConfig = YieldConfig(), names=("prior", "posterior")) -> dict:
+    """AUCs per lead and over the window. ``per_lead[lead_s]``: a dict with ``keep (K,)`` (indices into the
+    ``n_conflicts`` conflicts), ``arrivals (K, 2)``, ``gamma``: ``{name: (K, 2)}`` gamma of (yielder, passer)
+    and optionally ``n_built``; the first of ``names`` gets the bootstrap interval. Shared by the yield test and
+    the oracle."""
     rng = np.random.default_rng(config.seed)
+    result = {}
+
+    def block(g: dict, arrival: np.ndarray, extra: dict) -> dict:
+        first = g[names[0]]
+        boot = [auc(first[idx, 0], first[idx, 1]) for idx in
+                (rng.integers(0, len(first), len(first)) for _ in range(config.bootstrap if len(first) else 0))]
+        finite = np.isfinite(arrival).all(1)
+        gap = np.full(len(arrival), np.inf)
+        gap[finite] = np.abs(arrival[finite, 0] - arrival[finite, 1])
+        genuine = gap <= config.genuine_window
+        out = {"n_pairs": int(len(first))}
+        for name in names:
+            out[f"auc_{name}"] = auc(g[name][:, 0], g[name][:, 1])
+        out |= {
+            "auc_cv_arrival": auc(-arrival[:, 0], -arrival[:, 1]),
+            "ci_low": float(np.percentile(boot, 2.5)) if boot else float("nan"),
+            "ci_high": float(np.percentile(boot, 97.5)) if boot else float("nan"),
+            "n_genuine": int(genuine.sum()),
+            f"auc_{names[0]}_genuine": auc(first[genuine, 0], first[genuine, 1]),
+            "auc_cv_arrival_genuine": auc(-arrival[genuine, 0], -arrival[genuine, 1]),
+        } | extra
+        return _null_nan(out)
+
+    sums = {name: np.zeros((n_conflicts, 2)) for name in names}
+    arrival_sum = np.zeros((n_conflicts, 2))
+    counts = np.zeros(n_conflicts)
+    for lead, entry in per_lead.items():
+        keep = np.asarray(entry["keep"], int)
+        g = {name: np.asarray(entry["gamma"][name], np.float64).reshape(-1, 2) for name in names}
+        arrival = np.asarray(entry["arrivals"], np.float64).reshape(-1, 2)
+        result[f"{lead:g}"] = block(g, arrival, {"n_built": int(entry.get("n_built", 0))})
+        if lead in WINDOW_LEADS_S and len(keep):
+            for name in names:
+                sums[name][keep] += g[name]
+            arrival_sum[keep] += np.minimum(arrival, ARRIVAL_CAP_S)
+            counts[keep] += 1
+    seen = counts > 0
+    window = {name: sums[name][seen] / counts[seen, None] for name in names}
+    result[WINDOW] = block(window, arrival_sum[seen] / counts[seen, None],
+                           {"leads_s": [lead for lead in per_lead if lead in WINDOW_LEADS_S]})
+    return result
+
+
+def yield_test(model, scene_set, samples_fn, config: YieldConfig = YieldConfig()) -> dict:
+    """``yield.json``'s content for ``model`` (module docstring). ``samples_fn(samples) -> SceneSample`` gives
+    the pair scenes with the model's ``u_des``."""
+    labels = yield_conflicts(scene_set, config.rules)
 
     @jax.jit
     def gammas(sample):
@@ -160,51 +127,20 @@ def yield_test(model, scene_set, samples_fn, config: YieldConfig = YieldConfig()
         q_mean, _ = model.posterior(ctx, sample)
         return model.decode(ctx, sample, p_mean).gamma, model.decode(ctx, sample, q_mean).gamma
 
-    result = {}
+    per_lead = {}
     for lead in config.leads_s:
-        lead_frames = int(round(lead * FRAMES_PER_S))
-        hits = _pair_scenes(scene_set, conflicts, lead_frames)
-        keep = [(c, h) for c, h in zip(conflicts, hits) if h is not None]
-        prior, posterior, arrival = [], [], []
-        if keep:
-            samples = samples_fn(np.array([h[0] for _, h in keep]))
-            for k, (c, (_, sy, sp)) in enumerate(keep):
+        pairs = pair_samples(scene_set, labels.conflicts, lead)
+        prior, posterior = [], []
+        if len(pairs.keep):
+            samples = samples_fn(pairs.samples)
+            for k, (sy, sp) in enumerate(pairs.slots):
                 one = jax.tree_util.tree_map(lambda x, k=k: jnp.asarray(x[k]), samples)
                 g_prior, g_post = (np.asarray(g) for g in gammas(one))
                 prior.append((g_prior[sy], g_prior[sp]))
                 posterior.append((g_post[sy], g_post[sp]))
-                frame = c.t_pass - lead_frames
-                states = []
-                for track in (c.yielder, c.passer):
-                    r = np.flatnonzero((table.track == track) & (table.frame == frame))[0]
-                    states.append(np.array([table.x[r], table.y[r], table.vx[r], table.vy[r]]))
-                arrival.append((cv_arrival(states[0], c.point), cv_arrival(states[1], c.point)))
-        prior, posterior, arrival = (np.asarray(a, np.float64).reshape(-1, 2) for a in (prior, posterior, arrival))
-        # Heuristic: the later CV arrival yields -> the yielder "ranks lower" on -arrival.
-        auc_prior = auc(prior[:, 0], prior[:, 1])
-        boot = []
-        for _ in range(config.bootstrap if len(prior) else 0):
-            idx = rng.integers(0, len(prior), len(prior))
-            boot.append(auc(prior[idx, 0], prior[idx, 1]))
-        finite = np.isfinite(arrival).all(1)
-        gap = np.full(len(arrival), np.inf)
-        gap[finite] = np.abs(arrival[finite, 0] - arrival[finite, 1])
-        genuine = gap <= config.genuine_window
-        result[f"{lead:g}"] = {
-            "n_pairs": int(len(prior)),
-            "auc_prior": auc_prior,
-            "auc_posterior": auc(posterior[:, 0], posterior[:, 1]),
-            "auc_cv_arrival": auc(-arrival[:, 0], -arrival[:, 1]),
-            "ci_low": float(np.percentile(boot, 2.5)) if boot else float("nan"),
-            "ci_high": float(np.percentile(boot, 97.5)) if boot else float("nan"),
-            "n_genuine": int(genuine.sum()),
-            "auc_prior_genuine": auc(prior[genuine, 0], prior[genuine, 1]),
-            "auc_cv_arrival_genuine": auc(-arrival[genuine, 0], -arrival[genuine, 1]),
-        }
-        # JSON has no NaN: an AUC over no pair is null.
-        result[f"{lead:g}"] = {k: (None if isinstance(v, float) and not np.isfinite(v) else v)
-                               for k, v in result[f"{lead:g}"].items()}
-    return result
+        per_lead[lead] = {"keep": pairs.keep, "arrivals": pairs.arrivals, "n_built": pairs.n_built,
+                          "gamma": {"prior": prior, "posterior": posterior}}
+    return {"labels": labels.to_json()} | score_pairs(per_lead, len(labels.conflicts), config)
 
 
 def gamma_spread(gamma: np.ndarray, present: np.ndarray) -> dict:
@@ -248,8 +184,7 @@ def evaluate_yield(runs, cache, out, n_samples: int = 8, max_scenes: int = 0, se
             continue
         desired = model.config.desired
 
-        def samples_fn(indices, desired=desired):
-            samples = scene_set.samples(indices=indices)
+        def samples_fn(samples, desired=desired):
             return samples if desired == settings["desired"] else with_desired(samples, desired, settings["desired_gain"])
 
         report = yield_test(model, scene_set, samples_fn, config)
@@ -265,3 +200,7 @@ def evaluate_yield(runs, cache, out, n_samples: int = 8, max_scenes: int = 0, se
         write_json(folder / "gamma_spread.json", spread)
         reports[str(run)] = {"yield": report, "gamma_spread": spread}
     return reports
+
+
+__all__ = ["WINDOW", "YieldConfig", "auc", "cv_arrival", "evaluate_yield", "find_conflicts", "gamma_spread",
+           "score_pairs", "yield_test"]

@@ -24,6 +24,8 @@ COMMANDS: list[tuple[str | None, str, str, str]] = [
     ("data", "interaction", "training.cli.data", "turn INTERACTION track files into a cache of fixed-shape training scenes"),
     ("data", "stats", "training.cli.data", "print and plot the distributions of a scene cache, and its agent ids"),
     ("data", "scene", "training.cli.agents", "save one scene of a cache (CACHE:INDEX) as a scene file for `resp counterfactual`"),
+    ("data", "conflicts", "training.cli.oracle",
+     "print labelled conflicts of a cache (who yielded, speeds, distances, arrivals) as tables for a look by eye"),
     ("data", "highway", "training.cli.highway",
      "record highway-env intersection-v0 traffic (10 Hz, every vehicle) as INTERACTION track files"),
     ("train", "mlp", "training.cli.synthetic", "train the MLP responsibility CVAE on a corridor dataset"),
