@@ -4,6 +4,9 @@
 from __future__ import annotations
 
 import argparse
+import json
+
+from training.cli.outputs import add_overwrite_flag, output_dir
 
 
 
@@ -36,6 +39,7 @@ def register(cli) -> None:
     p.add_argument("--removed", action="store_true", help="print candidates the label rules removed instead")
     _add_rule_flags(p)
     p.set_defaults(func=_conflicts)
+    register_oracle(cli)
 
 
 def _conflicts(args: argparse.Namespace) -> int:
@@ -44,4 +48,43 @@ def _conflicts(args: argparse.Namespace) -> int:
 
     split = None if args.split == "all" else args.split
     print(conflict_report(load_scene_set(args.cache), args.n, args.seed, _rules(args), split, args.removed))
+    return 0
+
+
+def register_oracle(cli) -> None:
+    from training.cli.desired import desired_choice
+    from training.oracle import OBJECTIVES
+
+    p = cli.command("eval", "oracle")
+    p.add_argument("--data", required=True, help="scene cache (.npz from `resp data interaction`)")
+    p.add_argument("--desired", default=None, type=desired_choice,
+                   help="desired policy: a resp_env.desired name or learned:RUN (default: the cache's)")
+    p.add_argument("--cbf", default="collision_cone_horizon@1",
+                   help="KIND@GAIN: distance@4, collision_cone@1, collision_cone_horizon@1 (default)")
+    p.add_argument("--cbf-margin", type=float, default=0.05, help="CBF radius margin (m)")
+    p.add_argument("--horizon-s", type=float, default=3.0, help="horizon of collision_cone_horizon (s)")
+    p.add_argument("--objective", default="paper", choices=OBJECTIVES,
+                   help="paper (beta1 = 0.1) or constraint_only (beta1 -> 0: gamma acts only through binding rows)")
+    p.add_argument("--max-scenes", type=int, default=400, help="random scenes of the split (plus every conflict's)")
+    p.add_argument("--steps", type=int, default=200, help="Adam steps of the fit")
+    p.add_argument("--no-float64", action="store_true", help="do not enable float64 re-solves")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="output folder")
+    _add_rule_flags(p)
+    add_overwrite_flag(p)
+    p.set_defaults(func=_oracle)
+
+
+def _oracle(args: argparse.Namespace) -> int:
+    from training.oracle import OracleConfig, parse_cbf, run_oracle
+
+    kind, gain = parse_cbf(args.cbf)
+    config = OracleConfig(desired=args.desired, cbf_kind=kind, cbf_gain=gain, cbf_margin=args.cbf_margin,
+                          horizon_s=args.horizon_s, objective=args.objective, max_scenes=args.max_scenes,
+                          split=args.split, steps=args.steps, seed=args.seed, float64_resolve=not args.no_float64,
+                          rules=_rules(args))
+    output_dir(args.out, overwrite=args.overwrite)
+    report = run_oracle(args.data, args.out, config)
+    print(json.dumps({k: report[k] for k in ("explained_vs_desired", "explained_vs_gain_only", "binding_fraction")}
+                     | {"yield_4s": report["yield"].get("4"), "window_1_4": report["yield"].get("window_1_4")}, indent=1))
     return 0
