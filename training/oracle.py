@@ -37,6 +37,7 @@ gamma in [1e-3, 1e3], whose 1e6 weight ratio is what float32 solves reliably).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from typing import NamedTuple
@@ -131,47 +132,66 @@ class FitResult(NamedTuple):
     converged: np.ndarray
 
 
+BUCKET = 32  # scenes are padded (absent agents) to a multiple of this: fits of similar size share one compile
+
+
+@functools.partial(jax.jit, static_argnames=("params", "learning_rate", "lo", "hi"))
+def _fit_step(log_g, opt_state, data, params: FilterParams, learning_rate: float, lo: float, hi: float):
+    """One projected Adam step on ``log_g (B, N)``; also the loss per scene and the filter's output before it."""
+    u_des, states, u_rec, present, radii = data
+
+    def total(g):
+        out = batched_filter(u_des, states, jnp.exp(g), present, radii, params)
+        per_scene = jax.vmap(_scene_loss)(out.u, u_rec, present)
+        return jnp.sum(per_scene), (per_scene, out)
+
+    (_, (per_scene, out)), grad = jax.value_and_grad(total, has_aux=True)(log_g)
+    grad = jnp.where(present, jnp.nan_to_num(grad), 0.0)
+    updates, opt_state = optax.adam(learning_rate).update(grad, opt_state)
+    d = out.diagnostics
+    return jnp.clip(log_g + updates, lo, hi), opt_state, per_scene, (out.u, d.active_pairs, d.fallback, d.resolved,
+                                                                      d.converged)
+
+
 def fit_gamma(u_des, states, u_rec, present, radii, params: FilterParams, log_range, starts, steps: int,
               learning_rate: float, progress: bool = False, desc: str = "oracle fit") -> FitResult:
     """Projected Adam on ``log gamma`` per scene, from each start, all scenes and starts in one batch (one
-    compile: the last evaluation reuses the step); each scene keeps its better start.
+    compile, shared by fits of the same settings and padded size; the last evaluation reuses the step); each
+    scene keeps its better start.
 
     Shapes: ``u_des, u_rec (B, N, 2)``, ``states (B, N, 4)``, ``present, radii (B, N)``, ``starts (S, B, N)``.
     """
     from training.progress import progress_bar
 
-    lo, hi = log_range
+    lo, hi = (float(v) for v in log_range)
     n_starts, n_scenes = starts.shape[:2]
-    tile = lambda x: jnp.broadcast_to(x, (n_starts,) + x.shape).reshape((-1,) + x.shape[1:])  # noqa: E731
-    u_des_t, states_t, u_rec_t, present_t, radii_t = (tile(jnp.asarray(a)) for a in (u_des, states, u_rec, present, radii))
-    optimiser = optax.adam(learning_rate)
+    total = n_starts * n_scenes
+    padded = -(-total // BUCKET) * BUCKET
 
-    @jax.jit
-    def step(log_g, opt_state):
-        def total(g):
-            out = batched_filter(u_des_t, states_t, jnp.exp(g), present_t, radii_t, params)
-            per_scene = jax.vmap(_scene_loss)(out.u, u_rec_t, present_t)
-            return jnp.sum(per_scene), (per_scene, out)
+    def pad(x, fill=0):
+        return jnp.asarray(np.concatenate([x, np.full((padded - total,) + x.shape[1:], fill, x.dtype)]))
 
-        (_, (per_scene, out)), grad = jax.value_and_grad(total, has_aux=True)(log_g)
-        grad = jnp.where(present_t, jnp.nan_to_num(grad), 0.0)
-        updates, opt_state = optimiser.update(grad, opt_state)
-        d = out.diagnostics
-        return jnp.clip(log_g + updates, lo, hi), opt_state, per_scene, (out.u, d.active_pairs, d.fallback,
-                                                                          d.resolved, d.converged)
+    def tile(x, fill=0):
+        x = np.asarray(x)
+        return pad(np.broadcast_to(x, (n_starts,) + x.shape).reshape((-1,) + x.shape[1:]), fill)
 
-    log_g = jnp.asarray(starts, u_des_t.dtype).reshape((-1,) + starts.shape[2:])
-    opt_state = optimiser.init(log_g)
+    data = (tile(u_des), tile(states), tile(u_rec), tile(present, False), tile(radii, 1))
+    log_g = pad(np.asarray(starts, np.asarray(u_des).dtype).reshape((-1,) + starts.shape[2:]))
+    opt_state = optax.adam(learning_rate).init(log_g)
     history = []
     for _ in progress_bar(range(steps + 1), desc=desc, disable=not progress):
-        new_log_g, new_state, per_scene, outputs = step(log_g, opt_state)
-        history.append(np.asarray(per_scene).reshape(n_starts, n_scenes))
+        new_log_g, new_state, per_scene, outputs = _fit_step(log_g, opt_state, data, params, learning_rate, lo, hi)
+        history.append(np.asarray(per_scene)[:total].reshape(n_starts, n_scenes))
         if len(history) <= steps:
             log_g, opt_state = new_log_g, new_state
     final = history[-1]
     best = np.argmin(final, axis=0)
-    pick = lambda a: np.asarray(a).reshape((n_starts, n_scenes) + np.asarray(a).shape[1:])[best, np.arange(n_scenes)]  # noqa: E731
-    all_log_g = np.asarray(log_g).reshape(starts.shape)
+
+    def pick(a):
+        a = np.asarray(a)[:total]
+        return a.reshape((n_starts, n_scenes) + a.shape[1:])[best, np.arange(n_scenes)]
+
+    all_log_g = np.asarray(log_g)[:total].reshape(starts.shape)
     return FitResult(all_log_g[best, np.arange(n_scenes)], final, np.stack(history), all_log_g,
                      *(pick(a) for a in outputs))
 
@@ -239,7 +259,7 @@ def oracle(scene_set, config: OracleConfig = OracleConfig(), progress: bool = Fa
         pairs = pair_samples(scene_set, labels.conflicts, lead, split)
         if len(pairs.keep):
             parts.append(pairs.samples)
-            groups.append((lead, pairs, len(pairs.keep)))
+        groups.append((lead, pairs, len(pairs.keep)))
     if not parts:
         raise ValueError("no scene to fit: the split is empty")
     samples = concatenate_samples(parts)
@@ -277,7 +297,7 @@ def oracle(scene_set, config: OracleConfig = OracleConfig(), progress: bool = Fa
     per_lead, pair_binding, offset = {}, [], len(random_idx)
     for lead, pairs, count in groups[1:]:
         rows = np.arange(offset, offset + count)
-        g = np.stack([gamma[rows, pairs.slots[:, 0]], gamma[rows, pairs.slots[:, 1]]], -1)
+        g = np.stack([gamma[rows, pairs.slots[:, 0]], gamma[rows, pairs.slots[:, 1]]], -1).reshape(-1, 2)
         per_lead[lead] = {"keep": pairs.keep, "arrivals": pairs.arrivals, "n_built": pairs.n_built,
                           "gamma": {"oracle": g}}
         pair_binding += [bool(active[r, _pair_row(n_agents, *pairs.slots[k])]) for k, r in enumerate(rows)]

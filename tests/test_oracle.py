@@ -1,0 +1,112 @@
+"""The oracle (``training.oracle``): it recovers a known gamma through a binding row, the gain-only fit is the
+closed form, and ``resp eval oracle`` writes the contracted ``oracle.json`` on a fixture cache."""
+
+import json
+
+import numpy as np
+import pytest
+
+from resp_env.filter import FilterParams, batched_filter
+from training.oracle import OracleConfig, fit_gamma, gain_only_closed_form, parse_cbf
+
+LOG_RANGE = (np.log(1e-4), np.log(1e4))
+
+
+def _head_on(n_scenes: int = 3):
+    """Two agents 5 m apart closing at 4 m/s on x and pushing towards each other (the distance@4 row binds, within
+    the box), u_des with a free y component so the shrink of each agent is visible too."""
+    states = np.zeros((n_scenes, 2, 4), np.float32)
+    states[:, 0] = [0.0, 0.0, 2.0, 0.0]
+    states[:, 1] = [5.0, 0.0, -2.0, 0.0]
+    states[:, 1, 1] = np.linspace(0.0, 0.4, n_scenes)
+    u_des = np.tile(np.array([[3.5, 0.8], [-3.5, -0.6]], np.float32), (n_scenes, 1, 1))
+    return states, u_des, np.ones((n_scenes, 2), bool), np.full((n_scenes, 2), 0.9, np.float32)
+
+
+def test_fit_recovers_a_known_gamma_through_a_binding_row():
+    params = OracleConfig(cbf_kind="distance", cbf_gain=4.0).filter_params()  # the CLI test's: one compile
+    states, u_des, present, radii = _head_on()
+    gamma_true = np.tile(np.array([1.0, 3.0], np.float32), (len(states), 1))
+    truth = batched_filter(u_des, states, gamma_true, present, radii, params)
+    assert np.asarray(truth.diagnostics.active_pairs).all()  # the row binds in every scene
+    starts = np.stack([np.zeros_like(gamma_true), np.full_like(gamma_true, 2.0)])
+    # 0.2: the CLI's default rate, so both tests share one compile.
+    fit = fit_gamma(u_des, states, np.asarray(truth.u), present, radii, params, LOG_RANGE, starts, 300, 0.2)
+    np.testing.assert_allclose(fit.log_gamma, np.log(gamma_true), atol=0.1)  # float32 solves
+    np.testing.assert_allclose(fit.u, truth.u, atol=5e-3)
+    assert fit.active.all() and fit.final.min(0).max() < 1e-4 < fit.history[0].max()
+    assert fit.final.shape == (2, len(states)) and fit.starts_log_gamma.shape == (2,) + gamma_true.shape
+
+
+def test_gain_only_fit_equals_the_closed_form():
+    rng = np.random.default_rng(0)
+    n = 12
+    u_des = rng.normal(0, 1.0, (n, 1, 2)).astype(np.float32)
+    shrink = rng.uniform(0.05, 0.95, (n, 1, 1))
+    u_rec = (shrink * u_des + rng.normal(0, 0.05, (n, 1, 2))).astype(np.float32)
+    states = np.zeros((n, 1, 4), np.float32)
+    present = np.ones((n, 1), bool)
+    radii = np.ones((n, 1), np.float32)
+    params = FilterParams()
+    starts = np.stack([np.zeros((n, 1)), np.full((n, 1), -3.0)]).astype(np.float32)
+    fit = fit_gamma(u_des, states, u_rec, present, radii, params, LOG_RANGE, starts, 400, 0.1)
+    closed = gain_only_closed_form(u_des, u_rec, params.beta1, LOG_RANGE)
+    s = np.exp(closed) / (np.exp(closed) + params.beta1)
+    interior = s < 0.9  # where the shrink is not flat in log gamma
+    assert interior.sum() >= 6
+    np.testing.assert_allclose(fit.log_gamma[interior], closed[interior], atol=0.02)
+    np.testing.assert_allclose(fit.u, s[..., None] * u_des, atol=2e-3)
+
+
+def test_config_and_cbf_parsing():
+    assert parse_cbf("distance@4") == ("distance", 4.0) and parse_cbf("horizon@1") == ("collision_cone_horizon", 1.0)
+    with pytest.raises(ValueError, match="unknown CBF kind"):
+        parse_cbf("cones@1")
+    with pytest.raises(ValueError, match="objective"):
+        OracleConfig(objective="gain")
+    only = OracleConfig(objective="constraint_only", cbf_kind="distance", cbf_gain=4.0).filter_params()
+    # Constraint-only: no shrink wherever no row binds (u = clip(u_des) within 1e-3 at the smallest gamma).
+    g = np.exp(OracleConfig(objective="constraint_only").log_gamma_range[0])
+    assert only.gamma_floor <= g and g / (g + only.beta1) > 0.999 and only.cbf.a1 == 4.0
+
+
+def _crossing(t, point, t_pass, speed, heading_deg):
+    d = np.array([np.cos(np.radians(heading_deg)), np.sin(np.radians(heading_deg))])
+    pos = point + speed * (t - t_pass)[:, None] * d
+    return np.concatenate([pos, np.broadcast_to(speed * d, pos.shape)], -1)
+
+
+def test_cli_oracle_end_to_end_on_a_fixture_cache(tmp_path, capsys):
+    from conftest import assert_pngs
+    from training.cli import main
+    from training.data.export import export_rollout
+
+    t = np.arange(90) * 0.1
+    states = np.stack([_crossing(t, np.zeros(2), 3.0, 5.0, 0.0), _crossing(t, np.zeros(2), 6.0, 2.5, 90.0),
+                       _crossing(t, np.array([0.0, 30.0]), 4.0, 5.0, 180.0)], 1)
+    export_rollout(tmp_path / "data", "s", states, np.ones((90, 3), bool), [1, 2, 3], np.full(3, 4.5),
+                   np.full(3, 1.8), np.zeros(3, int))
+    cache = tmp_path / "cache.npz"
+    assert main(["data", "interaction", "--root", str(tmp_path / "data"), "--scenario", "s", "--out", str(cache),
+                 "--history", "3", "--horizon", "2", "--block-frames", "30", "--n-max", "2"]) == 0
+    capsys.readouterr()
+    assert main(["data", "conflicts", str(cache), "--split", "all", "-n", "1"]) == 0
+    assert "PET" in capsys.readouterr().out
+    out = tmp_path / "oracle"
+    assert main(["eval", "oracle", "--data", str(cache), "--split", "all", "--max-scenes", "6", "--steps", "25",
+                 "--no-float64", "--cbf", "distance@4", "--out", str(out)]) == 0
+    report = json.loads((out / "oracle.json").read_text())
+    assert set(report["explained_vs_desired"]) >= {"all", "binding"}
+    assert set(report["explained_vs_gain_only"]) >= {"all", "binding"}
+    assert set(report["binding_fraction"]) >= {"scenes", "conflict_pairs"}
+    assert {"1", "2", "4", "window_1_4"} <= set(report["yield"])
+    for entry in (report["yield"]["4"], report["yield"]["window_1_4"]):
+        assert {"n_pairs", "auc_oracle", "auc_cv_arrival"} <= set(entry)
+    assert report["yield"]["1"]["n_pairs"] >= 1  # 2 yields to 1 at the origin
+    assert {"loss_change_last_steps", "start_loss_gap_median", "fallbacks"} <= set(report["convergence"])
+    assert report["n_scenes"]["random"] == 6 and report["explained_vs_desired"]["all"] is not None
+    config = json.loads((out / "config.json").read_text())
+    assert config["seed"] == 0 and config["cbf_kind"] == "distance"
+    assert "| linear_feedback | distance@4 | paper |" in (out / "oracle.md").read_text()
+    assert_pngs(out, ["oracle.png"])
+    assert main(["eval", "oracle", "--data", str(cache), "--cbf", "cone@x", "--out", str(tmp_path / "o2")]) == 2
