@@ -16,13 +16,16 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-DESIRED_POLICIES = ("linear_feedback", "constant_velocity", "constant_acceleration", "constant_turn_rate")
+DESIRED_POLICIES = ("linear_feedback", "constant_velocity", "constant_acceleration", "constant_turn_rate", "free_flow")
+
+# Yaw rates beyond this (rad/s) are clipped in ``free_flow``: the recorded yaw of a near-stationary car is noisy.
+FREE_FLOW_MAX_YAW_RATE = 0.8
 
 
 class DesiredContext(eqx.Module):
     """What a desired policy may know beyond the current state.
 
-    - ``desired_speed (..., N)``: target speed for ``linear_feedback`` (m/s).
+    - ``desired_speed (..., N)``: target speed for ``linear_feedback`` / ``free_flow`` (m/s).
     - ``heading (..., N)``: direction (rad) the agent wants to travel (its route tangent, or its yaw).
     - ``recent_accel (..., N, 2)``: its recent acceleration, for ``constant_acceleration``.
     - ``yaw_rate (..., N)``: its recent yaw rate (rad/s), for ``constant_turn_rate``.
@@ -68,11 +71,22 @@ def constant_turn_rate(states: Array, ctx: DesiredContext, gain: float = 0.5) ->
     return ctx.yaw_rate[..., None] * jnp.stack([-vel[..., 1], vel[..., 0]], axis=-1)
 
 
+def free_flow(states: Array, ctx: DesiredContext, gain: float = 0.5) -> Array:
+    """What the agent would do with the road to itself: track the free-flow speed of the road at its position
+    (``ctx.desired_speed``, from a ``resp_env.free_flow.FreeFlowProfile``) along its heading, and keep turning at
+    its current yaw rate: ``u = k (v_free [cos psi, sin psi] - v) + omega [-vy, vx]`` (omega clipped to
+    ``FREE_FLOW_MAX_YAW_RATE``). It never reads ``recent_accel``: its own braking is not part of u_des."""
+    omega = jnp.clip(ctx.yaw_rate, -FREE_FLOW_MAX_YAW_RATE, FREE_FLOW_MAX_YAW_RATE)
+    vel = states[..., 2:]
+    return linear_feedback(states, ctx, gain) + omega[..., None] * jnp.stack([-vel[..., 1], vel[..., 0]], axis=-1)
+
+
 _POLICIES: dict[str, Callable[..., Array]] = {
     "linear_feedback": linear_feedback,
     "constant_velocity": constant_velocity,
     "constant_acceleration": constant_acceleration,
     "constant_turn_rate": constant_turn_rate,
+    "free_flow": free_flow,
 }
 
 

@@ -177,7 +177,7 @@ def observe_scene(
     Inputs (world frame): ``states (*B, T, N, 4)``, ``heading (*B, T, N)`` (recorded yaw, or
     ``heading_from_velocity``), ``mask (*B, T, N)``, ``agent_type (*B, N)``, ``radii (*B, N)``. The ego (slot 0)
     must be observed at the last step. ``desired_speed``: ``None`` for the scene maximum
-    (``scene_max_speed``), else a scalar or ``(*B,)``. Optional ground truth: ``control (*B, N, 2)`` (observed
+    (``scene_max_speed``), else a scalar, ``(*B,)`` or one per agent ``(*B, N)``. Optional ground truth: ``control (*B, N, 2)`` (observed
     acceleration at T, world frame; zeros if ``None``), ``future (*B, H, N, 2)`` world positions with
     ``future_mask (*B, H, N)`` (``H = horizon`` empty steps if ``None``).
 
@@ -195,7 +195,10 @@ def observe_scene(
         speed = scene_max_speed(states[..., 2:], mask)
     else:
         speed = xp.asarray(desired_speed, states.dtype)
-    speed = xp.broadcast_to(xp.asarray(speed)[..., None], present.shape).astype(states.dtype)
+    speed = xp.asarray(speed)
+    if speed.ndim < present.ndim:  # one speed per scene (a scalar or (*B,)); (*B, N) is one per agent
+        speed = speed[..., None]
+    speed = xp.broadcast_to(speed, present.shape).astype(states.dtype)
     context = DesiredContext(
         desired_speed=xp.where(present, speed, 0.0),
         heading=history[..., -1, :, 5],

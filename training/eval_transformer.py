@@ -40,6 +40,7 @@ from training.rollout import (
     rollout_batch,
 )
 from training.run_folder import atomic_write_bytes, write_json
+from training.data.free_flow import with_free_flow
 from training.train_desired import is_learned, learned_u_des, load_desired
 
 CSV_COLUMNS = ("method", "activation", "desired", "horizon_s", "ade", "ade_se", "miss_rate", "miss_rate_se", "collision_rate", "k")
@@ -88,10 +89,31 @@ def load_split(
     if max_scenes and indices.size > max_scenes:
         indices = np.sort(np.random.default_rng(seed).choice(indices, max_scenes, replace=False))
     samples = scene_set.samples(indices=indices)
-    if desired is not None and desired != settings["desired"]:
+    if (desired or settings["desired"]) == "free_flow":  # per-agent free-flow speeds, fitted on the train split
+        profile = free_flow_profile(cache, scene_set)
+        samples = with_free_flow(samples, profile)
+        settings = dict(settings, desired="free_flow", desired_gain=profile.gain, desired_speed="free_flow_profile",
+                        free_flow=dict(profile.fit, lookahead_s=profile.lookahead_s, gain=profile.gain,
+                                       global_speed=profile.global_speed, lat_accel_max=profile.lat_accel_max))
+    elif desired is not None and desired != settings["desired"]:
         samples = with_desired(samples, desired, settings["desired_gain"])
     settings = dict(settings, split=split, n_scenes=int(indices.size), scene_indices_seed=seed)
     return samples, settings
+
+
+_PROFILES: dict = {}
+
+
+def free_flow_profile(cache: str | Path, scene_set=None):
+    """The ``free_flow`` profile of a cache, fitted on its TRAIN split (``training.data.free_flow``; cached per
+    file), so train and test scenes of one cache see the same road."""
+    from training.data.cache import load_scene_set
+    from training.data.free_flow import fit_free_flow
+
+    key = str(Path(cache).resolve())
+    if key not in _PROFILES:
+        _PROFILES[key] = fit_free_flow(scene_set if scene_set is not None else load_scene_set(cache))
+    return _PROFILES[key]
 
 
 def rollout_config(settings: dict, desired: str) -> RolloutConfig:

@@ -94,7 +94,7 @@ def rollout_scene(
     present = sample.present
     agent_type = hist[-1, :, 0]
     radii = sample.radii
-    speed = jnp.max(jnp.where(present, sample.desired.desired_speed, 0.0))
+    speed = jnp.where(present, sample.desired.desired_speed, 0.0)  # each agent's, held over the rollout
 
     learned = load_desired(config.desired) if is_learned(config.desired) else None
 
