@@ -6,7 +6,7 @@ free-flow rows (no other agent near within the horizon): per world cell (``cell_
 ``desired_speed`` = the cell speed at a point ``lookahead_s`` ahead along its heading; where the training split has
 no free-flow driver in that cell (a place or direction never seen, another intersection), the fallback is the
 global free-flow median speed, capped by the lateral-acceleration limit of the agent's current turn
-(``v <= sqrt(a_lat_max * v / |yaw_rate|)``). The lookup sees only the agent's own state at T (position, speed,
+(``v <= sqrt(a_lat_max * v / |yaw_rate|)`` where ``|yaw_rate| > TURNING_YAW_RATE``). The lookup sees only the agent's own state at T (position, speed,
 heading, yaw rate) and the profile: never other agents, the future, or its own recent acceleration.
 
 This module holds what a policy needs at run time (NumPy + JSON, no training imports). Policy:
@@ -24,8 +24,11 @@ from pathlib import Path
 import numpy as np
 
 from resp_env.atomic import atomic_write_bytes
+from resp_env.features import _xp
 
 PROFILE_FILE = "free_flow.json"
+TURNING_YAW_RATE = 0.05  # rad/s: below this the fallback applies no turn cap
+MIN_LAT_ACCEL = 1.0  # m/s^2: floor of the fitted lateral-acceleration limit (a training split without turns)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,26 +50,28 @@ class FreeFlowProfile:
     lookahead_s: float
     fit: dict = dataclasses.field(default_factory=dict)
 
-    def cell_speed(self, xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
-        """The cell's median speed at ``xy`` in direction ``heading`` (NaN where unknown or off the grid)."""
-        xy = np.asarray(xy, np.float64)
-        idx = np.floor((xy - np.asarray(self.origin)) / self.cell_m).astype(np.int64)
+    def cell_speed(self, xy, heading):
+        """The cell's median speed at ``xy`` in direction ``heading`` (NaN where unknown or off the grid).
+        NumPy in, NumPy out; JAX in, JAX out (traceable: the rollouts look it up every step)."""
+        xp = _xp(xy, heading)
+        speeds = xp.asarray(self.speeds, dtype=xp.float32 if xp is not np else np.float64)
+        idx = xp.floor((xy - xp.asarray(self.origin, dtype=speeds.dtype)) / self.cell_m).astype(xp.int32)
         nx, ny, _ = self.speeds.shape
         inside = (idx[..., 0] >= 0) & (idx[..., 0] < nx) & (idx[..., 1] >= 0) & (idx[..., 1] < ny)
         hb = heading_bin(heading, self.heading_bins)
-        ix, iy = np.clip(idx[..., 0], 0, nx - 1), np.clip(idx[..., 1], 0, ny - 1)
-        return np.where(inside, self.speeds[ix, iy, hb], np.nan)
+        ix, iy = xp.clip(idx[..., 0], 0, nx - 1), xp.clip(idx[..., 1], 0, ny - 1)
+        return xp.where(inside, speeds[ix, iy, hb], xp.nan)
 
-    def desired_speed(self, xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, yaw_rate: np.ndarray) -> np.ndarray:
-        """``desired_speed (...)`` of agents at world ``xy (..., 2)`` (module docstring)."""
-        heading = np.asarray(heading, np.float64)
-        speed = np.asarray(speed, np.float64)
-        direction = np.stack([np.cos(heading), np.sin(heading)], -1)
-        ahead = np.asarray(xy, np.float64) + direction * (np.maximum(speed, 1.0) * self.lookahead_s)[..., None]
+    def desired_speed(self, xy, heading, speed, yaw_rate):
+        """``desired_speed (...)`` of agents at world ``xy (..., 2)`` (module docstring); NumPy or JAX."""
+        xp = _xp(xy, heading, speed, yaw_rate)
+        direction = xp.stack([xp.cos(heading), xp.sin(heading)], -1)
+        ahead = xy + direction * (xp.maximum(speed, 1.0) * self.lookahead_s)[..., None]
         cell = self.cell_speed(ahead, heading)
-        cap = np.sqrt(self.lat_accel_max * np.maximum(speed, 0.5) / np.maximum(np.abs(yaw_rate), 1e-6))
-        fallback = np.minimum(self.global_speed, cap)
-        return np.where(np.isfinite(cell), cell, fallback)
+        turning = xp.abs(yaw_rate) > TURNING_YAW_RATE
+        cap = xp.sqrt(self.lat_accel_max * xp.maximum(speed, 0.5) / xp.maximum(xp.abs(yaw_rate), TURNING_YAW_RATE))
+        fallback = xp.where(turning, xp.minimum(self.global_speed, cap), self.global_speed)
+        return xp.where(xp.isfinite(cell), cell, fallback)
 
     def to_json(self) -> dict:
         out = dataclasses.asdict(self)
@@ -93,7 +98,9 @@ class FreeFlowProfile:
         return cls.from_json(json.loads(Path(path).read_text()))
 
 
-def heading_bin(heading: np.ndarray, bins: int) -> np.ndarray:
-    """Bin index ``(...)`` of ``heading`` (rad), bins centred on 0, 2 pi / bins, ...."""
+def heading_bin(heading, bins: int):
+    """Bin index ``(...)`` of ``heading`` (rad), bins centred on 0, 2 pi / bins, ... (NumPy or JAX)."""
+    xp = _xp(heading)
     width = 2 * np.pi / bins
-    return (np.floor((np.mod(np.asarray(heading, np.float64), 2 * np.pi) + width / 2) / width) % bins).astype(np.int64)
+    return (xp.floor((xp.mod(heading, 2 * np.pi) + width / 2) / width) % bins).astype(xp.int32)
+

@@ -59,9 +59,14 @@ def cache_settings(metadata: dict) -> dict:
     }
 
 
-def with_desired(samples: SceneSample, desired: str, gain: float) -> SceneSample:
+def with_desired(samples: SceneSample, desired: str, gain: float, cache: str | Path | None = None) -> SceneSample:
     """The same samples with ``u_des`` recomputed for the desired policy ``desired`` (NumPy arrays); ``learned:RUN``
-    applies that ego-only model to each agent's own history (``training.train_desired``)."""
+    applies that ego-only model to each agent's own history (``training.train_desired``); ``free_flow`` looks up
+    each agent's free-flow speed in the profile fitted on ``cache``'s train split (``free_flow_profile``)."""
+    if desired == "free_flow":
+        if cache is None:
+            raise ValueError("the free_flow desired policy needs the cache its speed profile is fitted on")
+        return with_free_flow(samples, free_flow_profile(cache))
     if is_learned(desired):
         u_des = np.asarray(learned_u_des(load_desired(desired), samples))
     else:
@@ -96,7 +101,7 @@ def load_split(
                         free_flow=dict(profile.fit, lookahead_s=profile.lookahead_s, gain=profile.gain,
                                        global_speed=profile.global_speed, lat_accel_max=profile.lat_accel_max))
     elif desired is not None and desired != settings["desired"]:
-        samples = with_desired(samples, desired, settings["desired_gain"])
+        samples = with_desired(samples, desired, settings["desired_gain"], cache)
     settings = dict(settings, split=split, n_scenes=int(indices.size), scene_indices_seed=seed)
     return samples, settings
 
@@ -116,9 +121,17 @@ def free_flow_profile(cache: str | Path, scene_set=None):
     return _PROFILES[key]
 
 
-def rollout_config(settings: dict, desired: str) -> RolloutConfig:
-    return RolloutConfig(desired=desired, desired_gain=settings["desired_gain"], recent_window=settings["recent_window"],
-                         dt=settings["dt"])
+def rollout_config(settings: dict, desired: str, cache: str | Path | None = None) -> RolloutConfig:
+    """How rollouts rebuild samples for ``desired``; ``free_flow`` carries the profile fitted on ``cache``'s train
+    split (its gain, and the road the rollout looks up at every step)."""
+    if desired != "free_flow":
+        return RolloutConfig(desired=desired, desired_gain=settings["desired_gain"],
+                             recent_window=settings["recent_window"], dt=settings["dt"])
+    if cache is None:
+        raise ValueError("the free_flow desired policy needs the cache its speed profile is fitted on")
+    profile = free_flow_profile(cache)
+    return RolloutConfig(desired=desired, desired_gain=profile.gain, recent_window=settings["recent_window"],
+                         dt=settings["dt"], free_flow=profile)
 
 
 def _rows_for(
@@ -176,11 +189,11 @@ def evaluate(
         model = load_transformer(run)
         models_desired.append(model.config.desired)
         c = model.config
-        samples = base_samples if c.desired == settings["desired"] else with_desired(base_samples, c.desired, settings["desired_gain"])
+        samples = base_samples if c.desired == settings["desired"] else with_desired(base_samples, c.desired, settings["desired_gain"], cache)
         started = time.perf_counter()
         pred, _ = rollout_batch(
             model_policy(model), samples, jax.random.PRNGKey(seed), horizon, n_samples,
-            rollout_config(settings, c.desired), progress=progress,
+            rollout_config(settings, c.desired, cache), progress=progress,
         )
         timings[str(run)] = time.perf_counter() - started
         method = "direct_u" if c.direct_u else "responsibility"
@@ -188,13 +201,13 @@ def evaluate(
         if not c.direct_u:  # the ablation: same weights, filter removed (u = gamma / (gamma + beta1) u_des)
             pred_nf, _ = rollout_batch(
                 model_no_filter_policy(model), samples, jax.random.PRNGKey(seed), horizon, n_samples,
-                rollout_config(settings, c.desired), progress=progress,
+                rollout_config(settings, c.desired, cache), progress=progress,
             )
             rows += _rows_for("responsibility_no_filter", c.activation, c.desired, pred_nf, samples, dt)
     if baselines:
         learned = sorted({m for m in models_desired if is_learned(m)})
         with phase("baselines (u_des and kinematic)", progress):
-            rows += _baseline_rows(base_samples, settings, horizon, DESIRED_POLICIES + tuple(learned))
+            rows += _baseline_rows(base_samples, settings, horizon, DESIRED_POLICIES + tuple(learned), cache)
     write_results(rows, out)
     write_json(out / "eval.json", {
         "runs": [str(r) for r in runs], "cache": str(cache), "n_samples": n_samples, "max_scenes": max_scenes,
@@ -204,11 +217,12 @@ def evaluate(
     return rows
 
 
-def _baseline_rows(base_samples: SceneSample, settings: dict, horizon: int, desired_policies: tuple[str, ...]) -> list[dict]:
+def _baseline_rows(base_samples: SceneSample, settings: dict, horizon: int, desired_policies: tuple[str, ...],
+                   cache: str | Path) -> list[dict]:
     dt, rows = settings["dt"], []
     for desired in desired_policies:
-        samples = base_samples if desired == settings["desired"] else with_desired(base_samples, desired, settings["desired_gain"])
-        pred = follow_desired(samples, horizon, rollout_config(settings, desired))
+        samples = base_samples if desired == settings["desired"] else with_desired(base_samples, desired, settings["desired_gain"], cache)
+        pred = follow_desired(samples, horizon, rollout_config(settings, desired, cache))
         rows += _rows_for("u_des", "", desired, pred, samples, dt)
     for name in KINEMATIC_BASELINES:
         rows += _rows_for(name, "", "", kinematic_prediction(name, base_samples, horizon, dt), base_samples, dt)

@@ -104,7 +104,7 @@ def plot_first_run(run: str | Path, cache: str | Path, out: str | Path, seed: in
     samples, settings = load_split(cache, "test", model.config.desired, 0, seed)
     one = jax.tree_util.tree_map(lambda x: x[scene : scene + 1], samples)
     pos, gam = rollout_batch(model_policy(model), one, jax.random.PRNGKey(seed), horizon, n_samples,
-                             rollout_config(settings, model.config.desired))
+                             rollout_config(settings, model.config.desired, cache))
     single = jax.tree_util.tree_map(lambda x: np.asarray(x[0]), one)
     title = f"{Path(run).name}: activation {model.config.activation}, u_des {model.config.desired}"
     return plot_gamma_density(single, pos[0], gam[0], Path(out) / "gamma_density.png", title=title)

@@ -27,7 +27,9 @@ from training.progress import first_compiles
 
 from agents.model import ResponsibilityModel
 from resp_env.dynamics import DEFAULT_DT, step as dynamics_step
-from resp_env.features import HEADING_MIN_SPEED, observe_scene, rotate
+from resp_env.desired import FREE_FLOW_MAX_YAW_RATE
+from resp_env.features import HEADING_MIN_SPEED, observe_scene, recent_yaw_rate, rotate
+from resp_env.free_flow import FreeFlowProfile
 from resp_env.sample import SceneSample
 from training.train_desired import is_learned, load_desired
 
@@ -42,6 +44,12 @@ class RolloutConfig:
     desired_gain: float = 0.5
     recent_window: int = 3
     dt: float = DEFAULT_DT
+    # the road of the free_flow policy (resp_env.free_flow), looked up at every step's world position
+    free_flow: FreeFlowProfile | None = dataclasses.field(default=None, compare=False, repr=False)
+
+    def to_dict(self) -> dict:
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "free_flow"}
+        return out | {"free_flow": None if self.free_flow is None else "fitted on the cache's train split"}
 
 
 class RolloutResult(eqx.Module):
@@ -97,13 +105,24 @@ def rollout_scene(
     speed = jnp.where(present, sample.desired.desired_speed, 0.0)  # each agent's, held over the rollout
 
     learned = load_desired(config.desired) if is_learned(config.desired) else None
+    road = config.free_flow if config.desired == "free_flow" else None
+    if config.desired == "free_flow" and road is None:
+        raise ValueError("the free_flow rollout needs RolloutConfig.free_flow (its speed profile)")
+
+    def road_speed(states_w, heading_w, mask_w):
+        """Each agent's free-flow speed at its current world position (the sample's frame -> world)."""
+        xy = rotate(states_w[-1, :, :2], sample.ego_yaw) + sample.ego_origin
+        v = jnp.sqrt(jnp.sum(states_w[-1, :, 2:] ** 2, -1) + 1e-12)
+        omega = jnp.clip(recent_yaw_rate(heading_w, mask_w, config.recent_window, config.dt),
+                         -FREE_FLOW_MAX_YAW_RATE, FREE_FLOW_MAX_YAW_RATE)
+        return jnp.where(present, road.desired_speed(xy, heading_w[-1] + sample.ego_yaw, v, omega), 0.0)
 
     def body(carry, step_key):
         states_w, heading_w, mask_w = carry
         current = observe_scene(
             states_w, heading_w, mask_w, agent_type, radii,
             desired_policy="constant_acceleration" if learned is not None else config.desired,
-            desired_speed=speed, desired_gain=config.desired_gain, recent_window=config.recent_window, dt=config.dt,
+            desired_speed=speed if road is None else road_speed(states_w, heading_w, mask_w), desired_gain=config.desired_gain, recent_window=config.recent_window, dt=config.dt,
         )
         if learned is not None:  # the ego-only learned policy, on the rebuilt history (training.train_desired)
             u_des = learned(current.history, current.history_mask, current.desired.recent_accel)

@@ -70,10 +70,11 @@ class TransformerTrainConfig(DictConfig):
 
 
 # The recommended configuration: what ``resp train transformer --data CACHE --out RUN`` trains (on top of
-# ``TransformerCVAEConfig.quick()``), with the learned ego-only desired policy trained first into RUN/desired
-# (``train_default_desired``). See docs/results.md for its measured tables and wall time.
+# ``TransformerCVAEConfig.quick()``), with the causal ``free_flow`` desired policy (its speed profile fitted on the
+# cache's train split, ``training.data.free_flow``; written to RUN/free_flow.json). See docs/results.md for its
+# measured tables and wall time.
 RECOMMENDED: dict = {
-    "activation": "exp", "output_bias": 3.0, "learning_rate": 3e-3, "max_steps": 300,
+    "desired": "free_flow", "activation": "exp", "output_bias": 3.0, "learning_rate": 3e-3, "max_steps": 300,
     "cbf_kind": "collision_cone_horizon", "cbf_alpha": 1.0, "cbf_horizon_s": 3.0,
 }
 
@@ -116,7 +117,7 @@ class RolloutLoss:
     remat: bool = True
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        return {"weight": self.weight, "horizon": self.horizon, "rollout": self.rollout.to_dict(), "remat": self.remat}
 
 
 def rollout_positions(settings: RolloutLoss) -> RolloutFn:

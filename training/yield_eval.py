@@ -250,7 +250,7 @@ def evaluate_yield(runs, cache, out, n_samples: int = 8, max_scenes: int = 0, se
 
         def samples_fn(indices, desired=desired):
             samples = scene_set.samples(indices=indices)
-            return samples if desired == settings["desired"] else with_desired(samples, desired, settings["desired_gain"])
+            return samples if desired == settings["desired"] else with_desired(samples, desired, settings["desired_gain"], cache)
 
         report = yield_test(model, scene_set, samples_fn, config)
         test, _ = load_split(cache, "test", desired, max_scenes or 200, seed)

@@ -79,17 +79,14 @@ def _train(args: argparse.Namespace) -> int:
         RolloutLoss,
         TransformerTrainConfig,
         split_settings,
-        train_default_desired,
         train_transformer,
     )
 
     output_dir(args.out, overwrite=args.overwrite, resume=args.resume)
     metadata = read_metadata(args.data)
     recommended = not (args.paper or args.quick)
-    desired = args.desired or metadata.get("config", {}).get("desired_policy", "linear_feedback")
     overrides = dict(RECOMMENDED) if recommended else {}
-    if recommended and args.desired is None:  # the recommended desired policy: learned, trained first
-        desired = train_default_desired(args.data, Path(args.out) / "desired", args.seed)
+    desired = args.desired or overrides.get("desired") or metadata.get("config", {}).get("desired_policy", "linear_feedback")
     overrides.update(activation=args.activation or overrides.get("activation", "tanh"), desired=desired,
                      direct_u=args.direct_u, seed=args.seed)
     for flag, field in (("epochs", "epochs"), ("max_steps", "max_steps"), ("output_bias", "output_bias"),
@@ -107,9 +104,13 @@ def _train(args: argparse.Namespace) -> int:
     if args.rollout_loss_weight < 0 or args.rollout_horizon < 1:
         raise ValueError("--rollout-loss-weight must be >= 0 and --rollout-horizon >= 1")
     samples, settings = load_split(args.data, "train", desired, args.max_scenes, args.seed)
+    if desired == "free_flow":  # the road knowledge the run's desired policy used, for the record
+        from training.eval_transformer import free_flow_profile
+
+        free_flow_profile(args.data).save(Path(args.out) / "free_flow.json")
     rollout_loss = None
     if args.rollout_loss_weight > 0:
-        rollout_loss = RolloutLoss(args.rollout_loss_weight, args.rollout_horizon, rollout_config(settings, desired))
+        rollout_loss = RolloutLoss(args.rollout_loss_weight, args.rollout_horizon, rollout_config(settings, desired, args.data))
     result = train_transformer(
         config, training, samples, args.out,
         run_info={"data": str(Path(args.data).resolve()), "data_sha256": file_sha256(args.data),

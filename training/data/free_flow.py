@@ -6,7 +6,8 @@ corridor (``FreeFlowConfig``); a row whose window leaves the track's observed ru
 where nothing but the road shapes what the driver does: a crossing car, a leader or a queue blocks the corridor.
 
 Fit (``fit_free_flow``): the per-(cell, heading-bin) median speed of the free-flow rows (``resp_env.free_flow``);
-the fallback's global median speed and lateral-acceleration limit (90th percentile of ``|yaw_rate| * v``); then,
+the fallback's global median speed and lateral-acceleration limit (90th percentile of ``|yaw_rate| * v``, at
+least ``MIN_LAT_ACCEL``); then,
 for each lookahead in ``LOOKAHEADS_S``, the least-squares gain k of the longitudinal control along the heading
 ``a_long = k (v_free - v_long)`` on the free-flow rows, keeping the lookahead with the smallest error. The record
 ``fit`` holds the counts and the longitudinal RMSE against constant velocity (``a = 0``) on the same rows.
@@ -25,7 +26,7 @@ import numpy as np
 
 from resp_env.desired import FREE_FLOW_MAX_YAW_RATE
 from resp_env.features import wrap_angle
-from resp_env.free_flow import FreeFlowProfile, heading_bin
+from resp_env.free_flow import MIN_LAT_ACCEL, FreeFlowProfile, heading_bin
 from resp_env.sample import SceneSample
 from training.data.scenes import DT, SceneSet, _runs
 
@@ -128,7 +129,7 @@ def fit_free_flow(scene_set: SceneSet, config: FreeFlowConfig = FreeFlowConfig()
     lat = np.abs(yaw_rate * speed)[moving]
     base = FreeFlowProfile(origin=(float(origin[0]), float(origin[1])), cell_m=config.cell_m,
                            heading_bins=config.heading_bins, speeds=speeds, global_speed=float(np.median(speed)),
-                           lat_accel_max=float(np.percentile(lat, 90)) if lat.size else 2.0, gain=0.5, lookahead_s=0.0)
+                           lat_accel_max=max(float(np.percentile(lat, 90)) if lat.size else 0.0, MIN_LAT_ACCEL), gain=0.5, lookahead_s=0.0)
     direction = np.stack([np.cos(psi), np.sin(psi)], -1)
     a_long = np.sum(control * direction, -1)
     v_long = np.sum(vel * direction, -1)
