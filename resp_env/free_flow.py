@@ -75,7 +75,7 @@ class FreeFlowProfile:
 
     def to_json(self) -> dict:
         out = dataclasses.asdict(self)
-        out["speeds"] = [[[None if not np.isfinite(v) else round(float(v), 3) for v in hb] for hb in row]
+        out["speeds"] = [[[None if not np.isfinite(v) else float(v) for v in hb] for hb in row]
                          for row in self.speeds]
         out["origin"] = list(self.origin)
         return out

@@ -88,7 +88,7 @@ def test_fit_recovers_the_road_speed_and_the_drivers_gain(recording):
     far = profile.desired_speed(np.array([[500.0, 500.0]] * 2), np.zeros(2), np.full(2, 8.0), np.array([0.0, 0.5]))
     assert far[0] == profile.global_speed and far[1] < far[0]
     again = FreeFlowProfile.from_json(profile.to_json())
-    np.testing.assert_allclose(again.speeds, profile.speeds, atol=1e-3)
+    np.testing.assert_array_equal(again.speeds, profile.speeds)
     assert again.gain == profile.gain
 
 
@@ -145,3 +145,14 @@ def test_default_transformer_recipe_uses_free_flow():
 
     model_settings, _, _ = split_settings(RECOMMENDED)
     assert TransformerCVAEConfig.quick(**model_settings).desired == "free_flow"
+
+
+def test_a_free_flow_cache_stores_its_profile_and_matches_relabelling(recording, tmp_path):
+    root, scene_set = recording
+    table, summary = read_scenario(root, "road")
+    built = build_scene_set(table, summary, SceneConfig(n_max=3, history=10, horizon=30, desired_policy="free_flow"),
+                            SplitConfig(block_frames=100, seed=0))
+    assert FreeFlowProfile.from_json(built.metadata["free_flow_profile"]).gain == pytest.approx(fit_free_flow(scene_set).gain)
+    idx = built.indices("test")[:20]
+    np.testing.assert_allclose(built.samples(indices=idx).u_des,
+                               with_free_flow(scene_set.samples(indices=idx), fit_free_flow(scene_set)).u_des, atol=1e-6)

@@ -96,7 +96,8 @@ def load_split(
     samples = scene_set.samples(indices=indices)
     if (desired or settings["desired"]) == "free_flow":  # per-agent free-flow speeds, fitted on the train split
         profile = free_flow_profile(cache, scene_set)
-        samples = with_free_flow(samples, profile)
+        if settings["desired"] != "free_flow":  # a cache built with --desired free_flow has them already
+            samples = with_free_flow(samples, profile)
         settings = dict(settings, desired="free_flow", desired_gain=profile.gain, desired_speed="free_flow_profile",
                         free_flow=dict(profile.fit, lookahead_s=profile.lookahead_s, gain=profile.gain,
                                        global_speed=profile.global_speed, lat_accel_max=profile.lat_accel_max))
@@ -112,12 +113,15 @@ _PROFILES: dict = {}
 def free_flow_profile(cache: str | Path, scene_set=None):
     """The ``free_flow`` profile of a cache, fitted on its TRAIN split (``training.data.free_flow``; cached per
     file), so train and test scenes of one cache see the same road."""
+    from resp_env.free_flow import FreeFlowProfile
     from training.data.cache import load_scene_set
     from training.data.free_flow import fit_free_flow
 
     key = str(Path(cache).resolve())
     if key not in _PROFILES:
-        _PROFILES[key] = fit_free_flow(scene_set if scene_set is not None else load_scene_set(cache))
+        scene_set = scene_set if scene_set is not None else load_scene_set(cache)
+        stored = scene_set.metadata.get("free_flow_profile")  # a cache built with --desired free_flow
+        _PROFILES[key] = FreeFlowProfile.from_json(stored) if stored else fit_free_flow(scene_set)
     return _PROFILES[key]
 
 

@@ -52,7 +52,8 @@ class SceneConfig:
     """How scenes are cut from tracks (recorded in every cache's metadata).
 
     ``desired_speed``: ``None`` for the scene's maximum observed speed over its history window (the paper's
-    default), else a fixed value in m/s. ``agent_types``: who may be an ego and who is read at all -
+    default), else a fixed value in m/s; ignored by ``desired_policy="free_flow"``, whose per-agent speeds come
+    from the road profile fitted on the train split (``training.data.free_flow``, kept in the metadata). ``agent_types``: who may be an ego and who is read at all -
     ``"vehicle_egos"`` (default: scenes only for vehicle egos; pedestrians and bicycles stay in the scenes as
     neighbours, because a car yielding to a pedestrian is part of the interaction), ``"vehicles_only"``
     (pedestrian/bicycle rows dropped entirely, counted as skipped ``agent_type_excluded``) or ``"all"``.
@@ -225,9 +226,15 @@ def materialize(scene_set: SceneSet, scene_idx: np.ndarray) -> SceneSample:
     )
     import jax
 
-    return jax.tree_util.tree_map(
+    sample = jax.tree_util.tree_map(
         lambda a: np.asarray(a) if np.asarray(a).dtype == bool else np.asarray(a, np.float32), sample
     )
+    if cfg.desired_policy == "free_flow":  # per-agent road speeds from the profile fitted on the train split
+        from resp_env.free_flow import FreeFlowProfile
+        from training.data.free_flow import with_free_flow
+
+        sample = with_free_flow(sample, FreeFlowProfile.from_json(scene_set.metadata["free_flow_profile"]))
+    return sample
 
 
 def scene_index(table: TrackTable, radius: np.ndarray, n_max: int, progress: bool = False) -> tuple[np.ndarray, dict]:
@@ -327,5 +334,10 @@ def build_scene_set(
         "scenes": counts | {"total": int(kept.sum())},
         "dt": DT,
     }
-    return SceneSet(table=table, control=controls, radius=radius, scene_rows=rows[kept], split=labels[kept],
-                    config=config, metadata=metadata)
+    scene_set = SceneSet(table=table, control=controls, radius=radius, scene_rows=rows[kept], split=labels[kept],
+                         config=config, metadata=metadata)
+    if config.desired_policy == "free_flow":  # the road of the free_flow policy, from the train split only
+        from training.data.free_flow import fit_free_flow
+
+        metadata["free_flow_profile"] = fit_free_flow(scene_set).to_json()
+    return scene_set
