@@ -6,7 +6,8 @@ free-flow rows (no other agent near within the horizon): per world cell (``cell_
 ``desired_speed`` = the cell speed at a point ``lookahead_s`` ahead along its heading; where the training split has
 no free-flow driver in that cell (a place or direction never seen, another intersection), the fallback is the
 global free-flow median speed, capped by the lateral-acceleration limit of the agent's current turn
-(``v <= sqrt(a_lat_max * v / |yaw_rate|)`` where ``|yaw_rate| > TURNING_YAW_RATE``). The lookup sees only the agent's own state at T (position, speed,
+(``v <= sqrt(a_lat_max * v / |yaw_rate|)`` where ``|yaw_rate| > TURNING_YAW_RATE``).
+The lookup sees only the agent's own state at T (position, speed,
 heading, yaw rate) and the profile: never other agents, the future, or its own recent acceleration.
 
 This module holds what a policy needs at run time (NumPy + JSON, no training imports). Policy:

@@ -193,7 +193,8 @@ def evaluate(
         model = load_transformer(run)
         models_desired.append(model.config.desired)
         c = model.config
-        samples = base_samples if c.desired == settings["desired"] else with_desired(base_samples, c.desired, settings["desired_gain"], cache)
+        samples = (base_samples if c.desired == settings["desired"]
+                   else with_desired(base_samples, c.desired, settings["desired_gain"], cache))
         started = time.perf_counter()
         pred, _ = rollout_batch(
             model_policy(model), samples, jax.random.PRNGKey(seed), horizon, n_samples,

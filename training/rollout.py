@@ -122,7 +122,8 @@ def rollout_scene(
         current = observe_scene(
             states_w, heading_w, mask_w, agent_type, radii,
             desired_policy="constant_acceleration" if learned is not None else config.desired,
-            desired_speed=speed if road is None else road_speed(states_w, heading_w, mask_w), desired_gain=config.desired_gain, recent_window=config.recent_window, dt=config.dt,
+            desired_speed=speed if road is None else road_speed(states_w, heading_w, mask_w),
+            desired_gain=config.desired_gain, recent_window=config.recent_window, dt=config.dt,
         )
         if learned is not None:  # the ego-only learned policy, on the rebuilt history (training.train_desired)
             u_des = learned(current.history, current.history_mask, current.desired.recent_accel)

@@ -53,7 +53,8 @@ class SceneConfig:
 
     ``desired_speed``: ``None`` for the scene's maximum observed speed over its history window (the paper's
     default), else a fixed value in m/s; ignored by ``desired_policy="free_flow"``, whose per-agent speeds come
-    from the road profile fitted on the train split (``training.data.free_flow``, kept in the metadata). ``agent_types``: who may be an ego and who is read at all -
+    from the road profile fitted on the train split (``training.data.free_flow``, kept in the metadata).
+    ``agent_types``: who may be an ego and who is read at all -
     ``"vehicle_egos"`` (default: scenes only for vehicle egos; pedestrians and bicycles stay in the scenes as
     neighbours, because a car yielding to a pedestrian is part of the interaction), ``"vehicles_only"``
     (pedestrian/bicycle rows dropped entirely, counted as skipped ``agent_type_excluded``) or ``"all"``.
