@@ -59,10 +59,11 @@ def cache_settings(metadata: dict) -> dict:
     }
 
 
-def with_desired(samples: SceneSample, desired: str, gain: float, cache: str | Path | None = None) -> SceneSample:
+def with_desired(samples: SceneSample, desired: str, gain: float, cache=None) -> SceneSample:
     """The same samples with ``u_des`` recomputed for the desired policy ``desired`` (NumPy arrays); ``learned:RUN``
     applies that ego-only model to each agent's own history (``training.train_desired``); ``free_flow`` looks up
-    each agent's free-flow speed in the profile fitted on ``cache``'s train split (``free_flow_profile``)."""
+    each agent's free-flow speed in the profile fitted on ``cache``'s train split (``free_flow_profile``; a path or
+    a ``SceneSet``)."""
     if desired == "free_flow":
         if cache is None:
             raise ValueError("the free_flow desired policy needs the cache its speed profile is fitted on")
@@ -110,13 +111,17 @@ def load_split(
 _PROFILES: dict = {}
 
 
-def free_flow_profile(cache: str | Path, scene_set=None):
-    """The ``free_flow`` profile of a cache, fitted on its TRAIN split (``training.data.free_flow``; cached per
-    file), so train and test scenes of one cache see the same road."""
+def free_flow_profile(cache, scene_set=None):
+    """The ``free_flow`` profile of a cache (a path, or a loaded ``SceneSet``), fitted on its TRAIN split
+    (``training.data.free_flow``; cached per file), so train and test scenes of one cache see the same road."""
     from resp_env.free_flow import FreeFlowProfile
     from training.data.cache import load_scene_set
     from training.data.free_flow import fit_free_flow
+    from training.data.scenes import SceneSet
 
+    if isinstance(cache, SceneSet):
+        stored = cache.metadata.get("free_flow_profile")
+        return FreeFlowProfile.from_json(stored) if stored else fit_free_flow(cache)
     key = str(Path(cache).resolve())
     if key not in _PROFILES:
         scene_set = scene_set if scene_set is not None else load_scene_set(cache)

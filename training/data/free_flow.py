@@ -80,12 +80,13 @@ def blocked_rows(scene_set: SceneSet, config: FreeFlowConfig) -> np.ndarray:
     return blocked
 
 
-def free_flow_rows(scene_set: SceneSet, config: FreeFlowConfig) -> np.ndarray:
-    """Rows ``(R,)`` bool that are free flow (module docstring) and are the ego of a TRAINING scene."""
+def free_flow_rows(scene_set: SceneSet, config: FreeFlowConfig, split: str = "train") -> np.ndarray:
+    """Rows ``(R,)`` bool that are free flow (module docstring) and are the ego of a scene of ``split`` (the fit
+    uses ``"train"`` only; ``"test"`` selects the free-flow test scenes for evaluation)."""
     table = scene_set.table
     blocked = blocked_rows(scene_set, config)
     train = np.zeros(table.n_rows, bool)
-    train[scene_set.scene_rows[scene_set.split == 0, 0]] = True
+    train[scene_set.scene_rows[scene_set.indices(split), 0]] = True
     free = np.zeros(table.n_rows, bool)
     for start, stop in zip(*_runs(table)):
         b = blocked[start:stop]
