@@ -266,7 +266,7 @@ def oracle(scene_set, config: OracleConfig = OracleConfig(), progress: bool = Fa
     settings = cache_settings(scene_set.metadata)
     desired = config.desired or settings["desired"]
     if desired != settings["desired"]:
-        samples = with_desired(samples, desired, settings["desired_gain"])
+        samples = with_desired(samples, desired, settings["desired_gain"], scene_set)
     params = config.filter_params()
     log_range = config.log_gamma_range
     present = np.asarray(samples.present)
