@@ -137,3 +137,39 @@ def test_auc_arrival_and_spread():
     z = rng.normal(0, 0.1, (50, 8, 3))
     spread = gamma_spread(scene + agent + z, np.ones((50, 3), bool))
     assert spread["across_scenes"] > spread["across_agents"] > spread["across_z"] > 0.05
+
+
+class _SpeedModel:
+    """A stand-in model whose gamma is each agent's speed (the yielder of the kept crossing is slower)."""
+
+    class _Out:
+        def __init__(self, gamma):
+            self.gamma = gamma
+
+    def encode_context(self, sample):
+        return sample
+
+    def prior(self, ctx):
+        return None, None
+
+    def posterior(self, ctx, sample):
+        return None, None
+
+    def decode(self, ctx, sample, z):
+        import jax.numpy as jnp
+
+        return self._Out(jnp.hypot(sample.states[..., 2], sample.states[..., 3]))
+
+
+def test_yield_test_reports_labels_leads_and_window(tmp_path):
+    from training.yield_eval import YieldConfig, yield_test
+
+    scene_set = _rule_tracks(tmp_path)
+    report = yield_test(_SpeedModel(), scene_set, lambda s: s, YieldConfig(bootstrap=20), split=None)
+    labels = report["labels"]
+    assert labels["n_candidates"] == sum(labels["removed"].values()) + labels["n_kept"] and labels["n_kept"] >= 2
+    assert {"1", "2", "3", "4", "window_1_4"} <= set(report)
+    lead_1 = report["1"]
+    assert lead_1["n_pairs"] == labels["n_kept"] and lead_1["auc_prior"] == lead_1["auc_posterior"] == 1.0
+    assert lead_1["auc_cv_arrival"] == 1.0 and lead_1["ci_low"] == 1.0
+    assert report["window_1_4"]["n_pairs"] == labels["n_kept"] and report["window_1_4"]["auc_prior"] == 1.0

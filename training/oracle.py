@@ -63,6 +63,7 @@ class OracleConfig:
     cbf_gain: float = 1.0
     cbf_margin: float = 0.05
     horizon_s: float = 3.0
+    radius_scale: float = 1.0
     objective: str = "paper"
     max_scenes: int = 400
     split: str = "test"
@@ -267,6 +268,8 @@ def oracle(scene_set, config: OracleConfig = OracleConfig(), progress: bool = Fa
     desired = config.desired or settings["desired"]
     if desired != settings["desired"]:
         samples = with_desired(samples, desired, settings["desired_gain"], scene_set)
+    if config.radius_scale != 1.0:
+        samples = dataclasses.replace(samples, radii=np.asarray(samples.radii) * np.float32(config.radius_scale))
     params = config.filter_params()
     log_range = config.log_gamma_range
     present = np.asarray(samples.present)
@@ -404,18 +407,36 @@ def plot_oracle(report: dict, path) -> None:
     save_figure(fig, path)
 
 
-def run_oracle(cache, out, config: OracleConfig = OracleConfig(), progress: bool = True) -> dict:
+def _calibrated(cache, config: OracleConfig, out, progress: bool, max_scenes: int = 3000) -> OracleConfig:
+    """``config`` with the rows calibrated on the cache's train split (``training.oracle_calibrate``);
+    ``calibration.json`` records the grid."""
+    from training.eval_transformer import load_split
+    from training.oracle_calibrate import calibrate
+    from training.run_folder import write_json
+
+    samples, _ = load_split(cache, "train", None, max_scenes, config.seed)
+    best, table = calibrate(samples, progress=progress)
+    write_json(out / "calibration.json", {"chosen": dataclasses.asdict(best), "grid": table,
+                                          "train_scenes": int(samples.present.shape[0])})
+    return dataclasses.replace(config, cbf_kind=best.kind, cbf_gain=best.gain, cbf_margin=best.margin,
+                               horizon_s=best.horizon_s, radius_scale=best.radius_scale)
+
+
+def run_oracle(cache, out, config: OracleConfig = OracleConfig(), progress: bool = True,
+               calibrate_on_train: bool = False) -> dict:
     """``resp eval oracle``: fit, then write ``config.json`` (settings and seed, first), ``oracle.json``,
-    ``oracle.md`` and ``oracle.png`` into ``out``."""
+    ``oracle.md`` and ``oracle.png`` into ``out`` (``calibrate_on_train``: rows from ``_calibrated`` first)."""
     from pathlib import Path
 
     from training.data.cache import load_scene_set
     from training.run_folder import atomic_write_bytes, write_json
 
-    if config.float64_resolve:
-        jax.config.update("jax_enable_x64", True)  # float64 re-solves of failed float32 solves
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    if calibrate_on_train:
+        config = _calibrated(cache, config, out, progress)
+    if config.float64_resolve:
+        jax.config.update("jax_enable_x64", True)  # float64 re-solves of failed float32 solves
     write_json(out / "config.json", dataclasses.asdict(config) | {"cache": str(cache)})
     report = oracle(load_scene_set(cache), config, progress) | {"cache": str(cache)}
     write_json(out / "oracle.json", report)

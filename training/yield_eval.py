@@ -115,10 +115,10 @@ def score_pairs(per_lead: dict, n_conflicts: int, config: YieldConfig = YieldCon
     return result
 
 
-def yield_test(model, scene_set, samples_fn, config: YieldConfig = YieldConfig()) -> dict:
+def yield_test(model, scene_set, samples_fn, config: YieldConfig = YieldConfig(), split: str | None = "test") -> dict:
     """``yield.json``'s content for ``model`` (module docstring). ``samples_fn(samples) -> SceneSample`` gives
     the pair scenes with the model's ``u_des``."""
-    labels = yield_conflicts(scene_set, config.rules)
+    labels = yield_conflicts(scene_set, config.rules, split)
 
     @jax.jit
     def gammas(sample):
@@ -129,7 +129,7 @@ def yield_test(model, scene_set, samples_fn, config: YieldConfig = YieldConfig()
 
     per_lead = {}
     for lead in config.leads_s:
-        pairs = pair_samples(scene_set, labels.conflicts, lead)
+        pairs = pair_samples(scene_set, labels.conflicts, lead, split)
         prior, posterior = [], []
         if len(pairs.keep):
             samples = samples_fn(pairs.samples)

@@ -60,7 +60,8 @@ def register_oracle(cli) -> None:
     p.add_argument("--desired", default=None, type=desired_choice,
                    help="desired policy: a resp_env.desired name or learned:RUN (default: the cache's)")
     p.add_argument("--cbf", default="collision_cone_horizon@1",
-                   help="KIND@GAIN: distance@4, collision_cone@1, collision_cone_horizon@1 (default)")
+                   help="KIND@GAIN: distance@4, collision_cone@1, collision_cone_horizon@1 (default); 'calibrated': "
+                        "rows calibrated on the train split (training.oracle_calibrate, calibration.json)")
     p.add_argument("--cbf-margin", type=float, default=0.05, help="CBF radius margin (m)")
     p.add_argument("--horizon-s", type=float, default=3.0, help="horizon of collision_cone_horizon (s)")
     p.add_argument("--objective", default="paper", choices=OBJECTIVES,
@@ -78,13 +79,14 @@ def register_oracle(cli) -> None:
 def _oracle(args: argparse.Namespace) -> int:
     from training.oracle import OracleConfig, parse_cbf, run_oracle
 
-    kind, gain = parse_cbf(args.cbf)
+    calibrated = args.cbf == "calibrated"
+    kind, gain = parse_cbf("collision_cone_horizon@1" if calibrated else args.cbf)
     config = OracleConfig(desired=args.desired, cbf_kind=kind, cbf_gain=gain, cbf_margin=args.cbf_margin,
                           horizon_s=args.horizon_s, objective=args.objective, max_scenes=args.max_scenes,
                           split=args.split, steps=args.steps, seed=args.seed, float64_resolve=not args.no_float64,
                           rules=_rules(args))
     output_dir(args.out, overwrite=args.overwrite)
-    report = run_oracle(args.data, args.out, config)
+    report = run_oracle(args.data, args.out, config, calibrate_on_train=calibrated)
     print(json.dumps({k: report[k] for k in ("explained_vs_desired", "explained_vs_gain_only", "binding_fraction")}
                      | {"yield_4s": report["yield"].get("4"), "window_1_4": report["yield"].get("window_1_4")}, indent=1))
     return 0
