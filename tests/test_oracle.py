@@ -110,3 +110,21 @@ def test_cli_oracle_end_to_end_on_a_fixture_cache(tmp_path, capsys):
     assert "| linear_feedback | distance@4 | paper |" in (out / "oracle.md").read_text()
     assert_pngs(out, ["oracle.png"])
     assert main(["eval", "oracle", "--data", str(cache), "--cbf", "cone@x", "--out", str(tmp_path / "o2")]) == 2
+
+
+def test_row_calibration_keeps_rows_the_recorded_controls_satisfy():
+    from types import SimpleNamespace
+
+    from training.oracle_calibrate import calibrate
+
+    # Two agents 4 m apart at rest: a 0.5 m margin is satisfied, a 10 m margin (discs overlapping) is violated.
+    states = np.zeros((4, 2, 4), np.float32)
+    states[:, 1, 0] = 4.0
+    samples = SimpleNamespace(states=states, radii=np.full((4, 2), 0.9, np.float32), present=np.ones((4, 2), bool),
+                              u=np.zeros((4, 2, 2), np.float32))
+    grid = (("distance", 1.0, 10.0, 3.0, 1.0), ("distance", 1.0, 0.5, 3.0, 1.0))
+    best, table = calibrate(samples, grid=grid)
+    assert table[0]["violated"] == 1.0 and table[1]["violated"] == 0.0
+    assert (best.kind, best.margin) == ("distance", 0.5)
+    with pytest.raises(ValueError, match="no CBF candidate"):
+        calibrate(samples, grid=grid[:1])
