@@ -31,7 +31,8 @@ unconverged solves at the fit.
 Objectives (``OBJECTIVES``): ``"paper"`` (beta1 = 0.1: gamma also shrinks u_des, so it can act as a per-agent
 gain) and ``"constraint_only"`` (beta1 = 1e-6 with the filter's scale-free weights and the convexity margin at
 1e-6: ``u = clip(u_des)`` to within 1e-3 wherever no row binds, so gamma acts only through binding rows; log
-gamma in [1e-3, 1e3], whose 1e6 weight ratio is what float32 solves reliably).
+gamma in [1e-3, 1e3], whose 1e6 weight ratio is what float32 solves reliably). There an agent in no binding row
+has no identified gamma: it is reported as gamma = 1 (ties in the AUC).
 """
 
 from __future__ import annotations
@@ -283,6 +284,14 @@ def oracle(scene_set, config: OracleConfig = OracleConfig(), progress: bool = Fa
     log_g, final, history, all_log_g, u_fit = fit.log_gamma, fit.final, fit.history, fit.starts_log_gamma, fit.u
     active = fit.active
     binding = active.any(-1)
+    if config.objective == "constraint_only":
+        # Gamma of an agent in no binding row changes nothing: unidentified, reported as the neutral gamma = 1
+        # (so it ties in the yield AUC instead of keeping whatever start won).
+        ii, jj = pair_indices(n_agents)
+        in_row = np.zeros((n_scenes, n_agents), bool)
+        np.logical_or.at(in_row, (slice(None), ii), active)
+        np.logical_or.at(in_row, (slice(None), jj), active)
+        log_g = np.where(in_row, log_g, 0.0)
 
     # Gain only: the same fit with every agent filtered alone (no pair rows).
     flat = lambda a: np.asarray(a).reshape((n_scenes * n_agents, 1) + np.asarray(a).shape[2:])  # noqa: E731
