@@ -268,7 +268,13 @@ def oracle(scene_set, config: OracleConfig = OracleConfig(), progress: bool = Fa
     settings = cache_settings(scene_set.metadata)
     desired = config.desired or settings["desired"]
     if desired != settings["desired"]:
-        samples = with_desired(samples, desired, settings["desired_gain"], scene_set)
+        # A learned desired model is stored in float32: load and apply it with x64 off (run_oracle turns x64 on).
+        x64 = bool(jax.config.jax_enable_x64)
+        jax.config.update("jax_enable_x64", False)
+        try:
+            samples = with_desired(samples, desired, settings["desired_gain"], scene_set)
+        finally:
+            jax.config.update("jax_enable_x64", x64)
     if config.radius_scale != 1.0:
         samples = dataclasses.replace(samples, radii=np.asarray(samples.radii) * np.float32(config.radius_scale))
     params = config.filter_params()
