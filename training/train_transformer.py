@@ -92,18 +92,6 @@ def split_settings(values: dict) -> tuple[dict, dict, dict]:
     return pick(model_fields), pick(filter_fields), pick(train_fields)
 
 
-def train_default_desired(cache: str | Path, run_dir: Path, seed: int = 0) -> str:
-    """Train the default ego-only desired model on ``cache``'s train split into ``run_dir``; ``"learned:RUN"``."""
-    from agents.desired_model import DesiredModelConfig
-    from training.eval_transformer import load_split
-    from training.train_desired import train_desired
-
-    samples, settings = load_split(cache, "train", None, 0, seed)
-    train_desired(DesiredModelConfig(seed=seed), samples, run_dir,
-                  run_info={"data": str(Path(cache).resolve()), "data_settings": settings})
-    return f"learned:{Path(run_dir).resolve()}"
-
-
 @dataclasses.dataclass(frozen=True)
 class RolloutLoss:
     """The optional multi-step training term: ``weight`` (per metre of average displacement) times the ADE of a
