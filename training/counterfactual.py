@@ -1,27 +1,29 @@
-"""Counterfactual responsibility: replay a recorded scene with some agents' gamma altered, and compare.
+"""Counterfactual responsibility: replay a recorded scene with some agents' gamma changed, and compare.
 
-Scenes come from ``training.replay_scene`` (``CACHE:INDEX`` or a scene file); figures from
-``training.plots_counterfactual``.
+Scenes come from ``training.replay_scene`` (``CACHE:INDEX`` or a scene file); what changes from
+``training.counterfactual_modes`` (modes relative to the scene, ``--gamma``, ``--swap``); the outcomes from
+``training.counterfactual_outcomes``; figures from ``training.plots_counterfactual``. ``resp eval
+counterfactual`` (``training.eval_counterfactual``) runs the same replays over the conflicts of a test split.
 
 Factual and counterfactual: both start from ``reset`` of the same scene with the same key and run the same
 policy (a checkpoint: gamma drawn from its prior every step for all agents jointly, from the scene seen by its
 first slot, the recorded ego, as the model was trained; or ``fixed:VALUE``). The *factual* replay is the
-simulator's replay with the policy's own gamma for everyone, not the recording; the *counterfactual* replaces the
-gamma of the chosen agents: ``selfish`` (a high gamma, default ``SELFISH_GAMMA``: deviating is costly, others must
-make way), ``yielding`` (the convexity floor ``-beta1 + gamma_margin``: it takes the whole burden) or
-``posterior`` (a draw from the learned posterior q(z | s, u) given the recorded controls at T, held for the
-replay). ``--gamma`` sets the value for ``selfish``/``yielding``. Both worlds run in one vmapped, jitted call, so
-an unaltered counterfactual reproduces the factual replay exactly. Agents stay after a collision
-(``terminate_on_collision=False``) so that every agent is compared over the whole replay.
+simulator's replay with the policy's own gamma for everyone, not the recording; a *counterfactual* changes the
+gammas of some agents every step (``ChangedGammaPolicy``). All worlds of a scene run in one vmapped, jitted call
+whose changes are arrays, so an unchanged counterfactual reproduces the factual replay exactly and a new mode,
+agent or factor reuses the compiled replay. Agents stay after a collision (``terminate_on_collision=False``) so
+that every agent is compared over the whole replay.
 
-Per agent: ``min_distance`` (smallest clearance to any other agent, m), ``collision``, ``distance_travelled``
-(m), ``delay_s`` (distance behind the factual replay at the end, divided by the factual mean speed: the time it
-would need to catch up), ``control_effort`` (``sum |u|^2 dt``), ``deviation`` (``sum |u - u_des|^2 dt``) and the
-mean gamma.
+The replay's env: the scene's dt and gain, no arrivals, the policy's filter weights (``policy_filter_params``) on
+the env's default filter and speed limit. The policy's own gammas are clipped into the env's usual gamma range
+(``EnvParams().gamma_action_range``) before a change is applied, exactly as a plain closed-loop run would clip
+them; the replay's gamma range is ``MAX_FACTOR`` times wider so that a selfish agent can sit above the top of
+that range.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -30,190 +32,276 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from agents.policies import GammaOverride, ResponsibilityCVAEPolicy, policy_filter_params
+from agents.policies import ResponsibilityCVAEPolicy, policy_filter_params
 from resp_env.env import reset
 from resp_env.env_types import EnvParams
 from resp_env.gamma_sampler import GammaSampler
 from resp_env.rollout import Trajectory, episode
-from training.plots_counterfactual import animate_side_by_side, plot_side_by_side
+from training.counterfactual_modes import (
+    ABSOLUTE,
+    MAX_FACTOR,
+    MODES,
+    ChangedGammaPolicy,
+    GammaChange,
+    Objective,
+    mode_holds,
+    mode_setting,
+    objective_of,
+    parse_gamma,
+    stack_changes,
+)
+from training.counterfactual_outcomes import agent_outcomes, delay
 from training.progress import phase
 from training.replay_scene import ReplayScene, load_replay_scene
 from training.run_folder import write_json
 
-MODES = ("selfish", "yielding", "posterior")
-SELFISH_GAMMA = 10.0
+DEFAULT_STEPS = 60  # 6 s: twice the cache's 3 s horizon, so a delay of up to 3 s at the path's end is measured
 
 
 # -- running -----------------------------------------------------------------------------------------------------
 def replay_params(replay: ReplayScene, policy, n_steps: int) -> EnvParams:
-    """Env settings of a replay: the scene's dt and gain, no arrivals, agents stay after collisions, the
-    policy's filter weights (``policy_filter_params``) on the env's default filter (``EnvParams().filter``)."""
+    """Env settings of a replay (module docstring)."""
+    base = policy_filter_params(policy, EnvParams().filter)
+    wide = dataclasses.replace(base, gamma_max=base.gamma_max * MAX_FACTOR)
     return EnvParams(
-        dt=replay.dt, horizon=n_steps, max_agents=replay.n_slots, filter=policy_filter_params(policy, EnvParams().filter),
-        action_mode="responsibility", desired_policy="linear_feedback", desired_gain=replay.desired_gain,
-        gamma=GammaSampler(kind="fixed", value=1.0), terminate_on_collision=False, arrivals=None,
+        dt=replay.dt, horizon=n_steps, max_agents=replay.n_slots, filter=wide, action_mode="responsibility",
+        desired_policy="linear_feedback", desired_gain=replay.desired_gain,
+        gamma=GammaSampler(kind="fixed", value=1.0), gamma_action_range=wide.gamma_range,
+        terminate_on_collision=False, arrivals=None,
     )
 
 
-@eqx.filter_jit
-def _run_worlds(key, scene, recorded, policy, masks, values, params, n_steps):
-    """Episodes of ``GammaOverride(policy, masks[w], values[w])`` for each world w, same key: ``(W, T, ...)``."""
-    def world(mask, value):
-        return episode(key, params, scene, GammaOverride(policy, mask, value), n_steps, recorded)[1]
+def policy_gamma_range(params: EnvParams) -> tuple[float, float]:
+    """The range a plain closed-loop run clips the policy's gammas into (the replay's filter, usual ceiling)."""
+    return params.filter.gamma_floor, params.filter.gamma_max / MAX_FACTOR
 
-    return jax.vmap(world)(masks, values)
+
+class _ClippedPolicy(eqx.Module):
+    base: object
+    low: float = eqx.field(static=True)
+    high: float = eqx.field(static=True)
+
+    @property
+    def action_mode(self) -> str:
+        return "responsibility"
+
+    def init(self, state, params, recorded=None):
+        return self.base.init(state, params, recorded)
+
+    def __call__(self, key, state, carry, params):
+        gamma, carry = self.base(key, state, carry, params)
+        return jnp.clip(gamma, self.low, self.high), carry
+
+
+@eqx.filter_jit
+def _run_batch(key, scenes, recorded, policy, changes, objective, params, n_steps):
+    """Episodes of a flat batch: scene b (leading axis of ``scenes``/``recorded``) under ``changes[b] (N,)``, one
+    key for all: a time-major ``Trajectory`` ``(T, B, ...)``. The step is vmapped inside ONE scan over time (a
+    vmap of a scan would re-batch the scan's body until its carry's batching settles: several times the trace)."""
+    from resp_env.rollout import _act_and_init, _advance, _scan, _start
+
+    clipped = _ClippedPolicy(policy, *policy_gamma_range(params))
+
+    def act_of(change):
+        return _act_and_init(ChangedGammaPolicy(clipped, change, objective), params)
+
+    def start(scene, rec, change):
+        return _start(key, params, scene, act_of(change)[0], rec)
+
+    def advance(loop, stream, t, change):
+        return _advance(loop, stream, t, params, act_of(change)[1])
+
+    loop, streams = jax.vmap(start)(scenes, recorded, changes)
+    batched = jax.vmap(advance, in_axes=(0, 0, None, 0))
+    return _scan(lambda carry, stream, t: batched(carry, stream, t, changes), loop, streams, n_steps)[1]
 
 
 def _to_jax(tree):
     return jax.tree_util.tree_map(jnp.asarray, tree)
 
 
-def counterfactual_gamma(replay: ReplayScene, policy, params: EnvParams, mode: str, gamma: float | None,
-                         key: jax.Array) -> np.ndarray:
-    """The gamma ``(N,)`` the altered agents get in ``mode`` (every slot's value; the mask picks the agents)."""
-    n = replay.n_slots
-    if mode == "selfish":
-        return np.full(n, SELFISH_GAMMA if gamma is None else gamma, np.float32)
-    if mode == "yielding":
-        value = params.filter.gamma_floor if gamma is None else gamma
-        if value < params.filter.gamma_floor:
-            raise ValueError(f"gamma {value} is below the convexity floor {params.filter.gamma_floor}")
-        return np.full(n, value, np.float32)
-    if mode != "posterior":
-        raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
+def run_worlds(replays: list[ReplayScene], policy, changes: list[list[GammaChange]], n_steps: int, key: jax.Array,
+               params: EnvParams | None = None) -> list[list[Trajectory]]:
+    """Replays ``(T, N, ...)`` of each scene under each of its changes (same number per scene; same shapes for
+    every scene). The first change of a scene is usually its identity (the factual world)."""
+    params = replay_params(replays[0], policy, n_steps) if params is None else params
+    objective = objective_of(params.filter)
+    n_worlds = len(changes[0])
+    if any(len(c) != n_worlds for c in changes):
+        raise ValueError("every scene needs the same number of changes")
+    flat = [r for r in replays for _ in range(n_worlds)]
+    stack = lambda trees: jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees)  # noqa: E731
+    scenes = stack([r.scene for r in flat])
+    recorded = None if replays[0].history is None else stack([r.history for r in flat])
+    batch = stack_changes([c for per_scene in changes for c in per_scene])
+    out = _run_batch(key, _to_jax(scenes), None if recorded is None else _to_jax(recorded), policy, _to_jax(batch),
+                     objective, params, n_steps)
+    out = jax.tree_util.tree_map(np.asarray, out)
+    return [[jax.tree_util.tree_map(lambda x, b=s * n_worlds + w: x[:, b], out) for w in range(n_worlds)]
+            for s in range(len(replays))]
+
+
+def run_counterfactual(replay: ReplayScene, policy, change: GammaChange, n_steps: int, key: jax.Array,
+                       params: EnvParams | None = None) -> tuple[Trajectory, Trajectory]:
+    """Factual and counterfactual replays ``(T, N, ...)`` of one scene under ``change``."""
+    (factual, counterfactual), = run_worlds([replay], policy, [[GammaChange.identity(replay.n_slots), change]],
+                                            n_steps, key, params)
+    return factual, counterfactual
+
+
+def posterior_gamma(replay: ReplayScene, policy, params: EnvParams, key: jax.Array) -> np.ndarray:
+    """Each agent's gamma ``(N,)`` drawn from the learned posterior q(z | s, u) given the recorded controls at T."""
     if not isinstance(policy, ResponsibilityCVAEPolicy):
         raise ValueError("--mode posterior needs a learned responsibility checkpoint as --policy")
     if replay.control is None:
         raise ValueError(f"{replay.source}: the scene has no observed control, which --mode posterior needs")
-    if gamma is not None:
-        raise ValueError("--gamma has no meaning with --mode posterior (gamma comes from the posterior)")
     state, _ = reset(key, params, _to_jax(replay.scene))
     carry = policy.init(state, params, None if replay.history is None else _to_jax(replay.history))
     return np.asarray(policy.posterior_gamma(jax.random.fold_in(key, 7), state, carry, params,
                                              jnp.asarray(replay.control)))
 
 
-def run_counterfactual(replay: ReplayScene, policy, altered: np.ndarray, values: np.ndarray, n_steps: int,
-                       key: jax.Array, params: EnvParams | None = None) -> tuple[Trajectory, Trajectory]:
-    """Factual and counterfactual replays ``(T, N, ...)`` each: ``altered (N,)`` slots get ``values (N,)``."""
-    params = replay_params(replay, policy, n_steps) if params is None else params
-    n = replay.n_slots
-    masks = jnp.asarray(np.stack([np.zeros(n, bool), np.asarray(altered, bool)]))
-    gammas = jnp.asarray(np.stack([np.zeros(n, np.float32), np.asarray(values, np.float32)]))
-    recorded = None if replay.history is None else _to_jax(replay.history)
-    worlds = _run_worlds(key, _to_jax(replay.scene), recorded, policy, masks, gammas, params, n_steps)
-    worlds = jax.tree_util.tree_map(np.asarray, worlds)
-    factual = jax.tree_util.tree_map(lambda x: x[0], worlds)
-    counterfactual = jax.tree_util.tree_map(lambda x: x[1], worlds)
-    return factual, counterfactual
-
-
 # -- comparison --------------------------------------------------------------------------------------------------
-def agent_outcomes(traj: Trajectory, dt: float) -> dict[str, np.ndarray]:
-    """Per-slot outcomes ``(N,)`` of one replay with a fixed roster (module docstring)."""
-    acted = np.asarray(traj.acted)
-    pos = np.asarray(traj.final_states)[..., :2]  # (T, N, 2) after each step
-    radii = np.asarray(traj.radii)[0]
-    gap = np.linalg.norm(pos[:, :, None] - pos[:, None, :], axis=-1) - radii[None, :, None] - radii[None, None, :]
-    both = acted[:, :, None] & acted[:, None, :] & ~np.eye(acted.shape[1], dtype=bool)[None]
-    gap = np.where(both, gap, np.inf)
-    min_distance = gap.min(axis=(0, 2))
-    start = np.asarray(traj.states)[0, :, :2]
-    path = np.concatenate([start[None], pos], axis=0)
-    travelled = (np.linalg.norm(np.diff(path, axis=0), axis=-1) * acted).sum(0)
-    u, u_des = np.asarray(traj.u_safe), np.asarray(traj.u_des)
-    effort = ((u**2).sum(-1) * acted).sum(0) * dt
-    deviation = (((u - u_des) ** 2).sum(-1) * acted).sum(0) * dt
-    gamma = np.where(acted, np.asarray(traj.gamma), np.nan)
-    return {
-        "min_distance": min_distance, "collision": (gap < 0).any(axis=(0, 2)), "distance_travelled": travelled,
-        "control_effort": effort, "deviation": deviation,
-        "gamma_mean": np.nanmean(np.where(acted.any(0), gamma, 0.0), axis=0),
-    }
-
-
 def _finite(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
 
 
 def compare(replay: ReplayScene, factual: Trajectory, counterfactual: Trajectory, altered: np.ndarray) -> dict:
-    """JSON-able comparison: per agent (by label) and for the scene."""
+    """JSON-able comparison: per agent (by label) and for the scene (``training.counterfactual_outcomes``)."""
     dt = replay.dt
-    f, c = agent_outcomes(factual, dt), agent_outcomes(counterfactual, dt)
-    duration = factual.u_safe.shape[0] * dt
-    agents = {}
+    f = agent_outcomes(factual, dt, replay.reference)
+    c = agent_outcomes(counterfactual, dt, replay.reference)
+    end_s = factual.u_safe.shape[0] * dt
     present = np.asarray(replay.scene.present, bool)
+    keys = ("min_distance", "collision", "distance_travelled", "control_effort", "deviation", "gamma_mean",
+            "max_speed", "max_speed_component", "max_reverse_speed", "max_off_route", "against_route", "off_route",
+            "arrival_s")
+
+    def outcome(o, i):
+        return {k: (bool(o[k][i]) if o[k].dtype == bool else _finite(o[k][i])) for k in keys}
+
+    agents = {}
     for i in np.flatnonzero(present):
-        mean_speed = f["distance_travelled"][i] / duration
-        delay = (f["distance_travelled"][i] - c["distance_travelled"][i]) / max(mean_speed, 0.1)
-
-        def outcome(o):
-            return {"min_distance": _finite(o["min_distance"][i]), "collision": bool(o["collision"][i]),
-                    "distance_travelled": float(o["distance_travelled"][i]), "control_effort": float(o["control_effort"][i]),
-                    "deviation": float(o["deviation"][i]), "gamma_mean": float(o["gamma_mean"][i])}
-
-        agents[replay.labels[i]] = {"slot": int(i), "altered": bool(altered[i]), "factual": outcome(f),
-                                    "counterfactual": outcome(c), "delay_s": float(delay)}
+        delay_s, censored = delay(f["arrival_s"][i], c["arrival_s"][i], end_s)
+        agents[replay.labels[i]] = {"slot": int(i), "altered": bool(altered[i]), "factual": outcome(f, i),
+                                    "counterfactual": outcome(c, i), "delay_s": delay_s, "delay_censored": censored,
+                                    "min_distance_change": _finite(c["min_distance"][i] - f["min_distance"][i])}
 
     def scene_outcome(traj, o):
         return {"min_distance": _finite(np.min(o["min_distance"][present], initial=np.inf)),
                 "collision": bool(o["collision"][present].any()),
-                "slack_max": float(np.max(traj.slack)), "slack_sum": float(np.sum(traj.slack))}
+                "max_speed_component": float(o["max_speed_component"][present].max(initial=0.0)),
+                "against_route": int(o["against_route"][present].sum()),
+                "off_route": int(o["off_route"][present].sum()),
+                "slack_max": float(np.max(traj.slack)), "slack_sum": float(np.sum(traj.slack)),
+                "filter_fallbacks": int(np.sum(traj.filter_fallback))}
 
-    return {"agents": agents, "scene": {"factual": scene_outcome(factual, f), "counterfactual": scene_outcome(counterfactual, c)}}
+    return {"agents": agents, "scene": {"factual": scene_outcome(factual, f), "counterfactual": scene_outcome(counterfactual, c)},
+            "reference": replay.reference_name}
+
+
+def speed_limit(params: EnvParams) -> float | None:
+    """The env's speed limit (m/s per component) if it declares one."""
+    return getattr(params, "speed_limit", None)
 
 
 # -- the command -------------------------------------------------------------------------------------------------
-def altered_mask(replay: ReplayScene, agents: list[str]) -> np.ndarray:
-    """Slots of the named agents; unknown names raise ``ValueError`` listing the scene's agents."""
+def slot_of(replay: ReplayScene, name: str) -> int:
+    """Slot of agent ``name``; unknown names raise ``ValueError`` listing the scene's agents."""
     known = [label for label in replay.labels if label]
-    mask = np.zeros(replay.n_slots, bool)
-    for name in agents:
-        if name not in known:
-            raise ValueError(f"agent {name!r} is not in scene {replay.source}; its agents are {', '.join(known)}")
-        mask[replay.labels.index(name)] = True
-    return mask
+    if name not in known:
+        raise ValueError(f"agent {name!r} is not in scene {replay.source}; its agents are {', '.join(known)}")
+    return replay.labels.index(name)
 
 
-def counterfactual_command(scene: str, agents: list[str], gamma: float | None, mode: str, policy_spec: str,
-                           n_steps: int, seed: int, out: str | Path, n_slots: int = 6, time_warm: bool = False) -> dict:
+def build_change(replay: ReplayScene, agents: list[str], mode: str, gamma: str | None, swap: list[str] | None,
+                 objective: Objective, posterior: np.ndarray | None = None) -> tuple[GammaChange, dict]:
+    """The ``GammaChange`` of a ``resp counterfactual`` call and a JSON-able description of it."""
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
+    change = GammaChange.identity(replay.n_slots)
+    rules: dict[str, str] = {}
+    if swap:
+        if len(swap) != 2 or swap[0] == swap[1]:
+            raise ValueError(f"--swap takes two different agents, got {' '.join(swap)}")
+        a, b = slot_of(replay, swap[0]), slot_of(replay, swap[1])
+        change = change.with_swap(a, b)
+        rules.update({swap[0]: f"swapped with {swap[1]}", swap[1]: f"swapped with {swap[0]}"})
+    slots = [slot_of(replay, name) for name in agents]
+    if mode == "posterior":
+        if gamma is not None:
+            raise ValueError("--gamma has no meaning with --mode posterior (gamma comes from the posterior)")
+        for name, i in zip(agents, slots):
+            change = change.with_mode([i], ABSOLUTE, float(posterior[i]))
+            rules[name] = f"posterior draw {float(posterior[i]):.4g}, held for the replay"
+    elif slots:
+        setting = None if gamma is None else parse_gamma(gamma)
+        code, value = mode_setting(mode, setting, objective)
+        change = change.with_mode(slots, code, value)
+        for name in agents:
+            rules[name] = (f"{mode}: gamma {value:g} at every step" if code == ABSOLUTE else
+                           f"{mode}: weight {'x' if mode == 'selfish' else '/'}{value:g} of the "
+                           f"{'largest' if mode == 'selfish' else 'smallest'} other agent's, every step")
+    return change, rules
+
+
+def counterfactual_command(scene: str, agents: list[str], gamma: str | None, mode: str, policy_spec: str,
+                           n_steps: int, seed: int, out: str | Path, n_slots: int = 6, time_warm: bool = False,
+                           swap: list[str] | None = None) -> dict:
     """Everything ``resp counterfactual`` does; returns the summary written to ``OUT/summary.json``."""
     from agents.policies import load_policy
+    from training.compile_cache import enable_compilation_cache
+    from training.plots_counterfactual import animate_side_by_side, plot_side_by_side
 
+    enable_compilation_cache()
     if n_steps < 1:
         raise ValueError(f"--steps must be >= 1, got {n_steps}")
+    if not agents and not swap:
+        raise ValueError("name the agents to change: --agent NAME (with --mode) and/or --swap A B")
+    if gamma is not None and mode != "posterior":
+        parse_gamma(gamma)  # a bad value fails before anything is loaded
     with phase("load scene and policy"):
-        replay = load_replay_scene(scene)
+        replay = load_replay_scene(scene, route_frames=n_steps)
         policy = load_policy(policy_spec, n_slots, joint=True)
     if policy.action_mode != "responsibility":
         raise ValueError(f"--policy {policy_spec} chooses controls, not gamma: a counterfactual needs a responsibility "
                          "policy (a responsibility checkpoint or fixed:VALUE)")
-    altered = altered_mask(replay, agents)
     params = replay_params(replay, policy, n_steps)
+    objective = objective_of(params.filter)
     key = jax.random.PRNGKey(seed)
-    with phase(f"gamma of the {mode} agents"):
-        values = counterfactual_gamma(replay, policy, params, mode, gamma, key)
+    posterior = None
+    if mode == "posterior" and agents:
+        with phase("gamma from the posterior"):
+            posterior = posterior_gamma(replay, policy, params, key)
+    change, rules = build_change(replay, agents, mode, gamma, swap, objective, posterior)
+    altered = change.altered
     start = time.perf_counter()
     with phase("compile and run both replays"):
-        factual, cf = run_counterfactual(replay, policy, altered, values, n_steps, key, params)
+        factual, cf = run_counterfactual(replay, policy, change, n_steps, key, params)
     timing = {"first_call_s": time.perf_counter() - start}
     if time_warm:
         start = time.perf_counter()
-        run_counterfactual(replay, policy, altered, values, n_steps, key, params)
+        run_counterfactual(replay, policy, change, n_steps, key, params)
         timing["warm_call_s"] = time.perf_counter() - start
     out = Path(out)
+    comparison = compare(replay, factual, cf, altered)
+    reference = np.asarray(~altered)
+    for name in agents:
+        if mode in ("selfish", "yielding"):
+            i = replay.labels.index(name)
+            comparison["agents"][name]["mode_holds"] = mode_holds(cf.gamma, cf.acted, i, mode, reference)
     summary = {
-        "config": {"scene": scene, "agents": agents, "mode": mode, "gamma": gamma, "policy": policy_spec,
+        "config": {"scene": scene, "agents": agents, "mode": mode, "gamma": gamma, "swap": swap, "policy": policy_spec,
                    "steps": n_steps, "seed": seed, "n_slots": n_slots, "dt": replay.dt,
-                   "counterfactual_gamma": {replay.labels[i]: float(values[i]) for i in np.flatnonzero(altered)},
+                   "objective": objective.to_json(), "speed_limit": speed_limit(params),
+                   "changes": rules, "reference": replay.reference_name,
                    "factual": "the simulator's replay of the scene with the policy's own gamma for every agent"},
-        **compare(replay, factual, cf, altered),
+        **comparison,
         "timing": timing,
     }
-    names = ", ".join(agents)
+    what = "; ".join(f"{name}: {rule}" for name, rule in rules.items())
     with phase("plot comparison.png and counterfactual.gif"):
-        plot_side_by_side(out / "comparison.png", replay, factual, cf, altered,
-                          f"{replay.source}: {names} {mode} (gamma {', '.join(f'{values[i]:.2f}' for i in np.flatnonzero(altered))})")
+        plot_side_by_side(out / "comparison.png", replay, factual, cf, altered, f"{Path(replay.source).name}: {what}")
         animate_side_by_side(out / "counterfactual.gif", replay, factual, cf)
     write_json(out / "summary.json", summary)
     return summary

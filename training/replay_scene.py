@@ -8,7 +8,11 @@ Scenes (``load_replay_scene``):
   not move) so that no agent leaves during the replay. Its desired speed is its mean recorded speed over the
   observed future; ``desired_gain`` is the cache's. The recorded history before T seeds the learned policies'
   history, and the recorded control at T is what the ``posterior`` mode conditions on. Agents are named by their
-  recorded ``track_id``.
+  recorded ``track_id``. Routes follow the recorded track for ``route_frames`` steps (default: the cache's
+  horizon; longer replays read further along the recorded tracks than the cache's scenes hold), with
+  ``route_waypoints(route_frames)`` waypoints. Each agent's *reference* point (``delay_s`` of
+  ``training.counterfactual_outcomes``) is the end of its recorded path over the cache's horizon (3 s by
+  default): its recorded position at T + horizon, or its last observed one if the track ends sooner.
 - ``FILE.npz``: a saved scene (``save_scene_file``), the format below. Agents are named by ``str(agent_id)``.
 
 Scene file format (``SCENE_FORMAT`` ``"resp.scene"``, version 1; a NumPy ``.npz`` without pickles; ``N`` slots,
@@ -19,7 +23,9 @@ Scene file format (``SCENE_FORMAT`` ``"resp.scene"``, version 1; a NumPy ``.npz`
   ``desired_speed (N,)``, ``u_des (N, 2)``, ``agent_id (N,)`` (ints, -1 for empty slots);
 - optional history before the scene's state (for learned policies): ``history_states (T, N, 4)``,
   ``history_heading (T, N)``, ``history_mask (T, N)``, ``agent_type (N,)``;
-- optional ``control (N, 2)``: the observed control at the scene's state (world frame), for ``posterior``.
+- optional ``control (N, 2)``: the observed control at the scene's state (world frame), for ``posterior``;
+- optional ``reference (N, 2)``: each agent's reference point for arrival times (NaN rows: none); without it
+  the route's last waypoint is the reference.
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ from resp_env.types import Scene
 
 SCENE_FORMAT = "resp.scene"
 SCENE_FORMAT_VERSION = 1
-ROUTE_WAYPOINTS = 8
+ROUTE_WAYPOINTS = 8  # waypoints of a route over the cache's 3 s horizon; longer routes get one per 0.5 s
 ROUTE_EXTENSION = 50.0
 MIN_MOVE = 0.5  # m: a recorded path shorter than this gives no direction
 SCENE_FIELDS = ("states", "present", "radii", "route", "desired_speed", "u_des", "agent_id")
@@ -48,7 +54,8 @@ SCENE_FIELDS = ("states", "present", "radii", "route", "desired_speed", "u_des",
 class ReplayScene:
     """A scene to replay: ``scene`` (NumPy ``Scene`` of N slots), optional ``history`` before it, optional observed
     ``control (N, 2)``, ``labels`` (agent name per slot, ``""`` for empty slots), ``dt``, ``desired_gain``, and the
-    recorded future ``future (H, N, 2)``/``future_mask (H, N)`` when there is one (drawn in plots)."""
+    recorded future ``future (H, N, 2)``/``future_mask (H, N)`` when there is one (drawn in plots), and each
+    agent's ``reference (N, 2)`` point for arrival times, named by ``reference_name``."""
 
     scene: Scene
     labels: list[str]
@@ -59,6 +66,8 @@ class ReplayScene:
     control: np.ndarray | None = None
     future: np.ndarray | None = None
     future_mask: np.ndarray | None = None
+    reference: np.ndarray | None = None
+    reference_name: str = "the end of the route"
 
     @property
     def n_slots(self) -> int:
@@ -76,6 +85,8 @@ def save_scene_file(path: str | Path, replay: ReplayScene) -> Path:
                       history_mask=np.asarray(replay.history.mask), agent_type=np.asarray(replay.history.agent_type))
     if replay.control is not None:
         arrays["control"] = np.asarray(replay.control)
+    if replay.reference is not None:
+        arrays["reference"] = np.asarray(replay.reference, np.float32)
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
     return atomic_write_bytes(path, buffer.getvalue())
@@ -114,9 +125,16 @@ def load_scene_file(path: str | Path) -> ReplayScene:
             agent_id=scene.agent_id,
         )
     labels = [str(int(i)) if p else "" for i, p in zip(scene.agent_id, scene.present)]
+    if "reference" in data:
+        if data["reference"].shape != (n, 2):
+            raise ValueError(f"{path}: reference has shape {data['reference'].shape}, expected ({n}, 2)")
+        reference, reference_name = data["reference"].astype(np.float64), "the end of the recorded path"
+    else:
+        reference, reference_name = scene.route[:, -1].astype(np.float64), "the end of the route"
     return ReplayScene(scene=scene, labels=labels, dt=float(data["dt"]), desired_gain=float(data["desired_gain"]),
                        source=str(path), history=history,
-                       control=data["control"].astype(np.float32) if "control" in data else None)
+                       control=data["control"].astype(np.float32) if "control" in data else None,
+                       reference=reference, reference_name=reference_name)
 
 
 # -- recorded scenes -------------------------------------------------------------------------------------------
@@ -132,9 +150,17 @@ def _route_from_future(position: np.ndarray, future: np.ndarray, yaw: float, n_w
     return np.concatenate([waypoints, (path[-1] + ROUTE_EXTENSION * direction)[None]]).astype(np.float32)
 
 
+def route_waypoints(route_frames: int) -> int:
+    """Waypoints of a route over ``route_frames`` recorded steps: ``ROUTE_WAYPOINTS`` up to 3 s, then one per
+    0.5 s (turns stay turns)."""
+    return max(ROUTE_WAYPOINTS, int(route_frames) // 5 + 2)
+
+
 def replay_from_sample(sample, labels: list[str], dt: float, desired_gain: float, source: str,
-                       n_waypoints: int = ROUTE_WAYPOINTS) -> ReplayScene:
-    """A ``ReplayScene`` from one (unbatched, NumPy) ``SceneSample``, in its ego frame (module docstring)."""
+                       n_waypoints: int = ROUTE_WAYPOINTS, reference_frames: int | None = None) -> ReplayScene:
+    """A ``ReplayScene`` from one (unbatched, NumPy) ``SceneSample``, in its ego frame (module docstring). Each
+    agent's reference is its recorded position ``reference_frames`` steps ahead (default: the whole future), or
+    its last observed one."""
     present = np.asarray(sample.present, bool)
     states = np.asarray(sample.states, np.float32)
     n = present.shape[0]
@@ -142,6 +168,8 @@ def replay_from_sample(sample, labels: list[str], dt: float, desired_gain: float
     route = np.zeros((n, n_waypoints, 2), np.float32)
     speed = np.zeros(n, np.float32)
     future, future_mask = np.asarray(sample.future), np.asarray(sample.future_mask, bool)
+    reference = np.full((n, 2), np.nan)
+    horizon = future.shape[0] if reference_frames is None else min(int(reference_frames), future.shape[0])
     for i in np.flatnonzero(present):
         # The observed prefix of the future (the track may end, or have a gap, inside the horizon).
         mask_i = future_mask[:, i]
@@ -151,6 +179,7 @@ def replay_from_sample(sample, labels: list[str], dt: float, desired_gain: float
         if len(prefix):
             travelled = np.linalg.norm(np.diff(np.concatenate([states[i, None, :2], prefix]), axis=0), axis=-1).sum()
             speed[i] = travelled / (len(prefix) * dt)
+            reference[i] = prefix[min(horizon, len(prefix)) - 1]
         else:
             speed[i] = np.linalg.norm(states[i, 2:])
     history = np.asarray(sample.history)
@@ -163,28 +192,50 @@ def replay_from_sample(sample, labels: list[str], dt: float, desired_gain: float
                   desired_speed=speed, u_des=np.zeros((n, 2), np.float32),
                   agent_id=np.where(present, np.arange(n), -1).astype(np.int32))
     return ReplayScene(scene=scene, labels=labels, dt=dt, desired_gain=desired_gain, source=source, history=recorded,
-                       control=np.asarray(sample.u, np.float32), future=future, future_mask=future_mask)
+                       control=np.asarray(sample.u, np.float32), future=future, future_mask=future_mask,
+                       reference=reference, reference_name="the end of the recorded path")
 
 
-def load_cache_scene(path: str | Path, index: int) -> ReplayScene:
-    """Scene ``index`` of a real-data cache as a ``ReplayScene`` (labels: the recorded track ids)."""
+def materialize_rows(scene_set, rows: np.ndarray, route_frames: int | None = None):
+    """``SceneSample`` (NumPy) of scenes given by their slot rows ``rows (S, n_max)`` (the cache's own
+    ``scene_rows`` or pair scenes built elsewhere), with ``max(cache horizon, route_frames)`` recorded future
+    steps."""
+    from training.data.scenes import materialize
+
+    horizon = max(scene_set.config.horizon, int(route_frames or 0))
+    custom = dataclasses.replace(scene_set, scene_rows=np.asarray(rows), split=np.ones(len(rows), scene_set.split.dtype),
+                                 config=dataclasses.replace(scene_set.config, horizon=horizon))
+    return materialize(custom, np.arange(len(rows)))
+
+
+def row_labels(scene_set, rows: np.ndarray) -> list[str]:
+    """Recorded track id of each slot row (``""`` for -1)."""
+    table = scene_set.table
+    return [str(table.track_id[table.track[r]]) if r >= 0 else "" for r in rows]
+
+
+def load_cache_scene(path: str | Path, index: int, route_frames: int | None = None) -> ReplayScene:
+    """Scene ``index`` of a real-data cache as a ``ReplayScene`` (labels: the recorded track ids; routes over
+    ``route_frames`` recorded steps, module docstring)."""
     from training.data.cache import load_scene_set
     from training.data.scenes import DT
 
     scene_set = load_scene_set(path)
     if not 0 <= index < scene_set.n_scenes:
         raise ValueError(f"{path}: scene index {index} out of range (the cache has {scene_set.n_scenes} scenes)")
-    sample = jax.tree_util.tree_map(lambda x: x[0], scene_set.samples(indices=np.array([index])))
-    labels = scene_set.agent_labels(index)
-    return replay_from_sample(sample, labels, DT,
-                              float(scene_set.config.desired_gain), f"{path}:{index}")
+    frames = max(scene_set.config.horizon, int(route_frames or 0))
+    rows = scene_set.scene_rows[index:index + 1]
+    sample = jax.tree_util.tree_map(lambda x: x[0], materialize_rows(scene_set, rows, frames))
+    return replay_from_sample(sample, scene_set.agent_labels(index), DT, float(scene_set.config.desired_gain),
+                              f"{path}:{index}", route_waypoints(frames), reference_frames=scene_set.config.horizon)
 
 
-def load_replay_scene(spec: str) -> ReplayScene:
-    """``CACHE:INDEX`` (a real-data cache and a scene index) or a scene file path."""
+def load_replay_scene(spec: str, route_frames: int | None = None) -> ReplayScene:
+    """``CACHE:INDEX`` (a real-data cache and a scene index; routes over ``route_frames`` recorded steps) or a
+    scene file path."""
     head, sep, tail = spec.rpartition(":")
     if sep and tail.isdigit() and Path(head).is_file():
-        return load_cache_scene(head, int(tail))
+        return load_cache_scene(head, int(tail), route_frames)
     if not Path(spec).is_file():
         raise FileNotFoundError(f"{spec}: no such scene file (or CACHE:INDEX with an existing cache)")
     return load_scene_file(spec)

@@ -33,6 +33,8 @@ COMMANDS: list[tuple[str | None, str, str, str]] = [
     ("eval", "mlp", "training.cli.synthetic", "evaluate an MLP CVAE against the corridor ground truth (metrics.json, Fig. 3)"),
     ("eval", "transformer", "training.cli.transformer",
      "roll out transformer runs and the baselines on the test split (Table I)"),
+    ("eval", "counterfactual", "training.cli.agents",
+     "swap / change the gammas of the two agents of every test-split conflict: do passing orders flip? (counterfactual.json)"),
     (None, "demo", "training.cli.synthetic", "end-to-end synthetic experiment: data, training, evaluation, report"),
     (None, "simulate", "training.cli.agents", "run a policy in closed loop on a scenario: safety, efficiency, gamma"),
     (None, "counterfactual", "training.cli.agents", "replay a recorded scene with some agents' responsibility altered"),

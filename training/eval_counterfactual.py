@@ -1,0 +1,323 @@
+"""Is gamma causal in the simulator? ``resp eval counterfactual`` (``counterfactual.json``, ``counterfactual.png``).
+
+Conflicts: the crossing conflicts of the cache's test split, by the definition ``resp eval transformer --yield``
+uses (``crossing_conflicts``: ONE call, so that the shared definition is used here as it is there). Each is
+replayed from ``--lead`` seconds before the passer reached the conflict point in the recording, in a scene that
+holds both agents (``training.replay_scene``: routes along the recorded tracks for the whole replay), under the
+factual gammas of the policy and under each change of ``CHANGES``:
+
+- ``swap``: the yielder and the passer exchange their gammas at every step (``--swap``);
+- ``yielder_selfish`` / ``passer_selfish``: that agent's weight ``F`` times the largest other agent's, every
+  step; ``yielder_yielding`` / ``passer_yielding``: ``1 / F`` of the smallest other's, never below the
+  objective's desired floor (``training.counterfactual_modes``; ``--factor F``, default 10).
+
+Per change (over the conflicts whose order is determined in both worlds; 95% bootstrap intervals over
+conflicts, ``--bootstrap`` resamples):
+
+- ``order_flip``: share of conflicts whose passing order (who reaches the conflict point first in the replay)
+  differs from the factual replay's; also split by whether the pair's CBF row binds in the factual replay
+  (``order_flip_binding`` / ``order_flip_not_binding``): where the row never binds, no gamma can change the order;
+- ``collision``: share of replays with any collision (``n_new``: not in the factual replay);
+- ``delay_s``: per agent (yielder, passer) the change of its arrival time at the conflict point (s, positive:
+  later; ``training.counterfactual_outcomes.delay``; censored values are lower bounds, counted);
+- ``min_distance``: the pair's smallest clearance, factual and counterfactual, and the changed agent's change of
+  its smallest clearance to anyone (``changed_agent_change``: the yielding target is that it never drops by more
+  than 0.1 m);
+- ``mode_holds``: share of replays in which the changed agent's gamma was above (selfish) / below (yielding)
+  every other present agent's at every step;
+- ``above_speed_limit``, ``against_route``, ``off_route``: replays with an agent above the env's speed limit,
+  driving backwards along its route, or more than 2.5 m from it (``training.counterfactual_outcomes``);
+  ``off_route_beyond_factual``: replays whose largest distance from a route exceeds the factual one's by 1 m.
+
+``factual``: share of conflicts whose factual replay keeps the recorded order (``order_matches_recording``) and
+whose pair row binds (``pair_row_binds``), collisions, undetermined orders.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from training.counterfactual import (
+    policy_gamma_range,
+    replay_params,
+    run_worlds,
+    speed_limit,
+)
+from training.counterfactual_modes import ABOVE, BELOW, GammaChange, mode_holds, objective_of, parse_gamma
+from training.counterfactual_outcomes import agent_outcomes, delay, pair_gap, pair_row_binds
+from training.progress import phase, progress_bar
+from training.replay_scene import ReplayScene, materialize_rows, replay_from_sample, route_waypoints, row_labels
+
+CHANGES = ("swap", "yielder_selfish", "yielder_yielding", "passer_selfish", "passer_yielding")
+MIN_DISTANCE_DROP = 0.1  # m: the yielding target
+
+
+@dataclasses.dataclass(frozen=True)
+class ConflictScene:
+    """A conflict at the lead frame: the conflict, the slot rows of a scene holding both agents, their slots."""
+
+    conflict: object  # .yielder, .passer (track indices), .t_pass (frame), .point (2,) world
+    rows: np.ndarray  # (n_max,)
+    slot_yielder: int
+    slot_passer: int
+
+
+def crossing_conflicts(scene_set, lead_s: float) -> tuple[int, list[ConflictScene]]:
+    """The test split's crossing conflicts (the ``--yield`` definition) and, for those whose two agents are
+    observed ``lead_s`` before ``t_pass``, a scene holding both: ``(n_conflicts, scenes)``."""
+    from training.yield_eval import FRAMES_PER_S, YieldConfig, _pair_scenes, find_conflicts
+
+    conflicts = find_conflicts(scene_set, YieldConfig(), split="test")
+    hits = _pair_scenes(scene_set, conflicts, int(round(lead_s * FRAMES_PER_S)))
+    return len(conflicts), [ConflictScene(c, scene_set.scene_rows[h[0]].copy(), h[1], h[2])
+                            for c, h in zip(conflicts, hits) if h is not None]
+
+
+def conflict_replays(scene_set, scenes: list[ConflictScene], n_steps: int, source: str) -> list[ReplayScene]:
+    """Replay scenes of the conflicts (routes over ``n_steps`` recorded steps); the yielder's and the passer's
+    reference is the conflict point."""
+    from resp_env.features import world_to_ego
+    from training.data.scenes import DT
+
+    if not scenes:
+        return []
+    samples = materialize_rows(scene_set, np.stack([s.rows for s in scenes]), n_steps)
+    out = []
+    for k, cs in enumerate(scenes):
+        sample = jax.tree_util.tree_map(lambda x, k=k: x[k], samples)
+        replay = replay_from_sample(sample, row_labels(scene_set, cs.rows), DT, float(scene_set.config.desired_gain),
+                                    f"{source}:conflict{k}", route_waypoints(n_steps),
+                                    reference_frames=scene_set.config.horizon)
+        point = np.asarray(world_to_ego(np.asarray(cs.conflict.point), np.asarray(sample.ego_origin), float(sample.ego_yaw)))
+        reference = np.array(replay.reference, np.float64)
+        reference[[cs.slot_yielder, cs.slot_passer]] = point
+        out.append(dataclasses.replace(replay, reference=reference, reference_name="the conflict point"))
+    return out
+
+
+def conflict_changes(n: int, sy: int, sp: int, factor: float) -> list[GammaChange]:
+    """The identity (factual) and the ``CHANGES`` of one conflict, in that order."""
+    base = GammaChange.identity(n)
+    return [base, base.with_swap(sy, sp), base.with_mode([sy], ABOVE, factor), base.with_mode([sy], BELOW, factor),
+            base.with_mode([sp], ABOVE, factor), base.with_mode([sp], BELOW, factor)]
+
+
+def _order(arrival_y: float, arrival_p: float) -> int:
+    """+1: the passer reaches the point first, -1: the yielder does, 0: neither arrives (ties: the passer)."""
+    if not np.isfinite(arrival_y) and not np.isfinite(arrival_p):
+        return 0
+    return 1 if arrival_p <= arrival_y or not np.isfinite(arrival_y) else -1
+
+
+def _ci(values: np.ndarray, stat, n_boot: int, rng: np.random.Generator) -> tuple[float | None, float | None]:
+    if len(values) == 0 or n_boot <= 0:
+        return None, None
+    boot = [stat(values[rng.integers(0, len(values), len(values))]) for _ in range(n_boot)]
+    return float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))
+
+
+def _share(flags, n_boot: int, rng) -> dict:
+    flags = np.asarray(flags, float)
+    lo, hi = _ci(flags, np.mean, n_boot, rng)
+    return {"share": float(flags.mean()) if len(flags) else None, "ci_low": lo, "ci_high": hi, "n": int(len(flags))}
+
+
+def _summary(values, n_boot: int, rng, censored=None) -> dict:
+    finite = np.asarray([v for v in values if v is not None], float)
+    lo, hi = _ci(finite, np.mean, n_boot, rng)
+    out = {"mean": float(finite.mean()) if len(finite) else None, "median": float(np.median(finite)) if len(finite) else None,
+           "ci_low": lo, "ci_high": hi, "n": int(len(finite)), "values": [None if v is None else float(v) for v in values]}
+    if censored is not None:
+        out["n_censored"] = int(np.sum(censored))
+    return out
+
+
+def _replay_record(replay: ReplayScene, cs: ConflictScene, worlds: list, filter_params, limit: float | None) -> dict:
+    """Per-conflict numbers of every world (factual first)."""
+    sy, sp = cs.slot_yielder, cs.slot_passer
+    dt = replay.dt
+    end_s = worlds[0].u_safe.shape[0] * dt
+    present = np.asarray(replay.scene.present, bool)
+    record = {"yielder": replay.labels[sy], "passer": replay.labels[sp], "t_pass_frame": int(cs.conflict.t_pass),
+              "pair_row_binds": pair_row_binds(worlds[0], sy, sp, filter_params), "worlds": {}}
+    factual = None
+    for name, traj in zip(("factual",) + CHANGES, worlds):
+        o = agent_outcomes(traj, dt, replay.reference)
+        w = {"arrival_yielder_s": o["arrival_s"][sy], "arrival_passer_s": o["arrival_s"][sp],
+             "order": _order(o["arrival_s"][sy], o["arrival_s"][sp]),
+             "collision": bool(o["collision"][present].any()), "pair_min_distance": pair_gap(traj, sy, sp),
+             "min_distance_yielder": float(o["min_distance"][sy]), "min_distance_passer": float(o["min_distance"][sp]),
+             "above_speed_limit": bool(limit is not None and o["max_speed_component"][present].max() > limit + 1e-3),
+             "against_route": bool(o["against_route"][present].any()),
+             "off_route": bool(o["off_route"][present].any()),
+             "max_off_route": float(o["max_off_route"][present].max()),
+             "max_reverse_speed": float(o["max_reverse_speed"][present].max()),
+             "max_speed_component": float(o["max_speed_component"][present].max())}
+        if name == "factual":
+            factual = w
+        else:
+            w["delay_yielder_s"], w["delay_yielder_censored"] = delay(factual["arrival_yielder_s"], w["arrival_yielder_s"], end_s)
+            w["delay_passer_s"], w["delay_passer_censored"] = delay(factual["arrival_passer_s"], w["arrival_passer_s"], end_s)
+            if name != "swap":
+                who, mode = name.split("_")
+                slot = sy if who == "yielder" else sp
+                reference = np.ones(replay.n_slots, bool)
+                reference[slot] = False
+                w["mode_holds"] = mode_holds(traj.gamma, traj.acted, slot, mode, reference)
+                w["changed_agent_min_distance_change"] = float(o["min_distance"][slot] - factual[f"min_distance_{who}"])
+        record["worlds"][name] = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in w.items()}
+    return record
+
+
+def summarise(records: list[dict], n_boot: int, seed: int) -> tuple[dict, dict]:
+    """``(factual, changes)`` sections of ``counterfactual.json`` from the per-conflict records."""
+    rng = np.random.default_rng(seed)
+    fw = [r["worlds"]["factual"] for r in records]
+    binds = np.array([r["pair_row_binds"] for r in records], bool)
+    determined_f = np.array([w["order"] != 0 for w in fw])
+    factual = {"order_matches_recording": _share([w["order"] == 1 for w, d in zip(fw, determined_f) if d], n_boot, rng),
+               "order_undetermined": int((~determined_f).sum()),
+               "pair_row_binds": _share(binds, n_boot, rng),
+               "collision": _share([w["collision"] for w in fw], n_boot, rng),
+               "above_speed_limit": int(sum(w["above_speed_limit"] for w in fw)),
+               "against_route": int(sum(w["against_route"] for w in fw)),
+               "off_route": int(sum(w["off_route"] for w in fw))}
+    changes = {}
+    for name in CHANGES:
+        cw = [r["worlds"][name] for r in records]
+        both = [k for k in range(len(records)) if fw[k]["order"] != 0 and cw[k]["order"] != 0]
+        flips = np.array([cw[k]["order"] != fw[k]["order"] for k in both], bool)
+        b = binds[both] if both else np.zeros(0, bool)
+        entry = {
+            "n": len(records),
+            "order_flip": _share(flips, n_boot, rng),
+            "order_flip_binding": _share(flips[b], n_boot, rng),
+            "order_flip_not_binding": _share(flips[~b], n_boot, rng),
+            "order_undetermined": len(records) - len(both),
+            "collision": {**_share([w["collision"] for w in cw], n_boot, rng),
+                          "n_new": int(sum(w["collision"] and not f["collision"] for w, f in zip(cw, fw)))},
+            "delay_s": {who: _summary([w[f"delay_{who}_s"] for w in cw], n_boot, rng,
+                                      [w[f"delay_{who}_censored"] for w in cw]) for who in ("yielder", "passer")},
+            "min_distance": {
+                "pair_factual": _summary([f["pair_min_distance"] for f in fw], n_boot, rng),
+                "pair_counterfactual": _summary([w["pair_min_distance"] for w in cw], n_boot, rng),
+                "pair_change": _summary([w["pair_min_distance"] - f["pair_min_distance"] for w, f in zip(cw, fw)],
+                                        n_boot, rng),
+            },
+            "above_speed_limit": int(sum(w["above_speed_limit"] for w in cw)),
+            "against_route": int(sum(w["against_route"] for w in cw)),
+            "off_route": int(sum(w["off_route"] for w in cw)),
+            "off_route_beyond_factual": int(sum(w["max_off_route"] > f["max_off_route"] + 1.0 for w, f in zip(cw, fw))),
+        }
+        for part in entry["min_distance"].values():
+            part.pop("values")
+        if name != "swap":
+            holds = [w["mode_holds"] for w in cw if w["mode_holds"] is not None]
+            drops = [w["changed_agent_min_distance_change"] for w in cw]
+            entry["mode_holds"] = {"share_of_replays": float(np.mean([h == 1.0 for h in holds])) if holds else None,
+                                   "min_share_of_steps": float(min(holds)) if holds else None, "n": len(holds)}
+            entry["min_distance"]["changed_agent_change"] = {
+                "min": float(min(drops)) if drops else None,
+                "n_drop_over_0.1m": int(sum(d < -MIN_DISTANCE_DROP for d in drops))}
+        changes[name] = entry
+    return factual, changes
+
+
+def evaluate_counterfactuals(run: str, cache: str, out: str | Path, lead_s: float = 3.0, n_steps: int = 120,
+                             factor: str | float = "10", max_conflicts: int = 0, batch: int = 16,
+                             n_bootstrap: int = 1000, n_slots: int = 6, seed: int = 0) -> dict:
+    """Everything ``resp eval counterfactual`` does; returns what it writes to ``OUT/counterfactual.json``."""
+    from agents.policies import load_policy
+    from training.compile_cache import enable_compilation_cache
+    from training.data.cache import load_scene_set
+    from training.plots_counterfactual import plot_counterfactual_eval
+    from training.run_folder import write_json
+
+    enable_compilation_cache()
+    setting = parse_gamma(f"x{factor}" if str(factor)[:1] not in "x/" else str(factor))
+    if n_steps < 1 or batch < 1 or lead_s <= 0:
+        raise ValueError(f"--steps and --batch must be >= 1 and --lead > 0, got {n_steps}, {batch}, {lead_s}")
+    started = time.perf_counter()
+    with phase("load the cache, the policy and the conflicts"):
+        scene_set = load_scene_set(cache)
+        policy = load_policy(run, n_slots, joint=True)
+        if policy.action_mode != "responsibility":
+            raise ValueError(f"--run {run} chooses controls, not gamma: a counterfactual needs a responsibility policy")
+        n_conflicts, scenes = crossing_conflicts(scene_set, lead_s)
+        if max_conflicts > 0:
+            scenes = scenes[:max_conflicts]
+        replays = conflict_replays(scene_set, scenes, n_steps, Path(cache).name)
+    if not replays:
+        raise ValueError(f"{cache}: no crossing conflict of the test split has both agents observed {lead_s:g} s "
+                         "before the passer reaches the conflict point")
+    params = replay_params(replays[0], policy, n_steps)
+    objective = objective_of(params.filter)
+    limit = speed_limit(params)
+    key = jax.random.PRNGKey(seed)
+    records, timing = [], {}
+    for start in progress_bar(range(0, len(replays), batch), desc="conflict batches"):
+        chunk = replays[start:start + batch]
+        cs_chunk = scenes[start:start + batch]
+        padded = chunk + [chunk[-1]] * (batch - len(chunk))  # one compiled shape for every batch
+        changes = [conflict_changes(r.n_slots, cs.slot_yielder, cs.slot_passer, setting.value)
+                   for r, cs in zip(padded, cs_chunk + [cs_chunk[-1]] * (batch - len(chunk)))]
+        t0 = time.perf_counter()
+        worlds = run_worlds(padded, policy, changes, n_steps, key, params)
+        timing.setdefault("first_batch_s", time.perf_counter() - t0)
+        for replay, cs, w in zip(chunk, cs_chunk, worlds):
+            records.append(_replay_record(replay, cs, w, params.filter, limit))
+    factual, change_report = summarise(records, n_bootstrap, seed)
+    timing["total_s"] = time.perf_counter() - started
+    report = {
+        "config": {"run": str(run), "run_name": Path(str(run)).name, "data": str(cache), "data_name": Path(cache).stem,
+                   "split": "test", "lead_s": lead_s, "steps": n_steps, "dt": replays[0].dt, "factor": setting.value,
+                   "seed": seed, "bootstrap": n_bootstrap, "n_slots": n_slots, "objective": objective.to_json(),
+                   "speed_limit": limit, "policy_gamma_range": list(policy_gamma_range(params)),
+                   "conflicts": "crossing conflicts of the test split, the definition of `resp eval transformer --yield`",
+                   "reference": "the conflict point (arrival: first time the agent's progress along its route reaches "
+                                "the point's)",
+                   "changes": list(CHANGES)},
+        "n_conflicts": {"labelled": n_conflicts, "observed_at_lead": len(scenes) if not max_conflicts else None,
+                        "replayed": len(records)},
+        "factual": factual,
+        "changes": change_report,
+        "per_conflict": records,
+        "timing": timing,
+    }
+    out = Path(out)
+    with phase("write counterfactual.json and counterfactual.png"):
+        write_json(out / "counterfactual.json", report)
+        plot_counterfactual_eval(out / "counterfactual.png", report)
+    return report
+
+
+def format_report(report: dict) -> str:
+    """A short text table of the report."""
+    f = report["factual"]
+    lines = [f"{report['config']['data_name']}: {report['n_conflicts']['replayed']} conflicts replayed "
+             f"(of {report['n_conflicts']['labelled']}), objective {report['config']['objective']['name']}",
+             f"factual: order as recorded {_fmt(f['order_matches_recording'])}, pair row binds "
+             f"{_fmt(f['pair_row_binds'])}, collisions {_fmt(f['collision'])}",
+             "| change | order flip [95% CI] | collisions | yielder delay (s) | passer delay (s) | mode holds |",
+             "|---|---|---|---|---|---|"]
+    for name, c in report["changes"].items():
+        holds = c.get("mode_holds", {}).get("share_of_replays")
+        lines.append(f"| {name} | {_fmt(c['order_flip'])} | {_fmt(c['collision'])} | {_num(c['delay_s']['yielder']['mean'])} "
+                     f"| {_num(c['delay_s']['passer']['mean'])} | {'-' if holds is None else f'{100 * holds:.0f}%'} |")
+    return "\n".join(lines)
+
+
+def _num(x) -> str:
+    return "n/a" if x is None else f"{x:+.2f}"
+
+
+def _fmt(share: dict) -> str:
+    if share["share"] is None:
+        return "n/a (n=0)"
+    ci = "" if share["ci_low"] is None else f" [{share['ci_low']:.2f}, {share['ci_high']:.2f}]"
+    return f"{share['share']:.2f}{ci} (n={share['n']})"
