@@ -1,22 +1,42 @@
-"""Counterfactual replays: exact reproduction, the effect of a selfish agent, INTERACTION fixtures, scene files.
+"""Counterfactual replays: exact reproduction, selfish / yielding / swapped agents in a replay, the CLI, scene
+files, and ``resp eval counterfactual`` end to end on a written conflict fixture.
 
-Every replay here has the same shapes and settings (6 slots, 8 waypoints, 30 steps, fixed-gamma policy), so the
-jitted replay compiles once for the whole module.
+Every replay here has the same shapes and settings (6 slots, 8 waypoints, 30 steps, fixed-gamma policy, the
+replay batch padded to 6 worlds), so the jitted replay compiles once for the whole module (plus once for the
+per-slot gamma policy of the swap test).
 """
 
 import json
 
+import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from agents.policies import FixedGammaPolicy
 from conftest import assert_pngs
 from training.cli import main
-from training.counterfactual import SELFISH_GAMMA, replay_params, run_counterfactual
+from training.counterfactual import _run_batch, run_counterfactual
+from training.counterfactual_modes import ABOVE, ABSOLUTE, BELOW, GammaChange, mode_holds
 from training.replay_scene import load_replay_scene, load_scene_file, save_scene_file
 from training.data.cache import load_scene_set
 from training.data.export import export_rollout
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _no_persistent_cache():
+    """The CLI turns on JAX's persistent compilation cache; the suite must not write one into the home folder."""
+    import os
+
+    before = os.environ.get("RESP_COMPILATION_CACHE")
+    os.environ["RESP_COMPILATION_CACHE"] = "off"
+    yield
+    if before is None:
+        os.environ.pop("RESP_COMPILATION_CACHE")
+    else:
+        os.environ["RESP_COMPILATION_CACHE"] = before
+
 
 N_FRAMES = 100
 STEPS = 30
@@ -59,11 +79,10 @@ def replay(fixture_cache):
     return load_replay_scene(f"{cache}:{index}")
 
 
-def _run(replay, altered_labels, value):
-    policy = FixedGammaPolicy(1.0)
-    altered = np.array([label in altered_labels for label in replay.labels])
-    values = np.full(replay.n_slots, value, np.float32)
-    return run_counterfactual(replay, policy, altered, values, STEPS, jax.random.PRNGKey(0))
+def _run(replay, altered_labels, value, code=ABSOLUTE):
+    slots = [replay.labels.index(label) for label in altered_labels]
+    change = GammaChange.identity(replay.n_slots).with_mode(slots, code, value)
+    return run_counterfactual(replay, FixedGammaPolicy(1.0), change, STEPS, jax.random.PRNGKey(0))
 
 
 def _deviation(traj):
@@ -88,34 +107,83 @@ def test_unchanged_gamma_reproduces_the_factual_replay_exactly(replay):
         np.testing.assert_array_equal(a, b)
 
 
-def test_selfish_agent_deviates_less_and_others_more(replay):
-    factual, selfish = _run(replay, ["1"], SELFISH_GAMMA)
+def test_selfish_agent_deviates_less_and_others_more_yielding_the_reverse(replay):
+    factual, selfish = _run(replay, ["1"], 10.0, ABOVE)
     a, b = replay.labels.index("1"), replay.labels.index("2")
     dev_f, dev_s = _deviation(factual), _deviation(selfish)
     assert factual.min_distance.min() < 3.0  # the two crossing agents do interact
+    # x10 of the others' weight gamma + beta1 = 1.1, every step: gamma = 11 - 0.1, above everyone.
+    np.testing.assert_allclose(selfish.gamma[:, a], 10.9, rtol=1e-6)
+    assert mode_holds(selfish.gamma, selfish.acted, a, "selfish", np.arange(6) != a) == 1.0
     assert dev_s[a] < 0.5 * dev_f[a]
     assert dev_s[b] > dev_f[b] + 0.1
     others = [i for i in range(6) if i not in (a, b)]
     assert dev_s[others].sum() >= dev_f[others].sum() - 1e-6
-    _, yielding = _run(replay, ["1"], replay_params(replay, FixedGammaPolicy(1.0), STEPS).filter.gamma_floor)
-    assert _deviation(yielding)[a] > dev_f[a]
+    _, yielding = _run(replay, ["1"], 10.0, BELOW)
+    np.testing.assert_allclose(yielding.gamma[:, a], 1.1 / 10 - 0.1, atol=1e-6)  # below everyone, still >= 0
+    assert mode_holds(yielding.gamma, yielding.acted, a, "yielding", np.arange(6) != a) == 1.0
+    assert (yielding.gamma[:, a] >= 0).all()
     assert _deviation(yielding)[b] < dev_f[b]
+    # Yielding never drives against the desired control, so it never reverses: the agent stays on its route.
+    assert (np.sum(yielding.final_states[:, a, 2:] * factual.final_states[:, a, 2:], axis=-1) > 0).all()
+
+
+class SlotGamma(eqx.Module):
+    """A responsibility policy with a fixed, different gamma per slot (to see swaps)."""
+
+    values: jax.Array
+    action_mode = "responsibility"
+
+    def init(self, state, params, recorded=None):
+        return ()
+
+    def __call__(self, key, state, carry, params):
+        return self.values.astype(state.states.dtype), carry
+
+
+def test_swap_exchanges_gammas_for_the_whole_replay_and_modes_do_not_recompile(replay):
+    policy = SlotGamma(jnp.array([1.0, 3.0, 0.5, 2.0, 4.0, 6.0]))
+    a, b = replay.labels.index("1"), replay.labels.index("2")
+    base = GammaChange.identity(6)
+    factual, swapped = run_counterfactual(replay, policy, base.with_swap(a, b), STEPS, jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(swapped.gamma[:, a], factual.gamma[:, b])
+    np.testing.assert_array_equal(swapped.gamma[:, b], factual.gamma[:, a])
+    others = [i for i in range(6) if i not in (a, b)]
+    np.testing.assert_array_equal(swapped.gamma[:, others], factual.gamma[:, others])
+    compiled = _run_batch._cached._cache_size()
+    _, selfish = run_counterfactual(replay, policy, base.with_mode([a], ABOVE, 2.0), STEPS, jax.random.PRNGKey(0))
+    _, yielding = run_counterfactual(replay, policy, base.with_mode([b], BELOW, 4.0), STEPS, jax.random.PRNGKey(0))
+    assert _run_batch._cached._cache_size() == compiled  # a new mode, agent or factor reuses the executable
+    np.testing.assert_allclose(selfish.gamma[:, a], 2.0 * (6.0 + 0.1) - 0.1, rtol=1e-6)
+    np.testing.assert_allclose(yielding.gamma[:, b], (0.5 + 0.1) / 4.0 - 0.1, rtol=1e-5)
 
 
 def test_counterfactual_cli_writes_summary_plot_and_animation(fixture_cache, tmp_path, capsys):
     cache, index = fixture_cache
     out = tmp_path / "cf"
-    assert main(["counterfactual", "--scene", f"{cache}:{index}", "--agent", "1", "--gamma", "10", "--out", str(out)]) == 0
+    assert main(["counterfactual", "--scene", f"{cache}:{index}", "--agent", "1", "--gamma", "x10", "--steps", str(STEPS),
+                 "--out", str(out)]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["comparison.png", "counterfactual.gif", "summary.json"]
     assert_pngs(out, ["comparison.png"])
     summary = json.loads((out / "summary.json").read_text())
     agent = summary["agents"]["1"]
-    assert agent["altered"] and agent["counterfactual"]["gamma_mean"] == pytest.approx(10.0)
+    assert agent["altered"] and agent["counterfactual"]["gamma_mean"] == pytest.approx(10.9)
+    assert agent["mode_holds"] == 1.0
     assert agent["counterfactual"]["deviation"] < agent["factual"]["deviation"]
-    assert set(agent["factual"]) == {"min_distance", "collision", "distance_travelled", "control_effort",
-                                     "deviation", "gamma_mean"}
-    assert "delay_s" in agent and summary["config"]["seed"] == 0
-    assert "* " in capsys.readouterr().out
+    assert {"min_distance", "collision", "distance_travelled", "control_effort", "deviation", "gamma_mean",
+            "max_speed_component", "against_route", "arrival_s"} <= set(agent["factual"])
+    assert "delay_s" in agent and "delay_censored" in agent and summary["config"]["seed"] == 0
+    assert summary["reference"] == "the end of the recorded path"
+    assert summary["config"]["objective"]["name"] == "paper" and "x10" in summary["config"]["changes"]["1"]
+    printed = capsys.readouterr().out
+    assert "* " in printed and "objective: paper" in printed
+    # --swap alone (no --agent), and a yielding agent by an absolute gamma.
+    assert main(["counterfactual", "--scene", f"{cache}:{index}", "--swap", "1", "2", "--agent", "3", "--mode",
+                 "yielding", "--gamma", "0.5", "--steps", str(STEPS), "--out", str(tmp_path / "swap")]) == 0
+    summary = json.loads((tmp_path / "swap" / "summary.json").read_text())
+    assert summary["config"]["changes"] == {"1": "swapped with 2", "2": "swapped with 1",
+                                            "3": "yielding: gamma 0.5 at every step"}
+    assert summary["agents"]["3"]["mode_holds"] == 1.0  # 0.5 is below the unchanged agents' 1.0 at every step
 
 
 def test_scene_file_round_trip_and_replay(replay, tmp_path):
@@ -140,6 +208,18 @@ def test_bad_input_gets_clear_errors(fixture_cache, replay, tmp_path, capsys):
     assert main(["counterfactual", "--scene", f"{cache}:{index}", "--agent", "1", "--mode", "posterior",
                  "--out", out]) == 2
     assert "needs a learned responsibility checkpoint" in capsys.readouterr().err
+    for bad, words in (("x0.5", "factor must be in"), ("/10", "selfish puts the agent above"), ("ten", "expected a number"),
+                       ("nan", "must be finite"), ("x1e9", "factor must be in")):
+        assert main(["counterfactual", "--scene", f"{cache}:{index}", "--agent", "1", "--gamma", bad, "--out", out]) == 2
+        err = capsys.readouterr().err
+        assert words in err and err.count("\n") == 1, err  # one line
+    assert main(["counterfactual", "--scene", f"{cache}:{index}", "--agent", "1", "--mode", "yielding", "--gamma", "-0.05",
+                 "--out", out]) == 2
+    assert "drives against the desired control" in capsys.readouterr().err
+    assert main(["counterfactual", "--scene", f"{cache}:{index}", "--out", out]) == 2
+    assert "--swap A B" in capsys.readouterr().err
+    assert main(["counterfactual", "--scene", f"{cache}:{index}", "--swap", "1", "99", "--out", out]) == 2
+    assert "agent '99' is not in scene" in capsys.readouterr().err
     bad = tmp_path / "bad.npz"
     np.savez(bad, states=np.zeros((2, 4)))
     assert main(["counterfactual", "--scene", str(bad), "--agent", "0", "--out", out]) == 2
@@ -162,3 +242,54 @@ def test_data_scene_writes_the_file_counterfactual_reads(fixture_cache, replay, 
     before = path.read_bytes()
     assert main(["data", "scene", f"{cache}:{index}", "--out", str(path)]) == 2  # exists: needs --overwrite
     assert "already exists" in capsys.readouterr().err and path.read_bytes() == before
+
+
+def conflict_tracks() -> tuple[np.ndarray, np.ndarray]:
+    """Two 10 s blocks, each with one crossing: a passer along +x reaching the origin at 5 s, a yielder along +y
+    reaching it 1.2 s later (tracks 1, 2 in the first block; 3, 4 in the second)."""
+    n_frames = 200
+    t = np.arange(n_frames) * 0.1
+    states = np.zeros((n_frames, 4, 4))
+    present = np.zeros((n_frames, 4), bool)
+    for block in (0, 1):
+        tb = t - 10.0 * block
+        states[:, 2 * block] = np.stack([5.0 * (tb - 5.0), 0 * t, 5.0 + 0 * t, 0 * t], -1)
+        states[:, 2 * block + 1] = np.stack([0 * t, 5.0 * (tb - 6.2), 0 * t, 5.0 + 0 * t], -1)
+        present[100 * block:100 * (block + 1), 2 * block:2 * block + 2] = True
+    return states, present
+
+
+@pytest.fixture(scope="module")
+def conflict_cache(tmp_path_factory):
+    root = tmp_path_factory.mktemp("conflicts")
+    states, present = conflict_tracks()
+    export_rollout(root / "data", "crossings", states, present, [1, 2, 3, 4], np.full(4, 4.0), np.full(4, 1.8),
+                   np.zeros(4, int))
+    cache = root / "cache.npz"
+    assert main(["data", "interaction", "--root", str(root / "data"), "--scenario", "crossings", "--out", str(cache),
+                 "--history", "10", "--horizon", str(STEPS), "--block-frames", "100", "--test-fraction", "0.5"]) == 0
+    return cache
+
+
+def test_eval_counterfactual_end_to_end(conflict_cache, tmp_path, capsys):
+    out = tmp_path / "eval"
+    assert main(["eval", "counterfactual", "--run", "fixed:1.0", "--data", str(conflict_cache), "--lead", "1.5",
+                 "--steps", str(STEPS), "--batch", "1", "--bootstrap", "50", "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["counterfactual.json", "counterfactual.png"]
+    assert_pngs(out, ["counterfactual.png"])
+    report = json.loads((out / "counterfactual.json").read_text())
+    assert {"config", "n_conflicts", "factual", "changes", "per_conflict", "timing"} <= set(report)
+    assert report["n_conflicts"]["replayed"] == 1 and report["config"]["objective"]["name"] == "paper"
+    assert report["factual"]["order_matches_recording"]["share"] == 1.0  # the recorded passer passes first
+    assert list(report["changes"]) == ["swap", "yielder_selfish", "yielder_yielding", "passer_selfish", "passer_yielding"]
+    for name, change in report["changes"].items():
+        assert {"order_flip", "collision", "delay_s", "min_distance", "above_speed_limit", "against_route"} <= set(change)
+        assert {"share", "ci_low", "ci_high", "n"} <= set(change["order_flip"])
+        assert set(change["delay_s"]) == {"yielder", "passer"}
+        assert {"mean", "median", "ci_low", "ci_high", "values"} <= set(change["delay_s"]["yielder"])
+        assert change["against_route"] == 0
+        if name != "swap":
+            assert change["mode_holds"]["share_of_replays"] == 1.0
+    swap = report["changes"]["swap"]  # equal gammas: the swap changes nothing
+    assert swap["order_flip"]["share"] == 0.0 and swap["delay_s"]["yielder"]["values"] == [0.0]
+    assert "order flip" in capsys.readouterr().out

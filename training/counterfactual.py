@@ -55,6 +55,7 @@ from training.progress import phase
 from training.replay_scene import ReplayScene, load_replay_scene
 from training.run_folder import write_json
 
+WORLD_MULTIPLE = 6  # replays run in batches of a multiple of this: 1 + the eval's 5 changes
 DEFAULT_STEPS = 60  # 6 s: twice the cache's 3 s horizon, so a delay of up to 3 s at the path's end is measured
 
 
@@ -123,17 +124,22 @@ def _to_jax(tree):
 def run_worlds(replays: list[ReplayScene], policy, changes: list[list[GammaChange]], n_steps: int, key: jax.Array,
                params: EnvParams | None = None) -> list[list[Trajectory]]:
     """Replays ``(T, N, ...)`` of each scene under each of its changes (same number per scene; same shapes for
-    every scene). The first change of a scene is usually its identity (the factual world)."""
+    every scene). The first change of a scene is usually its identity (the factual world). The flat batch is
+    padded to a multiple of ``WORLD_MULTIPLE``, so a single counterfactual (2 worlds) and an evaluation batch of
+    one conflict (6 worlds) share one compiled replay."""
     params = replay_params(replays[0], policy, n_steps) if params is None else params
     objective = objective_of(params.filter)
     n_worlds = len(changes[0])
     if any(len(c) != n_worlds for c in changes):
         raise ValueError("every scene needs the same number of changes")
     flat = [r for r in replays for _ in range(n_worlds)]
+    flat_changes = [c for per_scene in changes for c in per_scene]
+    pad = -len(flat) % WORLD_MULTIPLE  # one compiled batch size for `resp counterfactual` and the eval's worlds
+    flat, flat_changes = flat + flat[-1:] * pad, flat_changes + flat_changes[-1:] * pad
     stack = lambda trees: jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees)  # noqa: E731
     scenes = stack([r.scene for r in flat])
     recorded = None if replays[0].history is None else stack([r.history for r in flat])
-    batch = stack_changes([c for per_scene in changes for c in per_scene])
+    batch = stack_changes(flat_changes)
     out = _run_batch(key, _to_jax(scenes), None if recorded is None else _to_jax(recorded), policy, _to_jax(batch),
                      objective, params, n_steps)
     out = jax.tree_util.tree_map(np.asarray, out)
