@@ -14,8 +14,8 @@ whose changes are arrays, so an unchanged counterfactual reproduces the factual 
 agent or factor reuses the compiled replay. Agents stay after a collision (``terminate_on_collision=False``) so
 that every agent is compared over the whole replay.
 
-The replay's env: the scene's dt and gain, no arrivals, the policy's filter weights (``policy_filter_params``) on
-the env's default filter and speed limit. The policy's own gammas are clipped into the env's usual gamma range
+The replay's env: the scene's dt and gain, no arrivals, the policy's filter (``policy_filter``) and the env's
+default speed limit (``EnvParams.speed_limit`` where the env declares one: enforced in its step). The policy's own gammas are clipped into the env's usual gamma range
 (``EnvParams().gamma_action_range``) before a change is applied, exactly as a plain closed-loop run would clip
 them; the replay's gamma range is ``MAX_FACTOR`` times wider so that a selfish agent can sit above the top of
 that range.
@@ -32,7 +32,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from agents.policies import ResponsibilityCVAEPolicy, policy_filter_params
+import agents.policies as policies
+from agents.policies import ResponsibilityCVAEPolicy
 from resp_env.env import reset
 from resp_env.env_types import EnvParams
 from resp_env.gamma_sampler import GammaSampler
@@ -60,9 +61,19 @@ DEFAULT_STEPS = 60  # 6 s: twice the cache's 3 s horizon, so a delay of up to 3 
 
 
 # -- running -----------------------------------------------------------------------------------------------------
+def policy_filter(policy):
+    """The filter the policy acts with: its own (``policy.filter_params``: the checkpoint's whole filter) where
+    policies expose one, else the model's weights on the env's default filter (``policy_filter_params``)."""
+    own = getattr(policy, "filter_params", None)
+    if own is not None:
+        return own
+    legacy = getattr(policies, "policy_filter_params", None)
+    return EnvParams().filter if legacy is None else legacy(policy, EnvParams().filter)
+
+
 def replay_params(replay: ReplayScene, policy, n_steps: int) -> EnvParams:
     """Env settings of a replay (module docstring)."""
-    base = policy_filter_params(policy, EnvParams().filter)
+    base = policy_filter(policy)
     wide = dataclasses.replace(base, gamma_max=base.gamma_max * MAX_FACTOR)
     return EnvParams(
         dt=replay.dt, horizon=n_steps, max_agents=replay.n_slots, filter=wide, action_mode="responsibility",

@@ -1,7 +1,7 @@
 """Is gamma causal in the simulator? ``resp eval counterfactual`` (``counterfactual.json``, ``counterfactual.png``).
 
-Conflicts: the crossing conflicts of the cache's test split, by the definition ``resp eval transformer --yield``
-uses (``crossing_conflicts``: ONE call, so that the shared definition is used here as it is there). Each is
+Conflicts: the labelled crossing conflicts of the cache's test split, by the definition ``resp eval transformer
+--yield`` and ``resp eval oracle`` use (``training.conflicts``; the rule counts go to ``labels``). Each is
 replayed from ``--lead`` seconds before the passer reached the conflict point in the recording, in a scene that
 holds both agents (``training.replay_scene``: routes along the recorded tracks for the whole replay), under the
 factual gammas of the policy and under each change of ``CHANGES``:
@@ -67,15 +67,17 @@ class ConflictScene:
     slot_passer: int
 
 
-def crossing_conflicts(scene_set, lead_s: float) -> tuple[int, list[ConflictScene]]:
-    """The test split's crossing conflicts (the ``--yield`` definition) and, for those whose two agents are
-    observed ``lead_s`` before ``t_pass``, a scene holding both: ``(n_conflicts, scenes)``."""
-    from training.yield_eval import FRAMES_PER_S, YieldConfig, _pair_scenes, find_conflicts
+def crossing_conflicts(scene_set, lead_s: float) -> tuple[dict, list[ConflictScene]]:
+    """The test split's labelled crossing conflicts (``training.conflicts.yield_conflicts``: the definition of
+    ``--yield`` and ``resp eval oracle``) and, for those whose two agents are observed ``lead_s`` before
+    ``t_pass``, a scene holding both (the cached one, else one built for the pair):
+    ``(labels.to_json(), scenes)``."""
+    from training.conflicts import pair_scene_rows, yield_conflicts
 
-    conflicts = find_conflicts(scene_set, YieldConfig(), split="test")
-    hits = _pair_scenes(scene_set, conflicts, int(round(lead_s * FRAMES_PER_S)))
-    return len(conflicts), [ConflictScene(c, scene_set.scene_rows[h[0]].copy(), h[1], h[2])
-                            for c, h in zip(conflicts, hits) if h is not None]
+    labels = yield_conflicts(scene_set)
+    hits = pair_scene_rows(scene_set, labels.conflicts, lead_s)
+    return labels.to_json(), [ConflictScene(c, np.asarray(h[0]).copy(), int(h[1]), int(h[2]))
+                              for c, h in zip(labels.conflicts, hits) if h is not None]
 
 
 def conflict_replays(scene_set, scenes: list[ConflictScene], n_steps: int, source: str) -> list[ReplayScene]:
@@ -248,7 +250,8 @@ def evaluate_counterfactuals(run: str, cache: str, out: str | Path, lead_s: floa
         policy = load_policy(run, n_slots, joint=True)
         if policy.action_mode != "responsibility":
             raise ValueError(f"--run {run} chooses controls, not gamma: a counterfactual needs a responsibility policy")
-        n_conflicts, scenes = crossing_conflicts(scene_set, lead_s)
+        labels, scenes = crossing_conflicts(scene_set, lead_s)
+        n_observed = len(scenes)
         if max_conflicts > 0:
             scenes = scenes[:max_conflicts]
         replays = conflict_replays(scene_set, scenes, n_steps, Path(cache).name)
@@ -278,12 +281,13 @@ def evaluate_counterfactuals(run: str, cache: str, out: str | Path, lead_s: floa
                    "split": "test", "lead_s": lead_s, "steps": n_steps, "dt": replays[0].dt, "factor": setting.value,
                    "seed": seed, "bootstrap": n_bootstrap, "n_slots": n_slots, "objective": objective.to_json(),
                    "speed_limit": limit, "policy_gamma_range": list(policy_gamma_range(params)),
-                   "conflicts": "crossing conflicts of the test split, the definition of `resp eval transformer --yield`",
+                   "conflicts": "labelled crossing conflicts of the test split (training.conflicts, the definition "
+                                "of `resp eval transformer --yield` and `resp eval oracle`)",
                    "reference": "the conflict point (arrival: first time the agent's progress along its route reaches "
                                 "the point's)",
                    "changes": list(CHANGES)},
-        "n_conflicts": {"labelled": n_conflicts, "observed_at_lead": len(scenes) if not max_conflicts else None,
-                        "replayed": len(records)},
+        "n_conflicts": {"labelled": labels["n_kept"], "observed_at_lead": n_observed, "replayed": len(records)},
+        "labels": labels,
         "factual": factual,
         "changes": change_report,
         "per_conflict": records,
