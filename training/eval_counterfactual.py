@@ -3,8 +3,8 @@
 Conflicts: the labelled crossing conflicts of the cache's test split, by the definition ``resp eval transformer
 --yield`` and ``resp eval oracle`` use (``training.conflicts``; the rule counts go to ``labels``). Each is
 replayed from ``--lead`` seconds before the passer reached the conflict point in the recording, in a scene that
-holds both agents (``training.replay_scene``: routes along the recorded tracks for the whole replay), under the
-factual gammas of the policy and under each change of ``CHANGES``:
+holds both agents (at the longest lead from ``--lead`` down to 1 s, in 0.5 s steps, at which both are observed;
+``training.replay_scene``: routes along the recorded tracks for the whole replay), under the factual gammas of the policy and under each change of ``CHANGES``:
 
 - ``swap``: the yielder and the passer exchange their gammas at every step (``--swap``);
 - ``yielder_selfish`` / ``passer_selfish``: that agent's weight ``F`` times the largest other agent's, every
@@ -65,19 +65,24 @@ class ConflictScene:
     rows: np.ndarray  # (n_max,)
     slot_yielder: int
     slot_passer: int
+    lead_s: float  # the replay starts this long before the passer reached the point in the recording
 
 
-def crossing_conflicts(scene_set, lead_s: float) -> tuple[dict, list[ConflictScene]]:
-    """The test split's labelled crossing conflicts (``training.conflicts.yield_conflicts``: the definition of
-    ``--yield`` and ``resp eval oracle``) and, for those whose two agents are observed ``lead_s`` before
-    ``t_pass``, a scene holding both (the cached one, else one built for the pair):
+def crossing_conflicts(scene_set, lead_s: float, split: str | None = "test") -> tuple[dict, list[ConflictScene]]:
+    """The labelled crossing conflicts of ``split`` (``training.conflicts.yield_conflicts``: the definition of
+    ``--yield`` and ``resp eval oracle``) and, for each, a scene holding both agents (the cached one, else one
+    built for the pair) at the longest lead in ``lead_s, lead_s - 0.5, .., 1 s`` at which both are observed:
     ``(labels.to_json(), scenes)``."""
     from training.conflicts import pair_scene_rows, yield_conflicts
 
-    labels = yield_conflicts(scene_set)
-    hits = pair_scene_rows(scene_set, labels.conflicts, lead_s)
-    return labels.to_json(), [ConflictScene(c, np.asarray(h[0]).copy(), int(h[1]), int(h[2]))
-                              for c, h in zip(labels.conflicts, hits) if h is not None]
+    labels = yield_conflicts(scene_set, split=split)
+    found: list = [None] * len(labels.conflicts)
+    for lead in np.arange(lead_s, 1.0 - 1e-9, -0.5):
+        for k, hit in enumerate(pair_scene_rows(scene_set, labels.conflicts, float(lead), split)):
+            if found[k] is None and hit is not None:
+                found[k] = (float(lead), hit)
+    return labels.to_json(), [ConflictScene(c, np.asarray(f[1][0]).copy(), int(f[1][1]), int(f[1][2]), f[0])
+                              for c, f in zip(labels.conflicts, found) if f is not None]
 
 
 def conflict_replays(scene_set, scenes: list[ConflictScene], n_steps: int, source: str) -> list[ReplayScene]:
@@ -146,6 +151,7 @@ def _replay_record(replay: ReplayScene, cs: ConflictScene, worlds: list, filter_
     end_s = worlds[0].u_safe.shape[0] * dt
     present = np.asarray(replay.scene.present, bool)
     record = {"yielder": replay.labels[sy], "passer": replay.labels[sp], "t_pass_frame": int(cs.conflict.t_pass),
+              "lead_s": cs.lead_s,
               "pair_row_binds": pair_row_binds(worlds[0], sy, sp, filter_params), "worlds": {}}
     factual = None
     for name, traj in zip(("factual",) + CHANGES, worlds):
@@ -232,7 +238,7 @@ def summarise(records: list[dict], n_boot: int, seed: int) -> tuple[dict, dict]:
 
 def evaluate_counterfactuals(run: str, cache: str, out: str | Path, lead_s: float = 3.0, n_steps: int = 120,
                              factor: str | float = "10", max_conflicts: int = 0, batch: int = 16,
-                             n_bootstrap: int = 1000, n_slots: int = 6, seed: int = 0) -> dict:
+                             n_bootstrap: int = 1000, n_slots: int = 6, seed: int = 0, split: str = "test") -> dict:
     """Everything ``resp eval counterfactual`` does; returns what it writes to ``OUT/counterfactual.json``."""
     from agents.policies import load_policy
     from training.compile_cache import enable_compilation_cache
@@ -250,7 +256,9 @@ def evaluate_counterfactuals(run: str, cache: str, out: str | Path, lead_s: floa
         policy = load_policy(run, n_slots, joint=True)
         if policy.action_mode != "responsibility":
             raise ValueError(f"--run {run} chooses controls, not gamma: a counterfactual needs a responsibility policy")
-        labels, scenes = crossing_conflicts(scene_set, lead_s)
+        if split not in ("test", "all"):
+            raise ValueError(f"--split must be test or all, got {split!r}")
+        labels, scenes = crossing_conflicts(scene_set, lead_s, None if split == "all" else split)
         n_observed = len(scenes)
         if max_conflicts > 0:
             scenes = scenes[:max_conflicts]
@@ -278,7 +286,9 @@ def evaluate_counterfactuals(run: str, cache: str, out: str | Path, lead_s: floa
     timing["total_s"] = time.perf_counter() - started
     report = {
         "config": {"run": str(run), "run_name": Path(str(run)).name, "data": str(cache), "data_name": Path(cache).stem,
-                   "split": "test", "lead_s": lead_s, "steps": n_steps, "dt": replays[0].dt, "factor": setting.value,
+                   "split": split, "lead_s": lead_s,
+                   "leads_used": {f"{lead:g}": int(sum(cs.lead_s == lead for cs in scenes))
+                                  for lead in sorted({cs.lead_s for cs in scenes}, reverse=True)}, "steps": n_steps, "dt": replays[0].dt, "factor": setting.value,
                    "seed": seed, "bootstrap": n_bootstrap, "n_slots": n_slots, "objective": objective.to_json(),
                    "speed_limit": limit, "policy_gamma_range": list(policy_gamma_range(params)),
                    "conflicts": "labelled crossing conflicts of the test split (training.conflicts, the definition "
