@@ -15,9 +15,9 @@ agent or factor reuses the compiled replay. Agents stay after a collision (``ter
 that every agent is compared over the whole replay.
 
 The replay's env: the scene's dt and gain, no arrivals, the policy's filter (``policy_filter``) and the env's
-default speed limit (``EnvParams.speed_limit`` where the env declares one: enforced in its step). The policy's own gammas are clipped into the env's usual gamma range
-(``EnvParams().gamma_action_range``) before a change is applied, exactly as a plain closed-loop run would clip
-them; the replay's gamma range is ``MAX_FACTOR`` times wider so that a selfish agent can sit above the top of
+default speed limit (``EnvParams.speed_limit`` where the env declares one: enforced in its step). The policy's
+own gammas are clipped into the env's usual gamma range (``EnvParams().gamma_action_range``) before a change is
+applied, exactly as a plain closed-loop run would clip them; the replay's gamma range is ``MAX_FACTOR`` times wider so that a selfish agent can sit above the top of
 that range.
 """
 
@@ -37,7 +37,7 @@ from agents.policies import ResponsibilityCVAEPolicy
 from resp_env.env import reset
 from resp_env.env_types import EnvParams
 from resp_env.gamma_sampler import GammaSampler
-from resp_env.rollout import Trajectory, episode
+from resp_env.rollout import Trajectory
 from training.counterfactual_modes import (
     ABSOLUTE,
     MAX_FACTOR,

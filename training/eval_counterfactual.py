@@ -4,7 +4,8 @@ Conflicts: the labelled crossing conflicts of the cache's test split, by the def
 --yield`` and ``resp eval oracle`` use (``training.conflicts``; the rule counts go to ``labels``). Each is
 replayed from ``--lead`` seconds before the passer reached the conflict point in the recording, in a scene that
 holds both agents (at the longest lead from ``--lead`` down to 1 s, in 0.5 s steps, at which both are observed;
-``training.replay_scene``: routes along the recorded tracks for the whole replay), under the factual gammas of the policy and under each change of ``CHANGES``:
+``training.replay_scene``: routes along the recorded tracks for the whole replay), under the factual gammas of
+the policy and under each change of ``CHANGES``:
 
 - ``swap``: the yielder and the passer exchange their gammas at every step (``--swap``);
 - ``yielder_selfish`` / ``passer_selfish``: that agent's weight ``F`` times the largest other agent's, every
@@ -288,10 +289,11 @@ def evaluate_counterfactuals(run: str, cache: str, out: str | Path, lead_s: floa
         "config": {"run": str(run), "run_name": Path(str(run)).name, "data": str(cache), "data_name": Path(cache).stem,
                    "split": split, "lead_s": lead_s,
                    "leads_used": {f"{lead:g}": int(sum(cs.lead_s == lead for cs in scenes))
-                                  for lead in sorted({cs.lead_s for cs in scenes}, reverse=True)}, "steps": n_steps, "dt": replays[0].dt, "factor": setting.value,
+                                  for lead in sorted({cs.lead_s for cs in scenes}, reverse=True)},
+                   "steps": n_steps, "dt": replays[0].dt, "factor": setting.value,
                    "seed": seed, "bootstrap": n_bootstrap, "n_slots": n_slots, "objective": objective.to_json(),
                    "speed_limit": limit, "policy_gamma_range": list(policy_gamma_range(params)),
-                   "conflicts": "labelled crossing conflicts of the test split (training.conflicts, the definition "
+                   "conflicts": "labelled crossing conflicts (training.conflicts, the definition "
                                 "of `resp eval transformer --yield` and `resp eval oracle`)",
                    "reference": "the conflict point (arrival: first time the agent's progress along its route reaches "
                                 "the point's)",
