@@ -17,8 +17,8 @@ that every agent is compared over the whole replay.
 The replay's env: the scene's dt and gain, no arrivals, the policy's filter (``policy_filter``) and the env's
 default speed limit (``EnvParams.speed_limit`` where the env declares one: enforced in its step). The policy's
 own gammas are clipped into the env's usual gamma range (``EnvParams().gamma_action_range``) before a change is
-applied, exactly as a plain closed-loop run would clip them; the replay's gamma range is ``MAX_FACTOR`` times wider so that a selfish agent can sit above the top of
-that range.
+applied, exactly as a plain closed-loop run would clip them; the replay's gamma range is ``MAX_FACTOR`` times
+wider so that a selfish agent can sit above the top of that range.
 """
 
 from __future__ import annotations
