@@ -57,7 +57,10 @@ def register(cli) -> None:
                     help="responsibility run folder or checkpoint (or fixed:VALUE) giving the factual gammas")
     ev.add_argument("--data", required=True, help="scene cache (.npz from `resp data interaction`)")
     ev.add_argument("--lead", type=float, default=3.0,
-                    help="replays start this many seconds before the passer reaches the conflict point (default 3)")
+                    help="replays start this many seconds before the passer reaches the conflict point (default 3; "
+                         "a conflict whose agents are not both observed then starts at the longest lead down to 1 s)")
+    ev.add_argument("--split", choices=("test", "all"), default="test",
+                    help="conflicts of the test split (default) or of the whole cache (for a model trained elsewhere)")
     ev.add_argument("--steps", type=int, default=120, help="replay steps (default 120 = 12 s)")
     ev.add_argument("--factor", default="10",
                     help="F of the selfish (xF) and yielding (/F) changes (default 10)")
@@ -121,7 +124,7 @@ def _eval_counterfactual(args: argparse.Namespace) -> int:
 
     report = evaluate_counterfactuals(args.run, args.data, args.out, lead_s=args.lead, n_steps=args.steps,
                                       factor=args.factor, max_conflicts=args.max_conflicts, batch=args.batch,
-                                      n_bootstrap=args.bootstrap, n_slots=args.slots, seed=args.seed)
+                                      n_bootstrap=args.bootstrap, n_slots=args.slots, seed=args.seed, split=args.split)
     print(format_report(report))
     print(f"wrote {args.out}/counterfactual.json, counterfactual.png")
     return 0
