@@ -30,6 +30,7 @@ def test_objectives_are_named_with_their_floors():
     assert PAPER.name == "paper" and PAPER.beta1 == 0.1 and PAPER.desired_floor == 0.0
     assert CONSTRAINT_ONLY.name == "constraint_only" and CONSTRAINT_ONLY.desired_floor == pytest.approx(0.01)
     assert "gamma < 0 drives against u_des" in PAPER.describe()
+    assert objective_of(FilterParams(beta1=1e-6, gamma_margin=1e-6)).name == "constraint_only"  # the oracle's
 
 
 @pytest.mark.parametrize("objective", [PAPER, CONSTRAINT_ONLY], ids=["paper", "constraint_only"])

@@ -41,6 +41,7 @@ KEEP, ABSOLUTE, ABOVE, BELOW = 0, 1, 2, 3  # mode codes of GammaChange.mode
 DEFAULT_FACTOR = 10.0
 MAX_FACTOR = 1000.0  # relative factors are limited so that the replay's gamma range can hold them
 MODES = ("selfish", "yielding", "posterior")
+CONSTRAINT_ONLY_BETA1 = 1e-4  # beta1 at or below this leaves u0 = udes to within 1e-4 / gamma: constraint-only
 
 
 # -- the objective ---------------------------------------------------------------------------------------------
@@ -67,7 +68,7 @@ class Objective:
 def objective_of(filter_params) -> Objective:
     """The ``Objective`` of ``resp_env.filter.FilterParams`` (an explicit ``objective`` field wins if it has one)."""
     beta1 = float(filter_params.beta1)
-    name = getattr(filter_params, "objective", None) or ("constraint_only" if beta1 <= 0.0 else "paper")
+    name = getattr(filter_params, "objective", None) or ("constraint_only" if beta1 <= CONSTRAINT_ONLY_BETA1 else "paper")
     name = "constraint_only" if name in ("constraint_only", "constraint-only") else "paper"
     return Objective(name=name, beta1=beta1, desired_floor=max(0.0, float(filter_params.gamma_floor)))
 
