@@ -2,8 +2,8 @@
 files, and ``resp eval counterfactual`` end to end on a written conflict fixture.
 
 Every replay here has the same shapes and settings (6 slots, 8 waypoints, 30 steps, fixed-gamma policy, the
-replay batch padded to 6 worlds), so the jitted replay compiles once for the whole module (plus once for the
-per-slot gamma policy of the swap test).
+replay batch padded to 6 worlds), so the jitted replay compiles once for the whole module (the slow swap test
+compiles once more, for its per-slot gamma policy).
 """
 
 import json
@@ -109,6 +109,7 @@ def test_unchanged_gamma_reproduces_the_factual_replay_exactly(replay):
 
 def test_selfish_agent_deviates_less_and_others_more_yielding_the_reverse(replay):
     factual, selfish = _run(replay, ["1"], 10.0, ABOVE)
+    compiled = _run_batch._cached._cache_size()
     a, b = replay.labels.index("1"), replay.labels.index("2")
     dev_f, dev_s = _deviation(factual), _deviation(selfish)
     assert factual.min_distance.min() < 3.0  # the two crossing agents do interact
@@ -120,6 +121,7 @@ def test_selfish_agent_deviates_less_and_others_more_yielding_the_reverse(replay
     others = [i for i in range(6) if i not in (a, b)]
     assert dev_s[others].sum() >= dev_f[others].sum() - 1e-6
     _, yielding = _run(replay, ["1"], 10.0, BELOW)
+    assert _run_batch._cached._cache_size() == compiled  # a new mode or factor reuses the compiled replay
     np.testing.assert_allclose(yielding.gamma[:, a], 1.1 / 10 - 0.1, atol=1e-6)  # below everyone, still >= 0
     assert mode_holds(yielding.gamma, yielding.acted, a, "yielding", np.arange(6) != a) == 1.0
     assert (yielding.gamma[:, a] >= 0).all()
@@ -141,6 +143,7 @@ class SlotGamma(eqx.Module):
         return self.values.astype(state.states.dtype), carry
 
 
+@pytest.mark.slow  # a second compile (another policy); test_counterfactual_modes checks the swap without one
 def test_swap_exchanges_gammas_for_the_whole_replay_and_modes_do_not_recompile(replay):
     policy = SlotGamma(jnp.array([1.0, 3.0, 0.5, 2.0, 4.0, 6.0]))
     a, b = replay.labels.index("1"), replay.labels.index("2")
