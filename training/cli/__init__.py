@@ -37,6 +37,8 @@ COMMANDS: list[tuple[str | None, str, str, str]] = [
      "roll out transformer runs and the baselines on the test split (Table I)"),
     ("eval", "oracle", "training.cli.oracle",
      "fit gamma per scene to the recorded controls (the bound of any encoder): explained error, binding, yield AUC"),
+    ("eval", "counterfactual", "training.cli.agents",
+     "swap / change the gammas of the two agents of every test-split conflict: do passing orders flip? (counterfactual.json)"),
     (None, "demo", "training.cli.synthetic", "end-to-end synthetic experiment: data, training, evaluation, report"),
     (None, "simulate", "training.cli.agents", "run a policy in closed loop on a scenario: safety, efficiency, gamma"),
     (None, "counterfactual", "training.cli.agents", "replay a recorded scene with some agents' responsibility altered"),
