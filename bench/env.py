@@ -9,6 +9,9 @@ Records (``what``):
 - ``vector``: the vectorised API (``resp_env.vector.VectorEnv``, one jitted ``step`` per call from Python, with
   auto-reset) at 6 agents x 1,024 envs, with ``ratio_vs_core`` against the core row of the same configuration;
   ``vector_numpy`` the same through ``NumpyVectorEnv`` (numpy in and out).
+- ``first_call``: seconds from a fresh process's first ``reset`` to its first ``step`` result (one env, jitted,
+  filter on, corridor) at each ``--first-call-agents`` count: ``cold_s`` with an empty persistent compilation
+  cache (``resp_env.compilation_cache``), ``cached_s`` in a second process that finds the first one's cache.
 - ``wrapper``: the PettingZoo ``ParallelEnv`` (``resp_env.envs.corridor_v0``, filter on), one env, actions
   sampled from the action spaces, with ``reset_ms`` (median ``reset(seed)``).
 
@@ -20,6 +23,7 @@ simulation frames; ``highway_vehicle_frames_per_s`` gives the per-frame count to
 
     python bench/env.py            # full: agents 2, 6, 12, 24, 50
     python bench/env.py --quick    # a few minutes: agents 2, 6, 12, short timings
+    python bench/env.py --first-call-only --first-call-agents 6 24 64   # only the first-call rows
 """
 
 from __future__ import annotations
@@ -28,6 +32,9 @@ import argparse
 import json
 import os
 import platform
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -105,6 +112,34 @@ def time_vector(n_agents: int, n_envs: int, n_steps: int, repeats: int) -> tuple
     return best, np_best, {"n_steps": n_steps, "compile_s": compile_s}
 
 
+_FIRST_CALL = """
+import time
+start = time.perf_counter()
+import jax
+from resp_env.env import reset, step
+from scenarios import make_scenario
+scenario = make_scenario("corridor", n_agents={n})
+params = scenario.default_params(horizon=100)
+state, _ = jax.jit(reset, static_argnums=(1, 2))(jax.random.PRNGKey(0), params, scenario)
+out = jax.jit(step, static_argnums=3)(jax.random.PRNGKey(1), state, state.gamma, params)
+jax.block_until_ready(out)
+print(time.perf_counter() - start)
+"""
+
+
+def time_first_call(n_agents: int) -> dict:
+    """``cold_s`` / ``cached_s``: reset + step of one env in a fresh process, empty cache / the cache it left."""
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "RESP_COMPILATION_CACHE": cache}
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
+        times = []
+        for _ in range(2):
+            out = subprocess.run([sys.executable, "-c", _FIRST_CALL.format(n=n_agents)], env=env, check=True,
+                                 capture_output=True, text=True)
+            times.append(float(out.stdout.strip().splitlines()[-1]))
+    return {"cold_s": times[0], "cached_s": times[1]}
+
+
 def time_wrapper(n_agents: int, seconds: float) -> tuple[float, dict]:
     env = corridor_v0.parallel_env(n_agents=n_agents, max_cycles=100, fixed_roster=False)
     start = time.perf_counter()
@@ -165,8 +200,22 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="short timings, agents 2, 6, 12 (a few minutes)")
     parser.add_argument("--agents", type=str, default=None, help="comma-separated agent counts of the sweep")
     parser.add_argument("--sweep-envs", type=int, default=None, help="envs per sweep row (full 1024, quick 64)")
+    parser.add_argument("--first-call-agents", type=int, nargs="+", default=[6, 24, 64],
+                        help="agent counts of the first_call rows")
+    parser.add_argument("--first-call-only", action="store_true", help="only the first_call rows (no peers)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
+    if args.first_call_only:
+        config = {"jax": jax.__version__, "platform": platform.platform(), "cpu_count": os.cpu_count(),
+                  "load_1min": os.getloadavg()[0], "command": "python " + " ".join(sys.argv)}
+        records = [r for r in (json.loads(args.out.read_text()) if args.out.exists() else [])
+                   if r.get("what") != "first_call"]
+        for n in args.first_call_agents:
+            row = {"what": "first_call", "n_agents": n, "n_envs": 1, **time_first_call(n), "config": config}
+            print(f"first_call N={n}: cold {row['cold_s']:.1f} s, cached {row['cached_s']:.1f} s", flush=True)
+            records.append(row)
+            atomic_write_bytes(args.out, json.dumps(records, indent=2).encode())
+        return
     seconds = 2.0 if args.quick else 8.0
     n_steps, repeats = (30, 1) if args.quick else (100, 2)
     agents = [int(a) for a in (args.agents or ("2,6,12" if args.quick else "2,6,12,24,50")).split(",")]

@@ -12,11 +12,17 @@ stays in its module (``resp_env.filter.build_qp``, ``resp_env.cbf.pair_rows``, .
 - rollouts: ``rollout``, ``rollout_jit``, ``rollout_episodes``, ``episode``, ``Trajectory``, ``StatefulPolicy``,
   ``default_policy``, ``sampled_gamma_policy``, ``desired_control_policy``, ``export_gif``;
 - constants: ``DEFAULT_DT``, ``ACTIVATIONS``, ``DESIRED_POLICIES``.
+
+Importing it turns on jax's persistent compilation cache (``resp_env.compilation_cache``; off with
+``RESP_COMPILATION_CACHE=0``).
 """
 
 from __future__ import annotations
 
+from resp_env.compilation_cache import configure as _configure_compilation_cache
 from resp_env.lazy import lazy_exports
+
+_configure_compilation_cache()  # persistent XLA cache on by default (resp_env.compilation_cache)
 
 _EXPORTS = {
     "responsibility_filter": "resp_env.filter",

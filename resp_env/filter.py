@@ -270,7 +270,7 @@ def safe_fallback_control(qp: FilterQP, u_des: Float[Array, "N 2"], present: Boo
     return jnp.where(jnp.any(violation > 0), brake, u_clip)
 
 
-def _diagnostics(qp, clamped, x, duals, iters, resolved, params, fallback) -> FilterDiagnostics:
+def _diagnostics(qp, clamped, x, duals, iters, resolved, params, fallback, inputs_finite) -> FilterDiagnostics:
     from resp_env.structured_qp import default_tolerance, structured_kkt_residual
 
     n_agents = qp.lower.shape[0]
@@ -280,6 +280,9 @@ def _diagnostics(qp, clamped, x, duals, iters, resolved, params, fallback) -> Fi
     active = rows.present & (pair_values(jax.lax.stop_gradient(qp), u_ng) + x_ng[-1] <= 1e-3)
     residual, relative = structured_kkt_residual(jax.lax.stop_gradient(qp), x_ng, jax.lax.stop_gradient(duals))
     tol = default_tolerance(x.dtype) if params.tol is None else params.tol
+    # A scene with non-finite inputs was solved on a sanitised copy: its residuals say nothing about its input.
+    residual = jnp.where(inputs_finite, residual, jnp.inf)
+    relative = jnp.where(inputs_finite, relative, jnp.inf)
     converged = relative <= tol
     big = jnp.asarray(NO_PAIR_VALUE, x.dtype)
     return FilterDiagnostics(
@@ -298,31 +301,39 @@ def _diagnostics(qp, clamped, x, duals, iters, resolved, params, fallback) -> Fi
 
 def _result(
     qp: FilterQP, clamped: Array, x: Array, duals: Array, iters: Array, resolved: Array, present: Array,
-    u_des: Array, params: FilterParams,
+    u_des: Array, params: FilterParams, inputs_finite: Array,
 ) -> FilterResult:
-    """Controls, slack and diagnostics of one solved scene (the safe fallback where it did not converge)."""
-    diagnostics = _diagnostics(qp, clamped, x, duals, iters, resolved, params, jnp.asarray(params.safe_fallback))
+    """Controls, slack and diagnostics of one solved scene (the safe fallback where it did not converge).
+
+    The fallback carries no gradient (``stop_gradient``): a scene that falls back contributes exactly zero
+    gradient to every input, and a scene with non-finite inputs (solved on its sanitised copy, see
+    ``responsibility_filter``) leaves the gradients of the other scenes of a batch finite."""
+    diagnostics = _diagnostics(qp, clamped, x, duals, iters, resolved, params, jnp.asarray(params.safe_fallback),
+                               inputs_finite)
     n_agents = present.shape[0]
     u = x[: 2 * n_agents].reshape(n_agents, 2)
     u = jnp.where(present[:, None], u, 0.0)
     slack = x[-1]
     if params.safe_fallback:
-        u_safe = safe_fallback_control(qp, u_des, present)
-        slack_safe = jnp.maximum(-jnp.min(jnp.where(qp.rows.present, pair_values(qp, u_safe), jnp.inf),
+        qp_ng, u_des_ng = jax.lax.stop_gradient((qp, u_des))
+        u_safe = safe_fallback_control(qp_ng, u_des_ng, present)
+        slack_safe = jnp.maximum(-jnp.min(jnp.where(qp_ng.rows.present, pair_values(qp_ng, u_safe), jnp.inf),
                                           initial=jnp.inf), 0.0) if n_agents > 1 else jnp.zeros((), x.dtype)
         u = jnp.where(diagnostics.fallback, u_safe, u)
         slack = jnp.where(diagnostics.fallback, jnp.nan_to_num(slack_safe, posinf=0.0), slack)
     return FilterResult(u=u, slack=slack, diagnostics=diagnostics)
 
 
-def _unconstrained(qp: FilterQP, clamped: Array, present: Array, u_des: Array, params: FilterParams) -> FilterResult:
+def _unconstrained(qp: FilterQP, clamped: Array, present: Array, u_des: Array, params: FilterParams,
+                   inputs_finite: Array) -> FilterResult:
     """Exact solution without pair rows (N = 1): the unconstrained optimum clipped into the box, eps = 0."""
     u = jnp.clip(-qp.linear[:-1] / qp.hess_diag[:-1], qp.lower.reshape(-1), qp.upper.reshape(-1))
     x = jnp.concatenate([u, jnp.zeros((1,), u.dtype)])
     # Box multipliers from stationarity (H u + f + z_up - z_lo = 0).
     push = qp.hess_diag[:-1] * u + qp.linear[:-1]
     duals = jnp.concatenate([jnp.maximum(-push, 0.0), jnp.maximum(push, 0.0), jnp.zeros((1,), u.dtype)])
-    return _result(qp, clamped, x, duals, jnp.zeros((), jnp.int32), jnp.zeros((), bool), present, u_des, params)
+    return _result(qp, clamped, x, duals, jnp.zeros((), jnp.int32), jnp.zeros((), bool), present, u_des, params,
+                   inputs_finite)
 
 
 def responsibility_filter(
@@ -342,11 +353,35 @@ def responsibility_filter(
     For a batch of scenes use ``batched_filter`` or ``jax.vmap`` (the same computation).
     """
     _check_solver(params)
+    inputs_finite, agent_finite, (u_des, states, gamma, radii, lower, upper) = _sanitise(
+        present, u_des, states, gamma, radii, lower, upper)
     qp, clamped = build_qp(u_des, states, gamma, present, radii, params, lower, upper)
     if states.shape[0] < 2:
-        return _unconstrained(qp, clamped, present, u_des, params)
+        return _unconstrained(qp, clamped, present, u_des, params, inputs_finite)
+    # Pairs touching an agent with non-finite inputs are ignored by the fallback and the distance diagnostics.
+    ii, jj = pair_indices(states.shape[0])
+    qp = eqx.tree_at(lambda q: q.rows.present, qp, qp.rows.present & agent_finite[ii] & agent_finite[jj])
     x, duals, iters, resolved = solve(qp, params)
-    return _result(qp, clamped, x, duals, iters, resolved, present, u_des, params)
+    return _result(qp, clamped, x, duals, iters, resolved, present, u_des, params, inputs_finite)
+
+
+def _sanitise(present, *arrays):
+    """``(inputs_finite (), agent_finite (N,), arrays)``: every non-finite entry replaced by 0 (``None`` stays).
+
+    A scene with a non-finite input of a present agent (or box) is solved on this finite copy, reported
+    unconverged and given the fallback. Solving the copy, not the raw input, is what keeps gradients finite: a
+    NaN inside the solve would turn every zero cotangent of the batch's shared parameters into NaN."""
+    agent_finite = jnp.ones(present.shape, bool)
+    cleaned = []
+    for a in arrays:
+        if a is None:
+            cleaned.append(None)
+            continue
+        finite = jnp.isfinite(a)
+        agent_finite = agent_finite & jnp.all(finite.reshape(finite.shape[0], -1), axis=1)
+        cleaned.append(jnp.where(finite, a, jnp.zeros((), a.dtype)))
+    agent_finite = agent_finite | ~present
+    return jnp.all(agent_finite), agent_finite, tuple(cleaned)
 
 
 def batched_filter(

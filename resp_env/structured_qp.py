@@ -54,7 +54,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from resp_env.cbf import PairRows
+from resp_env.cbf import PairRows, pair_indices
 
 ITERATIONS_FLOAT32 = 10
 ITERATIONS_FLOAT64 = 20
@@ -72,7 +72,11 @@ TOL_FLOAT64 = 1e-8
 RESOLVE_FACTOR = 4
 RESOLVE_CHUNK = 16
 POLISH_REFINEMENTS = 6
+POLISH_GAPS = (1e-4, 3e-3, 3e-2)  # relative gaps of the active-set guesses of the re-solve's polish
 RESOLVE_REFINEMENTS = 0
+UNROLL_MAX_AGENTS = 8
+# Dense path: relative diagonal jitter of the equilibrated K (unit diagonal), a few units of round-off.
+_JITTER = {np.dtype(np.float32): 1e-6, np.dtype(np.float64): 1e-14}
 
 
 def default_iterations(dtype) -> int:
@@ -105,6 +109,13 @@ class _Factor(NamedTuple):
     sub: tuple
 
 
+class _DenseFactor(NamedTuple):
+    """Cholesky factor of the equilibrated K: ``lower (n, n, B)`` with ``K ~ (S L)(S L)'``, ``scale (n, B)``."""
+
+    lower: jax.Array
+    scale: jax.Array
+
+
 class _Residuals(NamedTuple):
     """What the backward pass needs: the problem, the solution, barrier weights and the stored factor."""
 
@@ -112,7 +123,13 @@ class _Residuals(NamedTuple):
     x: jax.Array
     z: jax.Array
     w: jax.Array
-    factor: _Factor
+    factor: _Factor | _DenseFactor
+
+
+def _unrolled(n_agents: int) -> bool:
+    """The hand-unrolled kernels (pair slices, column Cholesky) up to ``UNROLL_MAX_AGENTS``; gathers, segment
+    sums and a batched LAPACK Cholesky above (compile time independent of N)."""
+    return n_agents <= UNROLL_MAX_AGENTS
 
 
 def _sizes(prob: _Problem) -> tuple[int, int]:
@@ -122,15 +139,24 @@ def _sizes(prob: _Problem) -> tuple[int, int]:
 
 
 def _pair_difference(v_u: jax.Array) -> jax.Array:
-    """``v_i - v_j`` for every pair, ``v_u (N, ..., B) -> (P, ..., B)`` (static slices, one fused loop)."""
+    """``v_i - v_j`` for every pair, ``v_u (N, ..., B) -> (P, ..., B)``: static slices (one fused loop) up to
+    ``UNROLL_MAX_AGENTS``, one gather above (a graph whose size does not grow with N)."""
     n_agents = v_u.shape[0]
     if n_agents < 2:
         return jnp.zeros((0, *v_u.shape[1:]), v_u.dtype)
+    if not _unrolled(n_agents):
+        ii, jj = pair_indices(n_agents)
+        return v_u[ii] - v_u[jj]
     return jnp.concatenate([v_u[i : i + 1] - v_u[i + 1 :] for i in range(n_agents - 1)], axis=0)
 
 
 def _pair_scatter(values: jax.Array, n_agents: int, sign: float) -> jax.Array:
-    """``out_k = sum_{pairs (k, l)} v_p + sign * sum_{pairs (i, k)} v_p``: ``(P, ..., B) -> (N, ..., B)``."""
+    """``out_k = sum_{pairs (k, l)} v_p + sign * sum_{pairs (i, k)} v_p``: ``(P, ..., B) -> (N, ..., B)``
+    (unrolled slices up to ``UNROLL_MAX_AGENTS``, two segment sums above)."""
+    if not _unrolled(n_agents):
+        ii, jj = pair_indices(n_agents)
+        first = jax.ops.segment_sum(values, ii, n_agents, indices_are_sorted=True)
+        return first + sign * jax.ops.segment_sum(values, jj, n_agents)
     out = []
     for k in range(n_agents):
         start = _pair_start(n_agents, k)
@@ -219,12 +245,21 @@ def _entry_table(prob: _Problem, w: jax.Array) -> jax.Array:
     )
 
 
-def _cholesky(table: jax.Array, pivot_floor: jax.Array) -> _Factor:
-    """Right-looking Cholesky of K (given by its entry table), unrolled over columns and vectorised over the
-    batch; each pivot is floored at ``pivot_floor (n, B)``. One rank-1 update of the dense trailing block per
-    column keeps the traced graph O(n) ops (the left-looking form was O(n^2) and dominated compile time)."""
+def _cholesky(table: jax.Array, pivot_floor: jax.Array):
+    """Factor K (given by its entry table): ``_unrolled_cholesky`` up to ``UNROLL_MAX_AGENTS``, else
+    ``_dense_cholesky``."""
     n = pivot_floor.shape[0]
-    trailing = table[_entry_matrix((n - 1) // 2)]  # (n, n, B)
+    k = table[_entry_matrix((n - 1) // 2)]  # (n, n, B)
+    if _unrolled((n - 1) // 2):
+        return _unrolled_cholesky(k, pivot_floor)
+    return _dense_cholesky(k, pivot_floor)
+
+
+def _unrolled_cholesky(trailing: jax.Array, pivot_floor: jax.Array) -> _Factor:
+    """Right-looking Cholesky of ``K (n, n, B)``, unrolled over columns and vectorised over the batch; each pivot
+    is floored at ``pivot_floor (n, B)``. One rank-1 update of the dense trailing block per column keeps the
+    traced graph O(n) ops (the left-looking form was O(n^2) and dominated compile time)."""
+    n = pivot_floor.shape[0]
     diag, sub = [], []
     for j in range(n):
         pivot = jnp.sqrt(jnp.maximum(trailing[0, 0], pivot_floor[j]))
@@ -235,8 +270,26 @@ def _cholesky(table: jax.Array, pivot_floor: jax.Array) -> _Factor:
     return _Factor(tuple(diag), tuple(sub))
 
 
-def _chol_solve(factor: _Factor, rhs: jax.Array) -> jax.Array:
-    """Solve ``L L' x = rhs`` for ``rhs (n, B)`` (forward then backward substitution, O(n) traced ops)."""
+def _dense_cholesky(k: jax.Array, pivot_floor: jax.Array) -> _DenseFactor:
+    """Batched LAPACK Cholesky of the equilibrated ``D^-1/2 K D^-1/2 + jitter I`` (``D = diag K``, floored at
+    ``pivot_floor``): one call whatever N, so the traced graph does not grow with the matrix."""
+    kb = jnp.moveaxis(k, -1, 0)  # (B, n, n)
+    n = kb.shape[-1]
+    scale = jnp.sqrt(jnp.maximum(jnp.diagonal(kb, axis1=1, axis2=2), pivot_floor.T))  # (B, n)
+    equilibrated = kb / (scale[:, :, None] * scale[:, None, :])
+    jitter = _JITTER[np.dtype(k.dtype)]
+    lower = jnp.linalg.cholesky(equilibrated + jitter * jnp.eye(n, dtype=k.dtype))
+    return _DenseFactor(jnp.moveaxis(lower, 0, -1), scale.T)
+
+
+def _chol_solve(factor, rhs: jax.Array) -> jax.Array:
+    """Solve ``L L' x = rhs`` for ``rhs (n, B)``."""
+    if isinstance(factor, _DenseFactor):
+        lower = jnp.moveaxis(factor.lower, -1, 0)  # (B, n, n)
+        r = (rhs / factor.scale).T[:, :, None]
+        y = jax.scipy.linalg.solve_triangular(lower, r, lower=True)
+        x = jax.scipy.linalg.solve_triangular(lower, y, lower=True, trans=1)
+        return x[:, :, 0].T / factor.scale
     n = rhs.shape[0]
     ys = []
     rest = rhs
@@ -371,7 +424,10 @@ def _row_curvature(prob: _Problem) -> jax.Array:
     ``x`` by at most about ``dz / curvature_r``."""
     n_agents, _ = _sizes(prob)
     agent = prob.hd[:-1:2]  # (N, B): x and y share the agent's weight
-    if n_agents > 1:
+    if n_agents > 1 and not _unrolled(n_agents):
+        ii, jj = pair_indices(n_agents)
+        pair = jnp.minimum(agent[ii], agent[jj])
+    elif n_agents > 1:
         pair = jnp.concatenate([jnp.minimum(agent[i : i + 1], agent[i + 1 :]) for i in range(n_agents - 1)], axis=0)
     else:
         pair = jnp.zeros((0, *agent.shape[1:]), agent.dtype)
@@ -417,8 +473,8 @@ def _x64_enabled() -> bool:
 
 
 def _resolve_chunk(sub: _Problem, start, residual_start, valid, n_iterations: int, tol: float):
-    """Best of the first-pass point, its active-set polish and (only if the polish left a scene failing) a longer
-    cold solve and its polish, in float64: ``(x, s, z, residual)`` in the input dtype."""
+    """Best of the first-pass point, its active-set polishes (``_polishes``) and (only for a scene the polishes
+    left failing) a longer cold solve and its polishes, in float64: ``(x, s, z, residual)`` in the input dtype."""
     dtype = sub.hd.dtype
     with jax.enable_x64(True):
         # float64 even when JAX runs in float32 (the switch only affects the types traced here; every value is
@@ -429,19 +485,22 @@ def _resolve_chunk(sub: _Problem, start, residual_start, valid, n_iterations: in
         def judged(cand):  # in the problem's own dtype: that is the point the caller receives
             return scaled_residual(sub, cand[0].astype(dtype), cand[2].astype(dtype)).astype(jnp.float64)
 
-        polished = _polish(wide, *start)
+        polished = _polishes(wide, *start)
 
         def cold():
             fresh = _iterate(wide, RESOLVE_FACTOR * max(n_iterations, ITERATIONS_FLOAT64), RESOLVE_REFINEMENTS)
-            return fresh, _polish(wide, *fresh)
+            return fresh, *_polishes(wide, *fresh)
 
-        still = jnp.any(valid & (judged(polished) > tol))
-        extra = jax.lax.cond(still, cold, lambda: (start, start))
+        # Per scene, not per chunk: a scene takes the cold candidates only when its own polishes failed, so its
+        # result never depends on its chunk-mates (the cond only decides whether they are computed at all).
+        own_fail = jnp.minimum(jnp.min(jnp.stack([judged(p) for p in polished]), axis=0),
+                               residual_start.astype(jnp.float64)) > tol
+        extra = jax.lax.cond(jnp.any(valid & own_fail), cold, lambda: (start,) * (1 + len(polished)))
         x2, s2, z2 = start
         best = residual_start.astype(jnp.float64)
-        for cand in (polished, *extra):
+        for k, cand in enumerate((*polished, *extra)):
             res_c = judged(cand)
-            take = res_c < best
+            take = (res_c < best) & (own_fail if k >= len(polished) else True)
             x2, s2, z2 = (jnp.where(take, new, old) for new, old in zip(cand, (x2, s2, z2)))
             best = jnp.minimum(best, res_c)
         return x2.astype(dtype), s2.astype(dtype), z2.astype(dtype), best.astype(dtype)
@@ -550,14 +609,35 @@ def _adjoint(res: _Residuals, x_bar: jax.Array, z_bar: jax.Array):
     return hd_bar, f_bar, normal_bar, c_bar
 
 
-def _polish(prob: _Problem, x, s, z):
-    """Exact solve on the interior point's active set (rows with ``z > s``): ``H x + A_a' z_a = -f``,
-    ``A_a x = c_a``, with ``POLISH_REFINEMENTS`` refinement steps. The caller keeps it only where it lowers the
-    residual (a wrong active set gives negative multipliers or violated rows, hence a larger residual)."""
-    w, factor = _adjoint_factor(prob, s, z)
+def _polish(prob: _Problem, x, s, z, gap_threshold=None):
+    """Exact solve on an active set guessed from an interior point: rows with ``z > s`` (``gap_threshold``
+    ``None`` or negative) or rows whose gap ``c - A x`` is below ``gap_threshold (1 + |c|)``. Solves
+    ``H x + A_a' z_a = -f``, ``A_a x = c_a`` with ``POLISH_REFINEMENTS`` refinement steps. The caller keeps it only
+    where it lowers the residual (a wrong active set gives negative multipliers or violated rows, hence a larger
+    residual).
+
+    The gap guesses are for scenes whose multipliers span many orders of magnitude (gamma 1e-4 next to 1e4 with
+    u_des 1e3: the rows of the weak agents bind with multipliers ~1e-4 next to slack rows at ~1e5). The global
+    centring keeps such rows 1e-2 away from tight long after the rest has converged, so ``z > s`` misses them."""
+    by_multiplier = z > s
+    if gap_threshold is None:
+        active = by_multiplier
+    else:
+        gap = prob.c - _apply_a(prob, x)
+        active = jnp.where(gap_threshold < 0, by_multiplier, gap <= gap_threshold * (1.0 + jnp.abs(prob.c)))
+    w = jnp.where(active, jnp.asarray(_W_ADJOINT[np.dtype(s.dtype)], s.dtype), jnp.zeros((), s.dtype))
+    factor = _cholesky(_entry_table(prob, w), prob.hd)
     x_p, z_p = _active_set_solve(prob, w, factor, -prob.f, prob.c, POLISH_REFINEMENTS)
     s_p = jnp.maximum(prob.c - _apply_a(prob, x_p), 0.0)
     return x_p, s_p, z_p
+
+
+def _polishes(prob: _Problem, x, s, z) -> list:
+    """Every polish candidate of a point: the ``z > s`` active set and each of ``POLISH_GAPS`` (one traced copy,
+    ``lax.map`` over the guesses)."""
+    guesses = jnp.asarray((-1.0, *POLISH_GAPS), x.dtype)
+    stacked = jax.lax.map(lambda g: _polish(prob, x, s, z, g), guesses)
+    return [tuple(a[k] for a in stacked) for k in range(len(guesses))]
 
 
 _adjoint_factor_kernel = _batch_last_vmap(_adjoint_factor)

@@ -5,8 +5,12 @@ JAX's default (float32) is what users run, so tests run in it. Modules that need
 ``jax.enable_x64(True)``. Module-level constants of those modules stay NumPy arrays, which keep their dtype.
 """
 
-import jax
-import pytest
+import os
+
+os.environ.setdefault("RESP_COMPILATION_CACHE", "0")  # hermetic: no test reads what an earlier run cached
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 
 @pytest.fixture(autouse=True, scope="module")

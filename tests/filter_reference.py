@@ -2,8 +2,8 @@
 
 The reference rebuilds the dense problem from ``build_qp`` (whose rows ``tests/test_cbf.py`` checks against the
 formulas) and solves it with Clarabel at the tightest of 1e-12 / 1e-10 / 1e-8 that it reports solved, then
-polishes it on Clarabel's active set (an exact
-equality-constrained KKT solve, kept only if it is feasible with non-negative multipliers).
+polishes it on active sets guessed from Clarabel's point (exact equality-constrained KKT solves, kept only if
+feasible with non-negative multipliers; the lowest objective of those wins).
 """
 
 import clarabel
@@ -15,16 +15,29 @@ import scipy.sparse as sp
 from resp_env.filter import FilterParams, build_qp, dense_inequalities
 
 
-def _polish(hess, lin, a, c, x):
-    gap = c - a @ x
-    active = gap < 1e-7 * (1.0 + np.abs(c))
+def _polish_on(hess, lin, a, c, active):
     a_act = a[active]
     n, k = hess.shape[0], a_act.shape[0]
     kkt = np.block([[np.diag(hess), a_act.T], [a_act, np.zeros((k, k))]])
     sol = np.linalg.lstsq(kkt, np.concatenate([-lin, c[active]]), rcond=None)[0]
     x_p, multipliers = sol[:n], sol[n:]
     feasible = np.all(c - a @ x_p >= -1e-9 * (1.0 + np.abs(c))) and np.all(multipliers >= -1e-9)
-    return x_p if feasible else x
+    return x_p if feasible else None
+
+
+def _polish(hess, lin, a, c, x):
+    """The exact KKT point of the best active set guessed from Clarabel's point: rows with relative gap below
+    1e-7, 1e-5, 1e-3 or 1e-2 (Clarabel's point can leave weakly bound rows, multipliers ~1e-4 beside ~1e5,
+    1e-2 from tight: its objective is then off by 1e-11 relative, its controls by 0.2). Among the guesses that
+    are primal and dual feasible, the lowest objective; Clarabel's point if none is."""
+    objective = lambda v: 0.5 * v @ (hess * v) + lin @ v  # noqa: E731
+    gap = c - a @ x
+    best = x
+    for threshold in (1e-7, 1e-5, 1e-3, 1e-2):
+        x_p = _polish_on(hess, lin, a, c, gap < threshold * (1.0 + np.abs(c)))
+        if x_p is not None and (best is x or objective(x_p) < objective(best)):
+            best = x_p
+    return best
 
 
 def reference_solution(u_des, states, gamma, present, radii, params=FilterParams(), lower=None, upper=None):

@@ -33,3 +33,27 @@ def test_nan_and_inf_inputs_are_flagged_and_stay_in_their_scene():
     assert converged.tolist() == [True, False, False, True]
     np.testing.assert_array_equal(np.asarray(dirty.u)[[0, 3]], np.asarray(clean.u)[[0, 3]])
     assert np.all(np.isfinite(np.asarray(dirty.u)[[0, 3]]))
+
+
+def test_nan_scene_leaves_batch_gradients_finite_and_its_own_zero():
+    """Issue 18 item 3: one scene with a NaN u_des must not poison a shared-parameter update. Every gradient is
+    finite; the failed scene's are exactly zero (its fallback carries no gradient) and its loss is masked."""
+    import jax
+
+    u_des, states, gamma, present, radii, lower, upper = _batch()
+    u_des[1, 0, 0] = np.nan
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+
+    def loss(log_gamma, states, u_des):
+        res = batched_filter(u_des, states, jnp.exp(log_gamma), jnp.asarray(present), f32(radii), FilterParams(),
+                             f32(lower), f32(upper))
+        per_scene = jnp.sum(res.u**2, axis=(1, 2))
+        return jnp.sum(jnp.where(res.diagnostics.converged, per_scene, 0.0)), res.diagnostics.converged
+
+    grads, converged = jax.grad(loss, argnums=(0, 1, 2), has_aux=True)(f32(np.log(gamma)), f32(states), f32(u_des))
+    assert np.asarray(converged).tolist() == [True, False, True, True]
+    for g in grads:
+        g = np.asarray(g)
+        assert np.all(np.isfinite(g))
+        np.testing.assert_array_equal(g[1], 0.0)
+    assert np.any(np.asarray(grads[0])[[0, 2, 3]] != 0.0)

@@ -132,3 +132,33 @@ def test_adversarial_scenes(dtype):
     assert abs(slack["coincident"] - 361.25) < 1e-3 * 361.25  # the exact slack (issue 11, case 4)
     u = np.asarray(res.u, np.float64)
     np.testing.assert_array_equal(u[names.index("all absent")], 0.0)
+
+
+def test_adversarial_scenes_dense_path(monkeypatch):
+    """The dense kernel (gathers, segment sums, batched LAPACK Cholesky: what N > ``UNROLL_MAX_AGENTS`` runs) on
+    the adversarial cases, float64, against the reference: the same properties as the unrolled kernel."""
+    import resp_env.structured_qp as sq
+
+    monkeypatch.setattr(sq, "UNROLL_MAX_AGENTS", 0)
+    cases = adversarial_scenes()
+    scenes = [c[1] for c in cases]
+    lower = np.stack([c[2] for c in cases])
+    upper = np.stack([c[3] for c in cases])
+    res = jax.jit(batched_filter, static_argnums=5)(*stack(scenes, jnp.float64), PARAMS, jnp.asarray(lower),
+                                                    jnp.asarray(upper))
+    names = [c[0] for c in cases]
+    assert [n for n, ok in zip(names, np.asarray(res.diagnostics.converged).tolist()) if not ok] == ["empty box"]
+    _check(scenes, res, jnp.float64, lower, upper, max_flagged=1.0)
+
+
+def test_issue_18_repro_converges_to_the_reference():
+    """Issue 18 item 2: gamma 1e-4 beside 1e4 with u_des 1e3. The weak agents' rows bind with multipliers ~1e-4
+    beside ~1e5; the re-solve's gap-guessed polish finds that active set (it fell back before)."""
+    u_des = [[1e3, -1e3], [-1e3, 1e3], [1e3, 1e3], [0, -1e3]]
+    states = [[0, 0, 100, 0], [150, 0.3, -100, 0], [1.5, 3, 0, -1.5], [1.55, 3, 0.2, 1.2]]
+    scene = _scene(states, u_des, [1e-4, 1e4, 1e-4, 1e4])
+    u_ref, slack_ref = reference_solution(*scene, PARAMS)
+    res = solve(*stack([scene], jnp.float64), PARAMS)
+    assert bool(res.diagnostics.converged[0]) and not bool(res.diagnostics.fallback[0])
+    assert np.abs(np.asarray(res.u[0]) - u_ref).max() <= 1e-5
+    assert abs(float(res.slack[0]) - slack_ref) <= 1e-5 * slack_ref
