@@ -14,9 +14,12 @@ runs in lockstep). Each iteration eliminates slacks and multipliers and factors 
 
     K = diag(hess_diag + box weights) + sum_p w_p a_p a_p'      (w = z / s, a_p the pair row)
 
-which is assembled directly from per-pair 2x2 blocks (no dense ``A``), and factors it by a Cholesky unrolled over
-columns and vectorised across the batch. Arrays are laid out batch-last, ``(..., B)``, so every operation is a
-wide elementwise loop over scenes; small constant incidence matrices replace scatters.
+which is assembled directly from per-pair 2x2 blocks (no dense ``A``). Two kernels, switched by N: up to
+``UNROLL_MAX_AGENTS`` agents a Cholesky unrolled over columns and vectorised across the batch, with pair sums as
+static slices (the fastest at small N); above, pair sums are one gather and two segment sums and K is factored by
+one batched LAPACK Cholesky of its equilibrated form (``_dense_cholesky``), so the traced graph, hence the
+compile time, does not grow with N. Arrays are laid out batch-last, ``(..., B)``, so every operation is a wide
+elementwise loop over scenes.
 
 float32 safeguards: the barrier weights ``z / s`` are clamped to ``[0, w_max]`` (``1e6`` in float32, ``1e12`` in
 float64) and each Cholesky pivot is floored at its Hessian diagonal entry, which is a proven lower bound
@@ -29,20 +32,21 @@ at batch 1024; more iterations made it worse).
 Iterations (``FilterParams.iterations`` overrides): 10 in float32, 20 in float64. Convergence is judged by
 ``scaled_residual`` (every KKT condition in units of ``x`` relative to ``1 + |x|``) against ``TOL_FLOAT32 = 3e-4``
 / ``TOL_FLOAT64 = 1e-8``; scenes that miss it are re-solved in float64 (``_resolve_failures``, only when some scene
-failed). Measured against Clarabel + exact polish on the issue's hard distribution (gamma log-uniform in
-[1e-2, 1e2], radii 0.1-0.6, 300 scenes per N; docs/filter.md): float32 max error 9.6e-4 (N = 6) and 2.0e-3
-(N = 12) where converged, 0 scenes flagged after the re-solve (5% and 66% re-solved); float64 max error 1.3e-8
-(N = 12). Tested: converged implies within 1e-5 (float64) / 2e-2 (float32) of the reference
-(``tests/test_filter_properties.py``).
+failed; its polish tries the ``z > s`` active set, then the gap-guessed ones of ``POLISH_GAPS``, keeping per scene
+the smallest residual, so a scene's result never depends on its chunk-mates). Measured against Clarabel + exact
+polish on the issue's hard distribution (gamma log-uniform in [1e-2, 1e2], radii 0.1-0.6, 300 scenes per N;
+docs/filter.md): float32 max error 9.6e-4 (N = 6) and 2.0e-3 (N = 12) where converged, 0 scenes flagged after the
+re-solve (5% and 66% re-solved); float64 max error 1.3e-8 (N = 12). Tested: converged implies within 1e-5
+(float64) / 2e-2 (float32) of the reference (``tests/test_filter_properties.py``).
 
-Gradients: ``jax.custom_vjp`` differentiates the KKT conditions implicitly at the returned point, never through
-the unrolled loop. Gradients reach ``hess_diag, linear, rows.normal, rows.h, lower, upper`` (hence gamma, u_des
-and the states through ``build_qp``). The adjoint treats the active set of the solution (rows with ``z > s``) as
-equalities and solves ``[[H, A_a'], [A_a, 0]]`` exactly: a regularised factor ``H + w A_a' A_a`` with moderate
-``w`` (1e8 float64, 1e4 float32) preconditions a few steps of iterative refinement. (A single solve with
-``w = 1e12`` was ill-conditioned enough to leave ~1e-4 relative gradient errors in float64.) Away from
-active-set switches the gradient matches the closed form to 1e-8 and central differences to 1e-5 (tested); at
-a switch it is one of the two one-sided values (finite and bounded).
+Gradients: ``jax.custom_vjp`` differentiates the KKT conditions implicitly at the returned point, never through the unrolled loop. Gradients
+reach ``hess_diag, linear, rows.normal, rows.h, lower, upper`` (hence gamma, u_des and the states through
+``build_qp``). The adjoint treats the active set of the solution (rows with ``z > s``) as equalities and solves
+``[[H, A_a'], [A_a, 0]]`` exactly: a regularised factor ``H + w A_a' A_a`` with moderate ``w`` (1e8 float64, 1e4
+float32) preconditions a few steps of iterative refinement. (A single solve with ``w = 1e12`` was ill-conditioned
+enough to leave ~1e-4 relative gradient errors in float64.) Away from active-set switches the gradient matches the
+closed form to 1e-8 and central differences to 1e-5 (tested); at a switch it is one of the two one-sided values
+(finite and bounded).
 """
 
 from __future__ import annotations
@@ -473,8 +477,9 @@ def _x64_enabled() -> bool:
 
 
 def _resolve_chunk(sub: _Problem, start, residual_start, valid, n_iterations: int, tol: float):
-    """Best of the first-pass point, its active-set polishes (``_polishes``) and (only for a scene the polishes
-    left failing) a longer cold solve and its polishes, in float64: ``(x, s, z, residual)`` in the input dtype."""
+    """Best of the first-pass point, its ``z > s`` polish, its gap-guessed polishes (``_gap_polishes``) and a
+    longer cold solve with its polishes (each stage only for scenes the earlier ones left failing), in float64:
+    ``(x, s, z, residual)`` in the input dtype."""
     dtype = sub.hd.dtype
     with jax.enable_x64(True):
         # float64 even when JAX runs in float32 (the switch only affects the types traced here; every value is
@@ -485,24 +490,34 @@ def _resolve_chunk(sub: _Problem, start, residual_start, valid, n_iterations: in
         def judged(cand):  # in the problem's own dtype: that is the point the caller receives
             return scaled_residual(sub, cand[0].astype(dtype), cand[2].astype(dtype)).astype(jnp.float64)
 
-        polished = _polishes(wide, *start)
+        x2, s2, z2 = start
+        best = residual_start.astype(jnp.float64)
+
+        def keep(x2, s2, z2, best, cands, allowed):
+            for cand in cands:
+                res_c = judged(cand)
+                take = (res_c < best) & allowed
+                x2, s2, z2 = (jnp.where(take, new, old) for new, old in zip(cand, (x2, s2, z2)))
+                best = jnp.minimum(best, res_c)
+            return x2, s2, z2, best
+
+        # Cheapest first, each stage only for the scenes the previous ones left failing, and decided per scene:
+        # a scene takes a later stage's candidates only when its own earlier ones failed, so its result never
+        # depends on its chunk-mates (the conds only decide whether a stage is computed at all).
+        x2, s2, z2, best = keep(x2, s2, z2, best, [_polish(wide, *start)], True)
+        failing = best > tol
+        n_gaps = len(POLISH_GAPS)
+        gapped = jax.lax.cond(jnp.any(valid & failing), lambda: _gap_polishes(wide, *start),
+                              lambda: [start] * n_gaps)
+        x2, s2, z2, best = keep(x2, s2, z2, best, gapped, failing)
+        failing = best > tol
 
         def cold():
             fresh = _iterate(wide, RESOLVE_FACTOR * max(n_iterations, ITERATIONS_FLOAT64), RESOLVE_REFINEMENTS)
-            return fresh, *_polishes(wide, *fresh)
+            return [fresh, _polish(wide, *fresh), *_gap_polishes(wide, *fresh)]
 
-        # Per scene, not per chunk: a scene takes the cold candidates only when its own polishes failed, so its
-        # result never depends on its chunk-mates (the cond only decides whether they are computed at all).
-        own_fail = jnp.minimum(jnp.min(jnp.stack([judged(p) for p in polished]), axis=0),
-                               residual_start.astype(jnp.float64)) > tol
-        extra = jax.lax.cond(jnp.any(valid & own_fail), cold, lambda: (start,) * (1 + len(polished)))
-        x2, s2, z2 = start
-        best = residual_start.astype(jnp.float64)
-        for k, cand in enumerate((*polished, *extra)):
-            res_c = judged(cand)
-            take = (res_c < best) & (own_fail if k >= len(polished) else True)
-            x2, s2, z2 = (jnp.where(take, new, old) for new, old in zip(cand, (x2, s2, z2)))
-            best = jnp.minimum(best, res_c)
+        extra = jax.lax.cond(jnp.any(valid & failing), cold, lambda: [start] * (2 + n_gaps))
+        x2, s2, z2, best = keep(x2, s2, z2, best, extra, failing)
         return x2.astype(dtype), s2.astype(dtype), z2.astype(dtype), best.astype(dtype)
 
 
@@ -611,7 +626,7 @@ def _adjoint(res: _Residuals, x_bar: jax.Array, z_bar: jax.Array):
 
 def _polish(prob: _Problem, x, s, z, gap_threshold=None):
     """Exact solve on an active set guessed from an interior point: rows with ``z > s`` (``gap_threshold``
-    ``None`` or negative) or rows whose gap ``c - A x`` is below ``gap_threshold (1 + |c|)``. Solves
+    ``None``) or rows whose gap ``c - A x`` is below ``gap_threshold (1 + |c|)``. Solves
     ``H x + A_a' z_a = -f``, ``A_a x = c_a`` with ``POLISH_REFINEMENTS`` refinement steps. The caller keeps it only
     where it lowers the residual (a wrong active set gives negative multipliers or violated rows, hence a larger
     residual).
@@ -619,12 +634,10 @@ def _polish(prob: _Problem, x, s, z, gap_threshold=None):
     The gap guesses are for scenes whose multipliers span many orders of magnitude (gamma 1e-4 next to 1e4 with
     u_des 1e3: the rows of the weak agents bind with multipliers ~1e-4 next to slack rows at ~1e5). The global
     centring keeps such rows 1e-2 away from tight long after the rest has converged, so ``z > s`` misses them."""
-    by_multiplier = z > s
     if gap_threshold is None:
-        active = by_multiplier
+        active = z > s
     else:
-        gap = prob.c - _apply_a(prob, x)
-        active = jnp.where(gap_threshold < 0, by_multiplier, gap <= gap_threshold * (1.0 + jnp.abs(prob.c)))
+        active = prob.c - _apply_a(prob, x) <= gap_threshold * (1.0 + jnp.abs(prob.c))
     w = jnp.where(active, jnp.asarray(_W_ADJOINT[np.dtype(s.dtype)], s.dtype), jnp.zeros((), s.dtype))
     factor = _cholesky(_entry_table(prob, w), prob.hd)
     x_p, z_p = _active_set_solve(prob, w, factor, -prob.f, prob.c, POLISH_REFINEMENTS)
@@ -632,12 +645,10 @@ def _polish(prob: _Problem, x, s, z, gap_threshold=None):
     return x_p, s_p, z_p
 
 
-def _polishes(prob: _Problem, x, s, z) -> list:
-    """Every polish candidate of a point: the ``z > s`` active set and each of ``POLISH_GAPS`` (one traced copy,
-    ``lax.map`` over the guesses)."""
-    guesses = jnp.asarray((-1.0, *POLISH_GAPS), x.dtype)
-    stacked = jax.lax.map(lambda g: _polish(prob, x, s, z, g), guesses)
-    return [tuple(a[k] for a in stacked) for k in range(len(guesses))]
+def _gap_polishes(prob: _Problem, x, s, z) -> list:
+    """The polishes on the gap-guessed active sets of ``POLISH_GAPS`` (one traced copy, ``lax.map``)."""
+    stacked = jax.lax.map(lambda g: _polish(prob, x, s, z, g), jnp.asarray(POLISH_GAPS, x.dtype))
+    return [tuple(a[k] for a in stacked) for k in range(len(POLISH_GAPS))]
 
 
 _adjoint_factor_kernel = _batch_last_vmap(_adjoint_factor)

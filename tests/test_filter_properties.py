@@ -67,6 +67,19 @@ def test_hard_distribution_padded_n2_to_n12(dtype):
     assert errors.size == len(scenes)
 
 
+def test_resolve_does_not_depend_on_chunk_mates():
+    """The re-solve gathers failing scenes 16 at a time; reversing the batch changes every scene's chunk-mates
+    (and whether its chunk runs the cold start) but not its result (same compiled function as above)."""
+    scenes = _hard_batch(96, 12, (2, 3, 4, 6, 8, 10, 12, 12), seed=11)
+    args = stack(scenes, jnp.float32)
+    forward = solve(*args, PARAMS)
+    backward = solve(*(a[::-1] for a in args), PARAMS)
+    resolved = np.asarray(forward.diagnostics.resolved)
+    assert resolved.sum() > 16  # several chunks
+    np.testing.assert_array_equal(resolved, np.asarray(backward.diagnostics.resolved)[::-1])
+    np.testing.assert_allclose(np.asarray(forward.u), np.asarray(backward.u)[::-1], rtol=0, atol=1e-5)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("n_agents", [16, 24])
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
