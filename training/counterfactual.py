@@ -267,10 +267,10 @@ def counterfactual_command(scene: str, agents: list[str], gamma: str | None, mod
                            swap: list[str] | None = None) -> dict:
     """Everything ``resp counterfactual`` does; returns the summary written to ``OUT/summary.json``."""
     from agents.policies import load_policy
-    from training.compile_cache import enable_compilation_cache
+    from resp_env.compilation_cache import configure as configure_compilation_cache
     from training.plots_counterfactual import animate_side_by_side, plot_side_by_side
 
-    enable_compilation_cache()
+    configure_compilation_cache()  # on already since `import resp_env`; idempotent
     if n_steps < 1:
         raise ValueError(f"--steps must be >= 1, got {n_steps}")
     if not agents and not swap:

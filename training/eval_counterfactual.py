@@ -242,12 +242,12 @@ def evaluate_counterfactuals(run: str, cache: str, out: str | Path, lead_s: floa
                              n_bootstrap: int = 1000, n_slots: int = 6, seed: int = 0, split: str = "test") -> dict:
     """Everything ``resp eval counterfactual`` does; returns what it writes to ``OUT/counterfactual.json``."""
     from agents.policies import load_policy
-    from training.compile_cache import enable_compilation_cache
+    from resp_env.compilation_cache import configure as configure_compilation_cache
     from training.data.cache import load_scene_set
     from training.plots_counterfactual import plot_counterfactual_eval
     from training.run_folder import write_json
 
-    enable_compilation_cache()
+    configure_compilation_cache()  # on already since `import resp_env`; idempotent
     setting = parse_gamma(f"x{factor}" if str(factor)[:1] not in "x/" else str(factor))
     if n_steps < 1 or batch < 1 or lead_s <= 0:
         raise ValueError(f"--steps and --batch must be >= 1 and --lead > 0, got {n_steps}, {batch}, {lead_s}")
