@@ -11,7 +11,8 @@ Action modes (``EnvParams.action_mode``):
 - ``responsibility``: ``actions (N,)`` or ``(N, 1)`` is each agent's gamma; the desired policy
   (``EnvParams.desired_policy``) gives u_des and the filter projects it jointly.
 - ``control``: ``actions (N, 2)`` is each agent's desired acceleration, projected by the filter with the sampled
-  gamma (``EnvState.gamma``), or only clipped to ``|u_c| <= u_max`` when ``use_filter`` is off.
+  gamma (``EnvState.gamma``), or only clipped to ``|u_c| <= u_max`` when ``use_filter`` is off. Either way the
+  applied control respects the speed limit ``EnvParams.speed_limit`` (``control_bounds``).
 
 Done flags (per slot, ``(N,)``): ``terminated`` = the agent passed its exit or collided (with
 ``terminate_on_collision``); ``truncated`` = the time limit ``horizon`` was reached while it was still active.
@@ -123,6 +124,20 @@ def pairwise_clearance(
     return jnp.min(gap), collided
 
 
+def control_bounds(states: Float[Array, "N 4"], params: EnvParams) -> tuple[Float[Array, "N 2"], Float[Array, "N 2"]]:
+    """Per-agent box ``lower, upper (N, 2)`` of the step: ``|u_c| <= filter.u_max`` intersected with the speed
+    limit ``|v_c + u_c dt| <= speed_limit`` (per component). ``lower <= upper`` always; an agent already above
+    the limit must brake (its box is pinned at ``-+u_max`` on that component)."""
+    u_max = params.filter.u_max
+    upper = jnp.full(states[:, 2:].shape, u_max, states.dtype)
+    if params.speed_limit is None:
+        return -upper, upper
+    v = states[:, 2:]
+    upper = jnp.clip((params.speed_limit - v) / params.dt, -u_max, u_max)
+    lower = jnp.clip((-params.speed_limit - v) / params.dt, -u_max, u_max)
+    return lower, upper
+
+
 def _admit_arrivals(key: jax.Array, state: EnvState, free: Bool[Array, "N"], params: EnvParams) -> tuple[EnvState, Bool[Array, "N"]]:
     """Place the arrival process's candidates into ``free`` slots, in order; returns the state and spawned mask."""
     n = params.max_agents
@@ -181,7 +196,9 @@ def step(
     if params.gamma.resample == "step":
         state = dataclasses.replace(state, gamma=params.gamma.sample(k_gamma, state.states, present))
     heading = target_heading(state.states[:, :2], state.route, state.target_index)
-    # Actions are clipped into their spaces: gammas into gamma_action_range, accelerations into |u_c| <= u_max.
+    # Actions are clipped into their spaces: gammas into gamma_action_range, accelerations into |u_c| <= u_max;
+    # the applied control also respects the speed limit (control_bounds), through the filter's box.
+    lower, upper = control_bounds(state.states, params)
     if params.action_mode == "responsibility":
         gamma = jnp.clip(_gamma_from_actions(jnp.asarray(actions, state.states.dtype), n), *params.gamma_action_range)
         u_des = desired_controls(state, params)
@@ -190,11 +207,11 @@ def step(
         u_des = jnp.where(present[:, None], jnp.reshape(jnp.asarray(actions, state.states.dtype), (n, 2)), 0.0)
         u_des = jnp.clip(u_des, -params.filter.u_max, params.filter.u_max)
     gamma = jnp.where(present, gamma, state.gamma)
-    u_clipped = jnp.clip(u_des, -params.filter.u_max, params.filter.u_max)
+    u_clipped = jnp.clip(u_des, lower, upper)
     no_flag = jnp.zeros((), bool)
     if params.use_filter:
         # The filter never returns an unconverged solve: it re-solves, then falls back (resp_env.filter).
-        result = responsibility_filter(u_des, state.states, gamma, present, state.radii, params.filter)
+        result = responsibility_filter(u_des, state.states, gamma, present, state.radii, params.filter, lower, upper)
         u_safe, slack = result.u, result.slack
         filter_ok = result.diagnostics.converged
         filter_resolved, filter_fallback = result.diagnostics.resolved, result.diagnostics.fallback
@@ -259,5 +276,5 @@ def scene_of(state: EnvState) -> Scene:
 
 
 __all__ = [
-    "NO_PAIR_DISTANCE", "desired_controls", "pad_scene", "pairwise_clearance", "reset", "scene_of", "step",
+    "NO_PAIR_DISTANCE", "control_bounds", "desired_controls", "pad_scene", "pairwise_clearance", "reset", "scene_of", "step",
 ]

@@ -23,6 +23,9 @@ GAMMA_RANGE = (FilterParams().gamma_floor, GAMMA_MAX)
 """The gamma the filter supports with its default settings, ``[-beta1 + gamma_margin, gamma_max] = [-0.09, 1e4]``:
 the responsibility action space. ``step`` clips gamma actions into ``EnvParams.gamma_action_range``."""
 OBSERVATION_FRAMES = ("world", "ego")
+DEFAULT_SPEED_LIMIT = 30.0
+"""m/s per velocity component; the observation's default speed bound (``ObservationLimits.speed``) is the same, so
+velocity features never saturate."""
 
 
 class RewardWeights(eqx.Module):
@@ -45,7 +48,7 @@ class ObservationLimits(eqx.Module):
     velocities at ``speed`` m/s per component, radii at ``radius`` m (relative quantities at twice the bound)."""
 
     position: float = eqx.field(static=True, default=100.0)
-    speed: float = eqx.field(static=True, default=30.0)
+    speed: float = eqx.field(static=True, default=DEFAULT_SPEED_LIMIT)
     radius: float = eqx.field(static=True, default=5.0)
 
 
@@ -166,6 +169,9 @@ class EnvParams(eqx.Module):
     - ``observation_frame``: ``"world"`` (vectors in the world frame) or ``"ego"`` (vectors rotated into each
       agent's frame, x along its heading to the current waypoint; ``resp_env.observation``).
     - ``observation_limits``: the finite observation bounds (``ObservationLimits``).
+    - ``speed_limit`` (m/s): the physical speed limit, per velocity component: ``step`` intersects every agent's
+      box with ``|v_c + u_c dt| <= speed_limit`` (``resp_env.env.control_bounds``), so the filter knows it and
+      braking towards rest is always allowed; ``|v| <= sqrt(2) speed_limit``. ``None``: no limit.
     """
 
     dt: float = eqx.field(static=True, default=0.1)
@@ -186,6 +192,7 @@ class EnvParams(eqx.Module):
     max_episode_agents: int | None = eqx.field(static=True, default=None)
     observation_frame: str = eqx.field(static=True, default="world")
     observation_limits: ObservationLimits = eqx.field(static=True, default=ObservationLimits())
+    speed_limit: float | None = eqx.field(static=True, default=DEFAULT_SPEED_LIMIT)
 
     def __check_init__(self):
         if self.action_mode not in ACTION_MODES:
@@ -205,5 +212,7 @@ class EnvParams(eqx.Module):
             raise ValueError(
                 f"unknown observation_frame {self.observation_frame!r}; choose one of {', '.join(OBSERVATION_FRAMES)}"
             )
+        if self.speed_limit is not None and not self.speed_limit > 0:
+            raise ValueError(f"speed_limit must be > 0 (m/s) or None, got {self.speed_limit}")
         if self.max_episode_agents is not None and self.max_episode_agents < 1:
             raise ValueError(f"max_episode_agents must be >= 1 or None, got {self.max_episode_agents}")

@@ -221,3 +221,29 @@ def test_filter_on_thousand_episodes_no_collision(name):
     _, traj = rollout_jit(jax.random.PRNGKey(1234), params, scenario, None, 1000, N_STEPS)
     assert not np.asarray(traj.collided).any()
     assert float(np.asarray(traj.min_distance).min()) >= 0.0
+
+
+def test_speed_limit_holds_under_full_throttle():
+    # Control mode at +u_max for 10 s would reach 50 m/s per component; the declared limit (30 m/s) holds, through
+    # the same per-agent box the filter receives (control_bounds), and braking stays allowed above the limit.
+    from resp_env.env import control_bounds
+
+    scenario = make_scenario("corridor", n_agents=2)
+    params = scenario.default_params(action_mode="control", use_filter=False, horizon=100)
+    assert params.speed_limit == 30.0
+    state, _ = reset(jax.random.PRNGKey(0), params, scenario)
+    throttle = jnp.full((params.max_agents, 2), params.filter.u_max)
+
+    def body(s, k):
+        s, *_, info = step(k, s, throttle, params)
+        return s, jnp.max(jnp.abs(s.states[:, 2:]))
+
+    _, top = jax.jit(lambda s: jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(1), 100)))(state)
+    assert float(top.max()) <= params.speed_limit + 1e-4
+    assert float(top[-1]) >= params.speed_limit - 1e-4  # it does reach the limit
+    fast = jnp.array([[0.0, 0.0, 40.0, -29.9]])
+    lower, upper = control_bounds(fast, params)
+    np.testing.assert_allclose(np.asarray(upper), [[-5.0, 5.0]])
+    np.testing.assert_allclose(np.asarray(lower), [[-5.0, -1.0]], atol=1e-4)
+    with pytest.raises(ValueError, match="speed_limit"):
+        scenario.default_params(speed_limit=0.0)
