@@ -73,7 +73,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-CBF_KINDS = ("distance", "collision_cone", "collision_cone_horizon")
+CBF_KINDS = ("distance", "collision_cone", "collision_cone_horizon", "braking")
 
 
 class CBFParams(eqx.Module):
@@ -82,6 +82,9 @@ class CBFParams(eqx.Module):
     ``kind``: one of ``CBF_KINDS``. ``a1, a2`` (1/s): distance HOCBF gains. ``alpha`` (1/s): collision-cone gain.
     ``cone_speed_floor`` (m/s) and ``cone_distance_floor`` (m): the regularisations of the cone rows (module
     docstring). ``horizon_s``, ``horizon_width_s`` (s) and ``horizon_relax`` (m/s^2): the horizon relaxation.
+    ``brake_accel`` (m/s^2): the deceleration each agent of a pair is assumed to contribute in the ``braking``
+    barrier (keep it <= the filter's ``u_max``; half of it leaves room for agents in several conflicts);
+    ``brake_speed_floor`` (m/s): that barrier's regularisation at contact.
     """
 
     a1: float = eqx.field(static=True, default=1.0)
@@ -96,6 +99,8 @@ class CBFParams(eqx.Module):
     horizon_s: float = eqx.field(static=True, default=3.0)
     horizon_width_s: float = eqx.field(static=True, default=1.0)
     horizon_relax: float = eqx.field(static=True, default=20.0)
+    brake_accel: float = eqx.field(static=True, default=2.5)
+    brake_speed_floor: float = eqx.field(static=True, default=0.1)
 
     def __check_init__(self) -> None:
         if self.kind not in CBF_KINDS:
@@ -175,6 +180,28 @@ def _cone_rows(dp, dv, r, dist, params: CBFParams):
     return coefficient / scale[..., None], drift / scale + relax
 
 
+def _braking_barrier(range_rate: Array, gap: Array, params: CBFParams) -> Array:
+    """``h_q = sqrt(4 a g + c0^2) - c0 + Ddot`` (``g = max(D - r, 0)``, ``a = brake_accel``, ``c0 =
+    brake_speed_floor``): at most the exact ``sqrt(4 a g) + Ddot``, so ``h_q >= 0`` still means the pair can stop
+    closing before contact with a relative deceleration ``2 a``."""
+    c0 = params.brake_speed_floor
+    return jnp.sqrt(4.0 * params.brake_accel * jnp.maximum(gap, 0.0) + c0**2) - c0 + range_rate
+
+
+def _braking_rows(dp, dv, r, dist, params: CBFParams):
+    """Rows of the braking-distance barrier (``"braking"``, docs/filter.md): ``hdot + alpha h >= -eps`` with
+    ``hdot = n.da + (|dv|^2 - Ddot^2) / D + 2 a Ddot / sqrt(4 a g + c0^2)`` (the last term 0 inside contact),
+    ``n = dp / D`` (already unit norm). On ``h = 0`` the row holds with ``n.da = 2 a``, i.e. each agent of the
+    pair accelerating ``a`` apart, which the box allows when ``a <= u_max``."""
+    gap = dist - r
+    range_rate = jnp.sum(dp * dv, axis=-1) / dist
+    root = jnp.sqrt(4.0 * params.brake_accel * jnp.maximum(gap, 0.0) + params.brake_speed_floor**2)
+    h = _braking_barrier(range_rate, gap, params)
+    tangential = (jnp.sum(dv**2, axis=-1) - range_rate**2) / dist
+    shrink = jnp.where(gap > 0.0, 2.0 * params.brake_accel * range_rate / root, 0.0)
+    return dp / dist[..., None], tangential + shrink + params.alpha * h
+
+
 def pair_rows(
     states: Float[Array, "... N 4"],
     radii: Float[Array, "... N"],
@@ -198,6 +225,8 @@ def pair_rows(
     dist = jnp.sqrt(jnp.maximum(dist_sq, params.min_distance**2))
     if params.kind == "distance":
         normal, h = _distance_rows(dp, dv, r, dist, params)
+    elif params.kind == "braking":
+        normal, h = _braking_rows(dp, dv, r, dist, params)
     else:
         normal, h = _cone_rows(dp, dv, r, dist, params)
     pair_present = present[..., ii] & present[..., jj]
@@ -229,3 +258,34 @@ def dense_constraint_matrix(rows: PairRows) -> Float[Array, "... P 2N"]:
     sel = jnp.asarray(sel_i - sel_j, dtype=rows.normal.dtype)  # (P, N)
     g = sel[..., :, :, None] * rows.normal[..., :, None, :]  # (..., P, N, 2)
     return g.reshape(*g.shape[:-2], n_agents * 2)
+
+
+def start_conditions(
+    x_a: Float[Array, "... 4"], x_b: Float[Array, "... 4"], r: Float[Array, "..."], params: CBFParams, u_max: float
+) -> Bool[Array, "..."]:
+    """Whether pairs ``(a, b)`` (broadcast elementwise; ``r`` = radius sum, margin excluded) may start: the
+    admission rule of arrivals and of ``reset`` (``resp_env.env``).
+
+    A pair may start when (1) it is apart by more than ``r + margin``; (2) the start condition of ``params.kind``
+    holds: the distance HOCBF's ``psi1 = bd + a1 b >= 0``, the cone's ``h = dp.dv + V_q s >= 0``, the braking
+    barrier's ``h >= 0``; and (3) it can stop closing within its clearance with one agent braking at ``u_max``:
+    ``v_c^2 / (2 u_max) <= D - r - margin``, ``v_c = max(0, -dp.dv / D)``.
+    """
+    dp = x_a[..., :2] - x_b[..., :2]
+    dv = x_a[..., 2:] - x_b[..., 2:]
+    r = r + params.margin
+    dist_sq = jnp.sum(dp**2, axis=-1)
+    dist = jnp.sqrt(jnp.maximum(dist_sq, params.min_distance**2))
+    gap = dist - r
+    closing = jnp.sum(dp * dv, axis=-1)
+    if params.kind == "distance":
+        barrier = 2.0 * closing + params.a1 * (dist_sq - r**2)
+    elif params.kind == "braking":
+        barrier = _braking_barrier(closing / dist, gap, params)
+    else:
+        speed_reg = jnp.sqrt(jnp.sum(dv**2, axis=-1) + params.cone_speed_floor**2)
+        s = jnp.sqrt(jnp.maximum(dist_sq - r**2, 0.0) + params.cone_distance_floor**2)
+        barrier = closing + (speed_reg - params.cone_speed_floor) * s
+    approach = jnp.maximum(-closing / dist, 0.0)
+    can_stop = approach**2 <= 2.0 * u_max * jnp.maximum(gap, 0.0)
+    return (gap > 0.0) & (barrier >= 0.0) & can_stop

@@ -27,9 +27,10 @@ from typing import Callable, Union
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from resp_env.cbf import pair_indices
+from resp_env.cbf import pair_indices, start_conditions
 from resp_env.desired import DesiredContext, desired_control
 from resp_env.dynamics import step as integrate
 from resp_env.env_routes import advance_waypoints, target_heading
@@ -71,6 +72,9 @@ def reset(key: jax.Array, params: EnvParams, scenario: ScenarioLike) -> tuple[En
     """Start an episode: ``scenario(key)`` (or a given ``Scene``) padded to ``params.max_agents`` slots.
 
     Returns ``(state, obs (N, D))``. Empty slots get ``agent_id = -1``; ``next_id`` is one past the largest id.
+    An unsafe start (agents in a pair that breaks the admission rule, ``start_unsafe``) is reported, not refused,
+    in ``state.unsafe_start (N,)``: reset is traced, so it cannot raise on values; ``check_start`` refuses such a
+    scene on the host. The filter's guarantees (docs/filter.md) cover only episodes without unsafe starts.
     """
     k_scene, k_gamma = jax.random.split(key)
     scene = scenario if isinstance(scenario, Scene) else scenario(k_scene)
@@ -91,6 +95,7 @@ def reset(key: jax.Array, params: EnvParams, scenario: ScenarioLike) -> tuple[En
         time=jnp.zeros((), jnp.int32),
         next_id=jnp.max(agent_id, initial=-1) + 1,
         key=key,
+        unsafe_start=start_unsafe(states, jnp.asarray(scene.radii, states.dtype), present, params),
     )
     return state, observe(state, params)
 
@@ -138,12 +143,73 @@ def control_bounds(states: Float[Array, "N 4"], params: EnvParams) -> tuple[Floa
     return lower, upper
 
 
-def _admit_arrivals(key: jax.Array, state: EnvState, free: Bool[Array, "N"], params: EnvParams) -> tuple[EnvState, Bool[Array, "N"]]:
-    """Place the arrival process's candidates into ``free`` slots, in order; returns the state and spawned mask."""
+def _within_speed_limit(states: Float[Array, "... 4"], params: EnvParams) -> Bool[Array, "..."]:
+    if params.speed_limit is None:
+        return jnp.ones(states.shape[:-1], bool)
+    return jnp.all(jnp.abs(states[..., 2:]) <= params.speed_limit, axis=-1)
+
+
+def start_unsafe(
+    states: Float[Array, "N 4"], radii: Float[Array, "N"], present: Bool[Array, "N"], params: EnvParams
+) -> Bool[Array, "N"]:
+    """Agents that may not start where they are (the admission rule, ``resp_env.cbf.start_conditions``): present
+    agents in a present pair that fails the start conditions of ``params.filter.cbf`` under ``filter.u_max``, or
+    above the speed limit. With the filter off nothing is unsafe."""
+    n = states.shape[0]
+    if not params.use_filter:
+        return jnp.zeros(n, bool)
+    bad = present & ~_within_speed_limit(states, params)
+    if n < 2:
+        return bad
+    ii, jj = pair_indices(n)
+    ok = start_conditions(states[ii], states[jj], radii[ii] + radii[jj], params.filter.cbf, params.filter.u_max)
+    fail = present[ii] & present[jj] & ~ok
+    return bad.at[ii].max(fail).at[jj].max(fail)
+
+
+def check_start(scene: Scene, params: EnvParams) -> None:
+    """Refuse (``ValueError``) a scene whose start breaks the admission rule (``start_unsafe``), naming the
+    agents. ``reset`` itself never raises (it is traced); it reports the same agents in ``EnvState.unsafe_start``."""
+    scene = pad_scene(scene, params.max_agents)
+    unsafe = np.asarray(start_unsafe(jnp.asarray(scene.states), jnp.asarray(scene.radii, jnp.asarray(scene.states).dtype),
+                                     jnp.asarray(scene.present, bool), params))
+    if unsafe.any():
+        ids = np.asarray(scene.agent_id)[unsafe].tolist()
+        raise ValueError(
+            f"unsafe start: agents {ids} are in a pair that breaks the {params.filter.cbf.kind!r} CBF's start "
+            f"conditions (overlap within the margin, barrier < 0, or cannot stop within its clearance at u_max = "
+            f"{params.filter.u_max} m/s^2) or exceed the speed limit {params.speed_limit} m/s; move them apart or slow them"
+        )
+
+
+def _admissible(cand: Scene, wants: Bool[Array, "M"], state: EnvState, occupied: Bool[Array, "N"],
+                params: EnvParams) -> Bool[Array, "M"]:
+    """Candidates whose new pairs (with ``occupied`` agents and with earlier wanting candidates) may start."""
+    if not params.use_filter:
+        return jnp.ones(wants.shape, bool)
+    cbf, u_max = params.filter.cbf, params.filter.u_max
+    radius = cand.radii.astype(state.states.dtype)
+    with_agents = start_conditions(cand.states[:, None], state.states[None], radius[:, None] + state.radii[None], cbf, u_max)
+    ok = jnp.all(with_agents | ~occupied[None], axis=1)
+    with_cands = start_conditions(cand.states[:, None], cand.states[None], radius[:, None] + radius[None], cbf, u_max)
+    m = wants.shape[0]
+    earlier = np.tril(np.ones((m, m), bool), k=-1)  # [k, j]: j < k
+    ok = ok & jnp.all(with_cands | ~(wants[None] & earlier), axis=1)
+    return ok & _within_speed_limit(cand.states, params)
+
+
+def _admit_arrivals(
+    key: jax.Array, state: EnvState, free: Bool[Array, "N"], occupied: Bool[Array, "N"], params: EnvParams
+) -> tuple[EnvState, Bool[Array, "N"], Array]:
+    """Place the arrival process's admissible candidates into ``free`` slots, in order; returns the state, the
+    spawned mask and the number of candidates held back by the admission rule (``_admissible``)."""
     n = params.max_agents
     k_cand, k_gamma = jax.random.split(key)
     cand = params.arrivals(k_cand, state, params)
     wants = cand.present & (state.time < params.horizon)
+    admissible = _admissible(cand, wants, state, occupied, params)
+    held = jnp.sum(wants & ~admissible).astype(jnp.int32)
+    wants = wants & admissible
     if params.max_episode_agents is not None:
         wants = wants & (state.next_id + jnp.cumsum(wants) - 1 < params.max_episode_agents)
     cand_rank = jnp.cumsum(wants) - 1  # (M,)
@@ -173,8 +239,9 @@ def _admit_arrivals(key: jax.Array, state: EnvState, free: Bool[Array, "N"], par
         time=state.time,
         next_id=state.next_id + n_spawned,
         key=state.key,
+        unsafe_start=state.unsafe_start & ~spawned,
     )
-    return state, spawned
+    return state, spawned, held
 
 
 def _gamma_from_actions(actions: Array, n: int) -> Array:
@@ -236,12 +303,13 @@ def step(
 
     stepped = dataclasses.replace(state, states=moved, target_index=target_index, time=time, key=key)
     if params.arrivals is not None and params.arrivals.max_per_step > 0:
-        combined, spawned = _admit_arrivals(k_arrivals, stepped, ~present, params)
+        combined, spawned, held = _admit_arrivals(k_arrivals, stepped, ~present, present & ~terminated, params)
     else:
-        combined, spawned = stepped, jnp.zeros(n, bool)
+        combined, spawned, held = stepped, jnp.zeros(n, bool), jnp.zeros((), jnp.int32)
     obs = observe(combined, params)
     still = (present & ~terminated) | spawned
-    next_state = dataclasses.replace(combined, present=still, agent_id=jnp.where(still, combined.agent_id, -1))
+    next_state = dataclasses.replace(combined, present=still, agent_id=jnp.where(still, combined.agent_id, -1),
+                                     unsafe_start=combined.unsafe_start & still)
     no_more = (~jnp.any(still)) & (params.arrivals is None)
     info = StepInfo(
         u_des=u_des,
@@ -258,6 +326,7 @@ def step(
         agent_id=jnp.where(present | spawned, combined.agent_id, -1),
         filter_ok=filter_ok,
         episode_done=(time >= params.horizon) | no_more,
+        arrivals_held=held,
     )
     return next_state, obs, rewards, terminated, truncated, info
 
@@ -276,5 +345,5 @@ def scene_of(state: EnvState) -> Scene:
 
 
 __all__ = [
-    "NO_PAIR_DISTANCE", "control_bounds", "desired_controls", "pad_scene", "pairwise_clearance", "reset", "scene_of", "step",
+    "NO_PAIR_DISTANCE", "check_start", "control_bounds", "desired_controls", "pad_scene", "pairwise_clearance", "reset", "scene_of", "start_unsafe", "step",
 ]

@@ -67,6 +67,8 @@ class EnvState(eqx.Module):
     - ``time ()``: steps taken since reset.
     - ``next_id ()``: the id the next arriving agent receives.
     - ``key``: the PRNG key of the step (or reset) that produced this state, for replays.
+    - ``unsafe_start (N,)``: the agent was present at ``reset`` in a pair that broke the admission rule
+      (``resp_env.env.start_unsafe``); arrivals never are (they wait instead). Cleared when the agent leaves.
     """
 
     states: Float[Array, "N 4"]
@@ -81,6 +83,7 @@ class EnvState(eqx.Module):
     time: Int[Array, ""]
     next_id: Int[Array, ""]
     key: jax.Array
+    unsafe_start: Bool[Array, "N"]
 
 
 class StepInfo(eqx.Module):
@@ -106,6 +109,9 @@ class StepInfo(eqx.Module):
     - ``agent_id (N,)``: agent each slot's outputs belong to (-1 when neither acted nor spawned).
     - ``filter_ok ()``: the filter's solve converged (``diagnostics.converged``; True with the filter off).
     - ``episode_done ()``: nothing more can happen: time limit reached, or no agent left and no arrival process.
+    - ``arrivals_held ()``: candidate arrivals the admission rule held back this step (their new pairs broke the
+      CBF's start conditions or could not stop within their clearance at ``u_max``, or they exceeded the speed
+      limit; ``resp_env.env.start_unsafe``). The arrival process proposes them again on a later step.
     """
 
     u_des: Float[Array, "N 2"]
@@ -122,6 +128,7 @@ class StepInfo(eqx.Module):
     agent_id: Int[Array, "N"]
     filter_ok: Bool[Array, ""]
     episode_done: Bool[Array, ""]
+    arrivals_held: Int[Array, ""]
 
 
 class ArrivalProcess(eqx.Module):

@@ -64,7 +64,8 @@ class Trajectory(eqx.Module):
       ``route (T+1, B, N, W, 2)``: the state before each step and after the last one (index 0 = reset).
     - ``u_des, u_safe (T, B, N, 2)``, ``gamma (T, B, N)``, ``slack (T, B)``, ``min_distance (T, B)``: the filter's
       inputs and outputs at each step (``StepInfo``); ``filter_resolved, filter_fallback (T, B)``: the step's
-      solve was re-solved / replaced by the filter's safe fallback.
+      solve was re-solved / replaced by the filter's safe fallback; ``arrivals_held (T, B)``: candidate arrivals
+      the admission rule held back at each step (``StepInfo.arrivals_held``).
     - ``rewards (T, B, N)``, ``terminated, truncated, collided, arrived, acted (T, B, N)``, ``episode_done (T, B)``.
     - ``final_states (T, B, N, 4)``: positions after each step including agents that terminated in it (the
       next ``states`` entry has already freed their slots).
@@ -92,6 +93,7 @@ class Trajectory(eqx.Module):
     acted: Bool[Array, "T B N"]
     episode_done: Bool[Array, "T B"]
     final_states: Float[Array, "T B N 4"]
+    arrivals_held: Int[Array, "T B"]
 
     @property
     def n_steps(self) -> int:
@@ -108,7 +110,7 @@ class StepRecord(eqx.Module):
     (``u_des``, ``u_safe``, ``gamma``, ``slack``, ``filter_resolved``, ``filter_fallback``, ``min_distance``), the
     step's outcome (``rewards``,
     ``terminated``, ``truncated``, ``collided``, ``arrived``, ``acted``, ``episode_done``) and ``final_states``
-    (positions right after the move). Shapes as in ``Trajectory`` without the time axis."""
+    (positions right after the move), and ``arrivals_held``. Shapes as in ``Trajectory`` without the time axis."""
 
     states: Array
     present: Array
@@ -130,6 +132,7 @@ class StepRecord(eqx.Module):
     acted: Array
     episode_done: Array
     final_states: Array
+    arrivals_held: Array
 
 
 def step_key_stream(episode_key: jax.Array) -> jax.Array:
@@ -174,6 +177,7 @@ def _advance(loop, stream: jax.Array, t: Array, params: EnvParams, act):
         filter_fallback=info.filter_fallback, min_distance=info.min_distance, rewards=rewards,
         terminated=terminated, truncated=truncated, collided=info.collided, arrived=info.arrived, acted=info.acted,
         episode_done=info.episode_done, final_states=_positions_after(s, info, s_next),
+        arrivals_held=info.arrivals_held,
     )
     return (s_next, o_next, c), record
 

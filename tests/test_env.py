@@ -247,3 +247,39 @@ def test_speed_limit_holds_under_full_throttle():
     np.testing.assert_allclose(np.asarray(lower), [[-5.0, -1.0]], atol=1e-4)
     with pytest.raises(ValueError, match="speed_limit"):
         scenario.default_params(speed_limit=0.0)
+
+
+def test_unsafe_start_is_reported_by_reset_and_refused_by_check_start():
+    from resp_env.env import check_start
+    from resp_env.types import Scene
+
+    scenario = make_scenario("corridor", n_agents=2)
+    params = scenario.default_params(use_filter=True)
+    safe = scenario(jax.random.PRNGKey(0))
+    state, _ = reset(jax.random.PRNGKey(0), params, safe)
+    assert not np.asarray(state.unsafe_start).any()
+    check_start(safe, params)  # no error
+    # Head-on at 10 m/s each from 6 m: cannot stop within the clearance at u_max = 5 m/s^2 (needs 20 m).
+    states = jnp.array([[-3.0, 0.0, 10.0, 0.0], [3.0, 0.0, -10.0, 0.0]])
+    head_on = Scene(states=states, present=jnp.ones(2, bool), radii=jnp.full(2, 0.5), route=safe.route,
+                    desired_speed=jnp.ones(2), u_des=jnp.zeros((2, 2)), agent_id=jnp.array([7, 8]))
+    state, _ = jax.jit(reset, static_argnums=(1,))(jax.random.PRNGKey(0), params, head_on)
+    assert np.asarray(state.unsafe_start).tolist() == [True, True]
+    with pytest.raises(ValueError, match=r"unsafe start: agents \[7, 8\]"):
+        check_start(head_on, params)
+    # Separating at the same speeds is a safe start.
+    check_start(Scene(**{**head_on.__dict__, "states": states.at[:, 2].multiply(-1.0)}), params)
+
+
+def test_scenario_starts_are_admissible_and_arrivals_wait_when_unsafe(intersection_rollout):
+    from resp_env.env import start_unsafe
+
+    for name, (scenario, params) in {"corridor": (CORRIDOR, CORRIDOR_PARAMS),
+                                     "intersection": (INTERSECTION, INTERSECTION_PARAMS)}.items():
+        scenes = jax.vmap(scenario)(jax.random.split(jax.random.PRNGKey(5), 256))
+        scenes = jax.vmap(lambda s: pad_scene(s, params.max_agents))(scenes)
+        unsafe = jax.vmap(lambda s: start_unsafe(s.states, s.radii, s.present, params))(scenes)
+        assert not np.asarray(unsafe).any(), name
+    _, traj = intersection_rollout
+    held = np.asarray(traj.arrivals_held)
+    assert held.dtype.kind == "i" and (held >= 0).all()

@@ -48,7 +48,7 @@ def test_agent_episodes_follow_agents_across_reused_slots():
         u_safe=np.zeros((t, b, n, 2)), gamma=np.zeros((t, b, n)), slack=np.zeros((t, b)),
         filter_resolved=np.zeros((t, b), bool), filter_fallback=np.zeros((t, b), bool), min_distance=np.zeros((t, b)),
         rewards=np.zeros((t, b, n)), terminated=arrived, truncated=zeros, collided=zeros, arrived=arrived, acted=acted,
-        episode_done=np.zeros((t, b), bool), final_states=np.zeros((t, b, n, 4)),
+        episode_done=np.zeros((t, b), bool), final_states=np.zeros((t, b, n, 4)), arrivals_held=np.zeros((t, b), int),
     )
     records = agent_episodes(traj)
     assert records["entry"].tolist() == [0, 2] and records["exit"].tolist() == [1, -1]
