@@ -2,7 +2,7 @@
 
 Public names (imported on first use, so ``import agents`` is cheap):
 
-- models: ``ResponsibilityModel`` (the one interface), ``Prediction``, ``FilterConfig``, ``MLPCVAE`` /
+- models: ``ResponsibilityModel`` (the one interface), ``Prediction``, ``filter_from_dict``, ``MLPCVAE`` /
   ``MLPCVAEConfig`` (synthetic experiment), ``TransformerCVAE`` / ``TransformerCVAEConfig`` (sequence model and
   its direct-u baseline);
 - checkpoints: ``save_model``, ``load_model``, ``load_run_model``, ``MODEL_KINDS``;
@@ -19,7 +19,7 @@ from resp_env.lazy import lazy_exports
 _EXPORTS = {
     "ResponsibilityModel": "agents.model",
     "Prediction": "agents.model",
-    "FilterConfig": "agents.config",
+    "filter_from_dict": "agents.config",
     "MLPCVAE": "agents.mlp_cvae",
     "MLPCVAEConfig": "agents.mlp_cvae",
     "TransformerCVAE": "agents.transformer_cvae",

@@ -1,7 +1,9 @@
 """Model configurations as JSON-able dictionaries (checkpoints store them beside the weights).
 
-``FilterConfig`` is the one spelling of the responsibility filter's settings inside a model config (every model
-embeds it as ``config.filter``); ``FilterConfig.params()`` gives the ``resp_env.filter.FilterParams`` it stands for.
+Every model config embeds the responsibility filter it was trained with as ``config.filter``, a
+``resp_env.filter.FilterParams`` itself (the one spelling of the filter spec): it is written with
+``FilterParams.to_dict`` (every field, the CBF nested) and read back with ``filter_from_dict``, which also
+migrates the flattened layout of checkpoints written before (``cbf_a1``, ``cbf_kind``, ... beside ``beta1``).
 """
 
 from __future__ import annotations
@@ -9,21 +11,58 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, TypeVar
 
-from resp_env.cbf import CBF_KINDS, CBFParams
 from resp_env.filter import SOLVERS, FilterParams
 
 ConfigT = TypeVar("ConfigT", bound="DictConfig")
+
+# The flattened fields of the old ``FilterConfig`` (checkpoint format 2 before the filter spec was embedded whole):
+# ``cbf_<name>`` is ``CBFParams.<name>``; the other fields were FilterParams fields of the same name.
+_LEGACY_CBF_PREFIX = "cbf_"
+_LEGACY_FIELDS = ("beta1", "beta2", "gamma_margin", "u_max", "solver", "iterations", "cbf_a1", "cbf_a2", "cbf_margin",
+                  "cbf_kind", "cbf_alpha", "cbf_horizon_s")
+
+
+def filter_from_dict(values: dict[str, Any]) -> FilterParams:
+    """The ``FilterParams`` of a config's ``filter`` entry: ``FilterParams.to_dict`` output, or the old flattened
+    layout (``cbf_*`` keys), which meant the same filter with every other field at its default. Checks the values
+    (positive weights, known solver and CBF kind) and raises ``ValueError`` naming the bad one."""
+    if not isinstance(values, dict):
+        raise ValueError(f"a filter spec must be a dictionary; got {type(values).__name__}")
+    if any(key.startswith(_LEGACY_CBF_PREFIX) for key in values):
+        unknown = set(values) - set(_LEGACY_FIELDS)
+        if unknown:
+            raise ValueError(f"unknown filter option(s) {sorted(unknown)} in a flattened filter spec")
+        cbf = {k[len(_LEGACY_CBF_PREFIX):]: v for k, v in values.items() if k.startswith(_LEGACY_CBF_PREFIX)}
+        values = {k: v for k, v in values.items() if not k.startswith(_LEGACY_CBF_PREFIX)} | {"cbf": cbf}
+    params = FilterParams.from_dict(values)
+    _check_filter(params)
+    return params
+
+
+def _check_filter(params: FilterParams) -> None:
+    if params.solver not in SOLVERS:
+        raise ValueError(f"filter solver must be one of {', '.join(SOLVERS)}; got {params.solver!r}")
+    for name, value in (("beta1", params.beta1), ("beta2", params.beta2), ("u_max", params.u_max),
+                        ("cbf.a1", params.cbf.a1), ("cbf.a2", params.cbf.a2), ("cbf.alpha", params.cbf.alpha)):
+        if not (isinstance(value, (int, float)) and value > 0):
+            raise ValueError(f"filter {name} must be a positive number; got {value!r}")
+    if params.iterations is not None and (not isinstance(params.iterations, int) or params.iterations < 1):
+        raise ValueError(f"filter iterations must be a positive integer or None; got {params.iterations!r}")
 
 
 class DictConfig:
     """Mixin for frozen dataclass configs: ``to_dict`` and a ``from_dict`` that names unknown options.
 
-    A field whose type is itself a ``DictConfig`` dataclass (e.g. ``filter: FilterConfig``) is written as a nested
-    dictionary and rebuilt from one.
+    A field whose value is itself a ``DictConfig`` dataclass or a ``FilterParams`` is written as a nested
+    dictionary and rebuilt from one (the filter through ``filter_from_dict``).
     """
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)  # type: ignore[call-overload]
+        out = {}
+        for field in dataclasses.fields(self):  # type: ignore[arg-type]
+            value = getattr(self, field.name)
+            out[field.name] = value.to_dict() if isinstance(value, (DictConfig, FilterParams)) else value
+        return out
 
     @classmethod
     def from_dict(cls: type[ConfigT], values: dict[str, Any]) -> ConfigT:
@@ -36,7 +75,9 @@ class DictConfig:
         built = {}
         for name, value in values.items():
             default = _default(fields[name])
-            if isinstance(value, dict) and isinstance(default, DictConfig):
+            if isinstance(value, dict) and isinstance(default, FilterParams):
+                value = filter_from_dict(value)
+            elif isinstance(value, dict) and isinstance(default, DictConfig):
                 value = type(default).from_dict(value)
             built[name] = value
         return cls(**built)
@@ -48,64 +89,3 @@ def _default(field: dataclasses.Field) -> Any:
     if field.default_factory is not dataclasses.MISSING:
         return field.default_factory()
     return None
-
-
-_DEFAULT = FilterParams()
-
-
-@dataclasses.dataclass(frozen=True)
-class FilterConfig(DictConfig):
-    """The responsibility filter a model was trained with (Problem 2; see ``resp_env.filter.FilterParams``).
-
-    ``beta1``/``beta2``: the QP weights (gamma's convexity floor is ``-beta1 + gamma_margin``); ``u_max``: control
-    box (m/s^2); ``solver``/``iterations``: the solver and its interior-point iteration count (``None``: the
-    solver's default); ``cbf_a1``/``cbf_a2`` (1/s) and ``cbf_margin`` (m): the pairwise CBF's gains and radius margin.
-    """
-
-    beta1: float = _DEFAULT.beta1
-    beta2: float = _DEFAULT.beta2
-    gamma_margin: float = _DEFAULT.gamma_margin
-    u_max: float = _DEFAULT.u_max
-    solver: str = _DEFAULT.solver
-    iterations: int | None = _DEFAULT.iterations
-    cbf_a1: float = _DEFAULT.cbf.a1
-    cbf_a2: float = _DEFAULT.cbf.a2
-    cbf_margin: float = _DEFAULT.cbf.margin
-    cbf_kind: str = _DEFAULT.cbf.kind
-    cbf_alpha: float = _DEFAULT.cbf.alpha
-    cbf_horizon_s: float = _DEFAULT.cbf.horizon_s
-
-    def __post_init__(self) -> None:
-        if self.cbf_kind not in CBF_KINDS:
-            raise ValueError(f"cbf_kind must be one of {', '.join(CBF_KINDS)}; got {self.cbf_kind!r}")
-        if self.solver not in SOLVERS:
-            raise ValueError(f"solver must be one of {', '.join(SOLVERS)}; got {self.solver!r}")
-        for name in ("beta1", "beta2", "u_max", "cbf_a1", "cbf_a2"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and value > 0):
-                raise ValueError(f"filter {name} must be a positive number; got {value!r}")
-        if self.iterations is not None and (not isinstance(self.iterations, int) or self.iterations < 1):
-            raise ValueError(f"filter iterations must be a positive integer or None; got {self.iterations!r}")
-
-    def params(self) -> FilterParams:
-        """The ``FilterParams`` these settings describe."""
-        return FilterParams(
-            beta1=self.beta1,
-            beta2=self.beta2,
-            gamma_margin=self.gamma_margin,
-            u_max=self.u_max,
-            solver=self.solver,
-            iterations=self.iterations,
-            cbf=CBFParams(a1=self.cbf_a1, a2=self.cbf_a2, margin=self.cbf_margin, kind=self.cbf_kind,
-                          alpha=self.cbf_alpha, horizon_s=self.cbf_horizon_s),
-        )
-
-    @classmethod
-    def from_params(cls, params: FilterParams) -> "FilterConfig":
-        """The settings of ``params`` (its CBF's ``min_distance``/``inert_h`` and ``tol`` keep their defaults)."""
-        return cls(
-            beta1=params.beta1, beta2=params.beta2, gamma_margin=params.gamma_margin, u_max=params.u_max,
-            solver=params.solver, iterations=params.iterations,
-            cbf_a1=params.cbf.a1, cbf_a2=params.cbf.a2, cbf_margin=params.cbf.margin, cbf_kind=params.cbf.kind,
-            cbf_alpha=params.cbf.alpha, cbf_horizon_s=params.cbf.horizon_s,
-        )

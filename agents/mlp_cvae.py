@@ -25,10 +25,10 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from agents.config import DictConfig, FilterConfig
+from agents.config import DictConfig
 from agents.model import Prediction, ResponsibilityModel, gaussian_kl
 from resp_env.activations import ACTIVATIONS, apply_activation
-from resp_env.filter import FilterResult, responsibility_filter
+from resp_env.filter import FilterParams, FilterResult, responsibility_filter
 from resp_env.sample import SceneSample
 
 LATENTS = ("continuous", "discrete")
@@ -44,7 +44,7 @@ class MLPCVAEConfig(DictConfig):
     discrete latent). ``gamma_activation`` is one of ``resp_env.activations.ACTIVATIONS``. ``sigma`` is the fixed
     likelihood standard deviation (m/s^2), or the initial one when ``sigma_mode == "learned"`` (one per agent slot
     and axis). The ``*_scale`` fields divide positions, velocities and accelerations before the MLPs. ``filter``:
-    the responsibility filter (``FilterConfig``), which must match the data's.
+    the responsibility filter (``FilterParams``), which must match the data's.
     """
 
     n_agents: int = 2
@@ -60,7 +60,7 @@ class MLPCVAEConfig(DictConfig):
     position_scale: float = 10.0
     velocity_scale: float = 2.0
     accel_scale: float = 1.0
-    filter: FilterConfig = dataclasses.field(default_factory=FilterConfig)
+    filter: FilterParams = dataclasses.field(default_factory=FilterParams)
 
     def __post_init__(self) -> None:
         choices = {

@@ -10,7 +10,7 @@ responsibility allocations and the controls the responsibility filter makes of t
 - ``reconstruct(key, sample, free_nats=0.0) -> (u_hat (N, 2), gamma (N,), kl ())``: the training path (one
   reparameterised posterior draw) used by ``training.losses``; ``free_nats`` floors each KL term;
 - ``sigma() -> (N, 2)`` or ``(1, 2)``: the likelihood std of ``p(u | s, z)``;
-- ``filter_params``: the filter the model was trained with (from its ``config.filter``, a ``FilterConfig``);
+- ``filter_params``: the filter the model was trained with (its ``config.filter``, a ``FilterParams``, whole);
 - ``predicts_gamma`` (``False`` for direct-u), ``history_steps`` (steps of history it conditions on) and
   ``fixed_slots`` (the agent-slot count a model is built for, ``None`` if any count works).
 
@@ -27,7 +27,6 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from agents.config import FilterConfig
 from resp_env.filter import FilterParams
 from resp_env.sample import SceneSample
 
@@ -54,12 +53,8 @@ class ResponsibilityModel(eqx.Module):
     config: eqx.AbstractVar[Any]
 
     @property
-    def filter_config(self) -> FilterConfig:
-        return self.config.filter
-
-    @property
     def filter_params(self) -> FilterParams:
-        return self.config.filter.params()
+        return self.config.filter
 
     @property
     def predicts_gamma(self) -> bool:

@@ -7,7 +7,10 @@ One protocol (``Policy``): a policy is an Equinox module with
 - ``init(state, params, recorded=None) -> carry``: its initial state (a pytree; ``()`` for memoryless policies).
   ``recorded`` is an optional ``History`` of the steps *before* the episode's first state (a recorded scene);
 - ``__call__(key, state, carry, params) -> (actions, carry)``: a pure, jit- and vmap-able function of ONE
-  environment's ``EnvState`` and a PRNG key.
+  environment's ``EnvState`` and a PRNG key;
+- ``filter_params``: the ``FilterParams`` its actions are meant for, whole (a learned policy's: the checkpoint's
+  ``config.filter``, the filter it was trained with), or ``None`` (any filter: the env's). Every closed-loop
+  consumer builds the env with ``policy.filter_params or <its default filter>``.
 
 Policies here:
 
@@ -48,6 +51,7 @@ from agents.model import ResponsibilityModel
 from resp_env.env import desired_controls
 from resp_env.env_routes import target_heading
 from resp_env.env_types import EnvParams, EnvState
+from resp_env.filter import FilterParams
 from resp_env.features import HEADING_MIN_SPEED, nearest_slots, observe_scene, rotate
 from resp_env.rollout import StatefulPolicy
 from resp_env.sample import SceneSample
@@ -59,6 +63,7 @@ class Policy(StatefulPolicy, Protocol):
     """See the module docstring (a ``resp_env.rollout.StatefulPolicy`` that names its action mode)."""
 
     action_mode: str
+    filter_params: FilterParams | None
 
     def init(self, state: EnvState, params: EnvParams, recorded: "History | None" = None) -> Any: ...
 
@@ -171,6 +176,7 @@ class DesiredControlPolicy(eqx.Module):
     """Control mode: every agent requests its desired control (filtered with the env's sampled gamma)."""
 
     action_mode: ClassVar[str] = "control"
+    filter_params: ClassVar[None] = None
 
     def init(self, state: EnvState, params: EnvParams, recorded: History | None = None) -> tuple:
         return ()
@@ -184,6 +190,7 @@ class FixedGammaPolicy(eqx.Module):
 
     gamma: float = eqx.field(static=True, default=1.0)
     action_mode: ClassVar[str] = "responsibility"
+    filter_params: ClassVar[None] = None
 
     def init(self, state: EnvState, params: EnvParams, recorded: History | None = None) -> tuple:
         return ()
@@ -199,6 +206,11 @@ class _SequencePolicy(eqx.Module):
     @abc.abstractmethod
     def history_steps(self) -> int:
         """Steps of history the wrapped model conditions on."""
+
+    @property
+    def filter_params(self) -> FilterParams:
+        """The checkpoint's filter, whole (``ResponsibilityModel.filter_params``)."""
+        return self.model.filter_params
 
     def init(self, state: EnvState, params: EnvParams, recorded: History | None = None) -> History:
         if recorded is None:
@@ -304,6 +316,10 @@ class GammaOverride(eqx.Module):
     def action_mode(self) -> str:
         return "responsibility"
 
+    @property
+    def filter_params(self) -> FilterParams | None:
+        return self.base.filter_params
+
     def init(self, state: EnvState, params: EnvParams, recorded: History | None = None) -> Any:
         return self.base.init(state, params, recorded)
 
@@ -340,16 +356,6 @@ def load_policy(spec: str, n_slots: int = DEFAULT_SLOTS, joint: bool = False) ->
     return policy_from_model(load_run_model(spec), n_slots, joint)
 
 
-def policy_filter_params(policy: Any, default):
-    """The env filter settings that give the policy's gamma the meaning it was trained with: the model's
-    ``beta1``/``beta2`` (gamma's convexity floor and scale), the env's CBF geometry and solver otherwise."""
-    base = policy.base if isinstance(policy, GammaOverride) else policy
-    model = getattr(base, "model", None)
-    if not isinstance(model, ResponsibilityModel):
-        return default
-    return dataclasses.replace(default, beta1=model.filter_config.beta1, beta2=model.filter_config.beta2)
-
-
 def env_policy(policy: Policy):
     """A memoryless policy as the env core's ``resp_env.rollout`` policy ``(key, obs, state, params) -> actions``."""
     if not isinstance(policy, (DesiredControlPolicy, FixedGammaPolicy)):
@@ -360,5 +366,5 @@ def env_policy(policy: Policy):
 __all__ = [
     "Policy", "History", "empty_history", "fit_history", "push_history", "ego_samples",
     "DesiredControlPolicy", "FixedGammaPolicy", "ResponsibilityCVAEPolicy", "DirectControlPolicy", "GammaOverride",
-    "policy_from_model", "load_policy", "policy_filter_params", "env_policy", "DEFAULT_SLOTS",
+    "policy_from_model", "load_policy", "env_policy", "DEFAULT_SLOTS",
 ]

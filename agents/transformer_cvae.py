@@ -34,13 +34,14 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from agents.attention import DecoderLayer, EncoderLayer, _dense
-from agents.config import DictConfig, FilterConfig
+from agents.config import DictConfig
 from agents.model import Prediction, ResponsibilityModel, gaussian_kl
 from resp_env.activations import ACTIVATIONS, apply_activation
-from resp_env.filter import FilterResult, responsibility_filter
+from resp_env.cbf import CBFParams
+from resp_env.filter import FilterParams, FilterResult, responsibility_filter
 from resp_env.sample import SceneSample
 
-TRANSFORMER_FILTER = FilterConfig(iterations=12, cbf_a1=4.0, cbf_a2=4.0, cbf_margin=0.0)
+TRANSFORMER_FILTER = FilterParams(iterations=12, cbf=CBFParams(a1=4.0, a2=4.0, margin=0.0))
 SIGMA_FLOOR = 0.02  # m/s^2: a learned decoder std below this would let the NLL diverge on exact fits
 TOKEN_FEATURES = 7  # type, x, y, vx, vy, cos psi, sin psi
 AGENT_FEATURES = 8  # px, py, vx, vy, u_des x, u_des y, radius, type
@@ -56,11 +57,11 @@ class TransformerCVAEConfig(DictConfig):
     initial value when ``learn_sigma`` (learned per axis, floored at ``SIGMA_FLOOR``). ``desired``: the desired
     policy whose ``u_des`` the filter projects (the data's).
 
-    Filter (``filter``): CBF gains ``cbf_a1 = cbf_a2 = 4`` (1/s), no margin, 12 iterations. Measured on the
+    Filter (``filter``, a ``FilterParams``): CBF gains ``a1 = a2 = 4`` (1/s), no margin, 12 iterations. Measured on the
     INTERACTION roundabout cache: with gains 1 the recorded states violate the CBF in 39% of scenes and the filter
     changes 14% of recorded controls even at gamma = 1000 (u MSE 0.097 vs 0.019 for u_des itself); with gains 4 it
-    changes 0.1% (MSE 0.019), so the filter binds only on genuinely closing pairs. ``filter.cbf_kind`` /
-    ``cbf_alpha`` / ``cbf_horizon_s`` choose the constraint family of ``resp_env.cbf`` (the cone kinds bind where
+    changes 0.1% (MSE 0.019), so the filter binds only on genuinely closing pairs. ``filter.cbf.kind`` /
+    ``alpha`` / ``horizon_s`` choose the constraint family of ``resp_env.cbf`` (the cone kinds bind where
     somebody must yield).
     """
 
@@ -78,7 +79,7 @@ class TransformerCVAEConfig(DictConfig):
     control_scale: float = 1.0
     sigma: float = 0.5
     learn_sigma: bool = False
-    filter: FilterConfig = dataclasses.field(default_factory=lambda: TRANSFORMER_FILTER)
+    filter: FilterParams = dataclasses.field(default_factory=lambda: TRANSFORMER_FILTER)
 
     def __post_init__(self) -> None:
         if self.activation not in ACTIVATIONS:

@@ -65,6 +65,7 @@ interior-point solvers to NaN), so they cannot bind and cannot change the soluti
 
 from __future__ import annotations
 
+import dataclasses
 from functools import lru_cache
 
 import equinox as eqx
@@ -105,6 +106,33 @@ class CBFParams(eqx.Module):
     def __check_init__(self) -> None:
         if self.kind not in CBF_KINDS:
             raise ValueError(f"unknown CBF kind {self.kind!r}; choose one of {', '.join(CBF_KINDS)}")
+
+    def to_dict(self) -> dict:
+        """Every field, JSON-able (lossless: ``CBFParams.from_dict(p.to_dict()) == p``)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "CBFParams":
+        """Inverse of ``to_dict``; missing fields take their defaults, unknown ones raise ``ValueError``."""
+        return cls(**known_fields(cls, values))
+
+    def with_gain(self, gain: float) -> "CBFParams":
+        """The same CBF with its class-K gain set to ``gain`` (1/s): ``a1 = a2`` of the distance HOCBF, ``alpha``
+        of the other kinds. The one place that maps a gain onto a kind."""
+        if self.kind == "distance":
+            return dataclasses.replace(self, a1=gain, a2=gain)
+        return dataclasses.replace(self, alpha=gain)
+
+
+def known_fields(cls: type, values: dict) -> dict:
+    """``values`` checked against the fields of dataclass ``cls`` (``ValueError`` naming unknown ones)."""
+    if not isinstance(values, dict):
+        raise ValueError(f"a {cls.__name__} must be a dictionary; got {type(values).__name__}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(values) - names
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s) {sorted(unknown)}; known: {sorted(names)}")
+    return dict(values)
 
 
 class PairRows(eqx.Module):

@@ -345,5 +345,6 @@ def scene_of(state: EnvState) -> Scene:
 
 
 __all__ = [
-    "NO_PAIR_DISTANCE", "check_start", "control_bounds", "desired_controls", "pad_scene", "pairwise_clearance", "reset", "scene_of", "start_unsafe", "step",
+    "NO_PAIR_DISTANCE", "check_start", "control_bounds", "desired_controls", "pad_scene", "pairwise_clearance",
+    "reset", "scene_of", "start_unsafe", "step",
 ]

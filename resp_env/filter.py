@@ -35,6 +35,8 @@ reference, ``qpax.solve_qp_primal``). Both are jit-able, vmap-able and different
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -42,7 +44,7 @@ import numpy as np
 import qpax
 from jaxtyping import Array, Bool, Float, Int
 
-from resp_env.cbf import CBFParams, PairRows, dense_constraint_matrix, pair_indices, pair_rows
+from resp_env.cbf import CBFParams, PairRows, known_fields, dense_constraint_matrix, pair_indices, pair_rows
 
 SOLVERS = ("structured", "qpax")
 GAMMA_MAX = 1e4
@@ -72,6 +74,20 @@ class FilterParams(eqx.Module):
     tol: float | None = eqx.field(static=True, default=None)
     resolve: bool = eqx.field(static=True, default=True)
     safe_fallback: bool = eqx.field(static=True, default=True)
+
+    def to_dict(self) -> dict:
+        """Every field, JSON-able, with ``cbf`` nested (lossless: ``FilterParams.from_dict(p.to_dict()) == p``)."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        values["cbf"] = self.cbf.to_dict()
+        return values
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "FilterParams":
+        """Inverse of ``to_dict``; missing fields take their defaults, unknown ones raise ``ValueError``."""
+        values = known_fields(cls, values)
+        if isinstance(values.get("cbf"), dict):
+            values["cbf"] = CBFParams.from_dict(values["cbf"])
+        return cls(**values)
 
     @property
     def gamma_floor(self) -> float:

@@ -12,8 +12,9 @@ from training.train_transformer import synthetic_scene_samples
 
 
 def test_no_filter_policy_is_the_unconstrained_optimum():
+    cone = dataclasses.replace(TRANSFORMER_FILTER.cbf, kind="collision_cone_horizon")
     config = TransformerCVAEConfig.quick(activation="exp", desired="constant_acceleration",
-                                         filter=dataclasses.replace(TRANSFORMER_FILTER, cbf_kind="collision_cone_horizon"))
+                                         filter=dataclasses.replace(TRANSFORMER_FILTER, cbf=cone))
     model = TransformerCVAE(config, jax.random.PRNGKey(0), output_bias=1.0)
     samples = synthetic_scene_samples(3, 2, n_agents=3, history=10, horizon=5)
     sample = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), samples)

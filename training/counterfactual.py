@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from agents.policies import GammaOverride, ResponsibilityCVAEPolicy, policy_filter_params
+from agents.policies import GammaOverride, ResponsibilityCVAEPolicy
 from resp_env.env import reset
 from resp_env.env_types import EnvParams
 from resp_env.gamma_sampler import GammaSampler
@@ -47,9 +47,9 @@ SELFISH_GAMMA = 10.0
 # -- running -----------------------------------------------------------------------------------------------------
 def replay_params(replay: ReplayScene, policy, n_steps: int) -> EnvParams:
     """Env settings of a replay: the scene's dt and gain, no arrivals, agents stay after collisions, the
-    policy's filter weights (``policy_filter_params``) on the env's default filter (``EnvParams().filter``)."""
+    the policy's filter whole (``policy.filter_params``: the checkpoint's), else the env's default filter."""
     return EnvParams(
-        dt=replay.dt, horizon=n_steps, max_agents=replay.n_slots, filter=policy_filter_params(policy, EnvParams().filter),
+        dt=replay.dt, horizon=n_steps, max_agents=replay.n_slots, filter=policy.filter_params or EnvParams().filter,
         action_mode="responsibility", desired_policy="linear_feedback", desired_gain=replay.desired_gain,
         gamma=GammaSampler(kind="fixed", value=1.0), terminate_on_collision=False, arrivals=None,
     )

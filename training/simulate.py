@@ -30,7 +30,7 @@ import jax
 import numpy as np
 from training.progress import first_compiles
 
-from agents.policies import DirectControlPolicy, load_policy, policy_filter_params
+from agents.policies import DirectControlPolicy, load_policy
 from resp_env.rollout import Trajectory, rollout_episodes
 from scenarios.registry import make_scenario
 from training.run_folder import save_figure, write_json
@@ -191,7 +191,7 @@ def simulate(scenario_name: str, policy_spec: str, episodes: int, seed: int, ste
     direct = isinstance(policy, DirectControlPolicy)
     base = scenario.default_params()
     params = scenario.default_params(horizon=steps, action_mode=policy.action_mode, use_filter=not direct,
-                                     filter=policy_filter_params(policy, base.filter))
+                                     filter=policy.filter_params or base.filter)
     responsibility = policy.action_mode == "responsibility"
     start = time.perf_counter()
     traj = run_episodes(params, scenario, policy, episodes, seed, steps, batch, progress)
@@ -205,7 +205,8 @@ def simulate(scenario_name: str, policy_spec: str, episodes: int, seed: int, ste
                    "policy": policy_spec, "policy_kind": type(policy).__name__, "action_mode": policy.action_mode,
                    "episodes": episodes, "seed": seed, "steps": steps, "batch": batch, "n_slots": n_slots,
                    "dt": params.dt, "use_filter": params.use_filter, "filter_beta1": params.filter.beta1,
-                   "filter_beta2": params.filter.beta2, "desired_policy": params.desired_policy,
+                   "filter_beta2": params.filter.beta2, "filter": params.filter.to_dict(),
+                   "desired_policy": params.desired_policy,
                    "desired_gain": params.desired_gain, "gamma_sampler": _module_fields(params.gamma)},
         **metrics,
         "timing": {"seconds": elapsed, "agent_steps_per_s": float(np.asarray(traj.acted).sum() / max(elapsed, 1e-9))},

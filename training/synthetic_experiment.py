@@ -11,7 +11,6 @@ from pathlib import Path
 
 import jax
 
-from agents.config import FilterConfig
 from agents.mlp_cvae import MLPCVAE, MLPCVAEConfig
 from training.data.corridor import CorridorDataset, generate_corridor, save_corridor, to_scene_samples
 from training.eval_synthetic import EvalConfig, evaluate_synthetic
@@ -31,7 +30,7 @@ DEFAULT_BATCH_SIZE = 32
 
 def model_config_for(dataset: CorridorDataset, **overrides) -> MLPCVAEConfig:
     """An ``MLPCVAEConfig`` whose filter matches the one that made ``dataset`` (plus ``overrides``)."""
-    values = {"filter": FilterConfig.from_params(dataset.config.filter_params())}
+    values = {"filter": dataset.config.filter_params()}
     values.update(overrides)
     return MLPCVAEConfig(**values)
 

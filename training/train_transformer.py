@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 from agents.checkpoint import load_run_model
-from agents.config import DictConfig, FilterConfig
+from agents.config import DictConfig
 from agents.transformer_cvae import TransformerCVAE, TransformerCVAEConfig
 from resp_env.desired import DesiredContext
 from resp_env.dynamics import DEFAULT_DT
@@ -72,23 +72,13 @@ class TransformerTrainConfig(DictConfig):
 # The recommended configuration: what ``resp train transformer --data CACHE --out RUN`` trains (on top of
 # ``TransformerCVAEConfig.quick()``), with the learned ego-only desired policy trained first into RUN/desired
 # (``train_default_desired``). See docs/results.md for its measured tables and wall time.
+# ``model``: TransformerCVAEConfig fields; ``cbf``: CBFParams fields of the model's filter; ``train``:
+# TransformerTrainConfig fields.
 RECOMMENDED: dict = {
-    "activation": "exp", "output_bias": 3.0, "learning_rate": 3e-3, "max_steps": 300,
-    "cbf_kind": "collision_cone_horizon", "cbf_alpha": 1.0, "cbf_horizon_s": 3.0,
+    "model": {"activation": "exp"},
+    "cbf": {"kind": "collision_cone_horizon", "alpha": 1.0, "horizon_s": 3.0},
+    "train": {"output_bias": 3.0, "learning_rate": 3e-3, "max_steps": 300},
 }
-
-
-def split_settings(values: dict) -> tuple[dict, dict, dict]:
-    """``values`` (a flat dict such as ``RECOMMENDED`` plus overrides) split by where each key belongs:
-    ``TransformerCVAEConfig`` fields, its ``FilterConfig`` fields, and ``TransformerTrainConfig`` fields."""
-    model_fields = {f.name for f in dataclasses.fields(TransformerCVAEConfig)} - {"filter"}
-    filter_fields = {f.name for f in dataclasses.fields(FilterConfig)}
-    train_fields = {f.name for f in dataclasses.fields(TransformerTrainConfig)}
-    unknown = set(values) - model_fields - filter_fields - train_fields
-    if unknown:
-        raise ValueError(f"unknown transformer setting(s) {sorted(unknown)}")
-    pick = lambda names: {k: v for k, v in values.items() if k in names}  # noqa: E731
-    return pick(model_fields), pick(filter_fields), pick(train_fields)
 
 
 def train_default_desired(cache: str | Path, run_dir: Path, seed: int = 0) -> str:

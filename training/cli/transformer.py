@@ -69,41 +69,19 @@ def register(cli) -> None:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from agents.transformer_cvae import TransformerCVAEConfig
     from training.data.cache import read_metadata
     from training.eval_transformer import load_split, rollout_config
     from training.train import describe
     from training.run_folder import file_sha256
-    from training.train_transformer import (
-        RECOMMENDED,
-        RolloutLoss,
-        TransformerTrainConfig,
-        split_settings,
-        train_default_desired,
-        train_transformer,
-    )
+    from training.train_transformer import RolloutLoss, train_default_desired, train_transformer
 
     output_dir(args.out, overwrite=args.overwrite, resume=args.resume)
     metadata = read_metadata(args.data)
     recommended = not (args.paper or args.quick)
     desired = args.desired or metadata.get("config", {}).get("desired_policy", "linear_feedback")
-    overrides = dict(RECOMMENDED) if recommended else {}
     if recommended and args.desired is None:  # the recommended desired policy: learned, trained first
         desired = train_default_desired(args.data, Path(args.out) / "desired", args.seed)
-    overrides.update(activation=args.activation or overrides.get("activation", "tanh"), desired=desired,
-                     direct_u=args.direct_u, seed=args.seed)
-    for flag, field in (("epochs", "epochs"), ("max_steps", "max_steps"), ("output_bias", "output_bias"),
-                        ("learning_rate", "learning_rate"), ("free_nats", "kl_free_nats"), ("cbf_kind", "cbf_kind")):
-        if getattr(args, flag) is not None:
-            overrides[field] = getattr(args, flag)
-    if args.cbf_gain is not None:
-        kind = args.cbf_kind or "distance"
-        overrides.update({"cbf_a1": args.cbf_gain, "cbf_a2": args.cbf_gain} if kind == "distance" else {"cbf_alpha": args.cbf_gain})
-    model_settings, filter_settings, train_settings = split_settings(overrides)
-    make_model = TransformerCVAEConfig if args.paper else TransformerCVAEConfig.quick
-    config = make_model(**model_settings)
-    config = dataclasses.replace(config, filter=dataclasses.replace(config.filter, **filter_settings))
-    training = (TransformerTrainConfig if args.paper else TransformerTrainConfig.quick)(**train_settings)
+    config, training = transformer_configs(args, desired, recommended)
     if args.rollout_loss_weight < 0 or args.rollout_horizon < 1:
         raise ValueError("--rollout-loss-weight must be >= 0 and --rollout-horizon >= 1")
     samples, settings = load_split(args.data, "train", desired, args.max_scenes, args.seed)
@@ -118,6 +96,33 @@ def _train(args: argparse.Namespace) -> int:
     )
     print(describe(result))
     return 0
+
+
+def transformer_configs(args: argparse.Namespace, desired: str, recommended: bool):
+    """``(TransformerCVAEConfig, TransformerTrainConfig)`` of ``train transformer``'s flags: the paper, quick or
+    recommended base, then the flags. ``--cbf-kind`` replaces the filter's CBF kind and ``--cbf-gain`` sets the
+    gain of the kind then active (``CBFParams.with_gain``)."""
+    from agents.transformer_cvae import TransformerCVAEConfig
+    from training.train_transformer import RECOMMENDED, TransformerTrainConfig
+
+    base = RECOMMENDED if recommended else {"model": {}, "cbf": {}, "train": {}}
+    model_settings = {"activation": "tanh", **base["model"], "desired": desired, "direct_u": args.direct_u}
+    if args.activation is not None:
+        model_settings["activation"] = args.activation
+    train_settings = {**base["train"], "seed": args.seed}
+    for flag, field in (("epochs", "epochs"), ("max_steps", "max_steps"), ("output_bias", "output_bias"),
+                        ("learning_rate", "learning_rate"), ("free_nats", "kl_free_nats")):
+        if getattr(args, flag) is not None:
+            train_settings[field] = getattr(args, flag)
+    config = (TransformerCVAEConfig if args.paper else TransformerCVAEConfig.quick)(**model_settings)
+    cbf = dataclasses.replace(config.filter.cbf, **base["cbf"])
+    if args.cbf_kind is not None:
+        cbf = dataclasses.replace(cbf, kind=args.cbf_kind)
+    if args.cbf_gain is not None:
+        cbf = cbf.with_gain(args.cbf_gain)
+    config = dataclasses.replace(config, filter=dataclasses.replace(config.filter, cbf=cbf))
+    training = (TransformerTrainConfig if args.paper else TransformerTrainConfig.quick)(**train_settings)
+    return config, training
 
 
 def _eval(args: argparse.Namespace) -> int:

@@ -70,9 +70,7 @@ def parse_families(text: str) -> tuple[tuple[str, float], ...]:
 
 
 def cbf_params(kind: str, gain: float, config: ActivityConfig) -> CBFParams:
-    if kind == "distance":
-        return CBFParams(kind=kind, a1=gain, a2=gain, margin=config.margin)
-    return CBFParams(kind=kind, alpha=gain, margin=config.margin, horizon_s=config.horizon_s)
+    return CBFParams(kind=kind, margin=config.margin, horizon_s=config.horizon_s).with_gain(gain)
 
 
 def scene_arrays(scene_set, indices: np.ndarray, config: ActivityConfig) -> dict[str, np.ndarray]:
