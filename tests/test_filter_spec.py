@@ -1,0 +1,182 @@
+"""One filter spec end to end: ``FilterParams`` / ``CBFParams`` round-trip losslessly, model configs embed them
+whole, old flattened checkpoints migrate, ``--cbf-gain`` sets the active kind's gain, every closed-loop consumer
+uses the checkpoint's filter, and ``resp train transformer`` + ``resp eval transformer --table --yield`` run end
+to end on a fixture cache the test writes."""
+
+import argparse
+import dataclasses
+import json
+from types import SimpleNamespace
+
+import jax
+import numpy as np
+import pytest
+
+from agents.checkpoint import checkpoint_paths, load_model, save_model
+from agents.config import filter_from_dict
+from agents.mlp_cvae import MLPCVAE, MLPCVAEConfig
+from agents.policies import FixedGammaPolicy, GammaOverride, ResponsibilityCVAEPolicy
+from agents.transformer_cvae import TRANSFORMER_FILTER, TransformerCVAEConfig
+from resp_env.cbf import CBF_KINDS, CBFParams
+from resp_env.filter import FilterParams
+
+
+def _changed(value):
+    """A value of the same type that differs from ``value``."""
+    if isinstance(value, bool):
+        return not value
+    if isinstance(value, str):
+        return value
+    if value is None:
+        return 7
+    return value * 1.5 + 0.25
+
+
+def _every_field_changed() -> FilterParams:
+    cbf = CBFParams(**{f.name: _changed(getattr(CBFParams(), f.name)) for f in dataclasses.fields(CBFParams)
+                       if f.name != "kind"}, kind="braking")
+    values = {f.name: _changed(getattr(FilterParams(), f.name)) for f in dataclasses.fields(FilterParams)
+              if f.name not in ("cbf", "solver")}
+    values["tol"] = 1e-5
+    return FilterParams(**values, cbf=cbf, solver="qpax")
+
+
+def test_filter_params_round_trip_every_field_through_json_and_model_configs():
+    params = _every_field_changed()
+    default = FilterParams()
+    for f in dataclasses.fields(FilterParams):  # the test covers every field: each one differs from its default
+        assert getattr(params, f.name) != getattr(default, f.name), f.name
+    for f in dataclasses.fields(CBFParams):
+        assert getattr(params.cbf, f.name) != getattr(default.cbf, f.name), f.name
+    back = FilterParams.from_dict(json.loads(json.dumps(params.to_dict())))
+    assert back == params and hash(back) == hash(params)
+    assert CBFParams.from_dict(params.cbf.to_dict()) == params.cbf
+    for config_cls in (MLPCVAEConfig, TransformerCVAEConfig):
+        config = config_cls(filter=dataclasses.replace(params, iterations=12))
+        again = config_cls.from_dict(json.loads(json.dumps(config.to_dict())))
+        assert again == config and again.filter == config.filter
+    with pytest.raises(ValueError, match="unknown FilterParams field"):
+        FilterParams.from_dict({"beta3": 1.0})
+    with pytest.raises(ValueError, match="unknown CBFParams field"):
+        FilterParams.from_dict({"cbf": {"gain": 1.0}})
+    with pytest.raises(ValueError, match="beta1"):
+        filter_from_dict({"beta1": -1.0})
+
+
+# The transformer default filter as the old ``FilterConfig`` wrote it (flattened, 12 fields).
+LEGACY_TRANSFORMER_FILTER = {
+    "beta1": 0.1, "beta2": 1000.0, "gamma_margin": 0.01, "u_max": 5.0, "solver": "structured", "iterations": 12,
+    "cbf_a1": 4.0, "cbf_a2": 4.0, "cbf_margin": 0.0, "cbf_kind": "distance", "cbf_alpha": 1.0, "cbf_horizon_s": 3.0,
+}
+
+
+def test_old_flattened_checkpoints_keep_loading(tmp_path):
+    assert filter_from_dict(LEGACY_TRANSFORMER_FILTER) == TRANSFORMER_FILTER
+    cone = dict(LEGACY_TRANSFORMER_FILTER, cbf_kind="collision_cone_horizon", cbf_alpha=2.0, cbf_horizon_s=2.5)
+    assert filter_from_dict(cone).cbf == dataclasses.replace(TRANSFORMER_FILTER.cbf, kind="collision_cone_horizon",
+                                                              alpha=2.0, horizon_s=2.5)
+    config = MLPCVAEConfig(n_agents=2, hidden_width=8)
+    model = MLPCVAE(config, jax.random.PRNGKey(0))
+    stem = save_model(tmp_path / "m", model)
+    _, json_path = checkpoint_paths(stem)
+    header = json.loads(json_path.read_text())
+    header["config"]["filter"] = dict(LEGACY_TRANSFORMER_FILTER, iterations=None, cbf_a1=1.0, cbf_a2=1.0,
+                                      cbf_margin=0.05)
+    json_path.write_text(json.dumps(header))
+    loaded = load_model(stem)
+    assert loaded.filter_params == FilterParams()  # the old layout meant the default filter
+
+
+def _train_args(**flags):
+    values = dict(direct_u=False, activation=None, epochs=None, max_steps=None, output_bias=None,
+                  learning_rate=None, free_nats=None, cbf_kind=None, cbf_gain=None, seed=0, paper=False)
+    values.update(flags)
+    return argparse.Namespace(**values)
+
+
+def test_cbf_gain_sets_the_gain_of_the_active_kind():
+    from training.cli.transformer import transformer_configs
+
+    quick, _ = transformer_configs(_train_args(cbf_gain=3.0), "linear_feedback", recommended=False)
+    assert quick.filter.cbf.kind == "distance" and (quick.filter.cbf.a1, quick.filter.cbf.a2) == (3.0, 3.0)
+    recommended, training = transformer_configs(_train_args(cbf_gain=3.0), "linear_feedback", recommended=True)
+    assert recommended.filter.cbf.kind == "collision_cone_horizon" and recommended.filter.cbf.alpha == 3.0
+    assert recommended.filter.cbf.a1 == TRANSFORMER_FILTER.cbf.a1 and training.max_steps == 300
+    braking, _ = transformer_configs(_train_args(cbf_kind="braking", cbf_gain=0.5), "x", recommended=False)
+    assert braking.filter.cbf.kind == "braking" and braking.filter.cbf.alpha == 0.5
+    for kind in CBF_KINDS:
+        cbf = CBFParams(kind=kind).with_gain(2.5)
+        assert (cbf.a1 == cbf.a2 == 2.5) if kind == "distance" else cbf.alpha == 2.5
+
+
+def test_closed_loop_consumers_use_the_checkpoint_filter():
+    from training.counterfactual import replay_params
+
+    spec = FilterParams(beta1=0.2, tol=1e-5, cbf=CBFParams(kind="collision_cone_horizon", margin=0.15, alpha=2.0))
+    model = MLPCVAE(MLPCVAEConfig(n_agents=2, hidden_width=8, filter=spec), jax.random.PRNGKey(0))
+    policy = ResponsibilityCVAEPolicy(model, n_slots=2, joint=True)
+    assert policy.filter_params == spec
+    override = GammaOverride(policy, np.zeros(2, bool), np.zeros(2))
+    assert override.filter_params == spec and FixedGammaPolicy().filter_params is None
+    replay = SimpleNamespace(dt=0.1, n_slots=2, desired_gain=0.5)
+    assert replay_params(replay, override, 5).filter == spec
+    from resp_env.env_types import EnvParams
+
+    assert replay_params(replay, GammaOverride(FixedGammaPolicy(), np.zeros(2, bool), np.zeros(2)), 5).filter == \
+        EnvParams().filter
+
+
+def _crossing_cache(tmp_path):
+    """A fixture cache: two crossing streams at 10 Hz (each agent's partner crosses 1.5 s later: it yields)."""
+    from training.cli import main
+    from training.data.export import export_rollout
+
+    n, pairs = 160, 3
+    t = np.arange(n) * 0.1
+    states = np.zeros((n, 2 * pairs, 4))
+    present = np.zeros((n, 2 * pairs), bool)
+    for k in range(pairs):
+        t0 = 4.0 + 4.0 * k
+        east, north = 2 * k, 2 * k + 1
+        states[:, east] = np.stack([5.0 * (t - t0), 0 * t, 5.0 + 0 * t, 0 * t], -1)
+        states[:, north] = np.stack([0 * t, 4.0 * (t - t0 - 1.5), 0 * t, 4.0 + 0 * t], -1)
+        present[:, [east, north]] = (np.abs(states[:, [east, north], :2]).max(-1) < 25.0)
+    export_rollout(tmp_path / "data", "x", states, present, list(range(1, 2 * pairs + 1)), np.full(2 * pairs, 4.5),
+                   np.full(2 * pairs, 1.8), np.zeros(2 * pairs, int))
+    cache = tmp_path / "cache.npz"
+    assert main(["data", "interaction", "--root", str(tmp_path / "data"), "--scenario", "x", "--out", str(cache),
+                 "--desired", "constant_acceleration", "--history", "10", "--horizon", "10",
+                 "--block-frames", "30"]) == 0
+    return cache
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    from training.cli import main
+
+    tmp_path = tmp_path_factory.mktemp("e2e")
+    cache = _crossing_cache(tmp_path)
+    run = tmp_path / "run"
+    assert main(["train", "transformer", "--data", str(cache), "--quick", "--max-steps", "2", "--cbf-kind",
+                 "collision_cone_horizon", "--cbf-gain", "2.0", "--out", str(run)]) == 0
+    return cache, run
+
+
+def test_train_and_eval_transformer_end_to_end(trained_run, capsys):
+    from training.cli import main
+
+    cache, run = trained_run
+    model = load_model(run / "model")
+    cbf = model.filter_params.cbf
+    assert (cbf.kind, cbf.alpha) == ("collision_cone_horizon", 2.0)
+    assert model.filter_params == dataclasses.replace(TRANSFORMER_FILTER, cbf=cbf)
+    saved = json.loads((run / "model.json").read_text())["config"]["filter"]
+    assert saved == model.filter_params.to_dict()
+    out = run.parent / "eval"
+    assert main(["eval", "transformer", "--run", str(run), "--data", str(cache), "--table", "--yield",
+                 "--samples", "2", "--max-scenes", "8", "--no-baselines", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert (out / "results.csv").exists() and (out / "results.md").exists() and (out / "yield.json").exists()
+    rows = (out / "results.csv").read_text().splitlines()
+    assert len(rows) >= 2 and "responsibility" in rows[1]
+    json.loads((out / "yield.json").read_text())
