@@ -131,7 +131,7 @@ def _crossing_cache(tmp_path):
     from training.cli import main
     from training.data.export import export_rollout
 
-    n, pairs = 160, 3
+    n, pairs = 200, 3
     t = np.arange(n) * 0.1
     states = np.zeros((n, 2 * pairs, 4))
     present = np.zeros((n, 2 * pairs), bool)
@@ -145,8 +145,8 @@ def _crossing_cache(tmp_path):
                    np.full(2 * pairs, 1.8), np.zeros(2 * pairs, int))
     cache = tmp_path / "cache.npz"
     assert main(["data", "interaction", "--root", str(tmp_path / "data"), "--scenario", "x", "--out", str(cache),
-                 "--desired", "constant_acceleration", "--history", "10", "--horizon", "10",
-                 "--block-frames", "30"]) == 0
+                 "--desired", "constant_acceleration", "--history", "10", "--horizon", "30",
+                 "--block-frames", "50"]) == 0
     return cache
 
 
