@@ -2,6 +2,8 @@
 independent numeric derivatives, finite rows at the edges, the filter against KKT / OSQP and finite differences
 with every kind, and closed-loop episodes of corridor and intersection without a collision."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -202,9 +204,11 @@ def _closed_loop(kind, name, n_envs):
 
     scenario = (make_scenario("corridor", n_agents=3) if name == "corridor"
                 else make_scenario("intersection", max_agents=6, arrival_rate=0.5))
-    # Margin 0.3 m (the distance HOCBF's env default is 0.2): with 0.2 m the zero-order hold at dt = 0.1 s let
-    # 1 of 1,000 seeded intersection episodes graze by 0.03 m with alpha = 1, and 4 with alpha = 2.
-    params = scenario.default_params(horizon=120, filter=FilterParams(cbf=CBFParams(kind=kind, margin=0.3)))
+    # The env's default filter (margin 0.2 m) with only the kind changed: with admission (docs/filter.md) the cone
+    # kinds no longer need the 0.3 m margin they had before.
+    default = scenario.default_params().filter
+    params = scenario.default_params(horizon=120, filter=dataclasses.replace(
+        default, cbf=dataclasses.replace(default.cbf, kind=kind)))
     _, traj = rollout_jit(jax.random.PRNGKey(1234), params, scenario, None, n_envs, 120)
     return traj
 
@@ -218,15 +222,8 @@ def test_closed_loop_small_batch_no_collision(kind):
             assert float(np.asarray(traj.min_distance).min()) >= 0.0
 
 
-# Open (issue 12): since the filter became scale-free (issue 11), 1 of these 1,000 seeded intersection episodes
-# collides under the horizon-limited cone (clearance -0.064 m, every solve converged, no fallback step). Strict:
-# the mark fails once it is fixed and must then be removed.
-_KNOWN_COLLISION = pytest.mark.xfail(strict=True, reason="1/1000 intersection episodes collide (-0.064 m)")
-_THOUSAND_CASES = [
-    pytest.param(kind, name, marks=[_KNOWN_COLLISION] if (name, kind) == ("intersection", "collision_cone_horizon") else [])
-    for name in ("corridor", "intersection")
-    for kind in CONE_KINDS
-]
+# Every kind other than the distance HOCBF (tests/test_env.py runs that one), at the env's default margin.
+_THOUSAND_CASES = [(kind, name) for name in ("corridor", "intersection") for kind in CONE_KINDS + ("braking",)]
 
 
 @pytest.mark.slow

@@ -67,19 +67,15 @@ def _outcome(scenario, params, policy):
 
 SETTINGS = [("gamma", g) for g in GAMMAS] + [("control", 0), ("control", 1)]
 
-# The one setting that still fails (issue 11, open): with every agent at the floor gamma the unconstrained optimum
-# is -9 u_des, so intersection agents drive hard against their routes; 2 of 200 episodes collide (clearance
-# -0.038 m) with every solve converged and no fallback step. Strict: the test fails once the cause is fixed, so the
-# mark must then be removed.
-KNOWN_FAILURES = {("intersection", ("gamma", GAMMA_RANGE[0])): "2/200 intersection episodes collide at the floor gamma"}
+# The floor gamma at the intersection (every agent's unconstrained optimum -9 u_des) collided in 2 of 200 episodes
+# until arrivals were admitted only into states the CBF can hold (docs/filter.md, "Admission") and the speed limit
+# bounded the runaway speeds; it is now a plain case like the others.
 
 
 def _cases():
     for name in SCENARIOS:
         for setting in SETTINGS:
-            reason = KNOWN_FAILURES.get((name, setting))
-            marks = [pytest.mark.xfail(strict=True, reason=reason)] if reason else []
-            yield pytest.param(name, setting, marks=marks, id=f"{name}-{setting[0]}={setting[1]}")
+            yield pytest.param(name, setting, id=f"{name}-{setting[0]}={setting[1]}")
 
 
 @lru_cache(maxsize=None)
