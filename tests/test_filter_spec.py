@@ -119,11 +119,14 @@ def test_closed_loop_consumers_use_the_checkpoint_filter():
     override = GammaOverride(policy, np.zeros(2, bool), np.zeros(2))
     assert override.filter_params == spec and FixedGammaPolicy().filter_params is None
     replay = SimpleNamespace(dt=0.1, n_slots=2, desired_gain=0.5)
-    assert replay_params(replay, override, 5).filter == spec
     from resp_env.env_types import EnvParams
 
-    assert replay_params(replay, GammaOverride(FixedGammaPolicy(), np.zeros(2, bool), np.zeros(2)), 5).filter == \
-        EnvParams().filter
+    def acting(policy):  # the replay widens only gamma_max (counterfactual modes reach beyond the trained range)
+        used = replay_params(replay, policy, 5).filter
+        return dataclasses.replace(used, gamma_max=FilterParams().gamma_max)
+
+    assert acting(override) == spec
+    assert acting(GammaOverride(FixedGammaPolicy(), np.zeros(2, bool), np.zeros(2))) == EnvParams().filter
 
 
 def _crossing_cache(tmp_path):

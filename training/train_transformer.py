@@ -70,27 +70,15 @@ class TransformerTrainConfig(DictConfig):
 
 
 # The recommended configuration: what ``resp train transformer --data CACHE --out RUN`` trains (on top of
-# ``TransformerCVAEConfig.quick()``), with the learned ego-only desired policy trained first into RUN/desired
-# (``train_default_desired``). See docs/results.md for its measured tables and wall time.
-# ``model``: TransformerCVAEConfig fields; ``cbf``: CBFParams fields of the model's filter; ``train``:
-# TransformerTrainConfig fields.
+# ``TransformerCVAEConfig.quick()``), with the causal ``free_flow`` desired policy (its speed profile fitted on the
+# cache's train split, ``training.data.free_flow``; written to RUN/free_flow.json). See docs/results.md for its
+# measured tables and wall time. ``model``: TransformerCVAEConfig fields; ``cbf``: CBFParams fields of the model's
+# filter; ``train``: TransformerTrainConfig fields.
 RECOMMENDED: dict = {
-    "model": {"activation": "exp"},
+    "model": {"desired": "free_flow", "activation": "exp"},
     "cbf": {"kind": "collision_cone_horizon", "alpha": 1.0, "horizon_s": 3.0},
     "train": {"output_bias": 3.0, "learning_rate": 3e-3, "max_steps": 300},
 }
-
-
-def train_default_desired(cache: str | Path, run_dir: Path, seed: int = 0) -> str:
-    """Train the default ego-only desired model on ``cache``'s train split into ``run_dir``; ``"learned:RUN"``."""
-    from agents.desired_model import DesiredModelConfig
-    from training.eval_transformer import load_split
-    from training.train_desired import train_desired
-
-    samples, settings = load_split(cache, "train", None, 0, seed)
-    train_desired(DesiredModelConfig(seed=seed), samples, run_dir,
-                  run_info={"data": str(Path(cache).resolve()), "data_settings": settings})
-    return f"learned:{Path(run_dir).resolve()}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,7 +94,7 @@ class RolloutLoss:
     remat: bool = True
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        return {"weight": self.weight, "horizon": self.horizon, "rollout": self.rollout.to_dict(), "remat": self.remat}
 
 
 def rollout_positions(settings: RolloutLoss) -> RolloutFn:

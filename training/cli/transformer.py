@@ -73,21 +73,24 @@ def _train(args: argparse.Namespace) -> int:
     from training.eval_transformer import load_split, rollout_config
     from training.train import describe
     from training.run_folder import file_sha256
-    from training.train_transformer import RolloutLoss, train_default_desired, train_transformer
+    from training.train_transformer import RECOMMENDED, RolloutLoss, train_transformer
 
     output_dir(args.out, overwrite=args.overwrite, resume=args.resume)
     metadata = read_metadata(args.data)
     recommended = not (args.paper or args.quick)
-    desired = args.desired or metadata.get("config", {}).get("desired_policy", "linear_feedback")
-    if recommended and args.desired is None:  # the recommended desired policy: learned, trained first
-        desired = train_default_desired(args.data, Path(args.out) / "desired", args.seed)
+    recommended_desired = RECOMMENDED["model"]["desired"] if recommended else None
+    desired = args.desired or recommended_desired or metadata.get("config", {}).get("desired_policy", "linear_feedback")
     config, training = transformer_configs(args, desired, recommended)
     if args.rollout_loss_weight < 0 or args.rollout_horizon < 1:
         raise ValueError("--rollout-loss-weight must be >= 0 and --rollout-horizon >= 1")
     samples, settings = load_split(args.data, "train", desired, args.max_scenes, args.seed)
+    if desired == "free_flow":  # the road knowledge the run's desired policy used, for the record
+        from training.eval_transformer import free_flow_profile
+
+        free_flow_profile(args.data).save(Path(args.out) / "free_flow.json")
     rollout_loss = None
     if args.rollout_loss_weight > 0:
-        rollout_loss = RolloutLoss(args.rollout_loss_weight, args.rollout_horizon, rollout_config(settings, desired))
+        rollout_loss = RolloutLoss(args.rollout_loss_weight, args.rollout_horizon, rollout_config(settings, desired, args.data))
     result = train_transformer(
         config, training, samples, args.out,
         run_info={"data": str(Path(args.data).resolve()), "data_sha256": file_sha256(args.data),
