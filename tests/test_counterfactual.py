@@ -135,6 +135,7 @@ class SlotGamma(eqx.Module):
 
     values: jax.Array
     action_mode = "responsibility"
+    filter_params = None  # any filter: the env's (agents.policies protocol)
 
     def init(self, state, params, recorded=None):
         return ()
