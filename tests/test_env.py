@@ -221,3 +221,65 @@ def test_filter_on_thousand_episodes_no_collision(name):
     _, traj = rollout_jit(jax.random.PRNGKey(1234), params, scenario, None, 1000, N_STEPS)
     assert not np.asarray(traj.collided).any()
     assert float(np.asarray(traj.min_distance).min()) >= 0.0
+
+
+def test_speed_limit_holds_under_full_throttle():
+    # Control mode at +u_max for 10 s would reach 50 m/s per component; the declared limit (30 m/s) holds, through
+    # the same per-agent box the filter receives (control_bounds), and braking stays allowed above the limit.
+    from resp_env.env import control_bounds
+
+    scenario = make_scenario("corridor", n_agents=2)
+    params = scenario.default_params(action_mode="control", use_filter=False, horizon=100)
+    assert params.speed_limit == 30.0
+    state, _ = reset(jax.random.PRNGKey(0), params, scenario)
+    throttle = jnp.full((params.max_agents, 2), params.filter.u_max)
+
+    def body(s, k):
+        s, *_, info = step(k, s, throttle, params)
+        return s, jnp.max(jnp.abs(s.states[:, 2:]))
+
+    _, top = jax.jit(lambda s: jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(1), 100)))(state)
+    assert float(top.max()) <= params.speed_limit + 1e-4
+    assert float(top[-1]) >= params.speed_limit - 1e-4  # it does reach the limit
+    fast = jnp.array([[0.0, 0.0, 40.0, -29.9]])
+    lower, upper = control_bounds(fast, params)
+    np.testing.assert_allclose(np.asarray(upper), [[-5.0, 5.0]])
+    np.testing.assert_allclose(np.asarray(lower), [[-5.0, -1.0]], atol=1e-4)
+    with pytest.raises(ValueError, match="speed_limit"):
+        scenario.default_params(speed_limit=0.0)
+
+
+def test_unsafe_start_is_reported_by_reset_and_refused_by_check_start():
+    from resp_env.env import check_start
+    from resp_env.types import Scene
+
+    scenario = make_scenario("corridor", n_agents=2)
+    params = scenario.default_params(use_filter=True)
+    safe = scenario(jax.random.PRNGKey(0))
+    state, _ = reset(jax.random.PRNGKey(0), params, safe)
+    assert not np.asarray(state.unsafe_start).any()
+    check_start(safe, params)  # no error
+    # Head-on at 10 m/s each from 6 m: cannot stop within the clearance at u_max = 5 m/s^2 (needs 20 m).
+    states = jnp.array([[-3.0, 0.0, 10.0, 0.0], [3.0, 0.0, -10.0, 0.0]])
+    head_on = Scene(states=states, present=jnp.ones(2, bool), radii=jnp.full(2, 0.5), route=safe.route,
+                    desired_speed=jnp.ones(2), u_des=jnp.zeros((2, 2)), agent_id=jnp.array([7, 8]))
+    state, _ = jax.jit(reset, static_argnums=(1,))(jax.random.PRNGKey(0), params, head_on)
+    assert np.asarray(state.unsafe_start).tolist() == [True, True]
+    with pytest.raises(ValueError, match=r"unsafe start: agents \[7, 8\]"):
+        check_start(head_on, params)
+    # Separating at the same speeds is a safe start.
+    check_start(Scene(**{**head_on.__dict__, "states": states.at[:, 2].multiply(-1.0)}), params)
+
+
+def test_scenario_starts_are_admissible_and_arrivals_wait_when_unsafe(intersection_rollout):
+    from resp_env.env import start_unsafe
+
+    for name, (scenario, params) in {"corridor": (CORRIDOR, CORRIDOR_PARAMS),
+                                     "intersection": (INTERSECTION, INTERSECTION_PARAMS)}.items():
+        scenes = jax.vmap(scenario)(jax.random.split(jax.random.PRNGKey(5), 256))
+        scenes = jax.vmap(lambda s: pad_scene(s, params.max_agents))(scenes)
+        unsafe = jax.vmap(lambda s: start_unsafe(s.states, s.radii, s.present, params))(scenes)
+        assert not np.asarray(unsafe).any(), name
+    _, traj = intersection_rollout
+    held = np.asarray(traj.arrivals_held)
+    assert held.dtype.kind == "i" and (held >= 0).all()

@@ -141,10 +141,9 @@ def test_free_flow_is_causal_and_ego_only(recording):
 
 def test_default_transformer_recipe_uses_free_flow():
     from agents.transformer_cvae import TransformerCVAEConfig
-    from training.train_transformer import RECOMMENDED, split_settings
+    from training.train_transformer import RECOMMENDED
 
-    model_settings, _, _ = split_settings(RECOMMENDED)
-    assert TransformerCVAEConfig.quick(**model_settings).desired == "free_flow"
+    assert TransformerCVAEConfig.quick(**RECOMMENDED["model"]).desired == "free_flow"
 
 
 def test_a_free_flow_cache_stores_its_profile_and_matches_relabelling(recording, tmp_path):

@@ -32,7 +32,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import agents.policies as policies
 from agents.policies import ResponsibilityCVAEPolicy
 from resp_env.env import reset
 from resp_env.env_types import EnvParams
@@ -62,13 +61,9 @@ DEFAULT_STEPS = 60  # 6 s: twice the cache's 3 s horizon, so a delay of up to 3 
 
 # -- running -----------------------------------------------------------------------------------------------------
 def policy_filter(policy):
-    """The filter the policy acts with: its own (``policy.filter_params``: the checkpoint's whole filter) where
-    policies expose one, else the model's weights on the env's default filter (``policy_filter_params``)."""
-    own = getattr(policy, "filter_params", None)
-    if own is not None:
-        return own
-    legacy = getattr(policies, "policy_filter_params", None)
-    return EnvParams().filter if legacy is None else legacy(policy, EnvParams().filter)
+    """The filter the policy acts with: its own (``policy.filter_params``: the checkpoint's whole filter), else
+    (a policy of no model) the env's default filter."""
+    return policy.filter_params or EnvParams().filter
 
 
 def replay_params(replay: ReplayScene, policy, n_steps: int) -> EnvParams:
