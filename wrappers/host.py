@@ -43,10 +43,11 @@ SLOT_FIELDS = (
     ("acted_id", 1), ("spawned_id", 1), ("collided", 1), ("arrived", 1), ("gamma", 1), ("u_des", 2),
     ("u_safe", 2), ("present", 1),
 )
-SCALAR_FIELDS = ("slack", "min_distance", "episode_done", "time", "filter_ok", "filter_resolved", "filter_fallback")
+SCALAR_FIELDS = ("slack", "min_distance", "episode_done", "time", "filter_ok", "filter_resolved", "filter_fallback",
+                 "arrivals_held")
 INFO_KEYS = (
     "u_des", "u_safe", "gamma", "slack", "min_distance", "collision", "arrived", "active", "slot", "agent_id",
-    "agent_terminated", "agent_truncated", "filter_ok", "filter_resolved", "filter_fallback",
+    "agent_terminated", "agent_truncated", "filter_ok", "filter_resolved", "filter_fallback", "arrivals_held",
 )
 """The info keys of one agent, the same on every face (``agent_info``; ``vector_infos`` adds a batch axis)."""
 
@@ -135,6 +136,7 @@ def agent_info(record: HostRecord, row: int, slot: int, agent_id: int, active: b
         "filter_ok": bool(record["filter_ok"] > 0.5),
         "filter_resolved": bool(record["filter_resolved"] > 0.5),
         "filter_fallback": bool(record["filter_fallback"] > 0.5),
+        "arrivals_held": int(round(float(record["arrivals_held"]))),
     }
 
 
@@ -149,6 +151,7 @@ def vector_infos(record: HostRecord, slot: np.ndarray, agent_id: np.ndarray, act
         "agent_terminated": agent_terminated, "agent_truncated": agent_truncated,
         "filter_ok": record.flag("filter_ok"), "filter_resolved": record.flag("filter_resolved"),
         "filter_fallback": record.flag("filter_fallback"),
+        "arrivals_held": np.rint(record["arrivals_held"]).astype(np.int64),
     }
 
 
@@ -163,7 +166,7 @@ def step_fields(obs, rewards, terminated, truncated, info: StepInfo, present, ti
     )
     scalars = dict(slack=info.slack, min_distance=info.min_distance, episode_done=episode_done, time=time,
                    filter_ok=info.filter_ok, filter_resolved=info.filter_resolved,
-                   filter_fallback=info.filter_fallback)
+                   filter_fallback=info.filter_fallback, arrivals_held=info.arrivals_held)
     return rows, scalars
 
 
@@ -180,7 +183,7 @@ def reset_fields(state: EnvState, obs) -> tuple[dict, dict]:
     )
     scalars = dict(slack=jnp.zeros(()), min_distance=min_distance, episode_done=jnp.zeros((), bool), time=state.time,
                    filter_ok=jnp.ones((), bool), filter_resolved=jnp.zeros((), bool),
-                   filter_fallback=jnp.zeros((), bool))
+                   filter_fallback=jnp.zeros((), bool), arrivals_held=jnp.zeros((), jnp.int32))
     return rows, scalars
 
 
