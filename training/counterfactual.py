@@ -43,6 +43,7 @@ from training.counterfactual_modes import (
     MODES,
     ChangedGammaPolicy,
     GammaChange,
+    GammaMapPolicy,
     Objective,
     mode_holds,
     mode_setting,
@@ -83,21 +84,12 @@ def policy_gamma_range(params: EnvParams) -> tuple[float, float]:
     return params.filter.gamma_floor, params.filter.gamma_max / MAX_FACTOR
 
 
-class _ClippedPolicy(eqx.Module):
-    base: object
+class _ClippedPolicy(GammaMapPolicy):
     low: float = eqx.field(static=True)
     high: float = eqx.field(static=True)
 
-    @property
-    def action_mode(self) -> str:
-        return "responsibility"
-
-    def init(self, state, params, recorded=None):
-        return self.base.init(state, params, recorded)
-
-    def __call__(self, key, state, carry, params):
-        gamma, carry = self.base(key, state, carry, params)
-        return jnp.clip(gamma, self.low, self.high), carry
+    def transform(self, gamma, state):
+        return jnp.clip(gamma, self.low, self.high)
 
 
 @eqx.filter_jit

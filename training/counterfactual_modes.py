@@ -179,24 +179,35 @@ def apply_change(gamma: Float[Array, "N"], present: Bool[Array, "N"], change: Ga
     return jnp.where(present, out, gamma)
 
 
-class ChangedGammaPolicy(eqx.Module):
-    """``base`` (a responsibility policy) with its gammas changed every step by ``change``. The base policy runs
-    for every agent with the same keys, so the identity change reproduces it exactly."""
+class GammaMapPolicy(eqx.Module):
+    """A responsibility policy whose gammas are ``base``'s mapped by ``transform`` every step (subclasses say how).
+    The base policy runs for every agent with the same keys, so an identity map reproduces it exactly."""
 
     base: object
-    change: GammaChange
-    objective: Objective = eqx.field(static=True)
 
     @property
     def action_mode(self) -> str:
         return "responsibility"
+
+    def transform(self, gamma, state):
+        raise NotImplementedError
 
     def init(self, state, params, recorded=None):
         return self.base.init(state, params, recorded)
 
     def __call__(self, key, state, carry, params):
         gamma, carry = self.base(key, state, carry, params)
-        return apply_change(gamma, state.present, self.change, self.objective), carry
+        return self.transform(gamma, state), carry
+
+
+class ChangedGammaPolicy(GammaMapPolicy):
+    """``base`` (a responsibility policy) with its gammas changed every step by ``change``."""
+
+    change: GammaChange
+    objective: Objective = eqx.field(static=True)
+
+    def transform(self, gamma, state):
+        return apply_change(gamma, state.present, self.change, self.objective)
 
 
 def mode_holds(gamma: np.ndarray, present: np.ndarray, slot: int, mode: str, reference: np.ndarray) -> float | None:

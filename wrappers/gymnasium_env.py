@@ -156,20 +156,13 @@ class RespGymEnv(gymnasium.Env):
         return rec["obs"][0].copy(), float(rec["reward"][0]) if acted else 0.0, terminated, truncated, info
 
     def render(self):
-        if self.render_mode is None:
-            gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
-            return None
-        if self._state is None:
-            raise RuntimeError("call reset() before render()")
-        state = self._state.env
-        slot, ego_gamma, _ = self._ego
-        gamma = np.asarray(state.gamma).copy()  # the ego shows the gamma it acted with
-        gamma[slot] = ego_gamma
-        frame = self._renderer.frame(state, gamma, title=f"t = {int(state.time)}")
-        if self.render_mode == "rgb_array":
-            return frame
-        self._renderer.show(frame)
-        return None
+        def gamma_of(state):
+            slot, ego_gamma, _ = self._ego
+            gamma = np.asarray(state.gamma).copy()  # the ego shows the gamma it acted with
+            gamma[slot] = ego_gamma
+            return gamma
+
+        return self._renderer.render(self.render_mode, None if self._state is None else self._state.env, gamma_of)
 
     def close(self):
         self._renderer.close()

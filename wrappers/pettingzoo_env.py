@@ -291,19 +291,10 @@ class RespParallelEnv(ParallelEnv):
 
     # ----- rendering --------------------------------------------------------------------------------------------
     def render(self):
-        if self.render_mode is None:
-            gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
-            return None
-        if self.core_state is None:
-            raise RuntimeError("call reset() before render()")
-        state = self.core_state
         # Slots that acted show the gamma they used; fresh arrivals the gamma they drew.
-        gamma = np.where(self._spawned, np.asarray(state.gamma), self._gamma_shown)
-        frame = self._renderer.frame(state, gamma, title=f"t = {int(state.time)}")
-        if self.render_mode == "rgb_array":
-            return frame
-        self._renderer.show(frame)
-        return None
+        return self._renderer.render(
+            self.render_mode, self.core_state,
+            lambda state: np.where(self._spawned, np.asarray(state.gamma), self._gamma_shown))
 
     def close(self):
         self._renderer.close()

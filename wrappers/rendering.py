@@ -42,6 +42,20 @@ class HostRenderer:
         self._renderer.draw(state.states, state.present, state.radii, gamma, np.asarray(state.route), title=title)
         return self._renderer.rgb()
 
+    def render(self, render_mode: str | None, state: EnvState | None, gamma_of):
+        """What ``Env.render()`` returns: the frame (``"rgb_array"``), or ``None`` after showing it (``"human"``) or
+        warning that no ``render_mode`` was chosen. ``gamma_of(state)`` gives the gammas to colour by."""
+        if render_mode is None:
+            gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        if state is None:
+            raise RuntimeError("call reset() before render()")
+        frame = self.frame(state, gamma_of(state), title=f"t = {int(state.time)}")
+        if render_mode == "rgb_array":
+            return frame
+        self.show(frame)
+        return None
+
     def show(self, frame: np.ndarray) -> None:
         """Display in a window when an interactive matplotlib backend is available; else warn once and draw only."""
         import matplotlib
