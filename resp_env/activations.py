@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-ACTIVATIONS = ("none", "softmax", "clip0", "clip_neg_beta", "tanh", "exp")
+from resp_env.names import ACTIVATIONS  # the one spelling of the names
 ABSENT_GAMMA = 1.0
 
 

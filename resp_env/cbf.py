@@ -74,7 +74,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-CBF_KINDS = ("distance", "collision_cone", "collision_cone_horizon", "braking")
+from resp_env.names import CBF_KINDS  # the one spelling of the names
 
 
 class CBFParams(eqx.Module):

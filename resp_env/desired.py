@@ -16,7 +16,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-DESIRED_POLICIES = ("linear_feedback", "constant_velocity", "constant_acceleration", "constant_turn_rate", "free_flow")
+from resp_env.names import DESIRED_POLICIES  # the one spelling of the names
 
 # Yaw rates beyond this (rad/s) are clipped in ``free_flow``: the recorded yaw of a near-stationary car is noisy.
 FREE_FLOW_MAX_YAW_RATE = 0.8

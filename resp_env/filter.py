@@ -46,7 +46,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from resp_env.cbf import CBFParams, PairRows, known_fields, dense_constraint_matrix, pair_indices, pair_rows
 
-SOLVERS = ("structured", "qpax")
+from resp_env.names import DEFAULT_SOLVER, SOLVERS  # the one spelling of the names
 GAMMA_MAX = 1e4
 
 
@@ -69,7 +69,7 @@ class FilterParams(eqx.Module):
     gamma_max: float = eqx.field(static=True, default=GAMMA_MAX)
     u_max: float = eqx.field(static=True, default=5.0)
     cbf: CBFParams = eqx.field(static=True, default=CBFParams())
-    solver: str = eqx.field(static=True, default="structured")
+    solver: str = eqx.field(static=True, default=DEFAULT_SOLVER)
     iterations: int | None = eqx.field(static=True, default=None)
     tol: float | None = eqx.field(static=True, default=None)
     resolve: bool = eqx.field(static=True, default=True)

@@ -217,3 +217,10 @@ def test_others_act_with_a_trained_responsibility_policy(tmp_path):
     assert all(np.isfinite(step[0]).all() for step in ours)
     np.testing.assert_array_equal(ours[0][0][:10], theirs[0][0][:10])  # the same scene ...
     assert any(not np.allclose(a[3]["u_safe"], b[3]["u_safe"]) for a, b in zip(ours, theirs))  # ... other gammas
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env_id", sorted(CONFIGS))
+def test_check_env_default_configuration(env_id):
+    """Each id as a user makes it (no config, the filter on): the cheap variants above change only sizes."""
+    check_env(gymnasium.make(env_id).unwrapped)

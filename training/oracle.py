@@ -52,7 +52,7 @@ from resp_env.cbf import CBFParams, pair_indices
 from resp_env.filter import FilterParams, batched_filter
 from training.conflicts import ConflictRules
 
-OBJECTIVES = ("paper", "constraint_only")
+from resp_env.names import OBJECTIVES  # the one spelling of the names
 
 
 @dataclasses.dataclass(frozen=True)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from resp_env.desired import DESIRED_POLICIES
+from resp_env.names import DESIRED_POLICIES
 from training.cli.outputs import add_overwrite_flag, output_dir, output_file
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from resp_env.desired import DESIRED_POLICIES
+from resp_env.names import DESIRED_POLICIES
 from training.cli.outputs import add_overwrite_flag, output_dir
 
 

@@ -53,7 +53,7 @@ def _conflicts(args: argparse.Namespace) -> int:
 
 def register_oracle(cli) -> None:
     from training.cli.desired import desired_choice
-    from training.oracle import OBJECTIVES
+    from resp_env.names import OBJECTIVES
 
     p = cli.command("eval", "oracle")
     p.add_argument("--data", required=True, help="scene cache (.npz from `resp data interaction`)")

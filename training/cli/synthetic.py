@@ -6,8 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from resp_env.activations import ACTIVATIONS
-from resp_env.filter import SOLVERS, FilterParams
+from resp_env.names import ACTIVATIONS, DEFAULT_SOLVER, SOLVERS
 from training.cli.outputs import add_overwrite_flag, output_dir, output_file
 
 
@@ -104,7 +103,7 @@ def register(cli) -> None:
     p.add_argument("--n", type=_positive_int, required=True, help="number of scenes")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True, help="output .npz path")
-    p.add_argument("--solver", choices=SOLVERS, default=FilterParams().solver, help="filter solver")
+    p.add_argument("--solver", choices=SOLVERS, default=DEFAULT_SOLVER, help="filter solver")
     p.add_argument("--chunk", type=_positive_int, default=2048, help="scenes per batched filter call")
     add_overwrite_flag(p)
     p.set_defaults(func=_data_corridor)

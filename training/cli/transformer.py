@@ -7,9 +7,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from resp_env.activations import ACTIVATIONS
-from resp_env.cbf import CBF_KINDS
-from resp_env.desired import DESIRED_POLICIES
+from resp_env.names import ACTIVATIONS, CBF_KINDS, DESIRED_POLICIES
 from training.cli.outputs import add_overwrite_flag, output_dir
 from training.cli.desired import desired_choice
 
