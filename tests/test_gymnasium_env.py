@@ -220,7 +220,6 @@ def test_others_act_with_a_trained_responsibility_policy(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("env_id", sorted(CONFIGS))
-def test_check_env_default_configuration(env_id):
-    """Each id as a user makes it (no config, the filter on): the cheap variants above change only sizes."""
-    check_env(gymnasium.make(env_id).unwrapped)
+def test_check_env_intersection_default_configuration():
+    """The intersection as a user makes it (no config, the filter on; the corridor's filter is on above)."""
+    check_env(gymnasium.make("resp/Intersection-v0").unwrapped)
