@@ -28,6 +28,7 @@ recompile.
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import math
 
@@ -189,8 +190,9 @@ class GammaMapPolicy(eqx.Module):
     def action_mode(self) -> str:
         return "responsibility"
 
+    @abc.abstractmethod
     def transform(self, gamma, state):
-        raise NotImplementedError
+        """The gammas ``(N,)`` to act with, from ``base``'s ``gamma (N,)`` in ``state``."""
 
     def init(self, state, params, recorded=None):
         return self.base.init(state, params, recorded)

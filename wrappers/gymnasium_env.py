@@ -32,14 +32,12 @@ import numpy as np
 
 from resp_env.env_types import EnvParams
 from resp_env.spaces import action_space, check_action_scale, observation_space
-from resp_env.types import Scene
 from wrappers.ego import EgoCore, ego_layout
-from wrappers.host import agent_info, cache_key, fresh_seed, next_episode_key_jit
+from wrappers.host import agent_info, cache_key, checked_reset_options, fresh_seed, next_episode_key_jit
 from wrappers.population import LAW, load_population
 from wrappers.multiprocess import check_fork_safe
 from wrappers.rendering import RENDER_MODES, HostRenderer, check_render_mode
 
-RESET_OPTIONS = ("scene", "key")
 
 
 _COMPILED: dict = {}
@@ -113,13 +111,8 @@ class RespGymEnv(gymnasium.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         check_fork_safe()
         super().reset(seed=seed)
-        options = options or {}
-        unknown = sorted(set(options) - set(RESET_OPTIONS))
-        if unknown:
-            raise ValueError(f"unknown reset option(s) {unknown}; this env accepts {list(RESET_OPTIONS)}")
+        options = checked_reset_options(options)
         scene = options.get("scene")
-        if scene is not None and not isinstance(scene, Scene):
-            raise TypeError(f"options['scene'] must be a resp_env.types.Scene, got {type(scene).__name__}")
         if seed is not None:
             self._key = jax.random.PRNGKey(seed)
             self.action_space.seed(int(seed))

@@ -330,3 +330,21 @@ def compiled_step(params: EnvParams, fast_forward: bool, state_treedef, action_s
 def compiled_reset(params: EnvParams, scenario, fast_forward: bool):
     """``reset_packed`` jitted for one configuration: ``f(key, scene=None) -> (state, stream, packed)``."""
     return jax.jit(functools.partial(reset_packed, params=params, scenario=scenario, fast_forward=fast_forward))
+
+
+# ----- reset options -----------------------------------------------------------------------------------------------
+RESET_OPTIONS = ("scene", "key")
+"""The ``reset(options=...)`` keys of the single-environment faces (PettingZoo and Gymnasium)."""
+
+
+def checked_reset_options(options: dict | None, accepted=RESET_OPTIONS, ignored=(), what: str = "this env") -> dict:
+    """``options`` (``{}`` for ``None``) after refusing keys outside ``accepted`` (``ignored`` keys pass silently),
+    and a ``"scene"`` that is not a ``resp_env.types.Scene``."""
+    options = options or {}
+    unknown = sorted(set(options) - set(accepted) - set(ignored))
+    if unknown:
+        raise ValueError(f"unknown reset option(s) {unknown}; {what} accepts {list(accepted)}")
+    scene = options.get("scene")
+    if scene is not None and not isinstance(scene, Scene):
+        raise TypeError(f"options['scene'] must be a resp_env.types.Scene, got {type(scene).__name__}")
+    return options

@@ -62,10 +62,10 @@ from resp_env.observation import global_state
 from resp_env.spaces import action_size, check_action_scale, global_state_space
 from resp_env.spaces import action_space as make_action_space
 from resp_env.spaces import observation_space as make_observation_space
-from resp_env.types import Scene
 from wrappers.host import (
     HostRecord,
     agent_info,
+    checked_reset_options,
     compiled_reset,
     compiled_step,
     fresh_seed,
@@ -75,7 +75,6 @@ from wrappers.host import (
 from wrappers.multiprocess import check_fork_safe
 from wrappers.rendering import RENDER_MODES, HostRenderer, check_render_mode
 
-RESET_OPTIONS = ("scene", "key")
 # PettingZoo's api_test / parallel_api_test call reset(options={"options": 1}) to check that reset takes options;
 # that probe is accepted (and ignored) so the conformance tests run. Every other unknown key is refused.
 PETTINGZOO_PROBE_OPTION = "options"
@@ -172,13 +171,8 @@ class RespParallelEnv(ParallelEnv):
     # ----- episode ----------------------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
         check_fork_safe()
-        options = options or {}
-        unknown = sorted(set(options) - set(RESET_OPTIONS) - {PETTINGZOO_PROBE_OPTION})
-        if unknown:
-            raise ValueError(f"unknown reset option(s) {unknown}; this env accepts {list(RESET_OPTIONS)}")
+        options = checked_reset_options(options, ignored=(PETTINGZOO_PROBE_OPTION,))
         scene = options.get("scene")
-        if scene is not None and not isinstance(scene, Scene):
-            raise TypeError(f"options['scene'] must be a resp_env.types.Scene, got {type(scene).__name__}")
         if seed is not None:
             self._key = jax.random.PRNGKey(seed)
             self._space_seed = int(seed)

@@ -42,6 +42,7 @@ from wrappers.ego import EgoCore, ego_layout
 from wrappers.host import (
     HostLayout,
     cache_key,
+    checked_reset_options,
     episode_keys_of_seeds,
     fresh_seed,
     reset_fields,
@@ -73,10 +74,7 @@ class _HostVectorEnv(gymnasium.vector.VectorEnv):
 
     def _episode_keys(self, seed, options) -> jax.Array:
         check_fork_safe()
-        options = options or {}
-        unknown = sorted(set(options) - set(RESET_OPTIONS))
-        if unknown:
-            raise ValueError(f"unknown reset option(s) {unknown}; this vector env accepts {list(RESET_OPTIONS)}")
+        options = checked_reset_options(options, accepted=RESET_OPTIONS, what="this vector env")
         seeds = _seeds(seed, self.num_envs)
         self._np_random_seed = seeds[0]
         self.action_space.seed(seeds[0])
