@@ -77,7 +77,7 @@ class RoadMap:
         return sorted(self.centerlines)
 
     def lanelet(self, lanelet_id: int):
-        return self.lanelet_map.laneletLayer[lanelet_id]
+        return self.lanelet_map.laneletLayer[int(lanelet_id)]
 
     def summary(self) -> dict:
         """What the cache's metadata keeps about the map (``"map"`` entry)."""
