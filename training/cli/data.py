@@ -34,6 +34,14 @@ def register(cli) -> None:
     p.add_argument("--test-fraction", type=float, default=0.2)
     p.add_argument("--block-frames", type=int, default=300, help="split block length (frames)")
     p.add_argument("--seed", type=int, default=0, help="seed of the split")
+    p.add_argument("--map", default=None, metavar="FILE.osm",
+                   help="Lanelet2 map of the scenario (read by lanelet2; default: ROOT/maps/<scenario>.osm if it "
+                        "exists). Without one the scenes carry no lane routes, as before")
+    p.add_argument("--route", default="driven", choices=("driven", "causal"),
+                   help="path the scene samples carry: driven (the lanelet route the track drove; analysis and "
+                        "counterfactual replays) or causal (chosen from the history alone: prediction). The cache "
+                        "keeps both")
+    p.add_argument("--route-points", type=int, default=64, help="points W of every path (arc-length resampled)")
     add_overwrite_flag(p)
     p.set_defaults(func=run_interaction)
 
@@ -59,17 +67,28 @@ def run_interaction(args: argparse.Namespace) -> int:
     from training.data.scenes import SceneConfig, build_scene_set
     from training.data.split import SplitConfig
 
+    from training.data.maps import default_map_path, load_map
+    from training.data.routes import RouteConfig, format_route_stats, with_routes
+
     output_file(args.out, overwrite=args.overwrite, suffix=".npz")
     config = SceneConfig(n_max=args.n_max, history=args.history, horizon=args.horizon,
                          accel_window=args.accel_window, radius_mode=args.radius_mode,
                          desired_policy=args.desired, desired_speed=args.desired_speed,
-                         agent_types=args.agent_types)
+                         agent_types=args.agent_types, route_path=args.route)
+    route_config = RouteConfig(n_points=args.route_points)
+    map_path = args.map
+    if map_path is None and default_map_path(args.root, args.scenario).is_file():
+        map_path = default_map_path(args.root, args.scenario)
+    road = load_map(map_path) if map_path is not None else None  # a bad map fails before the tracks are read
     split = SplitConfig(test_fraction=args.test_fraction, block_frames=args.block_frames, seed=args.seed)
     t0 = time.perf_counter()
     table, summary = read_scenario(args.root, args.scenario, args.files, progress=True)
     t_read = time.perf_counter()
     scene_set = build_scene_set(table, summary, config, split, progress=True)
     t_index = time.perf_counter()
+    if road is not None:
+        scene_set = with_routes(scene_set, road, route_config, progress=True)
+    t_routes = time.perf_counter()
     samples = scene_set.samples(progress=True)  # materialise once: checks every scene and times the builder
     t_build = time.perf_counter()
     bad = ~np.isfinite(samples.history).all(axis=(1, 2, 3))
@@ -90,7 +109,15 @@ def run_interaction(args: argparse.Namespace) -> int:
     print(f"scenes: {n} (train {meta['split']['n_train']}, test {meta['split']['n_test']}); "
           f"agents beyond n_max: {meta['scenes']['agents_beyond_n_max']} agent-scene pairs; "
           f"overlapping discs at T: {meta['scenes']['overlapping_pairs_at_T']} pairs")
-    build_s = t_build - t_read
+    if road is None:
+        print(f"map: none (no --map and no {default_map_path(args.root, args.scenario)}): scenes carry no lane routes, "
+              f"everything else as without a map")
+    else:
+        print(f"map: {road.path} ({len(road.centerlines)} lanelets, {len(road.repaired)} with a rebuilt bound, "
+              f"{len(road.dropped)} dropped; {len(road.stop_lines)} stop lines, {len(road.regulatory_elements)} "
+              f"regulatory elements); routes in {t_routes - t_index:.2f} s, scene paths: {args.route}")
+        print(format_route_stats(scene_set.metadata["routes"]["stats"]))
+    build_s = (t_build - t_read) - (t_routes - t_index)  # scenes without the route matching
     print(f"built in {build_s:.2f} s ({n / max(build_s, 1e-9):.0f} scenes/s; index {t_index - t_read:.2f} s), "
           f"total {t_save - t0:.2f} s; cache {path} {os.path.getsize(path) / 1e6:.2f} MB; desired policy {args.desired}")
     return 0
@@ -162,6 +189,14 @@ def run_stats(args: argparse.Namespace) -> int:
     ax.hist(agents_per_frame, bins=np.arange(agents_per_frame.max() + 2) - 0.5)
     ax.set(xlabel="agents in the frame", ylabel="frames", title="Agents per frame")
     save(fig, "agents_per_frame.png")
+    if scene_set.routes is None:
+        print("routes: none (the cache was built without a map)")
+    else:
+        from training.data.routes import format_causal_stats, format_route_stats, route_stats
+
+        stats["routes"] = route_stats(scene_set.routes, table)
+        print(format_route_stats(stats["routes"]))
+        print(format_causal_stats(stats["routes"]))
     if args.activity_split != "none":
         from resp_env.geometry import check_geometry
         from training.data.constraint_stats import (

@@ -8,7 +8,11 @@ Entries (``S`` scenes, ``R`` rows, ``K`` tracks, ``F`` files):
   ``skipped_rows`` / ``skipped_examples`` / ``skipped_scenes`` (reason -> count / first ``file:line``),
   ``rows_used``, ``scenes`` (counts);
 - ``track_table.<field>``: the ``TrackTable`` columns (``(R,)`` rows, ``(K,)`` tracks, ``files (F,)``);
-- ``control (R, 2)``, ``radius (R,)``, ``scene_rows (S, n_max)``, ``split (S,)``.
+- ``control (R, 2)``, ``radius (R,)``, ``scene_rows (S, n_max)``, ``split (S,)``;
+- from version 2, when the cache was built on a map (``metadata["map"]``, ``metadata["routes"]``): the
+  ``training.data.routes.TrackRoutes`` arrays ``routes.<field>`` (``routes.path (K, W, 2)`` the driven route of each
+  track, ``routes.matched (K,)``, ``routes.lateral (R,)``, ``routes.causal (R,)`` into
+  ``routes.candidate_path (P, W, 2)``, ...). Version 1 caches (no routes) still load, with ``routes=None``.
 
 Loading reads these arrays (no pickle) and materialises ``SceneSample`` arrays on demand
 (``SceneSet.samples``), which takes about a second per 25k scenes. Written atomically (temp file, ``os.replace``).
@@ -26,10 +30,12 @@ from resp_env.file_format import FileFormatError, check_header, json_entry, read
 import numpy as np
 
 from training.data.interaction import TrackTable
+from training.data.routes import TrackRoutes
 from training.data.scenes import SceneConfig, SceneSet
 
 CACHE_FORMAT = "resp.interaction_scenes"
-CACHE_FORMAT_VERSION = 1
+CACHE_FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)  # 1: before routes
 
 
 def save_scene_set(scene_set: SceneSet, path: str | Path) -> Path:
@@ -50,6 +56,8 @@ def save_scene_set(scene_set: SceneSet, path: str | Path) -> Path:
         "scene_rows": scene_set.scene_rows,
         "split": scene_set.split,
     }
+    if scene_set.routes is not None:
+        arrays.update(scene_set.routes.to_arrays())
     with atomic_open(path, "wb") as handle:
         np.savez_compressed(handle, **arrays)
     return path
@@ -67,7 +75,9 @@ def read_metadata(path: str | Path) -> dict:
 def _check_metadata(path, arrays: dict) -> dict:
     require_keys(path, arrays, ("metadata",), WHAT)
     metadata = json_entry(path, arrays["metadata"], WHAT)
-    return check_header(path, metadata, CACHE_FORMAT, CACHE_FORMAT_VERSION, WHAT, "rebuild it with `resp data interaction`")
+    found = metadata.get("format_version") if isinstance(metadata, dict) else None
+    version = found if found in READABLE_VERSIONS else CACHE_FORMAT_VERSION  # an unknown version fails the check
+    return check_header(path, metadata, CACHE_FORMAT, version, WHAT, "rebuild it with `resp data interaction`")
 
 
 def load_scene_set(path: str | Path) -> SceneSet:
@@ -76,9 +86,15 @@ def load_scene_set(path: str | Path) -> SceneSet:
     arrays = read_npz(path, WHAT)
     metadata = _check_metadata(path, arrays)
     require_keys(path, arrays, ARRAYS, WHAT)
+    has_routes = "routes" in metadata
+    if has_routes:
+        require_keys(path, arrays, TrackRoutes.names(), WHAT)
     try:
         config = SceneConfig(**metadata["config"])
         table = TrackTable.from_arrays(arrays)
+        routes = TrackRoutes.from_arrays(arrays) if has_routes else None
+        if routes is not None:
+            routes.check_shapes(table)
     except (KeyError, TypeError, ValueError) as err:
         raise FileFormatError(f"{path}: inconsistent {WHAT} ({type(err).__name__}: {err})") from None
     return SceneSet(
@@ -89,4 +105,5 @@ def load_scene_set(path: str | Path) -> SceneSet:
         split=arrays["split"],
         config=config,
         metadata=metadata,
+        routes=routes,
     )

@@ -177,12 +177,15 @@ def _assign_bounds(options: list[list[tuple[float, list[int], list]]]) -> list[i
 
 def load_map(path: str | Path) -> RoadMap:
     """Read ``path`` (a Lanelet2 ``.osm`` map) with lanelet2; raises ``MapError`` / ``FileNotFoundError``."""
-    import lanelet2
+    path = check_readable(path, "Lanelet2 map (.osm)")
+    try:
+        import lanelet2
+    except ImportError as err:
+        raise MapError(f"{path}: reading a map needs the lanelet2 package (pip install lanelet2): {err}") from None
     from lanelet2.core import AllWayStop, LineString3d, RightOfWay, createMapFromLanelets, getId
     from lanelet2.io import Origin
     from lanelet2.projection import UtmProjector
 
-    path = check_readable(path, "Lanelet2 map (.osm)")
     raw = path.read_bytes()
     try:
         full_map, errors = lanelet2.io.loadRobust(str(path), UtmProjector(Origin(0.0, 0.0)))

@@ -167,6 +167,20 @@ class TrackRoutes:
     def names(cls) -> tuple[str, ...]:
         return tuple(cls.PREFIX + f.name for f in dataclasses.fields(cls))
 
+    def check_shapes(self, table: TrackTable) -> None:
+        """``ValueError`` unless the arrays fit ``table`` (K tracks, R rows) and each other."""
+        k, r = table.n_tracks, table.n_rows
+        w = self.path.shape[1] if self.path.ndim == 3 else -1
+        expected = {"matched": (k,), "path": (k, w, 2), "path_length": (k,), "stop_arc": (k,),
+                    "lanelet_offsets": (k + 1,), "lateral": (r,), "causal": (r,), "causal_lanelet": (r,),
+                    "candidate_path": (self.candidate_stop_arc.shape[0], w, 2),
+                    "candidate_offsets": (self.candidate_stop_arc.shape[0] + 1,)}
+        for name, shape in expected.items():
+            if getattr(self, name).shape != shape:
+                raise ValueError(f"routes.{name} has shape {getattr(self, name).shape}, expected {shape}")
+        if (self.causal >= self.candidate_stop_arc.shape[0]).any():
+            raise ValueError("routes.causal indexes past routes.candidate_path")
+
     def track_lanelets(self, track: int) -> list[int]:
         return self.lanelets[self.lanelet_offsets[track]:self.lanelet_offsets[track + 1]].tolist()
 
@@ -462,6 +476,17 @@ def match_routes(table: TrackTable, road: RoadMap, config: RouteConfig = RouteCo
     )
 
 
+def with_routes(scene_set, road: RoadMap, config: RouteConfig = RouteConfig(), progress: bool = False):
+    """``scene_set`` (a ``training.data.scenes.SceneSet``) with the routes of its tracks on ``road`` and the map,
+    the route parameters and ``route_stats`` in its metadata."""
+    routes = match_routes(scene_set.table, road, config, progress)
+    metadata = dict(scene_set.metadata)
+    metadata["map"] = road.summary()
+    metadata["routes"] = {"config": dataclasses.asdict(config), "path": scene_set.config.route_path,
+                          "stats": route_stats(routes, scene_set.table)}
+    return dataclasses.replace(scene_set, routes=routes, metadata=metadata)
+
+
 def route_stats(routes: TrackRoutes, table: TrackTable, future_seconds: float = 3.0) -> dict:
     """Figures of ``resp data stats``: share of vehicle tracks matched, lateral distance of their rows to the driven
     path; for the causal choice the share of rows with one, how often its route agrees with the driven one (from
@@ -523,3 +548,14 @@ def format_route_stats(stats: dict) -> str:
     lat = stats["lateral"]
     return (f"routes: matched {100 * stats['matched_fraction']:.1f}% of tracks; lateral distance to centerline "
             f"median {lat['median']:.2f} m, p95 {lat['p95']:.2f} m")
+
+
+def format_causal_stats(stats: dict) -> str:
+    """The causal choice beside the driven route (a second line of ``resp data stats``)."""
+    causal = stats["causal"]
+    ahead = [k for k in causal if k.startswith("lateral_") and not k.endswith("_driven")][0]
+    when = ahead[len("lateral_"):-len("_ahead")]
+    return (f"  causal route choice: {100 * causal['with_route'] / max(causal['rows'], 1):.1f}% of rows, same route as "
+            f"driven in {100 * causal['agrees_with_driven']:.1f}%; lateral distance {when} later median "
+            f"{causal[ahead]['median']:.2f} m, p95 {causal[ahead]['p95']:.2f} m "
+            f"(driven: {causal[ahead + '_driven']['median']:.2f} m, {causal[ahead + '_driven']['p95']:.2f} m)")

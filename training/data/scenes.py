@@ -26,6 +26,7 @@ vehicles without a size) get ``pedestrian_radius`` (default 0.5 m).
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
 import numpy as np
 from training.progress import progress_bar
@@ -41,6 +42,9 @@ from training.data.interaction import (
     recording_of_file,
 )
 from training.data.split import SPLIT_NAMES, SplitConfig, split_scenes
+
+if TYPE_CHECKING:
+    from training.data.routes import TrackRoutes
 
 AGENT_TYPE_POLICIES = ("vehicle_egos", "vehicles_only", "all")
 RADIUS_MODES = ("half_width", "equal_area", "covering")  # single-disc kinds of resp_env.geometry
@@ -59,6 +63,9 @@ class SceneConfig:
     neighbours, because a car yielding to a pedestrian is part of the interaction), ``"vehicles_only"``
     (pedestrian/bicycle rows dropped entirely, counted as skipped ``agent_type_excluded``) or ``"all"``.
     ``recent_window``: steps used for the recent acceleration / yaw rate of the desired context.
+    ``route_path``: which path of a cache with routes (``training.data.routes``) the scene samples carry:
+    ``"driven"`` (default: the lanelet route the track drove, known in analysis and counterfactual replays) or
+    ``"causal"`` (chosen from the history alone at T: use it for prediction metrics).
     """
 
     n_max: int = 6
@@ -72,8 +79,11 @@ class SceneConfig:
     desired_speed: float | None = None
     desired_gain: float = 0.5
     agent_types: str = "vehicle_egos"
+    route_path: str = "driven"
 
     def __post_init__(self) -> None:
+        if self.route_path not in ("driven", "causal"):
+            raise ValueError(f"unknown route_path {self.route_path!r}; choose driven or causal")
         if self.agent_types not in AGENT_TYPE_POLICIES:
             raise ValueError(f"unknown agent_types {self.agent_types!r}; choose one of {', '.join(AGENT_TYPE_POLICIES)}")
         if self.desired_policy not in DESIRED_POLICIES:
@@ -132,7 +142,9 @@ class SceneSet:
 
     ``table``: usable rows (R); ``control (R, 2)``: world acceleration per row; ``radius (R,)``;
     ``scene_rows (S, n_max)``: row of each slot at T (-1 empty; slot 0 the ego); ``split (S,)``: 0 train, 1 test;
-    ``metadata``: JSON-able dict (config, desired policy, split, skipped summary, sources).
+    ``metadata``: JSON-able dict (config, desired policy, split, skipped summary, sources; ``map`` and ``routes``
+    when built on a map); ``routes``: the tracks' lanelet routes (``training.data.routes.TrackRoutes``) or ``None``
+    (no map: scenes carry no paths).
     """
 
     table: TrackTable
@@ -142,6 +154,7 @@ class SceneSet:
     split: np.ndarray
     config: SceneConfig
     metadata: dict
+    routes: "TrackRoutes | None" = None
 
     @property
     def n_scenes(self) -> int:
@@ -166,6 +179,15 @@ class SceneSet:
 
     def scene_recording(self) -> np.ndarray:
         return recording_of_file(self.table.files)[self.table.row_source[self.scene_rows[:, 0]]]
+
+    def scene_paths(self, scene_idx: np.ndarray, choice: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """World-frame paths of every slot of the scenes ``scene_idx (S,)``: ``(S, n_max, W, 2)`` and a validity mask
+        ``(S, n_max)`` (False for empty slots and agents without a route); ``choice`` ``"driven"`` / ``"causal"``
+        (default ``config.route_path``). Requires ``routes``."""
+        if self.routes is None:
+            raise ValueError("this scene set has no routes (built without a map)")
+        rows = self.scene_rows[np.asarray(scene_idx)]
+        return self.routes.row_paths(rows, self.table, choice or self.config.route_path)
 
     def samples(self, split: str | None = None, indices: np.ndarray | None = None, progress: bool = False,
                 chunk: int = 4096) -> SceneSample:
