@@ -14,8 +14,9 @@ neighbouring lane of the one the map connects), and is impossible otherwise.
   track's rows every ``stride`` frames (Viterbi over all lanelets; a row off the chosen lanelet costs
   ``off_lane_cost``, so a driver cutting a corner across another lane stays on its route), with the lanelets
   between two matched ones filled in from the routing graph. A track is *matched* when such a sequence exists
-  and at least ``min_coverage`` of those rows lie on the lanelet it gives them. Its path is the concatenated centrelines from the first lanelet's entry to the last one's exit
-  (cut at the crossing point of a lane change), resampled by arc length to ``n_points`` points ``(W, 2)``.
+  and at least ``min_coverage`` of those rows lie on the lanelet it gives them. Its path is the concatenated
+  centrelines from the first lanelet's entry to the last one's exit (cut where a lane change crosses over),
+  resampled by arc length to ``n_points`` points ``(W, 2)``.
 - **Causal route** (prediction from a history alone): at every row, the lanelet the track is on given its rows up
   to then (the forward pass of the same costs: the past only), then the route from that lanelet to a map exit
   (``RoutingGraph.possiblePaths``, no lane changes) nearest to the row's constant-speed, constant-yaw-rate

@@ -1,0 +1,239 @@
+"""Lanelet2 maps and routes (training.data.maps, training.data.routes) on the project's own crossing fixture.
+
+References are independent of the matcher: the fixture's geometry (``tests/map_fixture.py``, the intersection
+scenario's roads) gives each route's lanelet ids, stop line and conflict points in closed form; tracks are
+exported in the INTERACTION layout and read back by the real-data reader. Tolerances: positions are written with
+3 decimals (1e-3 m); the scenario's turn routes are chords of the fixture's arcs (5 segments per quarter circle of
+radius 6 or 10 m: sagitta at most 10 (1 - cos 9 deg) = 0.12 m), so lateral distances on turns stay below 0.13 m.
+"""
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from map_fixture import write_crossing_map
+from scenarios.intersection import ROUTES, IntersectionConfig, route_table
+from training.cli import main
+from training.data.cache import load_scene_set, read_metadata, save_scene_set
+from training.data.export import export_rollout
+from training.data.interaction import read_scenario
+from training.data.maps import MapError, default_map_path, load_map
+from training.data.routes import (RouteConfig, conflict_point, format_route_stats, match_routes, resample_polyline,
+                                  route_stats)
+
+pytest.importorskip("lanelet2")
+SCENARIO = "cross"
+SPEED = 5.0  # m/s
+DT = 0.1
+
+
+def _expected_lanelets(arm: int, route: str) -> list[int]:
+    """The fixture's lanelet ids of a route: incoming, connector, the exit arm's outgoing lanelet."""
+    exit_arm = {"straight": (arm + 2) % 4, "left": (arm + 3) % 4, "right": (arm + 1) % 4}[route]
+    return [1000 * (arm + 1), 1000 * (arm + 1) + 2 + ROUTES.index(route), 1000 * (exit_arm + 1) + 1]
+
+
+def _drive(route: np.ndarray, n_steps: int, lateral: float = 0.0, start: float = 0.0):
+    """States ``(n_steps, 4)`` and heading ``(n_steps,)`` of an agent at SPEED along the polyline ``route (W, 2)``,
+    ``lateral`` m to its left, from arc length ``start``."""
+    seg = np.diff(route, axis=0)
+    keep = np.hypot(*seg.T) > 1e-9
+    route = np.vstack([route[:1], route[1:][keep]])
+    seg = np.diff(route, axis=0)
+    length = np.hypot(*seg.T)
+    arc = np.r_[0.0, np.cumsum(length)]
+    s = np.clip(start + SPEED * DT * np.arange(n_steps), 0.0, arc[-1] - 1e-6)
+    k = np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(seg) - 1)
+    direction = seg[k] / length[k, None]
+    normal = np.stack([-direction[:, 1], direction[:, 0]], -1)
+    position = route[k] + (s - arc[k])[:, None] * direction + lateral * normal
+    return np.column_stack([position, SPEED * direction]), np.arctan2(direction[:, 1], direction[:, 0])
+
+
+def _export_routes(root, lateral: float = 0.0, n_steps: int = 150):
+    """One agent per (arm, route) of the scenario's route table, exported as one recording; returns the expected
+    lanelet ids per track id."""
+    table = route_table(IntersectionConfig())
+    states, psi, expected = [], [], {}
+    for arm in range(4):
+        for r, name in enumerate(ROUTES):
+            x, heading = _drive(table[arm, r], n_steps, lateral)
+            states.append(x)
+            psi.append(heading)
+            expected[str(len(states))] = _expected_lanelets(arm, name)
+    states = np.stack(states, axis=1)
+    n = states.shape[1]
+    export_rollout(root, SCENARIO, states, np.ones((n_steps, n), bool), list(range(1, n + 1)), np.full(n, 4.5),
+                   np.full(n, 1.8), np.zeros(n, int), psi=np.stack(psi, axis=1), decimals=3)
+    return expected
+
+
+@pytest.fixture(scope="module")
+def crossing(tmp_path_factory):
+    root = tmp_path_factory.mktemp("crossing")
+    expected = _export_routes(root)
+    path = write_crossing_map(default_map_path(root, SCENARIO))
+    table, _ = read_scenario(root, SCENARIO)
+    road = load_map(path)
+    return root, expected, table, road, match_routes(table, road)
+
+
+def test_fixture_map_reads_with_routing_and_regulatory_elements(crossing, tmp_path):
+    _, _, _, road, _ = crossing
+    assert len(road.centerlines) == 20 and road.repaired == [] and road.dropped == [] and road.load_errors == []
+    np.testing.assert_allclose(road.centerlines[1000][[0, -1]], [[-40, -2], [-8, -2]], atol=1e-3)  # UTM at (0, 0)
+    assert sorted(int(ll.id) for ll in road.graph.following(road.lanelet(1000))) == [1002, 1003, 1004]
+    (element,) = road.regulatory_elements
+    assert element["subtype"] == "all_way_stop" and sorted(element["yield"]) == [1000, 2000, 3000, 4000]
+    assert sorted(road.yield_stop) == [1000, 2000, 3000, 4000]
+    np.testing.assert_allclose(np.sort(road.stop_lines[road.yield_stop[1000]].points[:, 1]), [-4, 0], atol=1e-3)
+    priority = load_map(write_crossing_map(tmp_path / "priority.osm", rule="right_of_way"))
+    assert sorted(priority.yield_stop) == [2000, 4000]  # south and north yield; west and east have priority
+    assert all(e["subtype"] == "right_of_way" and sorted(e["right_of_way"]) == [1000, 3000]
+               for e in priority.regulatory_elements)
+
+
+def test_driven_routes_match_the_exported_tracks(crossing):
+    _, expected, table, road, routes = crossing
+    assert routes.matched.all() and routes.path.shape == (table.n_tracks, RouteConfig().n_points, 2)
+    for k, track_id in enumerate(table.track_id):
+        assert routes.track_lanelets(k) == expected[str(track_id)], track_id
+    # on the centreline up to the chords of the scenario's turns and the 3 written decimals
+    assert np.nanmax(routes.lateral) < 0.13
+    stats = route_stats(routes, table)
+    assert stats["matched_fraction"] == 1.0 and stats["lateral"]["median"] < 0.01
+    # every route starts 40 m out and meets its stop line at the box edge, 32 m in
+    np.testing.assert_allclose(routes.stop_arc, 32.0, atol=1e-3)
+
+
+def test_lateral_distance_measures_an_offset_from_the_centreline(tmp_path):
+    _export_routes(tmp_path, lateral=0.6)
+    table, _ = read_scenario(tmp_path, SCENARIO)
+    road = load_map(write_crossing_map(tmp_path / "map.osm"))
+    stats = route_stats(match_routes(table, road), table)
+    assert stats["matched_fraction"] == 1.0
+    assert abs(stats["lateral"]["median"] - 0.6) < 0.01 and stats["lateral"]["p95"] < 0.6 + 0.13
+
+
+def test_causal_route_uses_the_past_only(crossing):
+    _, expected, table, road, routes = crossing
+    for k, track_id in enumerate(table.track_id):
+        rows = np.flatnonzero(table.track == k)
+        chosen = [routes.candidate_sequence(int(c)) for c in routes.causal[rows]]
+        lane = routes.causal_lanelet[rows]
+        connector = expected[str(track_id)][1]
+        # once on the connector the route is known; far out on the straight approach the least-turning is chosen
+        on_connector = [seq for seq, ln in zip(chosen, lane) if ln == connector]
+        assert len(on_connector) >= 3 and all(seq[:2] == expected[str(track_id)][1:] for seq in on_connector)
+        far = [i for i in np.flatnonzero(np.hypot(table.x[rows], table.y[rows]) > 20.0)[:5]
+               if lane[i] == expected[str(track_id)][0]]
+        assert len(far) == 5 and all(chosen[i][1] % 1000 == 2 for i in far)
+    # the choice at a row does not change when the rows after it are removed
+    k = 1
+    rows = np.flatnonzero(table.track == k)[:60]
+    keep = np.ones(table.n_rows, bool)
+    keep[np.flatnonzero(table.track == k)[60:]] = False
+    from training.data.scenes import select_rows
+
+    cut = match_routes(select_rows(table, keep), road)
+    cut_rows = np.flatnonzero(select_rows(table, keep).track == k)
+    np.testing.assert_array_equal(cut.causal_lanelet[cut_rows], routes.causal_lanelet[rows])
+    np.testing.assert_array_equal(cut.candidate_path[cut.causal[cut_rows]], routes.candidate_path[routes.causal[rows]])
+
+
+def test_conflict_points_of_crossing_and_merging_routes():
+    table = route_table(IntersectionConfig())
+    west_straight = resample_polyline(table[0, 0], 64)  # y = -2, heading +x from x = -30
+    south_straight = resample_polyline(table[1, 0], 64)  # x = 2, heading +y from y = -30
+    x, y, arc_a, arc_b = conflict_point(west_straight, south_straight)
+    np.testing.assert_allclose([x, y, arc_a, arc_b], [2.0, -2.0, 32.0, 28.0], atol=1e-4)
+    west_right = resample_polyline(table[0, 2], 64)  # turns right onto x = -2, heading -y
+    north_straight = resample_polyline(table[3, 0], 64)  # x = -2, heading -y from y = 30
+    x, y, _, arc_b = conflict_point(west_right, north_straight)
+    assert abs(x + 2.0) < 0.5 and -8.5 < y < -5.5 and abs(arc_b - (30.0 - y)) < 0.5  # where they merge
+    assert conflict_point(west_straight, resample_polyline(table[2, 0], 64)) is None  # opposite lanes never meet
+
+
+def test_cli_map_flag_default_lookup_and_stats_line(crossing, tmp_path, capsys):
+    root = crossing[0]
+    args = ["data", "interaction", "--root", str(root), "--scenario", SCENARIO, "--history", "5", "--horizon", "5",
+            "--block-frames", "50"]
+    assert main(args + ["--out", str(tmp_path / "default.npz")]) == 0
+    out = capsys.readouterr().out
+    assert f"map: {default_map_path(root, SCENARIO)} (20 lanelets" in out
+    assert "routes: matched 100.0% of tracks; lateral distance to centerline median 0.00 m" in out
+    meta = read_metadata(tmp_path / "default.npz")
+    assert meta["format_version"] == 2 and meta["map"]["lanelets"] == 20 and meta["routes"]["path"] == "driven"
+    scene_set = load_scene_set(tmp_path / "default.npz")
+    paths, valid = scene_set.scene_paths(np.arange(3))
+    assert paths.shape == (3, 6, 64, 2) and valid[:, 0].all()
+    ego_track = scene_set.table.track[scene_set.scene_rows[:3, 0]]
+    np.testing.assert_allclose(paths[:, 0], scene_set.routes.path[ego_track])
+    assert main(["data", "stats", str(tmp_path / "default.npz"), "--activity-split", "none"]) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("routes:")]
+    assert len(lines) == 1
+    assert re.fullmatch(r"routes: matched \d+\.\d% of tracks; lateral distance to centerline median \d+\.\d\d m, "
+                        r"p95 \d+\.\d\d m", lines[0])
+    assert lines[0] == format_route_stats(route_stats(scene_set.routes, scene_set.table))
+    stats = json.loads((tmp_path / "default_stats" / "stats.json").read_text())
+    assert stats["routes"]["matched_fraction"] == 1.0
+
+    other = write_crossing_map(tmp_path / "elsewhere" / "priority.osm", rule="right_of_way")
+    assert main(args + ["--map", str(other), "--route", "causal", "--out", str(tmp_path / "flag.npz")]) == 0
+    assert f"map: {other} (20 lanelets" in capsys.readouterr().out
+    meta = read_metadata(tmp_path / "flag.npz")
+    assert meta["map"]["path"] == str(other) and meta["routes"]["path"] == "causal"
+
+
+def test_cli_without_a_map_says_so_in_one_line_and_bad_maps_fail(tmp_path, capsys):
+    _export_routes(tmp_path, n_steps=40)
+    args = ["data", "interaction", "--root", str(tmp_path), "--scenario", SCENARIO, "--history", "5",
+            "--horizon", "5", "--block-frames", "20"]
+    assert main(args + ["--out", str(tmp_path / "plain.npz")]) == 0
+    out = capsys.readouterr().out
+    map_lines = [ln for ln in out.splitlines() if ln.startswith("map:") or ln.startswith("routes:")]
+    assert map_lines == [f"map: none (no --map and no {default_map_path(tmp_path, SCENARIO)}): scenes carry no lane "
+                         "routes, everything else as without a map"]
+    assert load_scene_set(tmp_path / "plain.npz").routes is None
+    assert main(["data", "stats", str(tmp_path / "plain.npz"), "--activity-split", "none"]) == 0
+    assert "routes: none (the cache was built without a map)" in capsys.readouterr().out
+    missing = tmp_path / "missing.osm"
+    assert main(args + ["--map", str(missing), "--out", str(tmp_path / "x.npz")]) == 2
+    assert f"resp: error: {missing}: no such Lanelet2 map (.osm)" in capsys.readouterr().err
+    not_a_map = tmp_path / "bad.osm"
+    not_a_map.write_text("this is not xml")
+    assert main(args + ["--map", str(not_a_map), "--out", str(tmp_path / "x.npz")]) == 2
+    assert f"resp: error: {not_a_map}:" in capsys.readouterr().err
+    assert not (tmp_path / "x.npz").exists()
+
+
+def test_version_1_caches_still_load(crossing, tmp_path):
+    _, _, table, road, _ = crossing
+    from training.data.interaction import ReadSummary
+    from training.data.scenes import SceneConfig, build_scene_set
+    from training.data.split import SplitConfig
+
+    summary = ReadSummary()
+    summary.files.append({"path": "x", "kind": "vehicle", "rows": table.n_rows, "kept": table.n_rows, "tracks": 1,
+                          "sha256": ""})
+    scene_set = build_scene_set(table, summary, SceneConfig(history=5, horizon=5), SplitConfig(block_frames=50))
+    path = save_scene_set(scene_set, tmp_path / "v2.npz")
+    with np.load(path) as data:
+        arrays = dict(data)
+    metadata = json.loads(str(arrays["metadata"]))
+    metadata["format_version"] = 1
+    arrays["metadata"] = np.asarray(json.dumps(metadata))
+    np.savez(tmp_path / "v1.npz", **arrays)
+    old = load_scene_set(tmp_path / "v1.npz")
+    assert old.routes is None and old.n_scenes == scene_set.n_scenes
+    metadata["format_version"] = 3
+    arrays["metadata"] = np.asarray(json.dumps(metadata))
+    np.savez(tmp_path / "v3.npz", **arrays)
+    with pytest.raises(ValueError, match="format version 3, this resp reads 2"):
+        load_scene_set(tmp_path / "v3.npz")
+    with pytest.raises(MapError):
+        bad = tmp_path / "empty.osm"
+        bad.write_text('<?xml version="1.0"?>\n<osm version="0.6" generator="lanelet2">\n</osm>\n')
+        load_map(bad)
