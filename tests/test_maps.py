@@ -7,6 +7,7 @@ exported in the INTERACTION layout and read back by the real-data reader. Tolera
 radius 6 or 10 m: sagitta at most 10 (1 - cos 9 deg) = 0.12 m), so lateral distances on turns stay below 0.13 m.
 """
 
+import dataclasses
 import json
 import re
 
@@ -237,3 +238,67 @@ def test_version_1_caches_still_load(crossing, tmp_path):
         bad = tmp_path / "empty.osm"
         bad.write_text('<?xml version="1.0"?>\n<osm version="0.6" generator="lanelet2">\n</osm>\n')
         load_map(bad)
+
+
+@pytest.mark.slow
+def test_routes_of_an_intersection_rollout_exported_in_the_interaction_layout(tmp_path):
+    """The env's own closed loop (filter, linear feedback along the scenario's routes), exported as track files:
+    every agent is matched to the fixture's lanelets of the route it was given. The env's route follower heads for
+    the exit waypoint after a turn and so runs up to ~2.5 m beside the exit lane's centre for a while: the lateral
+    distance is bounded on the median, not the tail."""
+    import jax
+
+    from resp_env.rollout import rollout_jit
+    from scenarios.registry import make_scenario
+    from training.data.export import export_trajectory
+
+    scenario = make_scenario("intersection", max_agents=4, n_initial=4, arrival_process="none")
+    params = scenario.default_params(horizon=150)
+    _, trajectory = rollout_jit(jax.random.PRNGKey(0), params, scenario, None, 1, 150)
+    export_trajectory(trajectory, tmp_path, SCENARIO, params.dt)
+    table, _ = read_scenario(tmp_path, SCENARIO)
+    routes = match_routes(table, load_map(write_crossing_map(tmp_path / "map.osm")))
+    given = np.asarray(trajectory.route[0, 0])  # (slots, W, 2); track id = agent id + 1 = slot + 1 here
+    reference = route_table(IntersectionConfig())
+    assert routes.matched.all() and table.n_tracks == 4
+    for k, track_id in enumerate(table.track_id):
+        slot = int(track_id) - 1
+        arm, kind = next((a, r) for a in range(4) for r in range(3)
+                         if np.allclose(given[slot, 1:], reference[a, r, 1:], atol=1e-3))
+        assert routes.track_lanelets(k) == _expected_lanelets(arm, ROUTES[kind])
+    stats = route_stats(routes, table)
+    assert stats["matched_fraction"] == 1.0 and stats["lateral"]["median"] < 0.3
+
+
+@pytest.mark.skipif(not hasattr(__import__("resp_env.sample", fromlist=["SceneSample"]).SceneSample, "path"),
+                    reason="SceneSample has no path field on this branch (the conflict-point branch adds it)")
+def test_scene_samples_carry_the_paths_ahead_in_the_ego_frame(crossing):
+    _, _, table, road, routes = crossing
+    from training.data.interaction import ReadSummary
+    from training.data.scenes import SceneConfig, build_scene_set
+    from training.data.split import SplitConfig
+
+    summary = ReadSummary()
+    summary.files.append({"path": "x", "kind": "vehicle", "rows": table.n_rows, "kept": table.n_rows, "tracks": 1,
+                          "sha256": ""})
+    scene_set = dataclasses.replace(
+        build_scene_set(table, summary, SceneConfig(history=5, horizon=5), SplitConfig(block_frames=50)),
+        routes=routes)
+    index = np.arange(0, scene_set.n_scenes, 97)
+    sample = scene_set.samples(indices=index)
+    assert sample.path.shape == (len(index), 6, 64, 2) and sample.path_mask[:, 0].all()
+    # the ego's path starts 2 m of arc behind it (it drives on the centreline; on a turn of radius >= 6 m the chord
+    # is at least 2 sin(1/6) 6 = 1.99 m) and runs on along its heading
+    start = sample.path[:, 0, 0]
+    assert (np.hypot(*start.T) > 1.98).all() and (np.hypot(*start.T) < 2.001).all() and (start[:, 0] < -1.6).all()
+    assert (sample.path[:, 0, 1, 0] > sample.path[:, 0, 0, 0]).all()
+    # back in the world frame every point lies on the track's driven route
+    yaw, origin = sample.ego_yaw[:, None], sample.ego_origin[:, None]
+    local = sample.path[:, 0]
+    world = np.stack([np.cos(yaw) * local[..., 0] - np.sin(yaw) * local[..., 1],
+                      np.sin(yaw) * local[..., 0] + np.cos(yaw) * local[..., 1]], -1) + origin
+    tracks = scene_set.table.track[scene_set.scene_rows[index, 0]]
+    from training.data.routes import project_polyline
+
+    for points, track in zip(world, tracks):
+        assert project_polyline(points, routes.path[track])[0].max() < 1e-3

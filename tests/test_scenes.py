@@ -6,7 +6,7 @@ import pytest
 
 from resp_env.desired import desired_control
 from resp_env.features import ego_to_world, nearest_slots, observe_scene, rotate
-from training.data.cache import load_scene_set, read_metadata, save_scene_set
+from training.data.cache import CACHE_FORMAT_VERSION, load_scene_set, read_metadata, save_scene_set
 from training.data.export import export_rollout, filtered_rollout
 from training.data.interaction import read_scenario
 from training.data.scenes import SceneConfig, build_scene_set
@@ -130,7 +130,8 @@ def test_cache_round_trip(tmp_path, scene_set):
     assert [p.name for p in tmp_path.iterdir()] == ["c.npz"]  # no temp file left behind
     loaded = load_scene_set(path)
     meta = read_metadata(path)
-    assert meta["format_version"] == 1 and meta["config"]["n_max"] == 4 and meta["desired"]["policy"] == "linear_feedback"
+    assert meta["format_version"] == CACHE_FORMAT_VERSION and meta["config"]["n_max"] == 4
+    assert meta["desired"]["policy"] == "linear_feedback"
     a, b = scene_set.samples("test"), loaded.samples("test")
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
         np.testing.assert_array_equal(x, y)

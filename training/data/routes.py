@@ -72,6 +72,35 @@ def resample_polyline(points: np.ndarray, n_points: int) -> np.ndarray:
     return np.stack([np.interp(s, arc, points[:, 0]), np.interp(s, arc, points[:, 1])], -1)
 
 
+def paths_ahead(paths: np.ndarray, positions: np.ndarray, behind: float = 2.0) -> np.ndarray:
+    """Each path from ``behind`` m before the agent's projection on it to its end, resampled to the same number of
+    points: ``paths (M, W, 2)``, ``positions (M, 2)`` -> ``(M, W, 2)`` (a path shorter than that stays whole)."""
+    paths = np.asarray(paths, np.float64)
+    m, w, _ = paths.shape
+    if m == 0:
+        return paths.copy()
+    a, ab = paths[:, :-1], np.diff(paths, axis=1)
+    length2 = (ab ** 2).sum(-1)
+    rel = np.asarray(positions, np.float64)[:, None] - a
+    t = np.clip((rel * ab).sum(-1) / np.maximum(length2, 1e-12), 0.0, 1.0)
+    dist = np.hypot(*(rel - t[..., None] * ab).transpose(2, 0, 1))
+    k = np.argmin(dist, axis=1)
+    seg = np.sqrt(length2)
+    arc = np.concatenate([np.zeros((m, 1)), np.cumsum(seg, axis=1)], axis=1)  # (M, W), non-decreasing per row
+    rows = np.arange(m)
+    start = np.maximum(arc[rows, k] + t[rows, k] * seg[rows, k] - behind, 0.0)
+    target = start[:, None] + (arc[:, -1] - start)[:, None] * np.linspace(0.0, 1.0, w)[None]
+    # one searchsorted over all rows: each row's arcs shifted past the previous row's
+    shift = (rows * (arc[:, -1].max() + 1.0))[:, None]
+    index = np.searchsorted((arc + shift).ravel(), (target + shift).ravel(), side="right").reshape(m, w) - 1
+    index = np.clip(index - rows[:, None] * w, 0, w - 2)
+    seg_len = np.take_along_axis(seg, index, axis=1)
+    frac = np.clip((target - np.take_along_axis(arc, index, axis=1)) / np.maximum(seg_len, 1e-12), 0.0, 1.0)
+    base = np.take_along_axis(paths, index[..., None], axis=1)
+    step = np.take_along_axis(ab, index[..., None], axis=1)
+    return base + frac[..., None] * step
+
+
 def project_polyline(points: np.ndarray, line: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest point of the polyline ``line (P, 2)`` to each of ``points (M, 2)``: ``distance (M,)`` (m),
     ``arc (M,)`` (arc length of the nearest point) and ``direction (M,)`` (heading of that segment, rad)."""

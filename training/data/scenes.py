@@ -252,12 +252,37 @@ def materialize(scene_set: SceneSet, scene_idx: np.ndarray) -> SceneSample:
     sample = jax.tree_util.tree_map(
         lambda a: np.asarray(a) if np.asarray(a).dtype == bool else np.asarray(a, np.float32), sample
     )
+    if scene_set.routes is not None and _SAMPLE_HAS_PATH:
+        sample = _with_paths(sample, scene_set, scene_idx, rows_t)
     if cfg.desired_policy == "free_flow":  # per-agent road speeds from the profile fitted on the train split
         from resp_env.free_flow import FreeFlowProfile
         from training.data.free_flow import with_free_flow
 
         sample = with_free_flow(sample, FreeFlowProfile.from_json(scene_set.metadata["free_flow_profile"]))
     return sample
+
+
+_SAMPLE_HAS_PATH = "path" in {field.name for field in dataclasses.fields(SceneSample)}
+
+
+def _with_paths(sample: SceneSample, scene_set: SceneSet, scene_idx: np.ndarray, rows_t: np.ndarray) -> SceneSample:
+    """``sample`` with ``path (S, N, W, 2)`` / ``path_mask (S, N, W)``: each slot's route (``config.route_path``)
+    from 2 m behind the agent at T to its end (``training.data.routes.paths_ahead``), in the ego frame."""
+    from training.data.routes import paths_ahead
+
+    world, valid = scene_set.scene_paths(scene_idx)
+    table = scene_set.table
+    safe = np.maximum(rows_t, 0)
+    positions = np.stack([table.x[safe], table.y[safe]], -1)
+    s, n, w, _ = world.shape
+    ahead = paths_ahead(world.reshape(s * n, w, 2), positions.reshape(s * n, 2)).reshape(s, n, w, 2)
+    yaw = np.asarray(sample.ego_yaw, np.float64)
+    cos, sin = np.cos(yaw)[:, None, None], np.sin(yaw)[:, None, None]
+    rel = ahead - np.asarray(sample.ego_origin, np.float64)[:, None, None, :]
+    local = np.stack([cos * rel[..., 0] + sin * rel[..., 1], -sin * rel[..., 0] + cos * rel[..., 1]], -1)
+    mask = np.broadcast_to(valid[..., None], (s, n, w))
+    return dataclasses.replace(sample, path=np.where(mask[..., None], local, 0.0).astype(np.float32),
+                               path_mask=mask.copy())
 
 
 def scene_index(table: TrackTable, radius: np.ndarray, n_max: int, progress: bool = False) -> tuple[np.ndarray, dict]:
