@@ -302,3 +302,43 @@ def test_scene_samples_carry_the_paths_ahead_in_the_ego_frame(crossing):
 
     for points, track in zip(world, tracks):
         assert project_polyline(points, routes.path[track])[0].max() < 1e-3
+
+
+def _osm_text(nodes: dict[int, tuple[float, float]], ways: dict[int, list[int]], lanelets: dict[int, dict]) -> str:
+    """A hand-written OSM file (a fixture; only lanelet2 reads it): nodes at metric (x, y) -> lat/lon of the UTM
+    projection at origin (0, 0), ways, and lanelet relations with ``{"left": [way ids], "right": [way ids]}``."""
+    from lanelet2.core import BasicPoint3d
+    from lanelet2.io import Origin
+    from lanelet2.projection import UtmProjector
+
+    projector = UtmProjector(Origin(0.0, 0.0))
+    lines = ['<?xml version="1.0"?>', '<osm version="0.6" generator="resp tests">']
+    for node, (x, y) in nodes.items():
+        gps = projector.reverse(BasicPoint3d(x, y, 0.0))
+        lines.append(f'  <node id="{node}" version="1" lat="{gps.lat:.12f}" lon="{gps.lon:.12f}"/>')
+    for way, refs in ways.items():
+        lines += [f'  <way id="{way}" version="1">'] + [f'    <nd ref="{r}"/>' for r in refs]
+        lines += ['    <tag k="type" v="line_thin"/>', "  </way>"]
+    for lanelet, members in lanelets.items():
+        lines.append(f'  <relation id="{lanelet}" version="1">')
+        lines += [f'    <member type="way" ref="{w}" role="{role}"/>' for role in ("left", "right") for w in members[role]]
+        lines += ['    <tag k="type" v="lanelet"/>', '    <tag k="subtype" v="road"/>', '    <tag k="one_way" v="yes"/>',
+                  "  </relation>"]
+    return "\n".join(lines + ["</osm>", ""])
+
+
+def test_split_bounds_are_rebuilt_from_their_ways_and_unrepairable_lanelets_dropped(tmp_path):
+    # Lanelet 1: right bound one way (y = 0), left bound split over ways 11 + 12 (y = 4); way 13 is a decoy that
+    # leaves the left bound's middle node towards the lane's end but 3 m further out. Lanelet 2 (further along)
+    # has both bounds split: nothing to measure a rebuilt bound against, so it is dropped.
+    nodes = {1: (0, 0), 2: (10, 0), 3: (20, 0), 4: (0, 4), 5: (10, 4), 6: (20, 4), 7: (20, 7),
+             8: (30, 0), 9: (40, 0), 10: (30, 4), 11: (40, 4)}
+    ways = {10: [1, 2, 3], 11: [4, 5], 12: [5, 6], 13: [5, 7], 20: [3, 8], 21: [8, 9], 22: [6, 10], 23: [10, 11]}
+    lanelets = {1: {"left": [11, 12], "right": [10]}, 2: {"left": [22, 23], "right": [20, 21]}}
+    path = tmp_path / "split.osm"
+    path.write_text(_osm_text(nodes, ways, lanelets))
+    road = load_map(path)
+    assert road.repaired == [1] and road.dropped == [2] and len(road.load_errors) == 3
+    left = road.lanelet(1).leftBound
+    assert [p.id for p in left] == [4, 5, 6]
+    np.testing.assert_allclose(road.centerlines[1][[0, -1]], [[0, 2], [20, 2]], atol=1e-3)
