@@ -20,8 +20,9 @@ neighbouring lane of the one the map connects), and is impossible otherwise.
 - **Causal route** (prediction from a history alone): at every row, the lanelet the track is on given its rows up
   to then (the forward pass of the same costs: the past only), then the route from that lanelet to a map exit
   (``RoutingGraph.possiblePaths``, no lane changes) nearest to the row's constant-speed, constant-yaw-rate
-  extrapolation over ``causal_lookahead`` seconds (the most likely successor given position and heading); ties
-  (no turn yet) go to the route that turns least.
+  extrapolation over ``causal_lookahead`` seconds at no less than ``causal_min_speed`` (so a waiting car's heading
+  still points at its route): the most likely successor given position and heading; ties (no turn yet) go to the
+  route that turns least.
 
 Shapes: ``R`` rows of the ``TrackTable``, ``K`` tracks, ``W`` path points, ``P`` candidate routes.
 """
@@ -54,6 +55,7 @@ class RouteConfig:
     min_coverage: float = 0.6
     causal_lookahead: tuple[float, ...] = (1.0, 2.0, 3.0)
     yaw_rate_window: int = 3
+    causal_min_speed: float = 5.0
 
     def __post_init__(self) -> None:
         if self.n_points < 2 or self.stride < 1 or not 0 < self.min_coverage <= 1:
@@ -457,7 +459,8 @@ def match_routes(table: TrackTable, road: RoadMap, config: RouteConfig = RouteCo
         lag = np.minimum(np.arange(len(rows)), config.yaw_rate_window)
         back = np.arange(len(rows)) - lag
         yaw_rate = np.where(lag > 0, _wrap(psi - psi[back]) / np.maximum((frames - frames[back]) * dt, dt), 0.0)
-        ahead = _extrapolate(x, y, table.vx[rows], table.vy[rows], psi, yaw_rate, config.causal_lookahead)
+        speed = np.maximum(np.hypot(table.vx[rows], table.vy[rows]), config.causal_min_speed)
+        ahead = _extrapolate(x, y, speed * np.cos(psi), speed * np.sin(psi), psi, yaw_rate, config.causal_lookahead)
         for lane in np.unique(current[current >= 0]):
             members = np.flatnonzero(current == lane)
             options = by_start[lane]
