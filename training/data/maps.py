@@ -5,13 +5,15 @@ devkit turns them into the track files' metric x/y with a UTM projection (WGS84,
 (0, 0); lanelet2's ``UtmProjector(Origin(0, 0))`` is exactly that (``docs/maps.md`` shows the check that recorded
 positions land on the lanelets).
 
-Repair (a documented choice): lanelet2 requires one way per lanelet bound, while some INTERACTION lanelets list a
-bound as two or three consecutive ways (MA 5 of 66 lanelets, GL 7 of 91). ``loadRobust`` keeps such a lanelet with
-an empty bound and reports the error. The bound is rebuilt from the map's own line strings: the chain of ways
-joined at shared end nodes whose ends lie closest to the opposite bound's ends, on the correct side of it. A
-lanelet that cannot be repaired this way (both bounds broken) is dropped; ``RoadMap.repaired`` / ``dropped`` say
-which. Routing uses lanelet2's German vehicle traffic rules (the only location lanelet2 ships; it reads the map's
-``one_way`` and ``subtype`` tags, so walkways are not driveable).
+Repair (a documented choice, ``docs/maps.md``): lanelet2 requires one way per lanelet bound, while some INTERACTION
+lanelets list a bound as several consecutive ways. ``loadRobust`` keeps such a lanelet with an empty bound and
+reports the error. The bound is rebuilt from the map's own line strings: a chain of *orphan* ways (no lanelet
+bounds them and no regulatory element names them any more: the dropped members) joined at shared end nodes, on
+the correct side of the intact bound, with its ends closest to that bound's ends and its length closest to its
+length, chosen jointly over the map's broken lanelets so that no way bounds two of them. A lanelet with both bounds
+broken, or without such a chain, is dropped; ``RoadMap.repaired`` / ``dropped`` say which. Routing uses
+lanelet2's German vehicle traffic rules (the only location lanelet2 ships; it reads the map's ``one_way`` and
+``subtype`` tags, so walkways are not driveable).
 
 Regulatory elements kept (``RoadMap.regulatory_elements``): every element's id, subtype and its lanelet2 roles
 (``right_of_way``, ``yield``, ``ref_line``, ``refers``, ...) as ids; stop lines are the ``ref_line`` line strings
