@@ -15,7 +15,8 @@ broken, or without such a chain, is dropped; ``RoadMap.repaired`` / ``dropped`` 
 lanelet2's German vehicle traffic rules (the only location lanelet2 ships; it reads the map's ``one_way`` and
 ``subtype`` tags, so walkways are not driveable).
 
-Regulatory elements kept (``RoadMap.regulatory_elements``): every element's id, subtype and its lanelet2 roles
+Regulatory elements kept (``RoadMap.regulatory_elements``): every element's id, its attributes (``subtype``,
+``sign_type`` of a speed limit, ...) and its lanelet2 roles
 (``right_of_way``, ``yield``, ``ref_line``, ``refers``, ...) as ids; stop lines are the ``ref_line`` line strings
 of right-of-way and all-way-stop elements plus every line string of type ``stop_line``.
 """
@@ -229,7 +230,8 @@ def load_map(path: str | Path) -> RoadMap:
     yield_stop: dict[int, int] = {}
     elements = []
     for element in full_map.regulatoryElementLayer:
-        entry = {"id": int(element.id), "subtype": str(element.attributes["subtype"]) if "subtype" in element.attributes else ""}
+        entry = {"id": int(element.id), "subtype": ""}
+        entry.update({str(k): str(v) for k, v in dict(element.attributes).items() if k != "type"})  # e.g. sign_type
         for role, members in element.parameters.items():
             entry[str(role)] = [int(m.id) for m in members]
         elements.append(entry)
