@@ -342,3 +342,19 @@ def test_split_bounds_are_rebuilt_from_their_ways_and_unrepairable_lanelets_drop
     left = road.lanelet(1).leftBound
     assert [p.id for p in left] == [4, 5, 6]
     np.testing.assert_allclose(road.centerlines[1][[0, -1]], [[0, 2], [20, 2]], atol=1e-3)
+
+
+def test_pedestrians_get_no_lane_route(tmp_path):
+    lane = route_table(IntersectionConfig())[0, 0]
+    car, heading = _drive(lane, 60)
+    walker, _ = _drive(lane, 60, start=5.0)  # along the same lane: it would match if lanes were for everyone
+    walker[:, 2:] *= 0.3
+    export_rollout(tmp_path, SCENARIO, np.stack([car, walker], 1), np.ones((60, 2), bool), [1, 2], np.full(2, 4.5),
+                   np.full(2, 1.8), np.array([0, 1]), psi=np.stack([heading, heading], 1), decimals=3)
+    table, _ = read_scenario(tmp_path, SCENARIO)
+    routes = match_routes(table, load_map(write_crossing_map(tmp_path / "map.osm")))
+    pedestrian = table.agent_type == 1
+    assert routes.matched[~pedestrian].all() and not routes.matched[pedestrian].any()
+    assert (routes.causal[pedestrian[table.track]] == -1).all()
+    stats = route_stats(routes, table)
+    assert stats["tracks"] == 1 and stats["matched_fraction"] == 1.0

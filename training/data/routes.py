@@ -33,6 +33,7 @@ import dataclasses
 
 import numpy as np
 
+from resp_env.sample import AGENT_TYPE_VEHICLE
 from training.data.interaction import FRAME_MS, TrackTable
 from training.data.maps import RoadMap
 
@@ -425,7 +426,8 @@ def _extrapolate(x, y, vx, vy, psi, yaw_rate, times) -> np.ndarray:
 
 def match_routes(table: TrackTable, road: RoadMap, config: RouteConfig = RouteConfig(),
                  progress: bool = False) -> TrackRoutes:
-    """Driven and causal routes of every track of ``table`` on ``road`` (see the module docstring)."""
+    """Driven and causal routes of every vehicle track of ``table`` on ``road`` (see the module docstring);
+    pedestrian/bicycle tracks get none (unmatched, no causal route)."""
     from training.progress import progress_bar
 
     lanes = _Lanes(road, config)
@@ -448,6 +450,8 @@ def match_routes(table: TrackTable, road: RoadMap, config: RouteConfig = RouteCo
         if stop <= start:
             continue
         k = int(table.track[start])
+        if table.agent_type[k] != AGENT_TYPE_VEHICLE:  # lanes are for vehicles: pedestrians/bicycles get no route
+            continue
         rows = np.arange(start, stop)
         x, y, psi = table.x[rows], table.y[rows], table.psi[rows]
         cands = lanes.candidates(x, y, psi)
@@ -525,8 +529,6 @@ def route_stats(routes: TrackRoutes, table: TrackTable, future_seconds: float = 
     path; for the causal choice the share of rows with one, how often its route agrees with the driven one (from
     the row's lanelet on, over the lanelets both hold) and the lateral distance of the position ``future_seconds``
     later to the route chosen now (beside the same for the driven path)."""
-    from resp_env.sample import AGENT_TYPE_VEHICLE
-
     vehicles = table.agent_type == AGENT_TYPE_VEHICLE
     out: dict = {"tracks": int(vehicles.sum()), "matched": int((routes.matched & vehicles).sum())}
     out["matched_fraction"] = out["matched"] / max(out["tracks"], 1)
