@@ -20,12 +20,13 @@ from training.run_folder import atomic_write_bytes, write_json
 from training.progress import phase
 from training.train import TrainConfig, TrainResult, train
 
-DEFAULT_EPOCHS = {"continuous": 40, "discrete": 20}  # the paper's
-DEFAULT_KL_WARMUP = 0.25  # fraction of all steps over which beta rises linearly from 0 to beta_max
-# beta_max > 1 presses the aggregate posterior onto the Gaussian prior, which leaves less prior mass in regions
-# that decode to gamma between the two modes (measured: mean W1(gamma_1) 0.058 at beta_max 1, 0.047 at 2).
-DEFAULT_BETA_MAX = 2.0
-DEFAULT_BATCH_SIZE = 32
+from training.synthetic_defaults import (  # noqa: F401  (re-exported: the experiment's defaults, without JAX)
+    DEFAULT_BATCH_SIZE,
+    DEFAULT_BETA_MAX,
+    DEFAULT_EPOCHS,
+    DEFAULT_KL_WARMUP,
+    DemoConfig,
+)
 
 
 def model_config_for(dataset: CorridorDataset, **overrides) -> MLPCVAEConfig:
@@ -123,19 +124,6 @@ def write_report(out_dir: str | Path, metrics: dict, title: str = "resp demo: th
     path = Path(out_dir) / "report.md"
     atomic_write_bytes(path, "\n".join(lines).encode())
     return path
-
-
-@dataclasses.dataclass(frozen=True)
-class DemoConfig:
-    """Sizes of ``resp demo`` (chosen to finish in a few minutes on 2 CPU cores)."""
-
-    n_train: int = 6000
-    n_test: int = 1000
-    epochs: int = DEFAULT_EPOCHS["continuous"]
-    batch_size: int = DEFAULT_BATCH_SIZE
-    seed: int = 0
-    samples_per_scene: int = 8
-    progress: bool = True
 
 
 def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig()) -> dict:

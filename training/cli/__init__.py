@@ -53,7 +53,7 @@ class CommandLine:
         self.parser = argparse.ArgumentParser(
             prog="resp", description="Learn and simulate probabilistic responsibility allocations."
         )
-        self.parser.add_argument("--version", action="version", version=f"resp {_version()}")
+        self.parser.add_argument("--version", action=_VersionAction)
         self._top = self.parser.add_subparsers(dest="command", metavar="COMMAND")
         self._groups: dict[str, argparse._SubParsersAction] = {}
         self._parsers: dict[tuple[str | None, str], argparse.ArgumentParser] = {}
@@ -74,6 +74,19 @@ class CommandLine:
         if self.selected == ALL or (group, name) == self.selected:
             return self._parsers[(group, name)]
         return argparse.ArgumentParser(add_help=False)
+
+
+class _VersionAction(argparse.Action):
+    """``--version``: looks the installed version up only when asked (importlib.metadata reads every installed
+    distribution's metadata, too slow for every call)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help="show program's version number and exit"):
+        super().__init__(option_strings=option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"resp {_version()}")
+        parser.exit()
 
 
 def _version() -> str:

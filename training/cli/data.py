@@ -8,8 +8,6 @@ import os
 import time
 from pathlib import Path
 
-import numpy as np
-
 from resp_env.names import DESIRED_POLICIES
 from training.cli.outputs import add_overwrite_flag, output_dir, output_file
 
@@ -54,6 +52,8 @@ def register(cli) -> None:
 
 
 def run_interaction(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from training.data.cache import save_scene_set
     from training.data.interaction import read_scenario
     from training.data.scenes import SceneConfig, build_scene_set
@@ -96,7 +96,10 @@ def run_interaction(args: argparse.Namespace) -> int:
     return 0
 
 
-def _percentiles(values: np.ndarray) -> dict:
+def _percentiles(values) -> dict:
+    """Count, mean and percentiles of ``values (N,)``."""
+    import numpy as np
+
     qs = (1, 5, 25, 50, 75, 95, 99)
     return {"n": int(values.size), "mean": float(values.mean()), **{f"p{q}": float(np.percentile(values, q)) for q in qs}}
 
@@ -107,6 +110,8 @@ def _scene_agents(scene_set) -> list[list[str]]:
 
 
 def run_stats(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from resp_env.atomic import atomic_write_bytes
     from resp_env.features import rotate
     from training.data.cache import load_scene_set

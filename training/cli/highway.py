@@ -5,10 +5,12 @@ from __future__ import annotations
 import argparse
 
 from training.cli.outputs import add_overwrite_flag, output_dir
-from training.data.highway import SUMMARY_NAME, HighwayConfig, record_dataset, scenario_dir
+from training.data.highway_config import SUMMARY_NAME, HighwayConfig  # no numpy: --help answers at once
 
 
 def _run(args: argparse.Namespace) -> int:
+    from training.data.highway import record_dataset, scenario_dir
+
     output_dir(scenario_dir(args.out, args.scenario), overwrite=args.overwrite)
     config = HighwayConfig(duration_s=args.duration, scenario=args.scenario, drop_incidents=args.drop_incidents)
     summary = record_dataset(args.out, args.episodes, args.seed, config, progress=not args.quiet,

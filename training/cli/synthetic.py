@@ -75,7 +75,8 @@ def _eval_mlp(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from training.synthetic_experiment import DemoConfig, run_demo
+    from training.synthetic_experiment import run_demo
+    from training.synthetic_defaults import DemoConfig
 
     output_dir(args.out, overwrite=args.overwrite)
     config = DemoConfig(n_train=args.n_train, n_test=args.n_test, epochs=args.epochs, seed=args.seed)
@@ -97,7 +98,7 @@ EVAL_OUTPUTS = ("metrics.json", "report.md", "fig3.png", "fig3a_true_gamma.png",
 
 
 def register(cli) -> None:
-    from training.synthetic_experiment import DEFAULT_BATCH_SIZE, DEFAULT_BETA_MAX, DEFAULT_KL_WARMUP, DemoConfig
+    from training.synthetic_defaults import DEFAULT_BATCH_SIZE, DEFAULT_BETA_MAX, DEFAULT_KL_WARMUP, DemoConfig
 
     p = cli.command("data", "corridor")
     p.add_argument("--n", type=_positive_int, required=True, help="number of scenes")

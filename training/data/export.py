@@ -27,14 +27,11 @@ from resp_env.dynamics import DEFAULT_DT
 from resp_env.features import heading_from_velocity
 from resp_env.rollout import Trajectory
 from resp_env.sample import AGENT_TYPE_PEDESTRIAN
-from training.data.interaction import FRAME_MS
+from training.data.track_schema import FRAME_MS, PEDESTRIAN_COLUMNS, TRACK_COLUMNS
 
 VEHICLE_TYPE_NAME = "car"
 PEDESTRIAN_TYPE_NAME = "pedestrian/bicycle"
-TRACK_COLUMNS = ("track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy", "psi_rad", "length",
-                 "width")
-"""The vehicle columns of the current release (``include_agent_type=True``)."""
-PEDESTRIAN_COLUMNS = ("track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy")
+# TRACK_COLUMNS (vehicles, ``include_agent_type=True``) and PEDESTRIAN_COLUMNS: training.data.track_schema.
 
 
 def _write_atomic(path: Path, text: str) -> None:

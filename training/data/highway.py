@@ -76,79 +76,33 @@ from typing import Callable
 import numpy as np
 
 from resp_env.sample import AGENT_TYPE_VEHICLE
-from training.data.export import TRACK_COLUMNS, export_rollout
-from training.data.interaction import FRAME_MS
+from training.data.export import export_rollout
+from training.data.highway_config import SUMMARY_NAME, HighwayConfig  # noqa: F401  (re-exported)
+from training.data.track_schema import FRAME_MS, FRAME_S, TRACK_COLUMNS, TrackRows
 from training.run_folder import atomic_write_bytes
 
-FRAME_S = FRAME_MS / 1000.0
 SIMULATION_HZ = 10
 ENV_ID = "intersection-v0"
-SUMMARY_NAME = "highway_summary.json"
 PLOT_NAME = "highway_summary.png"
 TRACK_TAG = "_resp_track_id"  # attribute set on each highway-env vehicle object: its track id in the file
 CSV_HEADER = ",".join(TRACK_COLUMNS)
 
 
 @dataclasses.dataclass(frozen=True)
-class HighwayConfig:
-    """How a recording is made; stored in the summary JSON.
-
-    ``duration_s``: recorded time per episode (frames = round(duration_s / 0.1)); ``spawn_rate_per_s``: expected
-    spawn attempts per second (highway-env's default, 0.6 per step at 1 Hz); ``initial_vehicle_count``:
-    highway-env's reset population; the remaining fields define incidents (module docstring).
-    """
-
-    duration_s: float = 60.0
-    scenario: str = "highway_intersection"
-    spawn_rate_per_s: float = 0.6
-    initial_vehicle_count: int = 10
-    gridlock_speed_mps: float = 0.5
-    gridlock_s: float = 5.0
-    gridlock_radius_m: float = 20.0
-    window_margin_s: float = 3.0
-    drop_incidents: bool = False
-
-    @property
-    def n_frames(self) -> int:
-        return int(round(self.duration_s / FRAME_S))
-
-    def validate(self) -> None:
-        if not np.isfinite(self.duration_s) or self.n_frames < 1:
-            raise ValueError(f"duration must be at least {FRAME_S} s (one frame), got {self.duration_s}")
-        if not 0.0 <= self.spawn_rate_per_s * FRAME_S <= 1.0:
-            raise ValueError(f"spawn rate must be in [0, {1 / FRAME_S:g}] per second, got {self.spawn_rate_per_s}")
-        if not self.scenario or Path(self.scenario).name != self.scenario:
-            raise ValueError(f"scenario must be a plain directory name, got {self.scenario!r}")
-        if self.gridlock_s <= 0 or self.window_margin_s < 0 or self.gridlock_radius_m <= 0:
-            raise ValueError("gridlock_s and gridlock_radius_m must be positive, window_margin_s non-negative")
-
-
-@dataclasses.dataclass(frozen=True)
-class EpisodeRecording:
+class EpisodeRecording(TrackRows):
     """One episode, one row per (vehicle, frame), sorted by (track_id, frame_id). R rows.
 
-    ``track_id, frame_id (R,)`` int (ids from 1); ``x, y, vx, vy, psi (R,)`` in the y-up frame of the files
-    (m, m/s, rad); ``length, width (R,)`` m; ``crashed (R,)`` highway-env's flag; ``ego_track_id`` the former ego.
+    Row columns ``(R,)``: the kinematics of ``TrackRows``, ``track_id, frame_id`` int (ids from 1), ``crashed``
+    highway-env's flag; ``ego_track_id`` the former ego; ``n_frames`` the episode's frames.
     """
 
     track_id: np.ndarray
     frame_id: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    vx: np.ndarray
-    vy: np.ndarray
-    psi: np.ndarray
-    length: np.ndarray
-    width: np.ndarray
     crashed: np.ndarray
     ego_track_id: int
     n_frames: int
 
-    def select(self, keep: np.ndarray) -> "EpisodeRecording":
-        """The rows where ``keep (R,)`` is True."""
-        arrays = {f.name: getattr(self, f.name)[keep] for f in dataclasses.fields(self)
-                  if isinstance(getattr(self, f.name), np.ndarray)}
-        return dataclasses.replace(self, **arrays)
+    ROW_FIELDS = ("track_id", "frame_id") + TrackRows.ROW_FIELDS + ("crashed",)
 
 
 def _headless() -> None:

@@ -28,7 +28,6 @@ import csv
 import dataclasses
 import hashlib
 import io
-import re
 from collections import Counter
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -37,12 +36,15 @@ import numpy as np
 
 from resp_env.features import heading_from_velocity
 from resp_env.sample import AGENT_TYPE_PEDESTRIAN, AGENT_TYPE_VEHICLE
+from training.data.track_schema import (  # noqa: F401  (FRAME_MS re-exported: its readers import it from here)
+    BASE_COLUMNS,
+    FILE_PATTERN,
+    FRAME_MS,
+    OPTIONAL_COLUMNS,
+    VEHICLE_COLUMNS,
+    TrackRows,
+)
 
-FRAME_MS = 100  # INTERACTION is recorded at 10 Hz
-FILE_PATTERN = re.compile(r"^(vehicle|pedestrian)_tracks_(\d+)\.csv$")
-BASE_COLUMNS = ("track_id", "frame_id", "timestamp_ms", "x", "y", "vx", "vy")
-VEHICLE_COLUMNS = BASE_COLUMNS + ("psi_rad", "length", "width")
-OPTIONAL_COLUMNS = ("agent_type", "psi_rad", "length", "width")
 MAX_EXAMPLES = 10
 
 
@@ -94,31 +96,24 @@ class ReadSummary:
 
 
 @dataclasses.dataclass(frozen=True)
-class TrackTable:
+class TrackTable(TrackRows):
     """All observations, one row each, sorted by (track, frame). R rows, K tracks, F files.
 
-    Row columns ``(R,)``: ``track`` (int, index into the track arrays), ``frame`` (int frame_id), ``x, y, vx, vy``
-    (m, m/s), ``psi`` (rad; recorded, or from velocity where the file has none), ``length, width`` (m, NaN where the
-    file has none), ``line`` (1-based line in its file). Track columns ``(K,)``: ``track_id`` (str), ``source``
+    Row columns ``(R,)``: the kinematics of ``TrackRows`` (``psi`` recorded, or from velocity where the file has
+    none; ``length, width`` NaN where the file has none), ``track`` (int, index into the track arrays), ``frame``
+    (int frame_id), ``line`` (1-based line in its file). Track columns ``(K,)``: ``track_id`` (str), ``source``
     (file index), ``agent_type`` (0 vehicle, 1 pedestrian/bicycle). ``files (F,)``: file paths.
     """
 
     track: np.ndarray
     frame: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    vx: np.ndarray
-    vy: np.ndarray
-    psi: np.ndarray
-    length: np.ndarray
-    width: np.ndarray
     line: np.ndarray
     track_id: np.ndarray
     source: np.ndarray
     agent_type: np.ndarray
     files: tuple[str, ...]
 
-    ROW_FIELDS = ("track", "frame", "x", "y", "vx", "vy", "psi", "length", "width", "line")
+    ROW_FIELDS = ("track", "frame") + TrackRows.ROW_FIELDS + ("line",)
     TRACK_FIELDS = ("track_id", "source", "agent_type")
 
     @property

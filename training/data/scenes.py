@@ -121,11 +121,6 @@ def agent_radius(table: TrackTable, config: SceneConfig) -> np.ndarray:
     return np.where(use_default, config.pedestrian_radius, radius)
 
 
-def select_rows(table: TrackTable, keep: np.ndarray) -> TrackTable:
-    """The table restricted to rows ``keep (R,)`` bool (tracks are kept as they are)."""
-    return dataclasses.replace(table, **{name: getattr(table, name)[keep] for name in TrackTable.ROW_FIELDS})
-
-
 @dataclasses.dataclass(frozen=True)
 class SceneSet:
     """Scenes as indices into their tracks; ``samples()`` materialises ``SceneSample`` arrays.
@@ -304,7 +299,7 @@ def build_scene_set(
             examples["agent_type_excluded"] = [f"{table.files[table.row_source[r]]}:{table.line[r]}"
                                                for r in np.flatnonzero(pedestrian & has_control)[:10]]
         keep = has_control & ~pedestrian
-    table = select_rows(table, keep)
+    table = table.select(keep)  # tracks are kept as they are
     controls = controls[keep]
     radius = agent_radius(table, config)
     rows, counts = scene_index(table, radius, config.n_max, progress)
