@@ -21,6 +21,7 @@ variant is future work, see docs/results.md).
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -28,7 +29,10 @@ from resp_env.desired import FREE_FLOW_MAX_YAW_RATE
 from resp_env.features import wrap_angle
 from resp_env.free_flow import MIN_LAT_ACCEL, FreeFlowProfile, heading_bin
 from resp_env.sample import SceneSample
-from training.data.scenes import DT, SceneSet, _runs
+from training.data.track_schema import FRAME_S as DT
+
+if TYPE_CHECKING:  # the scene set is only passed through here; scenes imports this module (no cycle at run time)
+    from training.data.scenes import SceneSet
 
 LOOKAHEADS_S = (0.0, 0.5, 1.0, 2.0)
 GAIN_RANGE = (0.05, 3.0)
@@ -53,7 +57,7 @@ def row_yaw_rate(scene_set: SceneSet, window: int) -> np.ndarray:
     """Causal yaw rate per row ``(R,)`` (rad/s): the heading change over the last ``window`` frames of the run."""
     table = scene_set.table
     out = np.zeros(table.n_rows)
-    for start, stop in zip(*_runs(table)):
+    for start, stop in zip(*table.runs()):
         psi = table.psi[start:stop]
         idx = np.arange(len(psi))
         back = np.maximum(idx - window, 0)
@@ -88,7 +92,7 @@ def free_flow_rows(scene_set: SceneSet, config: FreeFlowConfig, split: str = "tr
     train = np.zeros(table.n_rows, bool)
     train[scene_set.scene_rows[scene_set.indices(split), 0]] = True
     free = np.zeros(table.n_rows, bool)
-    for start, stop in zip(*_runs(table)):
+    for start, stop in zip(*table.runs()):
         b = blocked[start:stop]
         n = len(b)
         any_blocked = b.copy()

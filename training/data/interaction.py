@@ -124,6 +124,12 @@ class TrackTable(TrackRows):
     def n_tracks(self) -> int:
         return int(self.track_id.shape[0])
 
+    def runs(self) -> tuple[np.ndarray, np.ndarray]:
+        """Start and stop rows ``(n_runs,)`` each of the contiguous runs (same track, consecutive frames)."""
+        cont = (self.track[1:] == self.track[:-1]) & (np.diff(self.frame) == 1)
+        breaks = np.flatnonzero(~cont) + 1
+        return np.r_[0, breaks], np.r_[breaks, self.n_rows]
+
     @property
     def row_source(self) -> np.ndarray:
         return self.source[self.track]

@@ -35,16 +35,16 @@ from resp_env.features import nearest_slots, observe_scene
 from resp_env.geometry import disc_radius
 from resp_env.sample import AGENT_TYPE_PEDESTRIAN, SceneSample
 from training.data.interaction import (
-    FRAME_MS,
     ReadSummary,
     TrackTable,
     recording_of_file,
 )
 from training.data.split import SPLIT_NAMES, SplitConfig, split_scenes
+from training.data.track_schema import FRAME_S
 
 AGENT_TYPE_POLICIES = ("vehicle_egos", "vehicles_only", "all")
 RADIUS_MODES = ("half_width", "equal_area", "covering")  # single-disc kinds of resp_env.geometry
-DT = FRAME_MS / 1000.0
+DT = FRAME_S
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,19 +86,12 @@ class SceneConfig:
             raise ValueError(f"n_max >= 1, history >= 2, horizon >= 1 and recent_window >= 1 required: {self}")
 
 
-def _runs(table: TrackTable) -> tuple[np.ndarray, np.ndarray]:
-    """Start and stop rows of the contiguous runs (same track, consecutive frames)."""
-    cont = (table.track[1:] == table.track[:-1]) & (np.diff(table.frame) == 1)
-    breaks = np.flatnonzero(~cont) + 1
-    return np.r_[0, breaks], np.r_[breaks, table.n_rows]
-
-
 def row_controls(table: TrackTable, accel_window: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """World-frame acceleration per row ``(R, 2)`` and which rows have one ``(R,)`` (see the module docstring)."""
     vel = np.stack([table.vx, table.vy], -1)
     accel = np.zeros_like(vel)
     has = np.zeros(table.n_rows, bool)
-    for start, stop in zip(*_runs(table)):
+    for start, stop in zip(*table.runs()):
         if stop - start < 2:
             continue
         forward = np.diff(vel[start:stop], axis=0) / DT
