@@ -123,6 +123,11 @@ class CBFParams(eqx.Module):
             return dataclasses.replace(self, a1=gain, a2=gain)
         return dataclasses.replace(self, alpha=gain)
 
+    @property
+    def gain(self) -> float:
+        """The class-K gain ``with_gain`` sets (``a1`` of the distance HOCBF, ``alpha`` of the other kinds)."""
+        return self.a1 if self.kind == "distance" else self.alpha
+
 
 def known_fields(cls: type, values: dict) -> dict:
     """``values`` checked against the fields of dataclass ``cls`` (``ValueError`` naming unknown ones)."""

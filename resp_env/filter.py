@@ -46,8 +46,11 @@ from jaxtyping import Array, Bool, Float, Int
 
 from resp_env.cbf import CBFParams, PairRows, known_fields, dense_constraint_matrix, pair_indices, pair_rows
 
-from resp_env.names import DEFAULT_SOLVER, SOLVERS  # the one spelling of the names
+from resp_env.names import DEFAULT_SOLVER, OBJECTIVES, SOLVERS  # the one spelling of the names
 GAMMA_MAX = 1e4
+# beta1 at or below this leaves the unconstrained optimum u0 = gamma / (gamma + beta1) udes within 1e-4 / gamma of
+# udes: gamma acts only through binding rows (the "constraint_only" objective); above it, the paper's.
+CONSTRAINT_ONLY_BETA1 = 1e-4
 
 
 class FilterParams(eqx.Module):
@@ -61,6 +64,9 @@ class FilterParams(eqx.Module):
     ``tol`` is the scale-relative KKT residual under which ``diagnostics.converged`` is set (``None``: 3e-4 in
     float32, 1e-8 in float64, ``resp_env.structured_qp.default_tolerance``). ``resolve``: re-solve failures
     (structured solver); ``safe_fallback``: replace a solve that still fails by the safe fallback.
+    ``objective`` names the objective these numbers make (``OBJECTIVES``): ``"paper"`` (``beta1 >
+    CONSTRAINT_ONLY_BETA1``: gamma also shrinks u_des) or ``"constraint_only"`` (``beta1 <= CONSTRAINT_ONLY_BETA1``:
+    gamma acts only through binding rows); a name the numbers contradict is refused.
     """
 
     beta1: float = eqx.field(static=True, default=0.1)
@@ -74,6 +80,15 @@ class FilterParams(eqx.Module):
     tol: float | None = eqx.field(static=True, default=None)
     resolve: bool = eqx.field(static=True, default=True)
     safe_fallback: bool = eqx.field(static=True, default=True)
+    objective: str = eqx.field(static=True, default="paper")
+
+    def __check_init__(self) -> None:
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"unknown filter objective {self.objective!r}; choose one of {', '.join(OBJECTIVES)}")
+        numeric = isinstance(self.beta1, (int, float))  # a traced beta1 is checked where it is made
+        if numeric and (self.objective == "constraint_only") != (self.beta1 <= CONSTRAINT_ONLY_BETA1):
+            raise ValueError(f"filter objective {self.objective!r} with beta1 = {self.beta1:g}: 'constraint_only' "
+                             f"needs beta1 <= {CONSTRAINT_ONLY_BETA1:g}, 'paper' beta1 above it")
 
     def to_dict(self) -> dict:
         """Every field, JSON-able, with ``cbf`` nested (lossless: ``FilterParams.from_dict(p.to_dict()) == p``)."""
@@ -83,10 +98,14 @@ class FilterParams(eqx.Module):
 
     @classmethod
     def from_dict(cls, values: dict) -> "FilterParams":
-        """Inverse of ``to_dict``; missing fields take their defaults, unknown ones raise ``ValueError``."""
+        """Inverse of ``to_dict``; missing fields take their defaults, unknown ones raise ``ValueError``. A dict
+        written before ``objective`` existed gets the objective its ``beta1`` makes (the only place it is inferred)."""
         values = known_fields(cls, values)
         if isinstance(values.get("cbf"), dict):
             values["cbf"] = CBFParams.from_dict(values["cbf"])
+        if "objective" not in values:  # saved by an earlier version
+            beta1 = values.get("beta1", cls.beta1)
+            values["objective"] = "constraint_only" if beta1 <= CONSTRAINT_ONLY_BETA1 else "paper"
         return cls(**values)
 
     @property
@@ -169,9 +188,10 @@ def build_qp(
     params: FilterParams,
     lower: Float[Array, "N 2"] | None = None,
     upper: Float[Array, "N 2"] | None = None,
+    offsets: Float[Array, "N K 2"] | None = None,
 ) -> tuple[FilterQP, Bool[Array, "N"]]:
     """Assemble the structured QP of one scene (weights normalised by ``W``, module docstring); also returns
-    which gammas were clipped into ``params.gamma_range``."""
+    which gammas were clipped into ``params.gamma_range``. ``offsets``: disc centres per agent (``pair_rows``)."""
     n_agents = states.shape[0]
     dtype = states.dtype
     if lower is None or upper is None:
@@ -190,7 +210,7 @@ def build_qp(
     hess = jnp.concatenate([hess_u, jnp.full((1,), 2.0 * params.beta2, dtype)])
     lin_u = (-2.0 * jnp.where(present, gamma_eff / scale, 0.0)[:, None] * u_des).reshape(-1)
     lin = jnp.concatenate([lin_u, jnp.zeros((1,), dtype)])
-    rows = pair_rows(states, radii, present, params.cbf)
+    rows = pair_rows(states, radii, present, params.cbf, offsets)
     return FilterQP(hess_diag=hess.astype(dtype), linear=lin.astype(dtype), rows=rows, lower=lower, upper=upper), clamped
 
 
@@ -361,17 +381,20 @@ def responsibility_filter(
     params: FilterParams = FilterParams(),
     lower: Float[Array, "N 2"] | None = None,
     upper: Float[Array, "N 2"] | None = None,
+    offsets: Float[Array, "N K 2"] | None = None,
 ) -> FilterResult:
     """Project the desired controls of one scene onto the safe set: ``proj(u_des; x, gamma)``.
 
     Shapes: ``u_des (N, 2)``, ``states (N, 4)`` rows ``[px, py, vx, vy]``, ``gamma (N,)``, ``present (N,)``,
-    ``radii (N,)`` (disc radius per agent, m), optional per-agent boxes ``lower, upper (N, 2)``.
-    For a batch of scenes use ``batched_filter`` or ``jax.vmap`` (the same computation).
+    ``radii (N,)`` (disc radius per agent, m), optional per-agent boxes ``lower, upper (N, 2)``, optional
+    ``offsets (N, K, 2)``: K disc centres per agent relative to its centre (world frame, ``resp_env.geometry``);
+    each pair's row is then taken between its closest discs (``resp_env.cbf.pair_rows``) and ``radii`` is each
+    disc's radius. For a batch of scenes use ``batched_filter`` or ``jax.vmap`` (the same computation).
     """
     _check_solver(params)
-    inputs_finite, agent_finite, (u_des, states, gamma, radii, lower, upper) = _sanitise(
-        present, u_des, states, gamma, radii, lower, upper)
-    qp, clamped = build_qp(u_des, states, gamma, present, radii, params, lower, upper)
+    inputs_finite, agent_finite, (u_des, states, gamma, radii, lower, upper, offsets) = _sanitise(
+        present, u_des, states, gamma, radii, lower, upper, offsets)
+    qp, clamped = build_qp(u_des, states, gamma, present, radii, params, lower, upper, offsets)
     if states.shape[0] < 2:
         return _unconstrained(qp, clamped, present, u_des, params, inputs_finite)
     # Pairs touching an agent with non-finite inputs are ignored by the fallback and the distance diagnostics.
@@ -409,12 +432,13 @@ def batched_filter(
     params: FilterParams = FilterParams(),
     lower: Float[Array, "B N 2"] | None = None,
     upper: Float[Array, "B N 2"] | None = None,
+    offsets: Float[Array, "B N K 2"] | None = None,
 ) -> FilterResult:
     """``responsibility_filter`` over a leading batch axis of scenes (every output gains a leading ``B``).
 
     It is a plain ``jax.vmap``: under vmap the structured solver folds the mapped axis into its batch-last kernel
     (``structured_qp``'s ``custom_vmap``), so nested or outer vmaps (e.g. over environments) run it too.
     """
-    return jax.vmap(responsibility_filter, in_axes=(0, 0, 0, 0, 0, None, 0, 0))(
-        u_des, states, gamma, present, radii, params, lower, upper
+    return jax.vmap(responsibility_filter, in_axes=(0, 0, 0, 0, 0, None, 0, 0, 0))(
+        u_des, states, gamma, present, radii, params, lower, upper, offsets
     )

@@ -18,7 +18,7 @@ from training.counterfactual_modes import (
 from training.counterfactual_outcomes import arrival_time, delay, project_on_route
 
 PAPER = objective_of(FilterParams())  # beta1 = 0.1
-CONSTRAINT_ONLY = objective_of(FilterParams(beta1=0.0))
+CONSTRAINT_ONLY = objective_of(FilterParams(beta1=0.0, objective="constraint_only"))
 
 
 def _apply(gamma, change, objective, present=None):
@@ -30,7 +30,16 @@ def test_objectives_are_named_with_their_floors():
     assert PAPER.name == "paper" and PAPER.beta1 == 0.1 and PAPER.desired_floor == 0.0
     assert CONSTRAINT_ONLY.name == "constraint_only" and CONSTRAINT_ONLY.desired_floor == pytest.approx(0.01)
     assert "gamma < 0 drives against u_des" in PAPER.describe()
-    assert objective_of(FilterParams(beta1=1e-6, gamma_margin=1e-6)).name == "constraint_only"  # the oracle's
+    oracle = FilterParams(beta1=1e-6, gamma_margin=1e-6, objective="constraint_only")  # the oracle's
+    assert objective_of(oracle).name == "constraint_only"
+    # The name is a field, never guessed from beta1; only a dict saved before the field existed gets it inferred.
+    with pytest.raises(ValueError, match="constraint_only"):
+        FilterParams(beta1=1e-6)
+    with pytest.raises(ValueError, match="paper"):
+        FilterParams(objective="constraint_only")
+    legacy = {k: v for k, v in oracle.to_dict().items() if k != "objective"}
+    assert FilterParams.from_dict(legacy) == oracle
+    assert FilterParams.from_dict({"beta1": 0.1}).objective == "paper"
 
 
 @pytest.mark.parametrize("objective", [PAPER, CONSTRAINT_ONLY], ids=["paper", "constraint_only"])

@@ -37,7 +37,7 @@ def test_declared_gamma_range_is_the_filter_range():
 
 def test_solution_is_independent_of_the_weights_scale():
     # With beta1 = 0 the objective's weights are gamma alone: scaling every gamma changes nothing.
-    params = FilterParams(beta1=0.0, gamma_margin=1e-3)
+    params = FilterParams(beta1=0.0, gamma_margin=1e-3, objective="constraint_only")
     base = solve(*_two([0.8, 0.3]), params)
     assert float(base.slack) > 0 and bool(base.diagnostics.active_pairs[0])
     for scale in (1e-2, 1e3):

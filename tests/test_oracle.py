@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 
 from resp_env.filter import FilterParams, batched_filter
-from training.oracle import OracleConfig, fit_gamma, gain_only_closed_form, parse_cbf
+from resp_env.cbf import CBFParams
+from training.oracle import ORACLE_CBF, OracleConfig, fit_gamma, gain_only_closed_form, oracle_filter, parse_cbf
 
 LOG_RANGE = (np.log(1e-4), np.log(1e4))
+DISTANCE_4 = CBFParams(kind="distance", margin=ORACLE_CBF.margin).with_gain(4.0)  # the CLI test's --cbf distance@4
 
 
 def _head_on(n_scenes: int = 3):
@@ -24,7 +26,7 @@ def _head_on(n_scenes: int = 3):
 
 
 def test_fit_recovers_a_known_gamma_through_a_binding_row():
-    params = OracleConfig(cbf_kind="distance", cbf_gain=4.0).filter_params()  # the CLI test's: one compile
+    params = OracleConfig(filter=oracle_filter(DISTANCE_4)).filter_params()  # the CLI test's: one compile
     states, u_des, present, radii = _head_on()
     gamma_true = np.tile(np.array([1.0, 3.0], np.float32), (len(states), 1))
     truth = batched_filter(u_des, states, gamma_true, present, radii, params)
@@ -63,11 +65,19 @@ def test_config_and_cbf_parsing():
     with pytest.raises(ValueError, match="unknown CBF kind"):
         parse_cbf("cones@1")
     with pytest.raises(ValueError, match="objective"):
-        OracleConfig(objective="gain")
-    only = OracleConfig(objective="constraint_only", cbf_kind="distance", cbf_gain=4.0).filter_params()
+        oracle_filter(objective="gain")
+    only = OracleConfig(filter=oracle_filter(DISTANCE_4, "constraint_only"))
     # Constraint-only: no shrink wherever no row binds (u = clip(u_des) within 1e-3 at the smallest gamma).
-    g = np.exp(OracleConfig(objective="constraint_only").log_gamma_range[0])
-    assert only.gamma_floor <= g and g / (g + only.beta1) > 0.999 and only.cbf.a1 == 4.0
+    g = np.exp(only.log_gamma_range[0])
+    params = only.filter_params()
+    assert params.objective == only.objective == "constraint_only"
+    assert params.gamma_floor <= g and g / (g + params.beta1) > 0.999 and params.cbf.a1 == 4.0
+    # The config saves the whole filter spec; a config.json of the previous version (flat fields) still loads.
+    assert OracleConfig.from_json(only.to_json()) == only
+    legacy = {k: v for k, v in only.to_json().items() if k != "filter"} | {
+        "cbf_kind": "distance", "cbf_gain": 4.0, "cbf_margin": 0.05, "horizon_s": 3.0, "objective": "constraint_only"}
+    assert OracleConfig.from_json(legacy) == only
+    assert OracleConfig.from_json({"cbf_kind": "collision_cone_horizon", "cbf_gain": 1.0}) == OracleConfig()
 
 
 def _crossing(t, point, t_pass, speed, heading_deg):
@@ -106,7 +116,8 @@ def test_cli_oracle_end_to_end_on_a_fixture_cache(tmp_path, capsys):
     assert {"loss_change_last_steps", "start_loss_gap_median", "fallbacks"} <= set(report["convergence"])
     assert report["n_scenes"]["random"] == 6 and report["explained_vs_desired"]["all"] is not None
     config = json.loads((out / "config.json").read_text())
-    assert config["seed"] == 0 and config["cbf_kind"] == "distance"
+    assert config["seed"] == 0 and config["filter"]["cbf"]["kind"] == "distance"
+    assert OracleConfig.from_json(config).filter == oracle_filter(DISTANCE_4)  # the whole spec, CBF included
     assert "| linear_feedback | distance@4 | paper |" in (out / "oracle.md").read_text()
     assert_pngs(out, ["oracle.png"])
     assert main(["eval", "oracle", "--data", str(cache), "--cbf", "cone@x", "--out", str(tmp_path / "o2")]) == 2
@@ -115,7 +126,7 @@ def test_cli_oracle_end_to_end_on_a_fixture_cache(tmp_path, capsys):
 def test_row_calibration_keeps_rows_the_recorded_controls_satisfy():
     from types import SimpleNamespace
 
-    from training.oracle_calibrate import calibrate
+    from training.oracle_calibrate import Calibration, calibrate
 
     # Two agents 4 m apart at rest: a 0.5 m margin is satisfied, a 10 m margin (discs overlapping) is violated.
     states = np.zeros((4, 2, 4), np.float32)
@@ -125,6 +136,10 @@ def test_row_calibration_keeps_rows_the_recorded_controls_satisfy():
     grid = (("distance", 1.0, 10.0, 3.0, 1.0), ("distance", 1.0, 0.5, 3.0, 1.0))
     best, table = calibrate(samples, grid=grid)
     assert table[0]["violated"] == 1.0 and table[1]["violated"] == 0.0
-    assert (best.kind, best.margin) == ("distance", 0.5)
+    assert (best.cbf.kind, best.cbf.margin, best.cbf.gain) == ("distance", 0.5, 1.0)
+    assert Calibration.from_json(best.to_json()) == best
+    flat = {"kind": "distance", "gain": 1.0, "margin": 0.5, "horizon_s": 3.0, "radius_scale": 1.0,
+            "violated": best.violated, "near": best.near}  # calibration.json's "chosen" of the previous version
+    assert Calibration.from_json(flat) == best
     with pytest.raises(ValueError, match="no CBF candidate"):
         calibrate(samples, grid=grid[:1])

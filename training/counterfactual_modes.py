@@ -38,11 +38,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from resp_env.filter import CONSTRAINT_ONLY_BETA1  # noqa: F401  (the filter's boundary between the objectives)
+
 KEEP, ABSOLUTE, ABOVE, BELOW = 0, 1, 2, 3  # mode codes of GammaChange.mode
 DEFAULT_FACTOR = 10.0
 MAX_FACTOR = 1000.0  # relative factors are limited so that the replay's gamma range can hold them
 MODES = ("selfish", "yielding", "posterior")
-CONSTRAINT_ONLY_BETA1 = 1e-4  # beta1 at or below this leaves u0 = udes to within 1e-4 / gamma: constraint-only
 
 
 # -- the objective ---------------------------------------------------------------------------------------------
@@ -50,7 +51,7 @@ CONSTRAINT_ONLY_BETA1 = 1e-4  # beta1 at or below this leaves u0 = udes to withi
 class Objective:
     """The filter objective a replay uses, in the terms the modes are defined in (module docstring)."""
 
-    name: str  # "paper" (beta1 > 0) or "constraint_only" (beta1 = 0)
+    name: str  # FilterParams.objective: "paper" (beta1 > 0) or "constraint_only" (beta1 ~ 0)
     beta1: float
     desired_floor: float  # the smallest gamma a yielding agent gets
 
@@ -67,11 +68,9 @@ class Objective:
 
 
 def objective_of(filter_params) -> Objective:
-    """The ``Objective`` of ``resp_env.filter.FilterParams`` (an explicit ``objective`` field wins if it has one)."""
-    beta1 = float(filter_params.beta1)
-    name = getattr(filter_params, "objective", None) or ("constraint_only" if beta1 <= CONSTRAINT_ONLY_BETA1 else "paper")
-    name = "constraint_only" if name in ("constraint_only", "constraint-only") else "paper"
-    return Objective(name=name, beta1=beta1, desired_floor=max(0.0, float(filter_params.gamma_floor)))
+    """The ``Objective`` of ``resp_env.filter.FilterParams``: its ``objective`` field, with its numbers."""
+    return Objective(name=filter_params.objective, beta1=float(filter_params.beta1),
+                     desired_floor=max(0.0, float(filter_params.gamma_floor)))
 
 
 # -- --gamma values --------------------------------------------------------------------------------------------

@@ -55,17 +55,35 @@ from training.conflicts import ConflictRules
 from resp_env.names import OBJECTIVES  # the one spelling of the names
 
 
+ORACLE_CBF = CBFParams(kind="collision_cone_horizon", alpha=1.0, margin=0.05, horizon_s=3.0)
+ORACLE_CONSTRAINT_ONLY_BETA1 = 1e-6  # with gamma_margin 1e-6: u = clip(u_des) within 1e-3 wherever no row binds
+
+
+def oracle_filter(cbf: CBFParams = ORACLE_CBF, objective: str = "paper") -> FilterParams:
+    """The oracle's filter of one formulation: the paper's (``FilterParams`` defaults) or the constraint-only one
+    (``beta1 = gamma_margin = 1e-6``, module docstring), with the rows of ``cbf``."""
+    if objective not in OBJECTIVES:
+        raise ValueError(f"unknown objective {objective!r}; choose one of {', '.join(OBJECTIVES)}")
+    if objective == "paper":
+        return FilterParams(cbf=cbf)
+    return FilterParams(beta1=ORACLE_CONSTRAINT_ONLY_BETA1, gamma_margin=ORACLE_CONSTRAINT_ONLY_BETA1, cbf=cbf,
+                        objective=objective)
+
+
+# Flat fields of the OracleConfig saved before it held the filter spec (config.json of earlier versions).
+_LEGACY_FIELDS = ("cbf_kind", "cbf_gain", "cbf_margin", "horizon_s", "objective")
+
+
 @dataclasses.dataclass(frozen=True)
 class OracleConfig:
-    """Settings of one oracle measurement (recorded in ``config.json`` and ``oracle.json``)."""
+    """Settings of one oracle measurement (recorded in ``config.json`` and ``oracle.json``).
+
+    ``filter``: the whole filter spec (``oracle_filter``: its objective and CBF rows); ``radius_scale`` scales
+    every disc radius before the rows are built (``training.oracle_calibrate``)."""
 
     desired: str | None = None  # None: the cache's policy
-    cbf_kind: str = "collision_cone_horizon"
-    cbf_gain: float = 1.0
-    cbf_margin: float = 0.05
-    horizon_s: float = 3.0
+    filter: FilterParams = oracle_filter()
     radius_scale: float = 1.0
-    objective: str = "paper"
     max_scenes: int = 400
     split: str = "test"
     steps: int = 200
@@ -76,22 +94,45 @@ class OracleConfig:
     rules: ConflictRules = ConflictRules()
 
     def __post_init__(self) -> None:
-        if self.objective not in OBJECTIVES:
-            raise ValueError(f"unknown objective {self.objective!r}; choose one of {', '.join(OBJECTIVES)}")
+        if not isinstance(self.filter, FilterParams):
+            raise ValueError(f"OracleConfig.filter must be a FilterParams, got {type(self.filter).__name__}")
         if self.steps < self.tail + 1 or self.max_scenes < 0:
             raise ValueError(f"steps must exceed tail ({self.tail}) and max_scenes be >= 0")
-        CBFParams(kind=self.cbf_kind)  # checks the kind
+
+    @property
+    def objective(self) -> str:
+        return self.filter.objective
 
     @property
     def log_gamma_range(self) -> tuple[float, float]:
         return (math.log(1e-4), math.log(1e4)) if self.objective == "paper" else (math.log(1e-3), math.log(1e3))
 
     def filter_params(self) -> FilterParams:
-        gains = ({"a1": self.cbf_gain, "a2": self.cbf_gain} if self.cbf_kind == "distance" else {"alpha": self.cbf_gain})
-        cbf = CBFParams(kind=self.cbf_kind, margin=self.cbf_margin, horizon_s=self.horizon_s, **gains)
-        if self.objective == "paper":
-            return FilterParams(cbf=cbf)
-        return FilterParams(beta1=1e-6, gamma_margin=1e-6, cbf=cbf)
+        return self.filter
+
+    def to_json(self) -> dict:
+        """JSON-able: every field, ``filter`` as ``FilterParams.to_dict``, ``rules`` as a dict."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return values | {"filter": self.filter.to_dict(), "rules": dataclasses.asdict(self.rules)}
+
+    @classmethod
+    def from_json(cls, values: dict) -> "OracleConfig":
+        """Inverse of ``to_json``; a config saved before it held the filter spec (flat ``cbf_kind``, ``cbf_gain``,
+        ``cbf_margin``, ``horizon_s``, ``objective``) gets the filter those fields made."""
+        values = dict(values)
+        if any(name in values for name in _LEGACY_FIELDS):
+            legacy = {name: values.pop(name) for name in _LEGACY_FIELDS if name in values}
+            cbf = dataclasses.replace(ORACLE_CBF, kind=legacy.get("cbf_kind", ORACLE_CBF.kind),
+                                      margin=legacy.get("cbf_margin", ORACLE_CBF.margin),
+                                      horizon_s=legacy.get("horizon_s", ORACLE_CBF.horizon_s))
+            values["filter"] = oracle_filter(cbf.with_gain(legacy.get("cbf_gain", 1.0)),
+                                             legacy.get("objective", "paper"))
+        elif isinstance(values.get("filter"), dict):
+            values["filter"] = FilterParams.from_dict(values["filter"])
+        if isinstance(values.get("rules"), dict):
+            values["rules"] = ConflictRules(**values["rules"])
+        values.pop("cache", None)  # run_oracle's config.json adds the cache path
+        return cls(**values)
 
 
 def parse_cbf(text: str) -> tuple[str, float]:
@@ -351,8 +392,11 @@ def oracle(scene_set, config: OracleConfig = OracleConfig(), progress: bool = Fa
         "n_scenes": {"total": int(n_scenes), "random": int(len(random_idx)), "binding": int(binding.sum()),
                      "pair_scenes": int(n_scenes - len(random_idx))},
         "labels": labels.to_json(),
-        "settings": dataclasses.asdict(config) | {"desired": desired, "log_gamma_range": list(log_range),
-                                                  "beta1": params.beta1, "x64": bool(jax.config.jax_enable_x64)},
+        # cbf_kind, cbf_gain, objective: the formulation at a glance (the tables and titles), beside the spec.
+        "settings": config.to_json() | {"desired": desired, "log_gamma_range": list(log_range),
+                                        "cbf_kind": params.cbf.kind, "cbf_gain": params.cbf.gain,
+                                        "objective": params.objective, "beta1": params.beta1,
+                                        "x64": bool(jax.config.jax_enable_x64)},
         "seconds": time.perf_counter() - started,
     }
     return _null(report)
@@ -431,10 +475,10 @@ def _calibrated(cache, config: OracleConfig, out, progress: bool, max_scenes: in
 
     samples, _ = load_split(cache, "train", None, max_scenes, config.seed)
     best, table = calibrate(samples, progress=progress)
-    write_json(out / "calibration.json", {"chosen": dataclasses.asdict(best), "grid": table,
+    write_json(out / "calibration.json", {"chosen": best.to_json(), "grid": table,
                                           "train_scenes": int(samples.present.shape[0])})
-    return dataclasses.replace(config, cbf_kind=best.kind, cbf_gain=best.gain, cbf_margin=best.margin,
-                               horizon_s=best.horizon_s, radius_scale=best.radius_scale)
+    calibrated = dataclasses.replace(config.filter, cbf=best.cbf)
+    return dataclasses.replace(config, filter=calibrated, radius_scale=best.radius_scale)
 
 
 def run_oracle(cache, out, config: OracleConfig = OracleConfig(), progress: bool = True,
@@ -452,7 +496,7 @@ def run_oracle(cache, out, config: OracleConfig = OracleConfig(), progress: bool
         config = _calibrated(cache, config, out, progress)
     if config.float64_resolve:
         jax.config.update("jax_enable_x64", True)  # float64 re-solves of failed float32 solves
-    write_json(out / "config.json", dataclasses.asdict(config) | {"cache": str(cache)})
+    write_json(out / "config.json", config.to_json() | {"cache": str(cache)})
     report = oracle(load_scene_set(cache), config, progress) | {"cache": str(cache)}
     write_json(out / "oracle.json", report)
     atomic_write_bytes(out / "oracle.md", markdown_table([report]).encode())

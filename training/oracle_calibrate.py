@@ -34,18 +34,34 @@ GRID = tuple(
 
 @dataclasses.dataclass(frozen=True)
 class Calibration:
-    kind: str
-    gain: float
-    margin: float
-    horizon_s: float
+    """The chosen candidate: its rows ``cbf`` (the filter spec's ``CBFParams``), the disc ``radius_scale``, and
+    its ``violated`` / ``near`` shares (module docstring)."""
+
+    cbf: CBFParams
     radius_scale: float
     violated: float
     near: float
 
+    def to_json(self) -> dict:
+        return {"cbf": self.cbf.to_dict(), "radius_scale": self.radius_scale, "violated": self.violated,
+                "near": self.near}
+
+    @classmethod
+    def from_json(cls, values: dict) -> "Calibration":
+        """Inverse of ``to_json``; a calibration saved flat by an earlier version (``kind``, ``gain``, ``margin``,
+        ``horizon_s``) gets the rows those fields made."""
+        values = dict(values)
+        if "cbf" not in values:
+            values["cbf"] = cbf_params(values.pop("kind"), values.pop("gain"), values.pop("margin"),
+                                       values.pop("horizon_s"))
+        elif isinstance(values["cbf"], dict):
+            values["cbf"] = CBFParams.from_dict(values["cbf"])
+        return cls(**values)
+
 
 def cbf_params(kind: str, gain: float, margin: float, horizon_s: float) -> CBFParams:
-    gains = {"a1": gain, "a2": gain} if kind == "distance" else {"alpha": gain}
-    return CBFParams(kind=kind, margin=margin, horizon_s=horizon_s, **gains)
+    """The rows of one grid candidate (the CBF defaults otherwise)."""
+    return CBFParams(kind=kind, margin=margin, horizon_s=horizon_s).with_gain(gain)
 
 
 def row_shares(samples, kind, gain, margin, horizon_s, radius_scale, tolerance=1e-3, near_band=0.5) -> tuple[float, float]:
@@ -78,4 +94,4 @@ def calibrate(samples, max_violation: float = 0.01, grid=GRID, progress: bool = 
     if not ok:
         raise ValueError(f"no CBF candidate keeps the recorded controls' violations under {max_violation:.1%}")
     best = max(ok, key=lambda row: row["near"])
-    return Calibration(**best), table
+    return Calibration.from_json(best), table

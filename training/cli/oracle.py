@@ -77,12 +77,14 @@ def register_oracle(cli) -> None:
 
 
 def _oracle(args: argparse.Namespace) -> int:
-    from training.oracle import OracleConfig, parse_cbf, run_oracle
+    import dataclasses
+
+    from training.oracle import ORACLE_CBF, OracleConfig, oracle_filter, parse_cbf, run_oracle
 
     calibrated = args.cbf == "calibrated"
     kind, gain = parse_cbf("collision_cone_horizon@1" if calibrated else args.cbf)
-    config = OracleConfig(desired=args.desired, cbf_kind=kind, cbf_gain=gain, cbf_margin=args.cbf_margin,
-                          horizon_s=args.horizon_s, objective=args.objective, max_scenes=args.max_scenes,
+    cbf = dataclasses.replace(ORACLE_CBF, kind=kind, margin=args.cbf_margin, horizon_s=args.horizon_s).with_gain(gain)
+    config = OracleConfig(desired=args.desired, filter=oracle_filter(cbf, args.objective), max_scenes=args.max_scenes,
                           split=args.split, steps=args.steps, seed=args.seed, float64_resolve=not args.no_float64,
                           rules=_rules(args))
     output_dir(args.out, overwrite=args.overwrite)
