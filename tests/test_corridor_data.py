@@ -1,5 +1,6 @@
 """The corridor generator: reproduces its stated law, solves Problem 2, saves/loads with clear errors."""
 
+import dataclasses
 import json
 import zipfile
 
@@ -8,6 +9,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from resp_env.cbf import CBFParams
+from resp_env.filter import FilterParams
 from resp_env.gamma_laws import CorridorBimodalLaw, corridor_relative_x
 from training.data.corridor import (
     FORMAT_VERSION,
@@ -43,7 +46,7 @@ def test_modes_are_balanced_and_gamma_follows_the_law(dataset):
 
 
 def test_controls_solve_problem_2(dataset):
-    beta1 = dataset.config.beta1
+    beta1 = dataset.config.filter.beta1
     free = ~dataset["active"]
     assert 0.2 < free.mean() < 0.8  # both regimes are present
     gamma, u_des, u = dataset["gamma"][free], dataset["u_des"][free], dataset["u"][free]
@@ -72,6 +75,32 @@ def test_save_load_round_trip(dataset, tmp_path):
     for name, value in dataset.arrays.items():
         np.testing.assert_array_equal(loaded[name], value)
     assert [p.name for p in path.parent.iterdir()] == ["c.npz"]  # no temporary left behind
+
+
+def _rewrite_header(path, edit) -> None:
+    with np.load(path) as data:
+        contents = {k: data[k] for k in data.files}
+    header = edit(json.loads(contents["header"].tobytes().decode()))
+    contents["header"] = np.frombuffer(json.dumps(header).encode(), np.uint8)
+    np.savez(path, **contents)
+
+
+def test_the_file_records_the_whole_filter_spec_and_version_1_files_still_load(dataset, tmp_path):
+    spec = FilterParams(beta2=500.0, cbf=CBFParams(kind="collision_cone", alpha=2.0, margin=0.1))
+    config = CorridorDataConfig(filter=spec, chunk=64)
+    path = save_corridor(tmp_path / "spec.npz", dataclasses.replace(dataset.subset(np.arange(5)), config=config))
+    with np.load(path) as data:
+        header = json.loads(data["header"].tobytes().decode())
+    assert header["format_version"] == FORMAT_VERSION == 2
+    assert header["config"]["filter"] == spec.to_dict() and header["config"]["filter"]["cbf"]["kind"] == "collision_cone"
+    assert load_corridor(path).config == config
+    # A version-1 file (four flat filter fields; the rest was FilterParams' defaults) loads with that spec.
+    flat = {"corridor": {}, "law": {}, "beta1": 0.1, "beta2": 250.0, "u_max": 4.0, "solver": "structured",
+            "chunk": 64}
+    _rewrite_header(path, lambda h: h | {"format_version": 1, "config": flat})
+    old = load_corridor(path)
+    assert old.config == CorridorDataConfig(filter=FilterParams(beta2=250.0, u_max=4.0), chunk=64)
+    assert old.config.filter.cbf == CBFParams() and old.config.filter.objective == "paper"
 
 
 def test_scene_samples_are_ego_centred_with_one_step_history(dataset):
@@ -114,6 +143,6 @@ def test_bad_config_values_are_rejected():
     with pytest.raises(ValueError, match="exactly 2 agents"):
         CorridorDataConfig(corridor={"n_agents": 3})
     with pytest.raises(ValueError, match="beta1"):
-        CorridorDataConfig(beta1=0.0)
+        CorridorDataConfig(filter=FilterParams(beta1=0.0, objective="constraint_only"))
     with pytest.raises(ValueError, match="n must be"):
         generate_corridor(0, seed=0, progress=False)

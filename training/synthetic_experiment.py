@@ -64,7 +64,7 @@ def train_mlp(
     run_info = {
         "kl_schedule": dataclasses.asdict(schedule),
         "data": {"path": data_path, "sha256": data_sha256, "n": len(dataset), "seed": dataset.seed,
-                 "config": dataclasses.asdict(dataset.config)},
+                 "config": dataset.config.to_json()},
     }
     return train(model, make_elbo_loss(schedule), samples, train_config, run_dir, run_info=run_info, resume=resume)
 

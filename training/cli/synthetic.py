@@ -11,10 +11,11 @@ from training.cli.outputs import add_overwrite_flag, output_dir, output_file
 
 
 def _data_corridor(args: argparse.Namespace) -> int:
+    from resp_env.filter import FilterParams
     from training.data.corridor import CorridorDataConfig, generate_corridor, save_corridor
 
     output_file(args.out, overwrite=args.overwrite, suffix=".npz")
-    config = CorridorDataConfig(solver=args.solver, chunk=args.chunk)
+    config = CorridorDataConfig(filter=FilterParams(solver=args.solver), chunk=args.chunk)
     dataset = generate_corridor(args.n, args.seed, config)
     path = save_corridor(args.out, dataset)
     print(f"wrote {len(dataset)} corridor scenes to {path} (seed {args.seed}; pair constraint active in "

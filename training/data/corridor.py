@@ -35,32 +35,37 @@ from resp_env.sample import AGENT_TYPE_VEHICLE, SceneSample
 from scenarios.corridor import CorridorConfig, corridor_scene
 
 FORMAT_NAME = "resp-corridor"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the header records the whole filter spec (1: four flat filter fields; still read)
 ARRAY_FIELDS = ("states", "present", "radii", "u_des", "u", "gamma", "mode", "desired_speed", "slack", "converged", "active")
 FUTURE_DT = DEFAULT_DT  # the one-step future stored in SceneSample.future (s)
+
+
+# The filter fields a dataset of format version 1 recorded (flat, beside corridor and law); the rest of its filter
+# spec was FilterParams' defaults.
+_V1_FILTER_FIELDS = ("beta1", "beta2", "u_max", "solver")
 
 
 @dataclasses.dataclass(frozen=True)
 class CorridorDataConfig:
     """Everything that defines a corridor dataset besides ``n`` and ``seed`` (recorded in the file).
 
-    ``corridor``: keyword arguments of ``CorridorConfig``; ``law``: of ``CorridorBimodalLaw``; the filter fields are
-    those of ``FilterParams`` used to solve Problem 2. ``chunk``: scenes solved per batched-filter call.
+    ``corridor``: keyword arguments of ``CorridorConfig``; ``law``: of ``CorridorBimodalLaw``; ``filter``: the
+    whole filter spec that solved Problem 2 (``FilterParams``, CBF included; the paper's objective, beta1 > 0).
+    ``chunk``: scenes solved per batched-filter call.
     """
 
     corridor: dict = dataclasses.field(default_factory=dict)
     law: dict = dataclasses.field(default_factory=dict)
-    beta1: float = FilterParams().beta1
-    beta2: float = FilterParams().beta2
-    u_max: float = FilterParams().u_max
-    solver: str = FilterParams().solver
+    filter: FilterParams = FilterParams()
     chunk: int = 2048
 
     def __post_init__(self) -> None:
         if self.chunk < 1:
             raise ValueError(f"chunk must be >= 1, got {self.chunk}")
-        if self.beta1 <= 0:
-            raise ValueError(f"beta1 must be > 0 (it keeps the QP convex), got {self.beta1}")
+        if not isinstance(self.filter, FilterParams):
+            raise ValueError(f"filter must be a FilterParams, got {type(self.filter).__name__}")
+        if self.filter.objective != "paper":
+            raise ValueError(f"the corridor data use the paper's objective (beta1 > 0), got {self.filter.objective!r}")
         for name, cls in (("corridor", CorridorConfig), ("law", CorridorBimodalLaw)):
             known = {f.name for f in dataclasses.fields(cls)}
             unknown = set(getattr(self, name)) - known
@@ -76,7 +81,24 @@ class CorridorDataConfig:
         return CorridorBimodalLaw(**self.law)
 
     def filter_params(self) -> FilterParams:
-        return FilterParams(beta1=self.beta1, beta2=self.beta2, u_max=self.u_max, solver=self.solver)
+        return self.filter
+
+    def to_json(self) -> dict:
+        """JSON-able, the filter as ``FilterParams.to_dict`` (the file header's ``config``)."""
+        return {"corridor": dict(self.corridor), "law": dict(self.law), "filter": self.filter.to_dict(),
+                "chunk": self.chunk}
+
+    @classmethod
+    def from_json(cls, values: dict) -> "CorridorDataConfig":
+        """Inverse of ``to_json``; a version-1 header's config (flat ``beta1``, ``beta2``, ``u_max``, ``solver``)
+        gets the filter spec it was made with (those fields, FilterParams' defaults otherwise)."""
+        values = dict(values)
+        flat = {name: values.pop(name) for name in _V1_FILTER_FIELDS if name in values}
+        if flat:
+            values["filter"] = FilterParams.from_dict(flat)
+        elif isinstance(values.get("filter"), dict):
+            values["filter"] = FilterParams.from_dict(values["filter"])
+        return cls(**values)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,7 +188,7 @@ def _header(dataset: CorridorDataset) -> dict:
         "format_version": FORMAT_VERSION,
         "n": len(dataset),
         "seed": dataset.seed,
-        "config": dataclasses.asdict(dataset.config),
+        "config": dataset.config.to_json(),
         "law": "corridor_bimodal (resp_env.gamma_laws)",
     }
 
@@ -186,11 +208,13 @@ def load_corridor(path: str | os.PathLike) -> CorridorDataset:
     what = "resp corridor dataset"
     contents = read_npz(path, what)
     require_keys(path, contents, ("header",), what)
-    header = check_header(path, json_entry(path, contents.pop("header"), what), FORMAT_NAME, FORMAT_VERSION, what,
-                          "regenerate it with `resp data corridor`")
+    header = json_entry(path, contents.pop("header"), what)
+    if isinstance(header, dict) and header.get("format") == FORMAT_NAME and header.get("format_version") == 1:
+        header = header | {"format_version": FORMAT_VERSION}  # version 1 differs only in its config (from_json)
+    header = check_header(path, header, FORMAT_NAME, FORMAT_VERSION, what, "regenerate it with `resp data corridor`")
     require_keys(path, contents, ARRAY_FIELDS, what)
     try:
-        config = CorridorDataConfig(**header["config"])
+        config = CorridorDataConfig.from_json(header["config"])
         seed = int(header["seed"])
     except (KeyError, TypeError, ValueError) as err:
         raise FileFormatError(f"{path}: inconsistent {what} header ({type(err).__name__}: {err})") from None
