@@ -36,8 +36,9 @@ def _every_field_changed() -> FilterParams:
     cbf = CBFParams(**{f.name: _changed(getattr(CBFParams(), f.name)) for f in dataclasses.fields(CBFParams)
                        if f.name != "kind"}, kind="braking")
     values = {f.name: _changed(getattr(FilterParams(), f.name)) for f in dataclasses.fields(FilterParams)
-              if f.name not in ("cbf", "solver")}
+              if f.name not in ("cbf", "solver", "objective")}
     values["tol"] = 1e-5
+    values.update(beta1=5e-5, objective="constraint_only")  # the other objective, with a beta1 that makes it
     return FilterParams(**values, cbf=cbf, solver="qpax")
 
 
@@ -183,3 +184,33 @@ def test_train_and_eval_transformer_end_to_end(trained_run, capsys):
     rows = (out / "results.csv").read_text().splitlines()
     assert len(rows) >= 2 and "responsibility" in rows[1]
     json.loads((out / "yield.json").read_text())
+
+
+def test_offsets_take_each_pair_row_between_its_closest_discs():
+    """``responsibility_filter(..., offsets=)``: the rows of multi-disc agents (``resp_env.geometry``), as
+    ``training.data.constraint_stats`` needs them, with the filter's own convergence check and diagnostics."""
+    import jax.numpy as jnp
+
+    from resp_env.filter import batched_filter, responsibility_filter
+
+    # Side by side 3 m apart in y, same velocity, pushing towards each other; each has a second disc 1 m towards
+    # the other, so the closest discs are 1 m apart (centre distance 3 m).
+    states = jnp.array([[0.0, 0.0, 2.0, 0.0], [0.0, 3.0, 2.0, 0.0]])
+    radii, present, gamma = jnp.array([0.5, 0.5]), jnp.array([True, True]), jnp.array([1.0, 1.0])
+    u_des = jnp.array([[0.0, 1.0], [0.0, -1.0]])
+    offsets = jnp.array([[[0.0, 0.0], [0.0, 1.0]], [[0.0, 0.0], [0.0, -1.0]]])
+    params = FilterParams()
+    single = responsibility_filter(u_des, states, gamma, present, radii, params)
+    discs = responsibility_filter(u_des, states, gamma, present, radii, params, offsets=offsets)
+    centres = np.asarray(states[:, None, :2] + offsets)  # (N, K, 2)
+    gap = np.linalg.norm(centres[0][:, None] - centres[1][None, :], axis=-1).min() - 1.0 - params.cbf.margin
+    assert float(discs.diagnostics.min_distance) == pytest.approx(gap, abs=1e-5)  # -0.05: the discs overlap
+    assert float(single.diagnostics.min_distance) == pytest.approx(3.0 - 1.0 - params.cbf.margin, abs=1e-5)
+    assert bool(discs.diagnostics.converged) and bool(discs.diagnostics.active_pairs[0])
+    assert float(discs.u[0, 1]) < float(single.u[0, 1]) - 0.5  # the closer discs hold the agents apart
+    one_disc = responsibility_filter(u_des, states, gamma, present, radii, params, offsets=jnp.zeros((2, 1, 2)))
+    np.testing.assert_allclose(np.asarray(one_disc.u), np.asarray(single.u), atol=1e-6)
+    batch = batched_filter(*(jnp.stack([a, a]) for a in (u_des, states, gamma, present, radii)), params,
+                           offsets=jnp.stack([offsets, jnp.zeros_like(offsets)]))
+    np.testing.assert_allclose(np.asarray(batch.u[0]), np.asarray(discs.u), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(batch.u[1]), np.asarray(single.u), atol=1e-6)

@@ -48,6 +48,14 @@ def test_cli_builds_a_cache_and_plots_its_stats(tmp_path, capsys):
         entry = activity[key]
         assert entry["pairs"] > 0 and 0.0 <= entry["scene_violation"] <= 1.0 and 0.0 <= entry["changed_controls"] <= 1.0
     assert activity["distance@4"]["pair_violation"] == 0.0 and activity["distance@4"]["changed_controls"] == 0.0
+    assert all(activity[key]["unconverged_scenes"] == 0 for key in ("distance@4", "collision_cone@1"))
+    # The whole filter spec is recorded, and reads back.
+    from training.data.constraint_stats import ActivityConfig
+
+    config = ActivityConfig.from_json(activity["config"])
+    assert config.filter.cbf.margin == 0.0 and config.geometry == "discs2"
+    assert config.families == (("distance", 4.0), ("collision_cone", 1.0))
+    assert ActivityConfig.from_json({"margin": 0.0, "horizon_s": 2.0}).filter.cbf.horizon_s == 2.0  # earlier versions
     assert "| collision_cone | 1 |" in printed
     assert main(["data", "stats", str(out), "--families", "cone@1"]) == 2
 

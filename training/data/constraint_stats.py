@@ -12,21 +12,21 @@ and recorded controls ``u`` = ``SceneSet.control``), for each CBF family and gai
 
 Geometry (``resp_env.geometry``): the single-disc kinds use one radius per agent; ``discs2``/``discs3`` put 2-3
 discs along the recorded heading and take each pair's row between its closest discs (the filter solve then uses
-the same multi-disc rows, assembled here around ``resp_env.filter.build_qp``).
+the same multi-disc rows: ``resp_env.filter.responsibility_filter(..., offsets=...)``, with its convergence check;
+``unconverged_scenes`` counts the scenes it did not solve, which got its safe fallback).
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
 from resp_env.cbf import CBFParams, pair_condition, pair_indices, pair_rows
-from resp_env.filter import FilterParams, build_qp, solve
+from resp_env.filter import FilterParams, FilterResult, responsibility_filter
 from resp_env.geometry import disc_offsets, disc_radius
 
 DEFAULT_FAMILIES = (
@@ -36,21 +36,48 @@ DEFAULT_FAMILIES = (
 )
 
 
+# Flat filter fields of an ActivityConfig recorded by earlier versions (stats.json's "config").
+_LEGACY_CBF_FIELDS = ("margin", "horizon_s")
+
+
 @dataclasses.dataclass(frozen=True)
 class ActivityConfig:
     """What is measured (recorded in stats.json). ``families``: ``(kind, gain)`` with gain = ``a1 = a2`` for
-    ``distance`` and ``alpha`` for the cone kinds; ``horizon_s`` for the horizon kind."""
+    ``distance`` and ``alpha`` for the cone kinds (``CBFParams.with_gain``); ``filter``: the filter spec every
+    family starts from (its CBF's kind and gain are the family's; margin 0: the recorded discs as they are)."""
 
     families: tuple[tuple[str, float], ...] = DEFAULT_FAMILIES
     geometry: str = "half_width"
     pair_range: float = 30.0
-    margin: float = 0.0
-    horizon_s: float = 3.0
+    filter: FilterParams = FilterParams(cbf=CBFParams(margin=0.0))
     tolerance: float = 1e-6
     change_tol: float = 0.01
     gamma: float = 1000.0
     chunk: int = 2048
     pedestrian_radius: float = 0.5
+
+    def family_filter(self, kind: str, gain: float) -> FilterParams:
+        """``filter`` with the rows of family ``kind@gain``."""
+        cbf = dataclasses.replace(self.filter.cbf, kind=kind).with_gain(gain)
+        return dataclasses.replace(self.filter, cbf=cbf)
+
+    def to_json(self) -> dict:
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return values | {"families": [list(f) for f in self.families], "filter": self.filter.to_dict()}
+
+    @classmethod
+    def from_json(cls, values: dict) -> "ActivityConfig":
+        """Inverse of ``to_json``; a config of an earlier version (flat ``margin``, ``horizon_s``) gets the filter
+        spec those fields made."""
+        values = dict(values)
+        flat = {name: values.pop(name) for name in _LEGACY_CBF_FIELDS if name in values}
+        if flat:
+            values["filter"] = dataclasses.replace(cls.filter, cbf=dataclasses.replace(cls.filter.cbf, **flat))
+        elif isinstance(values.get("filter"), dict):
+            values["filter"] = FilterParams.from_dict(values["filter"])
+        if "families" in values:
+            values["families"] = tuple((str(kind), float(gain)) for kind, gain in values["families"])
+        return cls(**values)
 
 
 def parse_families(text: str) -> tuple[tuple[str, float], ...]:
@@ -67,10 +94,6 @@ def parse_families(text: str) -> tuple[tuple[str, float], ...]:
         CBFParams(kind=kind)  # a clear error for an unknown kind
         out.append((kind, value))
     return tuple(out)
-
-
-def cbf_params(kind: str, gain: float, config: ActivityConfig) -> CBFParams:
-    return CBFParams(kind=kind, margin=config.margin, horizon_s=config.horizon_s).with_gain(gain)
 
 
 def scene_arrays(scene_set, indices: np.ndarray, config: ActivityConfig) -> dict[str, np.ndarray]:
@@ -92,13 +115,10 @@ def scene_arrays(scene_set, indices: np.ndarray, config: ActivityConfig) -> dict
             "offsets": f32(offsets)}
 
 
-def _filter_one(u, states, present, radii, offsets, params: FilterParams, gamma: float):
+def _filter_one(u, states, present, radii, offsets, params: FilterParams, gamma: float) -> FilterResult:
     """Filter one scene with every gamma equal to ``gamma``, u_des = ``u`` and the (multi-disc) rows."""
-    qp, _ = build_qp(u, states, jnp.full(present.shape, gamma, u.dtype), present, radii, params)
-    qp = eqx.tree_at(lambda q: q.rows, qp, pair_rows(states, radii, present, params.cbf, offsets))
-    x = solve(qp, params)[0]
-    n_agents = present.shape[0]
-    return jnp.where(present[:, None], x[: 2 * n_agents].reshape(n_agents, 2), 0.0)
+    return responsibility_filter(u, states, jnp.full(present.shape, gamma, u.dtype), present, radii, params,
+                                 offsets=offsets)
 
 
 def measure(scene_set, split: str = "test", config: ActivityConfig = ActivityConfig(),
@@ -110,23 +130,24 @@ def measure(scene_set, split: str = "test", config: ActivityConfig = ActivityCon
     arrays = scene_arrays(scene_set, indices, config)
     n_agents = arrays["present"].shape[1]
     ii, jj = pair_indices(n_agents)
-    out = {"split": split, "n_scenes": int(indices.size), "config": dataclasses.asdict(config)}
+    out = {"split": split, "n_scenes": int(indices.size), "config": config.to_json()}
     for kind, gain in config.families:
-        cbf = cbf_params(kind, gain, config)
-        fparams = FilterParams(cbf=cbf)
+        fparams = config.family_filter(kind, gain)
 
         @jax.jit
-        def chunk_stats(states, u, present, radii, offsets, cbf=cbf, fparams=fparams):
-            rows = pair_rows(states, radii, present, cbf, offsets)
+        def chunk_stats(states, u, present, radii, offsets, fparams=fparams):
+            rows = pair_rows(states, radii, present, fparams.cbf, offsets)
             value = pair_condition(rows, u)
             near = rows.present & (jnp.linalg.norm(states[:, ii, :2] - states[:, jj, :2], axis=-1) <= config.pair_range)
             violated = near & (value < -config.tolerance)
-            u_f = jax.vmap(lambda *a: _filter_one(*a, fparams, config.gamma))(u, states, present, radii, offsets)
-            change = jnp.linalg.norm(u_f - u, axis=-1)
+            result = jax.vmap(lambda *a: _filter_one(*a, fparams, config.gamma))(u, states, present, radii, offsets)
+            change = jnp.linalg.norm(result.u - u, axis=-1)
+            # A scene the filter did not solve got the safe fallback (resp_env.filter): counted, never hidden.
+            unsolved = present.any(-1) & ~result.diagnostics.converged
             return near.sum(), violated.sum(), violated.any(-1).sum(), present.sum(), \
-                (present & (change > config.change_tol)).sum(), jnp.where(present, change**2, 0.0).sum()
+                (present & (change > config.change_tol)).sum(), jnp.where(present, change**2, 0.0).sum(), unsolved.sum()
 
-        totals = np.zeros(6)
+        totals = np.zeros(7)
         n = indices.size
         for start in tqdm(range(0, n, config.chunk), desc=f"{kind}@{gain:g}", disable=not progress):
             sl = slice(start, start + config.chunk)
@@ -135,11 +156,11 @@ def measure(scene_set, split: str = "test", config: ActivityConfig = ActivityCon
             if pad:  # one compiled shape: pad with empty scenes (no present agent counts)
                 part = [np.concatenate([p, np.zeros((pad,) + p.shape[1:], p.dtype)]) for p in part]
             totals += np.array([float(v) for v in chunk_stats(*(jnp.asarray(p) for p in part))])
-        pairs, violated, scenes_hit, agents, changed, sq = totals
+        pairs, violated, scenes_hit, agents, changed, sq, unconverged = totals
         out[f"{kind}@{gain:g}"] = {
             "kind": kind, "gain": gain, "pairs": int(pairs), "pair_violation": violated / max(pairs, 1),
             "scene_violation": scenes_hit / max(n, 1), "changed_controls": changed / max(agents, 1),
-            "changed_mse": sq / max(agents, 1),
+            "changed_mse": sq / max(agents, 1), "unconverged_scenes": int(unconverged),
         }
     return out
 
