@@ -160,14 +160,20 @@ def time_wrapper(n_agents: int, seconds: float) -> tuple[float, dict]:
         start = time.perf_counter()
         env.reset(seed=seed)
         resets.append(time.perf_counter() - start)
+    rate = parallel_agent_steps_per_s(env, seconds)
+    return rate, {"reset_ms": 1e3 * float(np.median(resets)), "compile_s": compile_s}
+
+
+def parallel_agent_steps_per_s(env, seconds: float) -> float:
+    """Agent-steps/s of a PettingZoo ``ParallelEnv`` (already reset) for ``seconds``: actions sampled from its
+    action spaces, reset whenever every agent is done. The one loop of the resp wrapper and of the MPE peer."""
     agent_steps, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         if not env.agents:
             env.reset()
         agent_steps += len(env.agents)
         env.step({a: env.action_space(a).sample() for a in env.agents})
-    rate = agent_steps / (time.perf_counter() - start)
-    return rate, {"reset_ms": 1e3 * float(np.median(resets)), "compile_s": compile_s}
+    return agent_steps / (time.perf_counter() - start)
 
 
 def time_highway(seconds: float) -> tuple[float, float]:
@@ -195,13 +201,7 @@ def time_mpe(n_agents: int, seconds: float) -> float:
 
     env = simple_spread_v4.parallel_env(N=n_agents, max_cycles=100, continuous_actions=False)
     env.reset(seed=0)
-    agent_steps, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        if not env.agents:
-            env.reset()
-        agent_steps += len(env.agents)
-        env.step({a: env.action_space(a).sample() for a in env.agents})
-    return agent_steps / (time.perf_counter() - start)
+    return parallel_agent_steps_per_s(env, seconds)
 
 
 def time_gym_vector(mode: str, num_envs: int, seconds: float, config: dict) -> tuple[float, dict]:

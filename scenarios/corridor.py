@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from resp_env.env_types import EnvParams
 from resp_env.gamma_sampler import GammaSampler
 from resp_env.types import Scene
+from scenarios.params import scenario_params
 
 
 class CorridorConfig(eqx.Module):
@@ -102,11 +103,5 @@ class CorridorScenario(eqx.Module):
     def default_params(self, **overrides) -> EnvParams:
         """Env parameters for this scene: the paper's constant-acceleration desired policy, one slot per agent,
         time for the slowest agent to cross (``overrides`` replace any field)."""
-        fields = dict(
-            max_agents=self.config.n_agents,
-            desired_policy="constant_acceleration",
-            horizon=150,
-            gamma=GammaSampler(kind="corridor_bimodal") if self.config.n_agents >= 2 else GammaSampler(),
-        )
-        fields.update(overrides)
-        return EnvParams(**fields)
+        gamma = GammaSampler(kind="corridor_bimodal") if self.config.n_agents >= 2 else GammaSampler()
+        return scenario_params(self, overrides, desired_policy="constant_acceleration", horizon=150, gamma=gamma)

@@ -25,6 +25,7 @@ import numpy as np
 from resp_env.env_types import ArrivalProcess, EnvParams, EnvState
 from resp_env.gamma_sampler import GammaSampler
 from resp_env.types import Scene
+from scenarios.params import scenario_params
 
 ROUTES = ("straight", "left", "right")
 ARRIVAL_PROCESSES = ("poisson", "periodic", "none")
@@ -199,13 +200,5 @@ class IntersectionScenario(eqx.Module):
 
     def default_params(self, **overrides) -> EnvParams:
         """Linear feedback to the desired speed along the route, uniform gamma, this scenario's arrivals."""
-        fields = dict(
-            max_agents=self.config.max_agents,
-            desired_policy="linear_feedback",
-            desired_gain=1.0,
-            horizon=300,
-            gamma=GammaSampler(kind="uniform", low=0.1, high=1.0),
-            arrivals=self.arrivals,
-        )
-        fields.update(overrides)
-        return EnvParams(**fields)
+        return scenario_params(self, overrides, desired_policy="linear_feedback", desired_gain=1.0, horizon=300,
+                               gamma=GammaSampler(kind="uniform", low=0.1, high=1.0))
