@@ -57,10 +57,9 @@ class TransformerCVAEConfig(DictConfig):
     initial value when ``learn_sigma`` (learned per axis, floored at ``SIGMA_FLOOR``). ``desired``: the desired
     policy whose ``u_des`` the filter projects (the data's).
 
-    Filter (``filter``, a ``FilterParams``): CBF gains ``a1 = a2 = 4`` (1/s), no margin, 12 iterations. Measured on the
-    INTERACTION roundabout cache: with gains 1 the recorded states violate the CBF in 39% of scenes and the filter
-    changes 14% of recorded controls even at gamma = 1000 (u MSE 0.097 vs 0.019 for u_des itself); with gains 4 it
-    changes 0.1% (MSE 0.019), so the filter binds only on genuinely closing pairs. ``filter.cbf.kind`` /
+    Filter (``filter``, a ``FilterParams``): CBF gains ``a1 = a2 = 4`` (1/s), no margin, 12 iterations: with these
+    gains the filter leaves recorded controls of non-closing pairs as they are, so it binds only on genuinely
+    closing pairs (the constraint activity that chose them: docs/measured.md). ``filter.cbf.kind`` /
     ``alpha`` / ``horizon_s`` choose the constraint family of ``resp_env.cbf`` (the cone kinds bind where
     somebody must yield).
     """

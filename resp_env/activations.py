@@ -44,8 +44,8 @@ def apply_activation(
     - ``tanh``: ``tanh(raw)`` in (-1, 1), softly floored.
     - ``exp``: ``exp(12 tanh(raw / 12))`` (raw ~ log gamma, softly bounded in (-12, 12)), above the floor. The unconstrained
       multiplier ``gamma / (gamma + beta1)`` is then ``sigmoid(raw - log beta1)``: equal steps in raw move it
-      equally on the logit scale, so an optimiser that starts near ``u = u_des`` (gamma ~ 20) can reach gamma ~ 1
-      in tens of Adam steps instead of the ~20,000 that ``none`` needs at lr 1e-3.
+      equally on the logit scale, so an optimiser that starts near ``u = u_des`` (gamma ~ 20) reaches gamma ~ 1
+      in far fewer Adam steps than with ``none`` (docs/measured.md).
     """
     floor = convexity_floor(beta1, margin)
     if name == "none":

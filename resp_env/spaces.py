@@ -87,7 +87,7 @@ def scaled_actions(env_actions_: Array, params: EnvParams, scale: str) -> Array:
 class BoundedBox(gymnasium.spaces.Box):
     """A ``Box`` whose ``sample()`` takes the short path for a fully bounded float box: the same draw from the
     same generator as ``Box.sample`` (``np_random.uniform(low, high)``), without its per-interval bookkeeping,
-    which costs ~30 us per call (six agents sampling spent more than the compiled step)."""
+    whose cost per call rivalled the compiled step (docs/measured.md)."""
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)

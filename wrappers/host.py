@@ -314,9 +314,9 @@ def compiled_step(params: EnvParams, fast_forward: bool, state_treedef, action_s
     ``jax.tree_util.tree_flatten(state)`` for ``state_treedef``.
 
     Cached by configuration, so every env with equal parameters shares one compiled step. The configuration is
-    bound here rather than passed as a static argument (that hashed the parameter tree on every call, ~30 us),
-    and the state travels as a flat tuple, which jax flattens in C++ (an Equinox module is flattened in Python;
-    ~40 us of a 6-agent step)."""
+    bound here rather than passed as a static argument (that hashed the parameter tree on every call), and the
+    state travels as a flat tuple, which jax flattens in C++ (an Equinox module is flattened in Python); the costs
+    avoided: docs/measured.md."""
 
     def run(stream, leaves, values, given):
         state = jax.tree_util.tree_unflatten(state_treedef, leaves)

@@ -25,7 +25,7 @@ What is recorded, and what highway-env itself logs:
 
 - highway-env's ``Vehicle.velocity`` is ``speed * (cos psi, sin psi)``: it ignores the slip angle (a known gap noted in
   ``kinematics.py``), while positions move with ``speed * (cos(psi + beta), sin(psi + beta))``,
-  ``beta = arctan(tan(steering) / 2)``; in the turns beta reaches ~16 deg (p99). The files carry the *realised*
+  ``beta = arctan(tan(steering) / 2)``, large in the turns (docs/measured.md). The files carry the *realised*
   velocity instead (with slip, from the steering that the step from this frame to the next applies), so that
   ``p[k+1] = p[k] + v[k] * 0.1`` holds exactly except at a collision, where highway-env adds an impact offset.
   This matches INTERACTION, whose velocities follow the positions; ``psi_rad`` is the body heading (wrapped to
@@ -35,8 +35,8 @@ What is recorded, and what highway-env itself logs:
   to a stop with 1 s time constant) in ``clip_actions``. Neither goes into the files (the layout has no
   acceleration column): the real-data pipeline differentiates the recorded velocities, which include the
   centripetal part and the change of slip.
-- Speeds are not clipped at 0: a stopped IDM vehicle closer than its desired gap creeps backwards (to ~-2 m/s;
-  ~6 % of rows). The files keep it as simulated.
+- Speeds are not clipped at 0: a stopped IDM vehicle closer than its desired gap creeps backwards (how far and
+  how often: docs/measured.md). The files keep it as simulated.
 - highway-env's world frame is a screen frame (its rendering draws y downwards, and traffic keeps right on screen),
   i.e. left-hand traffic in a y-up frame. The files negate y, vy and psi, a mirror image that makes the traffic
   right-hand in a y-up frame like the INTERACTION recordings; the dynamics are unchanged by the reflection.

@@ -11,14 +11,14 @@ which is the exact inverse of ``resp_env.dynamics.step`` (the control that, held
 recorded velocity). At a track's last frame before its end or a gap, the backward difference. Rows with neither
 neighbour frame (isolated single frames) have no control and are skipped (``isolated_frame``). Optional
 smoothing: a centred moving average of ``accel_window`` (odd) forward differences within each contiguous run.
-Default 1 (none): the dataset's velocities are already smoothed by its tracker; on the sample recording a window
-of 3 or 5 moves the |a| percentiles by under 1%.
+Default 1 (none): the dataset's velocities are already smoothed by its tracker (wider windows barely move the
+|a| percentiles: docs/measured.md).
 
 Radii (``agent_radius``): vehicles get half their width (``radius_mode="half_width"``, default) - the largest
 disc inside the footprint. Queued cars are a few metres apart centre to centre, and the CBF needs
-``b = |dp|^2 - (r_i + r_j)^2 >= 0`` at recorded states: on the sample recording the closest vehicle centres are
-3.3 m apart, so half-width discs (sum ~1.8 m) never violate it, while covering discs (``"covering"``, half the
-diagonal, sum ~4.9 m) violate it in about 0.1% of pairs (the slack absorbs those). ``"equal_area"`` is the
+``b = |dp|^2 - (r_i + r_j)^2 >= 0`` at recorded states: half-width discs fit between queued cars, while covering
+discs (``"covering"``, half the diagonal) overlap in a few pairs (the slack absorbs those; the figures of the
+sample recording: docs/measured.md). ``"equal_area"`` is the
 inflated disc of the footprint's area (1.6 m for a 4.5 m x 1.8 m car; ``resp_env.geometry``). Pedestrians/bicycles (and
 vehicles without a size) get ``pedestrian_radius`` (default 0.5 m).
 """
