@@ -4,8 +4,9 @@ The filter's objective, per agent, is ``gamma_i |u_i - udes_i|^2 + beta1 |u_i|^2
 ``w_i |u_i - u0_i|^2 + const`` with the *weight* ``w_i = gamma_i + beta1`` and the unconstrained optimum
 ``u0_i = gamma_i / w_i udes_i``. The filter divides every weight by the largest one (``resp_env.filter``), so
 only the ratios ``w_i / w_j`` decide how a binding row's correction is shared (agent i takes a share
-proportional to ``1 / w_i``). With ``beta1 <= CONSTRAINT_ONLY_BETA1`` (the constraint-only objective: ``u0_i = udes_i``, gamma acts
-only through binding rows) the weight is gamma itself. ``Objective`` names which of the two a filter uses.
+proportional to ``1 / w_i``). With the constraint-only objective (``FilterParams.objective``; ``beta1 <=
+resp_env.filter.CONSTRAINT_ONLY_BETA1``: ``u0_i = udes_i``, gamma acts only through binding rows) the weight is
+gamma itself. ``Objective`` names which of the two a filter uses.
 
 Modes, applied at every step of a replay to the gammas the policy gives that step (so they hold whatever the
 model's scale, and whatever the other agents' gammas do during the replay):
@@ -37,8 +38,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
-
-from resp_env.filter import CONSTRAINT_ONLY_BETA1  # noqa: F401  (the filter's boundary between the objectives)
 
 KEEP, ABSOLUTE, ABOVE, BELOW = 0, 1, 2, 3  # mode codes of GammaChange.mode
 DEFAULT_FACTOR = 10.0
