@@ -4,8 +4,9 @@ The filter's objective, per agent, is ``gamma_i |u_i - udes_i|^2 + beta1 |u_i|^2
 ``w_i |u_i - u0_i|^2 + const`` with the *weight* ``w_i = gamma_i + beta1`` and the unconstrained optimum
 ``u0_i = gamma_i / w_i udes_i``. The filter divides every weight by the largest one (``resp_env.filter``), so
 only the ratios ``w_i / w_j`` decide how a binding row's correction is shared (agent i takes a share
-proportional to ``1 / w_i``). With ``beta1 <= CONSTRAINT_ONLY_BETA1`` (the constraint-only objective: ``u0_i = udes_i``, gamma acts
-only through binding rows) the weight is gamma itself. ``Objective`` names which of the two a filter uses.
+proportional to ``1 / w_i``). With the constraint-only objective (``FilterParams.objective``; ``beta1 <=
+resp_env.filter.CONSTRAINT_ONLY_BETA1``: ``u0_i = udes_i``, gamma acts only through binding rows) the weight is
+gamma itself. ``Objective`` names which of the two a filter uses.
 
 Modes, applied at every step of a replay to the gammas the policy gives that step (so they hold whatever the
 model's scale, and whatever the other agents' gammas do during the replay):
@@ -42,7 +43,6 @@ KEEP, ABSOLUTE, ABOVE, BELOW = 0, 1, 2, 3  # mode codes of GammaChange.mode
 DEFAULT_FACTOR = 10.0
 MAX_FACTOR = 1000.0  # relative factors are limited so that the replay's gamma range can hold them
 MODES = ("selfish", "yielding", "posterior")
-CONSTRAINT_ONLY_BETA1 = 1e-4  # beta1 at or below this leaves u0 = udes to within 1e-4 / gamma: constraint-only
 
 
 # -- the objective ---------------------------------------------------------------------------------------------
@@ -50,7 +50,7 @@ CONSTRAINT_ONLY_BETA1 = 1e-4  # beta1 at or below this leaves u0 = udes to withi
 class Objective:
     """The filter objective a replay uses, in the terms the modes are defined in (module docstring)."""
 
-    name: str  # "paper" (beta1 > 0) or "constraint_only" (beta1 = 0)
+    name: str  # FilterParams.objective: "paper" (beta1 > 0) or "constraint_only" (beta1 ~ 0)
     beta1: float
     desired_floor: float  # the smallest gamma a yielding agent gets
 
@@ -67,11 +67,9 @@ class Objective:
 
 
 def objective_of(filter_params) -> Objective:
-    """The ``Objective`` of ``resp_env.filter.FilterParams`` (an explicit ``objective`` field wins if it has one)."""
-    beta1 = float(filter_params.beta1)
-    name = getattr(filter_params, "objective", None) or ("constraint_only" if beta1 <= CONSTRAINT_ONLY_BETA1 else "paper")
-    name = "constraint_only" if name in ("constraint_only", "constraint-only") else "paper"
-    return Objective(name=name, beta1=beta1, desired_floor=max(0.0, float(filter_params.gamma_floor)))
+    """The ``Objective`` of ``resp_env.filter.FilterParams``: its ``objective`` field, with its numbers."""
+    return Objective(name=filter_params.objective, beta1=float(filter_params.beta1),
+                     desired_floor=max(0.0, float(filter_params.gamma_floor)))
 
 
 # -- --gamma values --------------------------------------------------------------------------------------------

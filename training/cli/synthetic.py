@@ -11,10 +11,11 @@ from training.cli.outputs import add_overwrite_flag, output_dir, output_file
 
 
 def _data_corridor(args: argparse.Namespace) -> int:
+    from resp_env.filter import FilterParams
     from training.data.corridor import CorridorDataConfig, generate_corridor, save_corridor
 
     output_file(args.out, overwrite=args.overwrite, suffix=".npz")
-    config = CorridorDataConfig(solver=args.solver, chunk=args.chunk)
+    config = CorridorDataConfig(filter=FilterParams(solver=args.solver), chunk=args.chunk)
     dataset = generate_corridor(args.n, args.seed, config)
     path = save_corridor(args.out, dataset)
     print(f"wrote {len(dataset)} corridor scenes to {path} (seed {args.seed}; pair constraint active in "
@@ -75,7 +76,8 @@ def _eval_mlp(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from training.synthetic_experiment import DemoConfig, run_demo
+    from training.synthetic_experiment import run_demo
+    from training.synthetic_defaults import DemoConfig
 
     output_dir(args.out, overwrite=args.overwrite)
     config = DemoConfig(n_train=args.n_train, n_test=args.n_test, epochs=args.epochs, seed=args.seed)
@@ -97,7 +99,7 @@ EVAL_OUTPUTS = ("metrics.json", "report.md", "fig3.png", "fig3a_true_gamma.png",
 
 
 def register(cli) -> None:
-    from training.synthetic_experiment import DEFAULT_BATCH_SIZE, DEFAULT_BETA_MAX, DEFAULT_KL_WARMUP, DemoConfig
+    from training.synthetic_defaults import DEFAULT_BATCH_SIZE, DEFAULT_BETA_MAX, DEFAULT_KL_WARMUP, DemoConfig
 
     p = cli.command("data", "corridor")
     p.add_argument("--n", type=_positive_int, required=True, help="number of scenes")

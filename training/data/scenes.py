@@ -11,14 +11,14 @@ which is the exact inverse of ``resp_env.dynamics.step`` (the control that, held
 recorded velocity). At a track's last frame before its end or a gap, the backward difference. Rows with neither
 neighbour frame (isolated single frames) have no control and are skipped (``isolated_frame``). Optional
 smoothing: a centred moving average of ``accel_window`` (odd) forward differences within each contiguous run.
-Default 1 (none): the dataset's velocities are already smoothed by its tracker; on the sample recording a window
-of 3 or 5 moves the |a| percentiles by under 1%.
+Default 1 (none): the dataset's velocities are already smoothed by its tracker (wider windows barely move the
+|a| percentiles: docs/measured.md).
 
 Radii (``agent_radius``): vehicles get half their width (``radius_mode="half_width"``, default) - the largest
 disc inside the footprint. Queued cars are a few metres apart centre to centre, and the CBF needs
-``b = |dp|^2 - (r_i + r_j)^2 >= 0`` at recorded states: on the sample recording the closest vehicle centres are
-3.3 m apart, so half-width discs (sum ~1.8 m) never violate it, while covering discs (``"covering"``, half the
-diagonal, sum ~4.9 m) violate it in about 0.1% of pairs (the slack absorbs those). ``"equal_area"`` is the
+``b = |dp|^2 - (r_i + r_j)^2 >= 0`` at recorded states: half-width discs fit between queued cars, while covering
+discs (``"covering"``, half the diagonal) overlap in a few pairs (the slack absorbs those; the figures of the
+sample recording: docs/measured.md). ``"equal_area"`` is the
 inflated disc of the footprint's area (1.6 m for a 4.5 m x 1.8 m car; ``resp_env.geometry``). Pedestrians/bicycles (and
 vehicles without a size) get ``pedestrian_radius`` (default 0.5 m).
 """
@@ -36,19 +36,19 @@ from resp_env.features import nearest_slots, observe_scene
 from resp_env.geometry import disc_radius
 from resp_env.sample import AGENT_TYPE_PEDESTRIAN, SceneSample
 from training.data.interaction import (
-    FRAME_MS,
     ReadSummary,
     TrackTable,
     recording_of_file,
 )
 from training.data.split import SPLIT_NAMES, SplitConfig, split_scenes
+from training.data.track_schema import FRAME_S
 
 if TYPE_CHECKING:
     from training.data.routes import TrackRoutes
 
 AGENT_TYPE_POLICIES = ("vehicle_egos", "vehicles_only", "all")
 RADIUS_MODES = ("half_width", "equal_area", "covering")  # single-disc kinds of resp_env.geometry
-DT = FRAME_MS / 1000.0
+DT = FRAME_S
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,19 +96,12 @@ class SceneConfig:
             raise ValueError(f"n_max >= 1, history >= 2, horizon >= 1 and recent_window >= 1 required: {self}")
 
 
-def _runs(table: TrackTable) -> tuple[np.ndarray, np.ndarray]:
-    """Start and stop rows of the contiguous runs (same track, consecutive frames)."""
-    cont = (table.track[1:] == table.track[:-1]) & (np.diff(table.frame) == 1)
-    breaks = np.flatnonzero(~cont) + 1
-    return np.r_[0, breaks], np.r_[breaks, table.n_rows]
-
-
 def row_controls(table: TrackTable, accel_window: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """World-frame acceleration per row ``(R, 2)`` and which rows have one ``(R,)`` (see the module docstring)."""
     vel = np.stack([table.vx, table.vy], -1)
     accel = np.zeros_like(vel)
     has = np.zeros(table.n_rows, bool)
-    for start, stop in zip(*_runs(table)):
+    for start, stop in zip(*table.runs()):
         if stop - start < 2:
             continue
         forward = np.diff(vel[start:stop], axis=0) / DT
@@ -129,11 +122,6 @@ def agent_radius(table: TrackTable, config: SceneConfig) -> np.ndarray:
     radius = disc_radius(table.length, table.width, config.radius_mode, config.pedestrian_radius)
     use_default = (table.row_agent_type == AGENT_TYPE_PEDESTRIAN) | ~np.isfinite(radius)
     return np.where(use_default, config.pedestrian_radius, radius)
-
-
-def select_rows(table: TrackTable, keep: np.ndarray) -> TrackTable:
-    """The table restricted to rows ``keep (R,)`` bool (tracks are kept as they are)."""
-    return dataclasses.replace(table, **{name: getattr(table, name)[keep] for name in TrackTable.ROW_FIELDS})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -351,7 +339,7 @@ def build_scene_set(
             examples["agent_type_excluded"] = [f"{table.files[table.row_source[r]]}:{table.line[r]}"
                                                for r in np.flatnonzero(pedestrian & has_control)[:10]]
         keep = has_control & ~pedestrian
-    table = select_rows(table, keep)
+    table = table.select(keep)  # tracks are kept as they are
     controls = controls[keep]
     radius = agent_radius(table, config)
     rows, counts = scene_index(table, radius, config.n_max, progress)
