@@ -36,8 +36,14 @@ def register_envs() -> None:
 
 
 def make_vector_env(num_envs: int, version: str, ego_slot: int | None = None, others: Any = "law",
-                    action_scale: str = "normalised", render_mode: str | None = None, **keywords):
-    """The vector entry point: ``EgoVectorEnv`` of ``num_envs`` copies of ``make_env(version, **keywords)``."""
+                    action_scale: str = "normalised", render_mode: str | None = None,
+                    autoreset_mode: Any = "same_step", **keywords):
+    """The vector entry point: ``EgoVectorEnv`` of ``num_envs`` copies of ``make_env(version, **keywords)``.
+
+    ``autoreset_mode``: ``gymnasium.vector.AutoresetMode.SAME_STEP`` (default) or ``NEXT_STEP`` (the enum or its
+    name, ``"next_step"``). Gymnasium 1.x refuses ``vector_kwargs`` in ``vector_entry_point`` mode, so it is a
+    keyword of ``make_vec`` itself: ``make_vec(id, n, vectorization_mode="vector_entry_point",
+    autoreset_mode=AutoresetMode.NEXT_STEP)``."""
     if render_mode is not None:
         raise ValueError("the JAX vector env does not render; use vectorization_mode='sync' to render each env")
     from wrappers.gymnasium_env import versioned_config
@@ -45,4 +51,4 @@ def make_vector_env(num_envs: int, version: str, ego_slot: int | None = None, ot
 
     scenario, params = versioned_config(version, **keywords)
     return EgoVectorEnv(scenario, params, n_envs=num_envs, ego_slot=ego_slot, others=others,
-                        action_scale=action_scale)
+                        action_scale=action_scale, autoreset_mode=autoreset_mode)

@@ -4,17 +4,28 @@
   ``(B, N, D)``, actions ``(B, N)`` (``(B, N, 2)`` in ``control`` mode), rewards / flags ``(B, N)``.
 - ``EgoVectorEnv``: ``n_envs`` copies of the single-agent view (``wrappers.ego.EgoCore`` vmapped; what
   ``gymnasium.make_vec(id, num_envs=n, vectorization_mode="vector_entry_point")`` returns): observations
-  ``(B, D)``, actions ``(B, 1)``, rewards / flags ``(B,)``; environment b matches ``gymnasium.make(id)`` reset
-  with seed ``seed + b``.
+  ``(B, D)``, actions ``(B, 1)``, rewards / flags ``(B,)``. Environment b runs the episodes of
+  ``gymnasium.make(id)`` reset once with seed ``seed + b`` and then reset without a seed, so it is step for step
+  ``gymnasium.vector.SyncVectorEnv`` over ``gymnasium.make(id)`` in the same autoreset mode.
 
-Both are ``gymnasium.vector.VectorEnv`` subclasses with ``single_observation_space`` / ``single_action_space``,
+Both are ``gymnasium.vector.VectorEnv`` subclasses with ``single_observation_space`` / ``single_action_space`` and
 ``reset(seed=int | list[int], options=)`` (environment b gets ``seed + b`` for an int, ``seeds[b]`` for a list;
 each seed gives the episode key of ``wrappers.host.episode_keys_of_seeds``, as the single-env faces do;
-``options={"keys": (B,) episode keys}`` replaces them) and ``metadata["autoreset_mode"] = AutoresetMode.SAME_STEP``:
-where an episode ends, the returned observation is the next episode's first one and ``infos["final_obs"]``
-(with the mask ``infos["_final_obs"]``) holds the last one of the ended episode. Every step is one jitted call
-and one device -> host copy (``wrappers.host.HostLayout``). ``infos`` has the keys of the single-env faces
-(``wrappers.host.INFO_KEYS``) with a batch axis, plus ``final_obs``, ``_final_obs`` and ``done``.
+``options={"keys": (B,) episode keys}`` replaces them). Every step is one jitted call and one device -> host copy
+(``wrappers.host.HostLayout``). ``infos`` has the keys of the single-env faces (``wrappers.host.INFO_KEYS``) with a
+batch axis, plus ``done`` (the episode ended on this step).
+
+Autoreset (``metadata["autoreset_mode"]``, https://farama.org/Vector-Autoreset-Mode):
+
+- ``AutoresetMode.SAME_STEP`` (``RespVectorEnv``; ``EgoVectorEnv``'s default): where an episode ends, the returned
+  observation is the next episode's first one and ``infos["final_obs"]`` (with the mask ``infos["_final_obs"]``)
+  holds the last one of the ended episode; the other infos are the step's.
+- ``AutoresetMode.NEXT_STEP`` (``EgoVectorEnv(..., autoreset_mode=AutoresetMode.NEXT_STEP)``, or through
+  ``make_vec(id, num_envs=n, vectorization_mode="vector_entry_point", autoreset_mode="next_step")``: Gymnasium
+  1.x refuses ``vector_kwargs`` for a vector entry point and passes keywords to it): a step returns the ended
+  episode's last observation; the next step ignores that environment's action and returns the next episode's
+  first observation with reward 0, ``terminated = truncated = False`` and the reset's infos, as
+  ``gymnasium.vector.SyncVectorEnv`` does. Gymnasium's ``NormalizeObservation`` needs this mode.
 
 Subprocess vector envs and SuperSuit: XLA's runtime threads do not survive ``fork``; a child forked from a
 process that has started JAX deadlocks in its first JAX call. ``check_fork_safe`` (``wrappers.multiprocess``)
@@ -175,15 +186,35 @@ def _compiled_vector(venv: VectorEnv, layout: HostLayout):
     return _VECTOR[venv]
 
 
+AUTORESET_MODES = (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP)
+
+
+def checked_autoreset_mode(mode) -> AutoresetMode:
+    """``mode`` as an ``AutoresetMode``: the enum, its value (``"NextStep"``, ``"SameStep"``) or its name in any case
+    (``"next_step"``, ``"SAME_STEP"``); only the two modes the ego vector env implements are accepted."""
+    if isinstance(mode, AutoresetMode):
+        chosen = mode
+    else:
+        spelled = {m.value.lower(): m for m in AutoresetMode} | {m.name.lower(): m for m in AutoresetMode}
+        chosen = spelled.get(str(mode).lower())
+    if chosen not in AUTORESET_MODES:
+        names = ", ".join(f"AutoresetMode.{m.name}" for m in AUTORESET_MODES)
+        raise ValueError(f"unknown or unsupported autoreset_mode {mode!r}; choose {names}")
+    return chosen
+
+
 class EgoVectorEnv(_HostVectorEnv):
-    """``n_envs`` copies of the single-agent view (module docstring; keywords as ``RespGymEnv``)."""
+    """``n_envs`` copies of the single-agent view (module docstring; keywords as ``RespGymEnv``), with
+    ``autoreset_mode`` ``AutoresetMode.SAME_STEP`` (default) or ``AutoresetMode.NEXT_STEP`` (module docstring)."""
 
     def __init__(self, scenario, params: EnvParams | None = None, n_envs: int = 16, ego_slot: int | None = None,
-                 others: Any = LAW, action_scale: str = "normalised"):
+                 others: Any = LAW, action_scale: str = "normalised", autoreset_mode=AutoresetMode.SAME_STEP):
         check_fork_safe("EgoVectorEnv")
         if params is None:
             params = scenario.default_params() if hasattr(scenario, "default_params") else EnvParams()
         check_action_scale(action_scale)
+        self.autoreset_mode = checked_autoreset_mode(autoreset_mode)
+        self.metadata = dict(self.metadata, autoreset_mode=self.autoreset_mode)
         self.params = params
         self.num_envs = n_envs
         self.core = EgoCore(scenario=scenario, params=params, population=load_population(others, params),
@@ -192,13 +223,22 @@ class EgoVectorEnv(_HostVectorEnv):
         self.single_action_space = make_action_space(params, action_scale)
         self.observation_space = batched(self.single_observation_space, n_envs)
         self.action_space = batched(self.single_action_space, n_envs)
-        self._layout = ego_layout(params, ("final_obs",), VECTOR_SCALARS)
-        self._reset, self._step = _compiled_ego_vector(self.core, self._layout)
+        same_step = self.autoreset_mode == AutoresetMode.SAME_STEP
+        self._layout = ego_layout(params, ("final_obs",) if same_step else (), VECTOR_SCALARS)
+        self._reset, self._step = _compiled_ego_vector(self.core, self._layout, self.autoreset_mode)
         self._state = None
+        self._pending = np.zeros(n_envs, bool)  # NEXT_STEP: environments whose episode ended on the last step
 
     def reset(self, *, seed=None, options: dict | None = None):
+        if seed is None:
+            seed = fresh_seed()
         keys = self._episode_keys(seed, options)
-        self._state, packed = self._reset(keys)
+        if (options or {}).get("keys") is not None:
+            carry = first_carry(keys)
+        else:  # the key RespGymEnv carries after reset(seed): later episodes are those of its unseeded resets
+            carry = episode_keys_of_seeds(_seeds(seed, self.num_envs))[0]
+        self._state, packed = self._reset(keys, carry)
+        self._pending = np.zeros(self.num_envs, bool)
         rec = self._layout.unpack(np.asarray(packed))
         return rec["obs"][:, 0], self._infos(rec, rec["spawned_id"][:, 0], np.zeros(self.num_envs, bool))
 
@@ -207,39 +247,57 @@ class EgoVectorEnv(_HostVectorEnv):
                              rec.flag("present")[:, 0], rec.flag("terminated")[:, 0], rec.flag("truncated")[:, 0])
         for name in ("u_des", "u_safe", "gamma", "collision", "arrived"):
             infos[name] = infos[name][:, 0]
-        infos.update(final_obs=rec["final_obs"][:, 0], _final_obs=done, done=done)
+        if self.autoreset_mode == AutoresetMode.SAME_STEP:
+            infos.update(final_obs=rec["final_obs"][:, 0], _final_obs=done)
+        infos["done"] = done
         return infos
 
     def step(self, actions):
         actions = self._check_actions(actions).reshape(self.action_space.shape)
-        self._state, packed = self._step(self._state, actions)
+        if self.autoreset_mode == AutoresetMode.SAME_STEP:
+            self._state, packed = self._step(self._state, actions)
+        else:
+            self._state, packed = self._step(self._state, actions, self._pending)
         rec = self._layout.unpack(np.asarray(packed))
         done = rec.flag("done")
-        infos = self._infos(rec, rec["acted_id"][:, 0], done)
-        infos["active"] = rec.flag("acted")[:, 0]
-        reward = np.where(rec.flag("acted")[:, 0], rec["reward"][:, 0], 0.0).astype(np.float32)
-        return rec["obs"][:, 0], reward, rec.flag("terminated")[:, 0], rec.flag("truncated")[:, 0], infos
+        acted = rec.flag("acted")[:, 0]
+        # NEXT_STEP: an environment reset on this step reports its reset (reward 0, flags False, the new ego's id)
+        restarted = self._pending if self.autoreset_mode == AutoresetMode.NEXT_STEP else np.zeros_like(done)
+        infos = self._infos(rec, np.where(restarted, rec["spawned_id"][:, 0], rec["acted_id"][:, 0]), done)
+        infos["active"] = np.where(restarted, rec.flag("present")[:, 0], acted)
+        reward = np.where(acted, rec["reward"][:, 0], 0.0).astype(np.float32)
+        terminated, truncated = rec.flag("terminated")[:, 0], rec.flag("truncated")[:, 0]
+        self._pending = done.copy()
+        return rec["obs"][:, 0], reward, terminated, truncated, infos
 
 
 _EGO_VECTOR: dict = {}
 
 
-def _compiled_ego_vector(core: EgoCore, layout: HostLayout):
-    """``(reset(episode_keys), step(state, actions))`` of ``core`` vmapped over environments with same-step
-    autoreset (``resp_env.vector.autoreset``), each returning ``(state, packed (B, 2, C))``; jitted, cached."""
-    key = (cache_key(core), layout)
+def _compiled_ego_vector(core: EgoCore, layout: HostLayout, mode: AutoresetMode):
+    """``(reset(episode_keys, carry), step)`` of ``core`` vmapped over environments, each returning
+    ``(state, packed (B, 2, C))``; jitted, cached. ``SAME_STEP``: ``step(state, actions)`` restarts the environments
+    whose episode ends in that step (``resp_env.vector.autoreset``); ``NEXT_STEP``: ``step(state, actions, pending)``
+    restarts, instead of stepping, the environments whose episode ended on the previous step (``pending (B,)``)."""
+    key = (cache_key(core), layout, mode)
     if key in _EGO_VECTOR:
         return _EGO_VECTOR[key]
 
     start_batch = jax.vmap(core.start)
+    same_step = mode == AutoresetMode.SAME_STEP
 
-    def reset(episode_keys):
+    def start_packed(episode_keys):
         state, rows, scalars = start_batch(episode_keys)
-        rows["final_obs"] = rows["obs"]
+        if same_step:
+            rows["final_obs"] = rows["obs"]
         scalars["done"] = jnp.zeros(episode_keys.shape[0], bool)
-        return (state, first_carry(episode_keys)), jax.vmap(layout.pack)(rows, scalars)
+        return state, jax.vmap(layout.pack)(rows, scalars)
 
-    def step(vstate, actions):
+    def reset(episode_keys, carry):
+        state, packed = start_packed(episode_keys)
+        return (state, carry), packed
+
+    def step_same(vstate, actions):
         state, carry = vstate
         nxt, rows, scalars, done = jax.vmap(core.step)(state, actions)
         final_obs = rows["obs"]
@@ -248,7 +306,16 @@ def _compiled_ego_vector(core: EgoCore, layout: HostLayout):
         fresh_scalars["done"] = done
         return (nxt, carry), jax.vmap(layout.pack)(fresh_rows, fresh_scalars)
 
-    _EGO_VECTOR[key] = (jax.jit(reset), jax.jit(step))
+    def step_next(vstate, actions, pending):
+        # The pending environments' step is computed and discarded (one program for the batch, no branch per env).
+        state, carry = vstate
+        nxt, rows, scalars, done = jax.vmap(core.step)(state, actions)
+        scalars["done"] = done
+        packed = jax.vmap(layout.pack)(rows, scalars)
+        (nxt, packed), carry = autoreset(jnp.asarray(pending, bool), start_packed, (nxt, packed), carry)
+        return (nxt, carry), packed
+
+    _EGO_VECTOR[key] = (jax.jit(reset), jax.jit(step_same if same_step else step_next))
     return _EGO_VECTOR[key]
 
 
