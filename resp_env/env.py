@@ -15,7 +15,8 @@ Action modes (``EnvParams.action_mode``):
   applied control respects the speed limit ``EnvParams.speed_limit`` (``control_bounds``).
 
 Done flags (per slot, ``(N,)``): ``terminated`` = the agent passed its exit or collided (with
-``terminate_on_collision``); ``truncated`` = the time limit ``horizon`` was reached while it was still active.
+``terminate_on_collision``); ``truncated`` = the time limit ``state.time_limit`` (``EnvParams.horizon`` unless a
+host face set another) was reached while it was still active.
 A terminated agent leaves; its slot is free for arrivals from the next step on. Arrivals (``EnvParams.arrivals``)
 enter free slots and get fresh ids ``state.next_id, next_id + 1, ...``.
 """
@@ -93,6 +94,7 @@ def reset(key: jax.Array, params: EnvParams, scenario: ScenarioLike) -> tuple[En
         u_des=jnp.asarray(scene.u_des, states.dtype),
         gamma=params.gamma.sample(k_gamma, states, present),
         time=jnp.zeros((), jnp.int32),
+        time_limit=jnp.asarray(params.horizon, jnp.int32),
         next_id=jnp.max(agent_id, initial=-1) + 1,
         key=key,
         unsafe_start=start_unsafe(states, jnp.asarray(scene.radii, states.dtype), present, params),
@@ -206,7 +208,7 @@ def _admit_arrivals(
     n = params.max_agents
     k_cand, k_gamma = jax.random.split(key)
     cand = params.arrivals(k_cand, state, params)
-    wants = cand.present & (state.time < params.horizon)
+    wants = cand.present & (state.time < state.time_limit)
     admissible = _admissible(cand, wants, state, occupied, params)
     held = jnp.sum(wants & ~admissible).astype(jnp.int32)
     wants = wants & admissible
@@ -237,6 +239,7 @@ def _admit_arrivals(
         u_des=take(cand.u_des, state.u_des),
         gamma=jnp.where(spawned, fresh_gamma, state.gamma),
         time=state.time,
+        time_limit=state.time_limit,
         next_id=state.next_id + n_spawned,
         key=state.key,
         unsafe_start=state.unsafe_start & ~spawned,
@@ -299,7 +302,7 @@ def step(
     done_agent = arrived | (collided & params.terminate_on_collision)
     terminated = present & done_agent
     time = state.time + 1
-    truncated = present & ~terminated & (time >= params.horizon)
+    truncated = present & ~terminated & (time >= state.time_limit)
 
     stepped = dataclasses.replace(state, states=moved, target_index=target_index, time=time, key=key)
     if params.arrivals is not None and params.arrivals.max_per_step > 0:
@@ -325,7 +328,7 @@ def step(
         spawned=spawned,
         agent_id=jnp.where(present | spawned, combined.agent_id, -1),
         filter_ok=filter_ok,
-        episode_done=(time >= params.horizon) | no_more,
+        episode_done=(time >= state.time_limit) | no_more,
         arrivals_held=held,
     )
     return next_state, obs, rewards, terminated, truncated, info

@@ -65,6 +65,9 @@ class EnvState(eqx.Module):
     - ``u_des (N, 2)``: the agent's constant desired acceleration (used by ``constant_acceleration``).
     - ``gamma (N,)``: gamma drawn by the sampler (per episode, or refreshed every step).
     - ``time ()``: steps taken since reset.
+    - ``time_limit ()``: the step count at which the episode is truncated; ``reset`` sets ``EnvParams.horizon``.
+      A value, not a static field, so a host face can set another horizon (``max_cycles``) without a recompile
+      (``wrappers.host.start_episode``).
     - ``next_id ()``: the id the next arriving agent receives.
     - ``key``: the PRNG key of the step (or reset) that produced this state, for replays.
     - ``unsafe_start (N,)``: the agent was present at ``reset`` in a pair that broke the admission rule
@@ -81,6 +84,7 @@ class EnvState(eqx.Module):
     u_des: Float[Array, "N 2"]
     gamma: Float[Array, "N"]
     time: Int[Array, ""]
+    time_limit: Int[Array, ""]
     next_id: Int[Array, ""]
     key: jax.Array
     unsafe_start: Bool[Array, "N"]
@@ -157,7 +161,8 @@ def _default_filter() -> FilterParams:
 class EnvParams(eqx.Module):
     """Static configuration of the simulator.
 
-    - ``dt``: step (s); ``horizon``: steps until truncation; ``max_agents``: slots N.
+    - ``dt``: step (s); ``horizon``: steps until truncation (the ``EnvState.time_limit`` that ``reset`` sets);
+      ``max_agents``: slots N.
     - ``filter``: the responsibility filter's settings; ``use_filter``: apply it (else clip to ``|u| <= u_max``).
     - ``action_mode``: ``"responsibility"`` (action = the agent's gamma, shape ``(N,)`` or ``(N, 1)``; the filter
       projects the desired policy's controls) or ``"control"`` (action = acceleration ``(N, 2)``, filtered with the

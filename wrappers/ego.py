@@ -12,6 +12,8 @@ and its vector env share every line of the episode's logic.
   ``EgoState``; ``None``: the env's own behaviour, the gamma sampled from the scene's law), with the policy key
   of ``resp_env.rollout.step_keys``, so the PettingZoo env whose other agents are left out of the actions dict
   steps the same episode.
+- The horizon is the state's ``time_limit`` (set by ``start``), so the host faces compile one ``EgoCore`` per
+  configuration with ``params.horizon = wrappers.host.COMPILED_HORIZON`` (``compiled``) for every ``max_cycles``.
 - The ego's outputs are its slot's: observation row, reward (the shared one with ``RewardWeights.shared``),
   ``terminated`` (it arrived, or collided with ``terminate_on_collision``), ``truncated`` (the time limit, or
   the env's episode ended while the ego was still in it).
@@ -19,6 +21,7 @@ and its vector env share every line of the episode's logic.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import equinox as eqx
@@ -33,6 +36,7 @@ from resp_env.types import Scene
 from wrappers.host import (
     HostLayout,
     acted_step,
+    compiled_params,
     population_init,
     reset_fields,
     start_episode,
@@ -78,6 +82,11 @@ class EgoCore(eqx.Module):
         if mode is not None and mode != self.params.action_mode:
             raise ValueError(f"the population acts in {mode!r} mode; the env's action_mode is {self.params.action_mode!r}")
 
+    def compiled(self) -> "EgoCore":
+        """This configuration as the host faces compile it: every horizon alike (``wrappers.host.compiled_params``;
+        pass the horizon to ``start``)."""
+        return dataclasses.replace(self, params=compiled_params(self.params))
+
     @property
     def fast_forward(self) -> bool:
         return self.params.arrivals is not None
@@ -90,10 +99,11 @@ class EgoCore(eqx.Module):
             return first
         return jnp.where(state.present[self.ego_slot], self.ego_slot, first)
 
-    def start(self, key: jax.Array, scene: Scene | None = None) -> tuple[EgoState, dict, dict]:
+    def start(self, key: jax.Array, scene: Scene | None = None,
+              time_limit: Array | int | None = None) -> tuple[EgoState, dict, dict]:
         """``(state, rows, scalars)`` at the start of the episode of episode key ``key``: the ego's record fields
-        (one row)."""
-        env, stream, obs = start_episode(key, self.params, self.scenario, self.fast_forward, scene)
+        (one row). ``time_limit``: the episode's horizon (``None``: ``params.horizon``; ``wrappers.host``)."""
+        env, stream, obs = start_episode(key, self.params, self.scenario, self.fast_forward, scene, time_limit)
         slot = self.choose_ego(env)
         rows, scalars = reset_fields(env, obs)
         scalars["ego_slot"] = slot
@@ -117,7 +127,7 @@ class EgoCore(eqx.Module):
         nxt, carry, obs, rewards, terminated, truncated, info = acted_step(
             state.stream, state.env, state.carry, values, given, params, self.action_scale, self.population
         )
-        episode_done = info.episode_done | (nxt.time >= params.horizon)
+        episode_done = info.episode_done | (nxt.time >= nxt.time_limit)
         rows, scalars = step_fields(obs, rewards, terminated, truncated, info, nxt.present, nxt.time, episode_done)
         ego_terminated = terminated[slot] & here
         ego_truncated = (truncated[slot] & here) | (episode_done & ~ego_terminated)

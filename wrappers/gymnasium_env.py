@@ -33,7 +33,16 @@ import numpy as np
 from resp_env.env_types import EnvParams
 from resp_env.spaces import action_space, check_action_scale, observation_space
 from wrappers.ego import EgoCore, ego_layout
-from wrappers.host import agent_info, cache_key, checked_reset_options, fresh_seed, next_episode_key_jit
+from wrappers.host import (
+    agent_info,
+    announce_compile,
+    cache_key,
+    checked_reset_options,
+    fresh_seed,
+    next_episode_key_jit,
+    scenario_name,
+    time_limit_of,
+)
 from wrappers.population import LAW, load_population
 from wrappers.multiprocess import check_fork_safe
 from wrappers.rendering import RENDER_MODES, HostRenderer, check_render_mode
@@ -44,8 +53,9 @@ _COMPILED: dict = {}
 
 
 def compiled_ego(core: EgoCore):
-    """``(start(key, scene), step(state, action))`` of ``core`` jitted, each returning the packed ego record
+    """``(start(key, scene, time_limit), step(state, action))`` of ``core`` jitted, each returning the packed ego record
     (``ego_layout``); cached by configuration (a population holding arrays by identity)."""
+    core = core.compiled()  # every horizon shares the program: start takes it as a value
     key = cache_key(core)
     if key not in _COMPILED:
         _COMPILED[key] = _compile(core)
@@ -55,8 +65,8 @@ def compiled_ego(core: EgoCore):
 def _compile(core: EgoCore):
     layout = ego_layout(core.params)
 
-    def start(key, scene=None):
-        state, rows, scalars = core.start(key, scene)
+    def start(key, scene, time_limit):
+        state, rows, scalars = core.start(key, scene, time_limit)
         return state, layout.pack(rows, scalars)
 
     def step(state, action):
@@ -121,7 +131,8 @@ class RespGymEnv(gymnasium.Env):
         self._key, episode_key = next_episode_key_jit(self._key)
         if options.get("key") is not None:
             episode_key = jnp.asarray(options["key"])
-        self._state, packed = self._start(episode_key, scene)
+        announce_compile(self._start, f"{scenario_name(self.scenario)} reset")
+        self._state, packed = self._start(episode_key, scene, time_limit_of(self.params))
         self._done = False
         rec, slot = self._observe(packed, reset=True)
         info = agent_info(rec, 0, slot, self._ego[2], bool(rec.flag("present")[0]), False, False)
@@ -138,6 +149,7 @@ class RespGymEnv(gymnasium.Env):
         action = np.asarray(action, np.float32).reshape(self.action_space.shape)
         if not np.isfinite(action).all():
             raise ValueError(f"non-finite action {action!r}")
+        announce_compile(self._step, f"{scenario_name(self.scenario)} step")
         self._state, packed = self._step(self._state, action)
         rec, slot = self._observe(packed)
         terminated, truncated = bool(rec.flag("terminated")[0]), bool(rec.flag("truncated")[0])

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import sys
 from typing import Any
 
 import jax
@@ -195,7 +196,7 @@ def advance_to_arrival(stream, state, obs, spawned, spawned_id, params: EnvParam
 
     def empty_but_arrivals_due(carry):
         s = carry[0]
-        return ~jnp.any(s.present) & (s.time < params.horizon)
+        return ~jnp.any(s.present) & (s.time < s.time_limit)
 
     def advance(carry):
         s = carry[0]
@@ -233,14 +234,48 @@ def acted_step(stream, state: EnvState, carry, values, given, params: EnvParams,
     return nxt, carry, obs, rewards, terminated, truncated, info
 
 
-def start_episode(key: jax.Array, params: EnvParams, scenario, fast_forward: bool, scene: Scene | None = None):
+def start_episode(key: jax.Array, params: EnvParams, scenario, fast_forward: bool, scene: Scene | None = None,
+                  time_limit: Array | int | None = None):
     """``(state, stream, obs)`` of the episode with episode key ``key`` (``scenario(key)``, or ``scene``); with
-    ``fast_forward`` an empty initial scene is stepped to its first arrival (or the horizon)."""
+    ``fast_forward`` an empty initial scene is stepped to its first arrival (or the time limit). ``time_limit``: the
+    episode's horizon (``EnvState.time_limit``; ``None``: ``params.horizon``), a traced value (``compiled_params``)."""
     state, obs = reset(key, params, scene if scene is not None else scenario)
+    if time_limit is not None:
+        state = dataclasses.replace(state, time_limit=jnp.asarray(time_limit, jnp.int32))
     stream = step_key_stream(key)
     if fast_forward:
         state, obs, _, _ = advance_to_arrival(stream, state, obs, state.present, state.agent_id, params)
     return state, stream, obs
+
+
+# ----- one program for every horizon, and a line while it compiles ---------------------------------------------
+COMPILED_HORIZON = 1
+"""The ``EnvParams.horizon`` of every compiled host call (``compiled_params``). The horizon a face runs with travels
+as a value (``EnvState.time_limit``, set by ``start_episode``), so a new ``max_cycles`` reuses the compiled code;
+no compiled host path reads ``params.horizon`` (were one to, its episodes would end after one step, which the
+tests would see)."""
+
+
+def compiled_params(params: EnvParams) -> EnvParams:
+    """``params`` with ``horizon = COMPILED_HORIZON``: the configuration the host faces compile and cache by."""
+    return dataclasses.replace(params, horizon=COMPILED_HORIZON)
+
+
+def time_limit_of(params: EnvParams) -> np.ndarray:
+    """``params.horizon`` as the int32 value the compiled calls take (one dtype, so one compiled program)."""
+    return np.asarray(params.horizon, np.int32)
+
+
+def announce_compile(compiled, what: str) -> None:
+    """One line on stderr before the first call of the jitted ``compiled`` (``what``: e.g. ``"intersection step"``),
+    which traces and compiles it (or loads it from JAX's persistent cache): a first call can take many seconds
+    and would otherwise print nothing."""
+    if compiled._cache_size() == 0:
+        print(f"resp: compiling {what} (first call only, cached afterwards)...", file=sys.stderr, flush=True)
+
+
+def scenario_name(scenario) -> str:
+    return str(getattr(scenario, "name", type(scenario).__name__))
 
 
 # ----- the PettingZoo env's compiled calls ---------------------------------------------------------------------
@@ -260,13 +295,14 @@ def step_packed(stream, state: EnvState, values: Float[Array, "N A"], given: Boo
             stream, nxt, obs, info.spawned, rows["spawned_id"], params
         )
         rows["present"], scalars["time"] = nxt.present, nxt.time
-    scalars["episode_done"] = info.episode_done | (nxt.time >= params.horizon)
+    scalars["episode_done"] = info.episode_done | (nxt.time >= nxt.time_limit)
     return nxt, pettingzoo_layout(params, fast_forward).pack(rows, scalars)
 
 
-def reset_packed(key: jax.Array, params: EnvParams, scenario, fast_forward: bool, scene: Scene | None = None):
+def reset_packed(key: jax.Array, params: EnvParams, scenario, fast_forward: bool, scene: Scene | None = None,
+                 time_limit: Array | int | None = None):
     """``(state, stream, packed)`` at the start of the episode of episode key ``key`` (``start_episode``)."""
-    state, stream, obs = start_episode(key, params, scenario, fast_forward, scene)
+    state, stream, obs = start_episode(key, params, scenario, fast_forward, scene, time_limit)
     rows, scalars = reset_fields(state, obs)
     if fast_forward:
         rows["obs_arrived"] = obs
@@ -307,8 +343,14 @@ def cache_key(population: Any):
         return ("id", id(population))
 
 
-@functools.cache
 def compiled_step(params: EnvParams, fast_forward: bool, state_treedef, action_scale: str = "normalised"):
+    """``step_packed`` jitted for one configuration, every horizon alike (``compiled_params``; the horizon is the
+    state's ``time_limit``), on the state's leaves (``_compiled_step``)."""
+    return _compiled_step(compiled_params(params), fast_forward, state_treedef, action_scale)
+
+
+@functools.cache
+def _compiled_step(params: EnvParams, fast_forward: bool, state_treedef, action_scale: str = "normalised"):
     """``step_packed`` jitted for one configuration, on the state's leaves:
     ``f(stream, leaves, values, given) -> (leaves, packed)`` with ``leaves`` the tuple of
     ``jax.tree_util.tree_flatten(state)`` for ``state_treedef``.
@@ -326,9 +368,14 @@ def compiled_step(params: EnvParams, fast_forward: bool, state_treedef, action_s
     return jax.jit(run)
 
 
-@functools.cache
 def compiled_reset(params: EnvParams, scenario, fast_forward: bool):
-    """``reset_packed`` jitted for one configuration: ``f(key, scene=None) -> (state, stream, packed)``."""
+    """``reset_packed`` jitted for one configuration, every horizon alike (``compiled_params``):
+    ``f(key, scene=None, time_limit=time_limit_of(params)) -> (state, stream, packed)``."""
+    return _compiled_reset(compiled_params(params), scenario, fast_forward)
+
+
+@functools.cache
+def _compiled_reset(params: EnvParams, scenario, fast_forward: bool):
     return jax.jit(functools.partial(reset_packed, params=params, scenario=scenario, fast_forward=fast_forward))
 
 

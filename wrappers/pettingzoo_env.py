@@ -65,12 +65,15 @@ from resp_env.spaces import observation_space as make_observation_space
 from wrappers.host import (
     HostRecord,
     agent_info,
+    announce_compile,
     checked_reset_options,
     compiled_reset,
     compiled_step,
     fresh_seed,
     next_episode_key_jit,
     pettingzoo_layout,
+    scenario_name,
+    time_limit_of,
 )
 from wrappers.multiprocess import check_fork_safe
 from wrappers.rendering import RENDER_MODES, HostRenderer, check_render_mode
@@ -183,7 +186,8 @@ class RespParallelEnv(ParallelEnv):
         self._key, episode_key = next_episode_key_jit(self._key)
         if options.get("key") is not None:
             episode_key = jnp.asarray(options["key"])
-        state, self._stream, packed = self._reset_fn(episode_key, scene=scene)
+        announce_compile(self._reset_fn, f"{scenario_name(self.scenario)} reset")
+        state, self._stream, packed = self._reset_fn(episode_key, scene=scene, time_limit=time_limit_of(self.params))
         leaves, treedef = jax.tree_util.tree_flatten(state)
         if self._state_treedef is None or treedef != self._state_treedef:
             self._state_treedef = treedef
@@ -231,6 +235,7 @@ class RespParallelEnv(ParallelEnv):
         if not self.agents:
             return {}, {}, {}, {}, {}
         self._fill_actions(actions)
+        announce_compile(self._step_fn, f"{scenario_name(self.scenario)} step")
         self._state_leaves, packed = self._step_fn(self._stream, self._state_leaves, self._values, self._given)
         rec = self._unpack(packed)
         acted, spawned = rec.flag("acted"), rec.flag("spawned")

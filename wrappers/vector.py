@@ -35,6 +35,7 @@ or one process with these vector envs (one compiled step already runs every envi
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import gymnasium
@@ -52,10 +53,13 @@ from resp_env.vector import VectorEnv, autoreset, first_carry
 from wrappers.ego import EgoCore, ego_layout
 from wrappers.host import (
     HostLayout,
+    announce_compile,
     cache_key,
     checked_reset_options,
     episode_keys_of_seeds,
     fresh_seed,
+    scenario_name,
+    time_limit_of,
     reset_fields,
     step_fields,
     vector_infos,
@@ -225,7 +229,8 @@ class EgoVectorEnv(_HostVectorEnv):
         self.action_space = batched(self.single_action_space, n_envs)
         same_step = self.autoreset_mode == AutoresetMode.SAME_STEP
         self._layout = ego_layout(params, ("final_obs",) if same_step else (), VECTOR_SCALARS)
-        self._reset, self._step = _compiled_ego_vector(self.core, self._layout, self.autoreset_mode)
+        self._reset, self._step = _compiled_ego_vector(self.core.compiled(), self._layout, self.autoreset_mode)
+        self._name = scenario_name(scenario)
         self._state = None
         self._pending = np.zeros(n_envs, bool)  # NEXT_STEP: environments whose episode ended on the last step
 
@@ -237,7 +242,8 @@ class EgoVectorEnv(_HostVectorEnv):
             carry = first_carry(keys)
         else:  # the key RespGymEnv carries after reset(seed): later episodes are those of its unseeded resets
             carry = episode_keys_of_seeds(_seeds(seed, self.num_envs))[0]
-        self._state, packed = self._reset(keys, carry)
+        announce_compile(self._reset, f"{self._name} vector reset")
+        self._state, packed = self._reset(keys, carry, time_limit_of(self.params))
         self._pending = np.zeros(self.num_envs, bool)
         rec = self._layout.unpack(np.asarray(packed))
         return rec["obs"][:, 0], self._infos(rec, rec["spawned_id"][:, 0], np.zeros(self.num_envs, bool))
@@ -254,6 +260,7 @@ class EgoVectorEnv(_HostVectorEnv):
 
     def step(self, actions):
         actions = self._check_actions(actions).reshape(self.action_space.shape)
+        announce_compile(self._step, f"{self._name} vector step")
         if self.autoreset_mode == AutoresetMode.SAME_STEP:
             self._state, packed = self._step(self._state, actions)
         else:
@@ -286,22 +293,23 @@ def _compiled_ego_vector(core: EgoCore, layout: HostLayout, mode: AutoresetMode)
     start_batch = jax.vmap(core.start)
     same_step = mode == AutoresetMode.SAME_STEP
 
-    def start_packed(episode_keys):
-        state, rows, scalars = start_batch(episode_keys)
+    def start_packed(episode_keys, time_limits):
+        state, rows, scalars = start_batch(episode_keys, None, time_limits)
         if same_step:
             rows["final_obs"] = rows["obs"]
         scalars["done"] = jnp.zeros(episode_keys.shape[0], bool)
         return state, jax.vmap(layout.pack)(rows, scalars)
 
-    def reset(episode_keys, carry):
-        state, packed = start_packed(episode_keys)
+    def reset(episode_keys, carry, time_limit):
+        state, packed = start_packed(episode_keys, jnp.broadcast_to(time_limit, episode_keys.shape[:1]))
         return (state, carry), packed
 
     def step_same(vstate, actions):
         state, carry = vstate
         nxt, rows, scalars, done = jax.vmap(core.step)(state, actions)
         final_obs = rows["obs"]
-        (nxt, fresh_rows, fresh_scalars), carry = _restart(done, start_batch, nxt, rows, scalars, carry)
+        restart_batch = functools.partial(start_batch, scene=None, time_limit=state.env.time_limit)
+        (nxt, fresh_rows, fresh_scalars), carry = _restart(done, restart_batch, nxt, rows, scalars, carry)
         fresh_rows["final_obs"] = final_obs
         fresh_scalars["done"] = done
         return (nxt, carry), jax.vmap(layout.pack)(fresh_rows, fresh_scalars)
@@ -312,7 +320,8 @@ def _compiled_ego_vector(core: EgoCore, layout: HostLayout, mode: AutoresetMode)
         nxt, rows, scalars, done = jax.vmap(core.step)(state, actions)
         scalars["done"] = done
         packed = jax.vmap(layout.pack)(rows, scalars)
-        (nxt, packed), carry = autoreset(jnp.asarray(pending, bool), start_packed, (nxt, packed), carry)
+        restart = functools.partial(start_packed, time_limits=state.env.time_limit)
+        (nxt, packed), carry = autoreset(jnp.asarray(pending, bool), restart, (nxt, packed), carry)
         return (nxt, carry), packed
 
     _EGO_VECTOR[key] = (jax.jit(reset), jax.jit(step_same if same_step else step_next))
