@@ -102,7 +102,7 @@ class RespGymEnv(gymnasium.Env):
         self._state = None
         self._done = False
         self._renderer = HostRenderer(scenario, params.gamma_action_range, self.metadata["render_fps"],
-                                      params.filter.beta1)
+                                      params.filter.beta1, params.dt)
         self._ego = (0, 0.0, -1)  # (slot, gamma used, agent id) of the ego, from the last record
 
     @property
@@ -167,7 +167,8 @@ class RespGymEnv(gymnasium.Env):
             gamma[slot] = ego_gamma
             return gamma
 
-        return self._renderer.render(self.render_mode, None if self._state is None else self._state.env, gamma_of)
+        return self._renderer.render(self.render_mode, None if self._state is None else self._state.env, gamma_of,
+                                     ego_id=self._ego[2])
 
     def close(self):
         self._renderer.close()

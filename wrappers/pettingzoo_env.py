@@ -129,7 +129,7 @@ class RespParallelEnv(ParallelEnv):
         self._state_treedef = None
         self._slot_of: dict[str, int] = {}
         self._renderer = HostRenderer(scenario, params.gamma_action_range, self.metadata["render_fps"],
-                                      params.filter.beta1)
+                                      params.filter.beta1, params.dt)
         self._gamma_shown: np.ndarray | None = None
         self._spawned: np.ndarray | None = None
 

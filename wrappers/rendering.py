@@ -22,8 +22,9 @@ class HostRenderer:
     """Draws the core state of one environment (discs coloured by gamma on a log scale, ``resp_env.render``) and,
     in ``human`` mode, shows the frame in a matplotlib window (or warns once where no window can open)."""
 
-    def __init__(self, scenario, gamma_range: tuple[float, float], render_fps: int, offset: float):
+    def __init__(self, scenario, gamma_range: tuple[float, float], render_fps: int, offset: float, dt: float):
         self.scenario = scenario
+        self.dt = dt
         self.gamma_range = gamma_range
         self.offset = offset
         self.render_fps = render_fps
@@ -32,25 +33,32 @@ class HostRenderer:
         self._image = None
         self._warned_headless = False
 
-    def frame(self, state: EnvState, gamma: np.ndarray, title: str) -> np.ndarray:
-        """``(H, W, 3)`` uint8 frame of ``state`` with each slot's disc coloured by ``gamma (N,)``."""
+    def frame(self, state: EnvState, gamma: np.ndarray, title: str, ego: int | None = None) -> np.ndarray:
+        """``(H, W, 3)`` uint8 frame of ``state`` with each slot's disc coloured by ``gamma (N,)``, slot ``ego``
+        marked."""
         if self._renderer is None:
             extent = getattr(self.scenario, "extent", None)
             if extent is None:
                 extent = extent_of(np.asarray(state.route), np.asarray(state.present))
             self._renderer = SceneRenderer(extent, gamma_range=self.gamma_range, offset=self.offset)
-        self._renderer.draw(state.states, state.present, state.radii, gamma, np.asarray(state.route), title=title)
+        self._renderer.draw(state.states, state.present, state.radii, gamma, np.asarray(state.route), title=title,
+                            ego=ego)
         return self._renderer.rgb()
 
-    def render(self, render_mode: str | None, state: EnvState | None, gamma_of):
+    def render(self, render_mode: str | None, state: EnvState | None, gamma_of, ego_id: int | None = None):
         """What ``Env.render()`` returns: the frame (``"rgb_array"``), or ``None`` after showing it (``"human"``) or
-        warning that no ``render_mode`` was chosen. ``gamma_of(state)`` gives the gammas to colour by."""
+        warning that no ``render_mode`` was chosen. ``gamma_of(state)`` gives the gammas to colour by; the agent
+        with id ``ego_id`` is marked while it is in the scene. The title is the episode time in seconds."""
         if render_mode is None:
             gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
             return None
         if state is None:
             raise RuntimeError("call reset() before render()")
-        frame = self.frame(state, gamma_of(state), title=f"t = {int(state.time)}")
+        ego = None
+        if ego_id is not None:
+            slots = np.nonzero(np.asarray(state.present) & (np.asarray(state.agent_id) == ego_id))[0]
+            ego = int(slots[0]) if slots.size else None
+        frame = self.frame(state, gamma_of(state), title=f"t = {int(state.time) * self.dt:.1f} s", ego=ego)
         if render_mode == "rgb_array":
             return frame
         self.show(frame)
