@@ -7,6 +7,8 @@ Importing the package registers the Gymnasium ids (``wrappers.registration``: ``
   ``wrappers.envs.corridor_v0`` / ``intersection_v0``;
 - ``RespGymEnv`` (``wrappers.gymnasium_env``): the single-agent ``gymnasium.Env`` (one ego among a population);
 - ``RespVectorEnv``, ``EgoVectorEnv`` (``wrappers.vector``): gymnasium ``VectorEnv``s over the JAX vector env;
+- ``wrappers.sb3`` (optional extra ``sb3``; imported by nothing here): the Stable-Baselines3 ``VecEnv`` over
+  ``EgoVectorEnv``;
 - ``wrappers.host``: the one host record (packing layout, info keys) and the compiled single-env calls;
 - ``wrappers.multiprocess``: a clear error instead of a deadlock in a process forked from one running JAX.
 
