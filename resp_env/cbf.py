@@ -86,6 +86,16 @@ class CBFParams(eqx.Module):
     ``brake_accel`` (m/s^2): the deceleration each agent of a pair is assumed to contribute in the ``braking``
     barrier (keep it <= the filter's ``u_max``; half of it leaves room for agents in several conflicts);
     ``brake_speed_floor`` (m/s): that barrier's regularisation at contact.
+
+    ``conflict_point`` kind (``resp_env.conflict_point``, docs/filter.md): ``conflict_headway`` (Delta, s: the
+    yielder reaches the conflict zone this long after the passer has left it), ``conflict_alpha`` (1/s: the
+    crossing row's gain), ``conflict_speed_floor`` (v_f, m/s: speeds along the path below it count as v_f in the
+    arrival time), ``conflict_brake`` (m/s^2: the braking an agent may use to yield, and the box under which a
+    conflict row must be reachable, else the braking backstop is used), ``follow_a1``, ``follow_a2`` (1/s, 1/s^2:
+    the following row's gains), ``follow_gap`` (m: the following distance beyond ``r_i + r_j + margin``),
+    ``path_tolerance`` (m: lateral distance under which an agent counts as on another's path), ``order_tie``
+    (relative cost difference under which the two orders tie and the earlier arrival passes). The braking
+    backstop uses ``alpha``, ``brake_accel`` and ``brake_speed_floor``.
     """
 
     a1: float = eqx.field(static=True, default=1.0)
@@ -102,6 +112,15 @@ class CBFParams(eqx.Module):
     horizon_relax: float = eqx.field(static=True, default=20.0)
     brake_accel: float = eqx.field(static=True, default=2.5)
     brake_speed_floor: float = eqx.field(static=True, default=0.1)
+    conflict_headway: float = eqx.field(static=True, default=1.0)
+    conflict_alpha: float = eqx.field(static=True, default=1.0)
+    conflict_speed_floor: float = eqx.field(static=True, default=0.5)
+    conflict_brake: float = eqx.field(static=True, default=4.0)
+    follow_a1: float = eqx.field(static=True, default=2.0)
+    follow_a2: float = eqx.field(static=True, default=1.0)
+    follow_gap: float = eqx.field(static=True, default=1.0)
+    path_tolerance: float = eqx.field(static=True, default=1.0)
+    order_tie: float = eqx.field(static=True, default=0.05)
 
     def __check_init__(self) -> None:
         if self.kind not in CBF_KINDS:
@@ -121,6 +140,8 @@ class CBFParams(eqx.Module):
         of the other kinds. The one place that maps a gain onto a kind."""
         if self.kind == "distance":
             return dataclasses.replace(self, a1=gain, a2=gain)
+        if self.kind == "conflict_point":
+            return dataclasses.replace(self, conflict_alpha=gain)
         return dataclasses.replace(self, alpha=gain)
 
 
@@ -253,7 +274,7 @@ def pair_rows(
     dist = jnp.sqrt(jnp.maximum(dist_sq, params.min_distance**2))
     if params.kind == "distance":
         normal, h = _distance_rows(dp, dv, r, dist, params)
-    elif params.kind == "braking":
+    elif params.kind in ("braking", "conflict_point"):  # conflict_point without paths: its braking backstop
         normal, h = _braking_rows(dp, dv, r, dist, params)
     else:
         normal, h = _cone_rows(dp, dv, r, dist, params)
@@ -308,7 +329,7 @@ def start_conditions(
     closing = jnp.sum(dp * dv, axis=-1)
     if params.kind == "distance":
         barrier = 2.0 * closing + params.a1 * (dist_sq - r**2)
-    elif params.kind == "braking":
+    elif params.kind in ("braking", "conflict_point"):  # conflict_point: its braking backstop
         barrier = _braking_barrier(closing / dist, gap, params)
     else:
         speed_reg = jnp.sqrt(jnp.sum(dv**2, axis=-1) + params.cone_speed_floor**2)

@@ -4,7 +4,7 @@ answer before JAX is imported. The modules that implement each choice import the
 
 DESIRED_POLICIES = ("linear_feedback", "constant_velocity", "constant_acceleration", "constant_turn_rate", "free_flow")
 ACTIVATIONS = ("none", "softmax", "clip0", "clip_neg_beta", "tanh", "exp")
-CBF_KINDS = ("distance", "collision_cone", "collision_cone_horizon", "braking")
+CBF_KINDS = ("distance", "collision_cone", "collision_cone_horizon", "braking", "conflict_point")
 SOLVERS = ("structured", "qpax")
 DEFAULT_SOLVER = "structured"
 # Filter objectives of the oracle (training.oracle): the paper's, and gamma acting only through binding rows.
