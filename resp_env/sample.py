@@ -18,6 +18,11 @@ Shapes (T history steps, the last one is the conditioning time; N agent slots; H
 - ``future (H, N, 2)``, ``future_mask (H, N)``: ground-truth positions at T+1..T+H.
 - ``gamma_true (N,)``, ``gamma_known (N,)``: ground-truth responsibility where known (synthetic data), else 0/False.
 - ``ego_origin (2,)``, ``ego_yaw ()``: the frame.
+- ``path (N, W, 2)``, ``path_mask (N, W)`` (optional, ``None`` when unknown): each agent's path ahead as a
+  polyline in the same (ego) frame, e.g. the lane centreline sequence of a map; invalid waypoints are masked.
+  The ``conflict_point`` CBF kind (``resp_env.conflict_point``) writes its rows at the crossings of these paths;
+  an agent without a path (``None``, or fewer than two valid waypoints) gets no conflict-point row, only the
+  kind's braking backstop. Both ``None`` or both arrays.
 """
 
 from __future__ import annotations
@@ -47,3 +52,9 @@ class SceneSample(eqx.Module):
     gamma_known: Bool[Array, "*B N"]
     ego_origin: Float[Array, "*B 2"]
     ego_yaw: Float[Array, "*B"]
+    path: Float[Array, "*B N W 2"] | None = None
+    path_mask: Bool[Array, "*B N W"] | None = None
+
+    def __check_init__(self) -> None:
+        if (self.path is None) != (self.path_mask is None):
+            raise ValueError("SceneSample.path and path_mask must both be given or both be None")

@@ -14,6 +14,7 @@ from resp_env.conflict_point import (
 X64 = True
 PARAMS = CBFParams(kind="conflict_point", margin=0.2)
 BETA1 = 0.1
+_ROWS = jax.jit(conflict_point_rows, static_argnames="params")  # one compile per shape and params
 
 
 def _straight(start, direction, length=60.0, w=4):
@@ -33,7 +34,7 @@ def _rows(states, paths, gamma, u_des, params=PARAMS, radii=1.0, mask=None):
     gamma = jnp.asarray(gamma, jnp.float64)
     w = gamma + BETA1
     u0 = (gamma / w)[:, None] * jnp.asarray(u_des, jnp.float64)
-    return conflict_point_rows(states, jnp.full(n, radii), jnp.ones(n, bool), params, paths, mask, w, u0)
+    return _ROWS(states, jnp.full(n, radii), jnp.ones(n, bool), params, paths, mask, w, u0)
 
 
 def _crossing_scene(s=(20.0, 20.0), v=(4.0, 4.0)):
