@@ -237,9 +237,12 @@ def conflict_point_rows(
     path_mask: Bool[Array, "N W"],
     weights: Float[Array, "N"],
     u0: Float[Array, "N 2"],
+    disc_dp: Float[Array, "P 2"] | None = None,
 ) -> ConflictRows:
     """Rows of one scene (module docstring). ``weights = gamma + beta1`` and ``u0`` (the unconstrained optimum)
-    decide the order at crossings. Absent pairs are not masked here (``pair_rows`` does)."""
+    decide the order at crossings. ``disc_dp``: the braking backstop's ``p_i - p_j`` between the pair's closest
+    discs (``resp_env.cbf.pair_rows`` with ``offsets``; default the centres). Absent pairs are not masked here
+    (``pair_rows`` does)."""
     n = states.shape[0]
     ii, jj = pair_indices(n)
     pos, vel = states[:, :2], states[:, 2:]
@@ -306,7 +309,7 @@ def conflict_point_rows(
     has_row = following | crossing_pair
 
     # Backstop: the braking barrier (resp_env.cbf).
-    dp = pos[ii] - pos[jj]
+    dp = pos[ii] - pos[jj] if disc_dp is None else disc_dp
     dv = vel[ii] - vel[jj]
     dist = jnp.sqrt(jnp.maximum(jnp.sum(dp**2, -1), params.min_distance**2))
     bk_n, bk_h = _braking_rows(dp, dv, r, dist, params)

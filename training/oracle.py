@@ -87,8 +87,7 @@ class OracleConfig:
         return (math.log(1e-4), math.log(1e4)) if self.objective == "paper" else (math.log(1e-3), math.log(1e3))
 
     def filter_params(self) -> FilterParams:
-        gains = ({"a1": self.cbf_gain, "a2": self.cbf_gain} if self.cbf_kind == "distance" else {"alpha": self.cbf_gain})
-        cbf = CBFParams(kind=self.cbf_kind, margin=self.cbf_margin, horizon_s=self.horizon_s, **gains)
+        cbf = CBFParams(kind=self.cbf_kind, margin=self.cbf_margin, horizon_s=self.horizon_s).with_gain(self.cbf_gain)
         if self.objective == "paper":
             return FilterParams(cbf=cbf)
         return FilterParams(beta1=1e-6, gamma_margin=1e-6, cbf=cbf)

@@ -60,7 +60,8 @@ def register_oracle(cli) -> None:
     p.add_argument("--desired", default=None, type=desired_choice,
                    help="desired policy: a resp_env.desired name or learned:RUN (default: the cache's)")
     p.add_argument("--cbf", default="collision_cone_horizon@1",
-                   help="KIND@GAIN: distance@4, collision_cone@1, collision_cone_horizon@1 (default); 'calibrated': "
+                   help="KIND@GAIN: distance@4, collision_cone@1, collision_cone_horizon@1 (default), braking@1, "
+                        "conflict_point@1 (its rows need the scenes' paths; without, its braking backstop); 'calibrated': "
                         "rows calibrated on the train split (training.oracle_calibrate, calibration.json)")
     p.add_argument("--cbf-margin", type=float, default=0.05, help="CBF radius margin (m)")
     p.add_argument("--horizon-s", type=float, default=3.0, help="horizon of collision_cone_horizon (s)")
