@@ -1,12 +1,16 @@
 """Pairwise control barrier function rows for double integrators (the paper's G and h), in three families.
 
-Every family gives, for each unordered pair i < j, ONE row that is affine in the relative control
-``u_i - u_j`` with a unit-norm coefficient (so the structured solver, its box/slack handling and its implicit
-gradients are the same for all of them):
+The filter's general row couples each agent's own control: for each unordered pair i < j, ONE row
+
+    c_i . u_i + c_j . u_j + h >= -eps,      |c_i|^2 + |c_j|^2 = 2,
+
+(``PairRows.coef_i``, ``PairRows.coef_j``; the normalisation keeps the slack ``eps`` in the same units, and the
+solver's scaling the same, for every kind). The families below are all *difference rows*, affine in the relative
+control ``u_i - u_j`` with a unit-norm normal ``n``: ``c_i = n``, ``c_j = -n`` (``difference_rows``), i.e.
 
     n_p . (u_i - u_j) + h_p >= -eps,      |n_p| = 1,
 
-and the slack ``eps`` is in m/s^2 along ``n_p``. Notation: ``dp = p_i - p_j``, ``dv = v_i - v_j``,
+with the slack in m/s^2 along ``n_p``. Notation: ``dp = p_i - p_j``, ``dv = v_i - v_j``,
 ``da = u_i - u_j``, ``D = |dp|``, safety radius ``r_ij = radius_i + radius_j + margin``. The family is chosen by
 ``CBFParams.kind``:
 
@@ -16,8 +20,8 @@ and the slack ``eps`` is in m/s^2 along ``n_p``. Notation: ``dp = p_i - p_j``, `
 
 divided by ``2 D``: ``n = dp / D``, ``h = (2 |dv|^2 + 2 (a1 + a2) dp.dv + a1 a2 b) / (2 D)``. It needs
 ``b >= 0`` and ``bd + a1 b >= 0`` at the start; with a zero-order hold at ``dt`` the guarantee is approximate,
-which the radius ``margin`` absorbs. It binds only when a pair is already close (on recorded traffic with gains
-4: 0.2-0.3% of pairs), which makes gamma a per-agent gain on u_des rather than a responsibility.
+which the radius ``margin`` absorbs. It binds only when a pair is already close (how rarely on recorded traffic:
+docs/filter.md, "CBF kinds"), which makes gamma a per-agent gain on u_des rather than a responsibility.
 
 ``"collision_cone"`` (C3BF family). With ``s = sqrt(D^2 - r^2)`` the pair is safe while its relative velocity
 points outside the cone of half-angle ``asin(r / D)`` around ``-dp``:
@@ -37,8 +41,8 @@ Finite rows everywhere (documented regularisations, both exact CBFs of the regul
   ``h = dp.dv + V_q s0`` (overlapping pairs count as closing while ``dp.dv < -V_q s0``). ``|c| >= D - s V_q / sqrt(V^2 + v0^2) > 0`` for
   ``D > 0``; ``D`` and ``|c|`` are floored at ``min_distance`` (coincident agents).
 
-It fires for pairs whose relative velocity points at each other at any distance (10-15% of recorded pairs within
-30 m), which is exactly the situation in which somebody must yield.
+It fires for pairs whose relative velocity points at each other at any distance (how often on recorded
+traffic: docs/filter.md), which is exactly the situation in which somebody must yield.
 
 ``"collision_cone_horizon"``: the cone rows with far-future conflicts relaxed. The constant-velocity time at
 which the discs would first touch, ``t_c = s^2 / (-dp.dv + sqrt((dp.dv)^2 - V^2 s^2))`` (the smaller root of
@@ -46,12 +50,10 @@ which the discs would first touch, ``t_c = s^2 / (-dp.dv + sqrt((dp.dv)^2 - V^2 
 sqrt(max(0, (dp.dv)^2 - V^2 s^2) + (v0 s0)^2))``: exact for pairs inside the cone, ``s / V`` on its boundary,
 large for pairs that are separating or closing slowly. With ``q = max(0, t_c - tau) / horizon_width``, ``h`` gains
 ``horizon_relax * q^2 / (1 + q^2)`` (m/s^2; C^1 at ``t_c = tau``, ``tau = horizon_s``; saturating, because rows
-with ``h`` in the thousands wreck the interior point's scaling: an unbounded ``q^2`` left slacks of 40-90 m/s^2
-and 1 collision in 64 intersection episodes), so pairs that would touch only beyond
+with ``h`` in the thousands wreck the interior point's scaling: docs/filter.md), so pairs that would touch only beyond
 ``tau`` seconds do not dominate the filter, while pairs on a collision course within ``tau`` keep the exact cone
-row. (The time of closest approach ``-dp.dv / |dv|^2`` would be the wrong clock here: a follower closing at
-0.3 m/s on a queue 5 m ahead reaches it long before its closest approach, and relaxing it collided in 10 of 64
-corridor episodes.)
+row. (The time of closest approach ``-dp.dv / |dv|^2`` would be the wrong clock here: a follower closing slowly
+on a queue ahead reaches it long before its closest approach; docs/filter.md records what relaxing it cost.)
 
 Geometry: ``radii (N,)`` are disc radii. Vehicles may be covered by several discs along their heading
 (``resp_env.geometry``): pass ``offsets (N, K, 2)`` (world-frame disc centres relative to the agent's centre);
@@ -59,8 +61,9 @@ each pair's row is then taken between its two closest discs (the choice is piece
 flow through the chosen discs' positions), with the discs moving at the agent's velocity (rotation within a step
 neglected).
 
-Absent (padded) agents make their pairs inert: ``G = 0`` and ``h = inert_h > 0`` (never ``inf``, which turns
-interior-point solvers to NaN), so they cannot bind and cannot change the solution of present agents.
+Absent (padded) agents make their pairs inert: both coefficients 0 and ``h = inert_h > 0`` (never ``inf``, which
+turns interior-point solvers to NaN), so they cannot bind and cannot change the solution of present agents
+(``inert_absent``).
 """
 
 from __future__ import annotations
@@ -138,18 +141,61 @@ def known_fields(cls: type, values: dict) -> dict:
 class PairRows(eqx.Module):
     """The C(N,2) pair constraints in structured form (pairs in the paper's order (1,2), (1,3), ..., (N-1,N)).
 
-    Row p couples agents ``i = pair_i[p]`` and ``j = pair_j[p]`` as ``normal[p].u_i - normal[p].u_j + h[p] >= -eps``.
+    Row p couples agents ``i = pair_i[p]`` and ``j = pair_j[p]`` (``pair_indices``) as
+    ``coef_i[p] . u_i + coef_j[p] . u_j + h[p] >= -eps``, each agent's own control with its own coefficient.
+    Convention for every kind: ``|coef_i|^2 + |coef_j|^2 = 2`` on present pairs (``normalise_coefficients``), so a
+    difference row (``coef_j = -coef_i``, ``difference_rows``) has ``|coef_i| = 1``; absent pairs have both
+    coefficients 0 and ``h = inert_h`` (``inert_absent``).
 
-    Shapes (P = N (N - 1) / 2): ``normal (..., P, 2)``, ``h (..., P)``, ``b (..., P)`` (barrier value
+    Shapes (P = N (N - 1) / 2): ``coef_i, coef_j (..., P, 2)``, ``h (..., P)``, ``b (..., P)`` (barrier value
     ``|dp|^2 - r^2``, m^2, for every kind), ``distance (..., P)`` (centre distance minus r_ij, m, between the
     closest discs), ``present (..., P)`` (both agents present).
     """
 
-    normal: Float[Array, "... P 2"]
+    coef_i: Float[Array, "... P 2"]
+    coef_j: Float[Array, "... P 2"]
     h: Float[Array, "... P"]
     b: Float[Array, "... P"]
     distance: Float[Array, "... P"]
     present: Bool[Array, "... P"]
+
+    @property
+    def normal(self) -> Float[Array, "... P 2"]:
+        """``coef_i``: the normal ``n`` of a difference row ``n . (u_i - u_j) + h`` (read-only; meaningful only for
+        rows with ``coef_j = -coef_i``)."""
+        return self.coef_i
+
+
+def difference_rows(
+    normal: Float[Array, "... P 2"],
+    h: Float[Array, "... P"],
+    b: Float[Array, "... P"],
+    distance: Float[Array, "... P"],
+    present: Bool[Array, "... P"],
+) -> PairRows:
+    """Rows ``normal . (u_i - u_j) + h`` in the general form: ``coef_i = normal``, ``coef_j = -normal`` (pass a
+    unit ``normal``; absent pairs are not masked here, see ``inert_absent``)."""
+    return PairRows(coef_i=normal, coef_j=-normal, h=h, b=b, distance=distance, present=present)
+
+
+def normalise_coefficients(
+    coef_i: Float[Array, "... P 2"], coef_j: Float[Array, "... P 2"], h: Float[Array, "... P"], floor: float
+) -> tuple[Array, Array, Array]:
+    """``(coef_i, coef_j, h) / s`` with ``s = sqrt((|coef_i|^2 + |coef_j|^2) / 2)`` floored at ``floor``: the
+    row convention ``|coef_i|^2 + |coef_j|^2 = 2`` (a positive scale changes no constraint, only the slack's units)."""
+    scale = jnp.sqrt(jnp.maximum((jnp.sum(coef_i**2, axis=-1) + jnp.sum(coef_j**2, axis=-1)) / 2.0, floor**2))
+    return coef_i / scale[..., None], coef_j / scale[..., None], h / scale
+
+
+def inert_absent(rows: PairRows, inert_h: float) -> PairRows:
+    """``rows`` with every absent pair (``~rows.present``) made inert: both coefficients 0, ``h = inert_h``."""
+    keep = rows.present[..., None]
+    return dataclasses.replace(
+        rows,
+        coef_i=jnp.where(keep, rows.coef_i, 0.0),
+        coef_j=jnp.where(keep, rows.coef_j, 0.0),
+        h=jnp.where(rows.present, rows.h, inert_h),
+    )
 
 
 @lru_cache(maxsize=None)
@@ -258,33 +304,39 @@ def pair_rows(
     else:
         normal, h = _cone_rows(dp, dv, r, dist, params)
     pair_present = present[..., ii] & present[..., jj]
-    normal = jnp.where(pair_present[..., None], normal, 0.0)
-    h = jnp.where(pair_present, h, params.inert_h)
     # sqrt only of positive values: coincident (e.g. padded) agents would otherwise give an infinite derivative
     # and NaN gradients through min_distance.
     distance = jnp.where(dist_sq > 0, jnp.sqrt(jnp.where(dist_sq > 0, dist_sq, 1.0)), 0.0) - r
-    return PairRows(normal=normal, h=h, b=dist_sq - r**2, distance=distance, present=pair_present)
+    rows = difference_rows(normal, h, dist_sq - r**2, distance, pair_present)
+    return inert_absent(rows, params.inert_h)
 
 
 def pair_condition(
     rows: PairRows, u: Float[Array, "... N 2"]
 ) -> Float[Array, "... P"]:
-    """Row values ``n_p.(u_i - u_j) + h_p`` of controls ``u`` (negative: the condition is violated)."""
+    """Row values ``c_i.u_i + c_j.u_j + h`` of controls ``u`` (negative: the condition is violated)."""
     ii, jj = pair_indices(u.shape[-2])
-    return jnp.sum(rows.normal * (u[..., ii, :] - u[..., jj, :]), axis=-1) + rows.h
+    return jnp.sum(rows.coef_i * u[..., ii, :] + rows.coef_j * u[..., jj, :], axis=-1) + rows.h
+
+
+@lru_cache(maxsize=None)
+def pair_incidence(n_agents: int) -> np.ndarray:
+    """``(2, P, N)`` 0/1: ``[0, p, pair_i[p]] = 1`` and ``[1, p, pair_j[p]] = 1`` (which agent each coefficient
+    belongs to; matmuls with it replace scatters)."""
+    ii, jj = pair_indices(n_agents)
+    out = np.zeros((2, len(ii), n_agents), np.float32)
+    out[0, np.arange(len(ii)), ii] = 1.0
+    out[1, np.arange(len(ii)), jj] = 1.0
+    return out
 
 
 def dense_constraint_matrix(rows: PairRows) -> Float[Array, "... P 2N"]:
-    """The paper's dense ``G`` (C(N,2) x 2N): row p holds ``n_p`` in agent i's columns and ``-n_p`` in agent j's."""
+    """The paper's dense ``G`` (C(N,2) x 2N): row p holds ``coef_i[p]`` in agent i's columns and ``coef_j[p]``
+    in agent j's."""
     n_pairs = rows.h.shape[-1]
     n_agents = int(round((1 + np.sqrt(1 + 8 * n_pairs)) / 2))
-    ii, jj = pair_indices(n_agents)
-    sel_i = np.zeros((n_pairs, n_agents), np.float32)
-    sel_j = np.zeros((n_pairs, n_agents), np.float32)
-    sel_i[np.arange(n_pairs), ii] = 1.0
-    sel_j[np.arange(n_pairs), jj] = 1.0
-    sel = jnp.asarray(sel_i - sel_j, dtype=rows.normal.dtype)  # (P, N)
-    g = sel[..., :, :, None] * rows.normal[..., :, None, :]  # (..., P, N, 2)
+    sel = jnp.asarray(pair_incidence(n_agents), dtype=rows.coef_i.dtype)  # (2, P, N)
+    g = sel[0, :, :, None] * rows.coef_i[..., :, None, :] + sel[1, :, :, None] * rows.coef_j[..., :, None, :]
     return g.reshape(*g.shape[:-2], n_agents * 2)
 
 

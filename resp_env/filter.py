@@ -25,8 +25,9 @@ No unconverged solve is returned silently. ``diagnostics.converged`` is a scale-
 re-solves a batch's failures with more iterations (in float64 when JAX has it enabled) and reports
 ``diagnostics.resolved``; a scene that still fails gets the safe fallback (``safe_fallback``): the clipped
 desired control when it satisfies every CBF row, else for every agent the control in its box that maximises
-the violation-weighted sum of its violated rows (maximal braking along the lines of centres of the pairs in
-conflict; agents in no conflict coast, ``u = 0`` clipped into the box). ``diagnostics.fallback`` says so.
+the violation-weighted sum of its violated rows, each agent pushed along its own coefficient in them (for
+difference rows: maximal braking along the lines of centres of the pairs in conflict; agents in no conflict
+coast, ``u = 0`` clipped into the box). ``diagnostics.fallback`` says so.
 
 Two solvers share this problem statement: ``"structured"`` (default; a batched primal-dual interior point that
 uses the diagonal Hessian and the two-agent pair rows, ``resp_env.structured_qp``) and ``"qpax"`` (the dense
@@ -40,11 +41,11 @@ import dataclasses
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 import qpax
 from jaxtyping import Array, Bool, Float, Int
 
-from resp_env.cbf import CBFParams, PairRows, known_fields, dense_constraint_matrix, pair_indices, pair_rows
+from resp_env.cbf import (CBFParams, PairRows, dense_constraint_matrix, known_fields, pair_condition, pair_incidence,
+                          pair_indices, pair_rows)
 
 from resp_env.names import DEFAULT_SOLVER, SOLVERS  # the one spelling of the names
 GAMMA_MAX = 1e4
@@ -104,7 +105,7 @@ class FilterQP(eqx.Module):
 
     Variables ``x = [u_1x, u_1y, ..., u_Nx, u_Ny, eps]`` (n = 2N + 1). Objective ``0.5 x'Hx + f'x`` with diagonal
     ``H = hess_diag (n,)`` (agents' entries normalised by ``W``, module docstring); pair constraints
-    ``normal_p.(u_i - u_j) + h_p + eps >= 0``; ``lower <= u <= upper``
+    ``coef_i[p].u_i + coef_j[p].u_j + h_p + eps >= 0`` (``PairRows``); ``lower <= u <= upper``
     (``(N, 2)`` each); ``eps >= 0``.
     """
 
@@ -245,27 +246,19 @@ def _check_solver(params: FilterParams) -> None:
 
 
 def pair_values(qp: FilterQP, u: Float[Array, "N 2"]) -> Float[Array, "P"]:
-    """``G u + h`` row by row (``>= -eps`` is the constraint)."""
-    ii, jj = pair_indices(u.shape[0])
-    return jnp.sum(qp.rows.normal * (u[ii] - u[jj]), -1) + qp.rows.h
-
-
-def _incidence(n_agents: int) -> np.ndarray:
-    """``(P, N)``: +1 at each pair's first agent, -1 at its second."""
-    ii, jj = pair_indices(n_agents)
-    out = np.zeros((len(ii), n_agents), np.float32)
-    out[np.arange(len(ii)), ii] = 1.0
-    out[np.arange(len(ii)), jj] = -1.0
-    return out
+    """``G u + h`` row by row (``>= -eps`` is the constraint; ``resp_env.cbf.pair_condition``)."""
+    return pair_condition(qp.rows, u)
 
 
 def safe_fallback_control(qp: FilterQP, u_des: Float[Array, "N 2"], present: Bool[Array, "N"]) -> Float[Array, "N 2"]:
     """The fallback for a scene whose solve failed (module docstring), always finite for finite boxes.
 
     ``u_c = clip(u_des)`` when it satisfies every present CBF row. Otherwise, with ``omega_p`` the violation of
-    row p at ``u_c``, agent i takes the box corner that maximises ``sum_p omega_p n_p . (u_i - u_j)`` over its
-    box: per component the upper bound where ``d_i = sum_p +-omega_p n_p`` is positive, the lower where it is
-    negative, and ``clip(0)`` where it is 0 (agents in no violated pair). Non-finite inputs count as 0.
+    row p at ``u_c``, agent k takes the box corner that maximises ``sum_p omega_p (c_i . u_i + c_j . u_j)`` over
+    its box, i.e. it is pushed along its own coefficients: per component the upper bound where
+    ``d_k = sum_{p: i_p = k} omega_p c_i[p] + sum_{p: j_p = k} omega_p c_j[p]`` is positive, the lower where it is
+    negative, and ``clip(0)`` where it is 0 (agents in no violated pair, or with a zero coefficient in all of
+    theirs). Non-finite inputs count as 0.
     """
     n_agents = u_des.shape[0]
     lower = jnp.nan_to_num(qp.lower, nan=0.0)
@@ -277,9 +270,9 @@ def safe_fallback_control(qp: FilterQP, u_des: Float[Array, "N 2"], present: Boo
     rows = qp.rows
     values = pair_values(qp, u_clip)
     violation = jnp.where(rows.present & jnp.isfinite(values), jnp.maximum(-values, 0.0), 0.0)
-    push = jnp.where(jnp.isfinite(rows.normal), rows.normal, 0.0) * violation[:, None]
+    push = jnp.stack([jnp.where(jnp.isfinite(c), c, 0.0) for c in (rows.coef_i, rows.coef_j)]) * violation[:, None]
     # Incidence matmul, not a scatter: this runs for every scene (selected by where), and XLA's scatter is slow.
-    direction = jnp.einsum("pn,pc->nc", _incidence(n_agents).astype(u_des.dtype), push)
+    direction = jnp.einsum("spn,spc->nc", pair_incidence(n_agents).astype(u_des.dtype), push)
     coast = jnp.clip(jnp.zeros_like(u_clip), lower, upper)
     brake = jnp.where(direction > 0, upper, jnp.where(direction < 0, lower, coast))
     brake = jnp.where(present[:, None], brake, 0.0)

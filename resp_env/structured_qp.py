@@ -4,7 +4,7 @@ Problem (one scene, ``n = 2N + 1`` variables ``x = [u_1x, u_1y, ..., u_Nx, u_Ny,
 
     min 0.5 x' diag(hess_diag) x + linear' x
     s.t. A x <= c   with rows, in the ``dense_inequalities`` order,
-         pairs  -(n_p.(u_i - u_j) + eps) <= h_p       (P rows, 5 nonzeros each)
+         pairs  -(c_i.u_i + c_j.u_j + eps) <= h_p     (P rows, 5 nonzeros each; ``PairRows.coef_i, coef_j``)
          upper   u <= upper                           (2N rows)
          lower  -u <= -lower                          (2N rows)
          slack  -eps <= 0                             (1 row)
@@ -14,39 +14,38 @@ runs in lockstep). Each iteration eliminates slacks and multipliers and factors 
 
     K = diag(hess_diag + box weights) + sum_p w_p a_p a_p'      (w = z / s, a_p the pair row)
 
-which is assembled directly from per-pair 2x2 blocks (no dense ``A``). Two kernels, switched by N: up to
-``UNROLL_MAX_AGENTS`` agents a Cholesky unrolled over columns and vectorised across the batch, with pair sums as
-static slices (the fastest at small N); above, pair sums are one gather and two segment sums and K is factored by
-one batched LAPACK Cholesky of its equilibrated form (``_dense_cholesky``), so the traced graph, hence the
-compile time, does not grow with N. Arrays are laid out batch-last, ``(..., B)``, so every operation is a wide
-elementwise loop over scenes.
+which is assembled directly from per-pair 2x2 blocks (no dense ``A``): pair p adds ``w c_i c_i'`` at (i, i),
+``w c_j c_j'`` at (j, j), ``w c_i c_j'`` at (i, j) and its transpose at (j, i) (``_entry_table``). Two kernels,
+switched by N: up to ``UNROLL_MAX_AGENTS`` agents a Cholesky unrolled over columns and vectorised across the
+batch, with pair sums as static slices (the fastest at small N); above, pair sums are gathers and two segment
+sums and K is factored by one batched LAPACK Cholesky of its equilibrated form (``_dense_cholesky``), so the
+traced graph, hence the compile time, does not grow with N. Arrays are laid out batch-last, ``(..., B)``, so
+every operation is a wide elementwise loop over scenes.
 
 float32 safeguards: the barrier weights ``z / s`` are clamped to ``[0, w_max]`` (``1e6`` in float32, ``1e12`` in
 float64) and each Cholesky pivot is floored at its Hessian diagonal entry, which is a proven lower bound
 (``K >= diag(hess_diag)``), so the factor never sees a zero or negative pivot from round-off. Each scene returns
 the iterate with the smallest KKT merit ``max(|r_dual|, |r_primal|, max s z)`` visited: once a slack reaches the
 float32 floor while its multiplier is large, the clamped weight makes the Newton step inconsistent and a
-converged scene could jump away again (that, not slow convergence, was the 0.04-0.3 worst-case float32 residual
-at batch 1024; more iterations made it worse).
+converged scene could jump away again (more iterations make that worse, not better; docs/filter.md).
 
 Iterations (``FilterParams.iterations`` overrides): 10 in float32, 20 in float64. Convergence is judged by
 ``scaled_residual`` (every KKT condition in units of ``x`` relative to ``1 + |x|``) against ``TOL_FLOAT32 = 3e-4``
 / ``TOL_FLOAT64 = 1e-8``; scenes that miss it are re-solved in float64 (``_resolve_failures``, only when some scene
 failed; its polish tries the ``z > s`` active set, then the gap-guessed ones of ``POLISH_GAPS``, keeping per scene
-the smallest residual, so a scene's result never depends on its chunk-mates). Measured against Clarabel + exact
-polish on the issue's hard distribution (gamma log-uniform in [1e-2, 1e2], radii 0.1-0.6, 300 scenes per N;
-docs/filter.md): float32 max error 9.6e-4 (N = 6) and 2.0e-3 (N = 12) where converged, 0 scenes flagged after the
-re-solve (5% and 66% re-solved); float64 max error 1.3e-8 (N = 12). Tested: converged implies within 1e-5
-(float64) / 2e-2 (float32) of the reference (``tests/test_filter_properties.py``).
+the smallest residual, so a scene's result never depends on its chunk-mates). The accuracy this gives against an
+independent reference is measured in docs/filter.md ("Accuracy"); the tested bound is: converged implies within
+1e-5 (float64) / 2e-2 (float32) of the reference (``tests/test_filter_properties.py``,
+``tests/test_filter_coupled.py``).
 
-Gradients: ``jax.custom_vjp`` differentiates the KKT conditions implicitly at the returned point, never through the unrolled loop. Gradients
-reach ``hess_diag, linear, rows.normal, rows.h, lower, upper`` (hence gamma, u_des and the states through
-``build_qp``). The adjoint treats the active set of the solution (rows with ``z > s``) as equalities and solves
-``[[H, A_a'], [A_a, 0]]`` exactly: a regularised factor ``H + w A_a' A_a`` with moderate ``w`` (1e8 float64, 1e4
-float32) preconditions a few steps of iterative refinement. (A single solve with ``w = 1e12`` was ill-conditioned
-enough to leave ~1e-4 relative gradient errors in float64.) Away from active-set switches the gradient matches the
-closed form to 1e-8 and central differences to 1e-5 (tested); at a switch it is one of the two one-sided values
-(finite and bounded).
+Gradients: ``jax.custom_vjp`` differentiates the KKT conditions implicitly at the returned point, never through
+the unrolled loop. Gradients reach ``hess_diag, linear, rows.coef_i, rows.coef_j, rows.h, lower, upper`` (hence
+gamma, u_des and the states through ``build_qp``). The adjoint treats the active set of the solution (rows with
+``z > s``) as equalities and solves ``[[H, A_a'], [A_a, 0]]`` exactly: a regularised factor ``H + w A_a' A_a``
+with moderate ``w`` (1e8 float64, 1e4 float32) preconditions a few steps of iterative refinement (a single solve
+with a huge ``w`` is too ill-conditioned, docs/filter.md). Tested: away from active-set switches the gradient
+matches the closed form to 1e-8 and central differences to 1e-5; at a switch it is one of the two one-sided
+values (finite and bounded).
 """
 
 from __future__ import annotations
@@ -67,7 +66,7 @@ _TINY = {np.dtype(np.float32): 1e-20, np.dtype(np.float64): 1e-200}
 _STEP_FRACTION = 0.99
 # Adjoint: active rows are equalities, imposed by a regularised (penalty) factor of moderate weight plus iterative
 # refinement on the exact equality-constrained system. A huge penalty (1e12) instead would make K so ill-conditioned
-# that float64 round-off alone gave ~1e-4 relative gradient errors. Each refinement step contracts the error by
+# that float64 round-off alone spoils the gradient (docs/filter.md). Each refinement step contracts the error by
 # about max(|A H^-1 A'| / w, cond(K) eps_mach): ~1e-6 (float64), ~1e-2 (float32).
 _W_ADJOINT = {np.dtype(np.float32): 1e4, np.dtype(np.float64): 1e8}
 _ADJOINT_REFINEMENTS = 3
@@ -98,11 +97,13 @@ def _pair_index(n_agents: int, i: int, k: int) -> int:
 
 
 class _Problem(NamedTuple):
-    """One batch of QPs, batch-last: ``hd, f (n, B)``, ``normal (P, 2, B)``, ``c (m, B)`` (dense order)."""
+    """One batch of QPs, batch-last: ``hd, f (n, B)``, ``coef_i, coef_j (P, 2, B)`` (pair p's coefficients of
+    ``u_i`` and ``u_j``), ``c (m, B)`` (dense order)."""
 
     hd: jax.Array
     f: jax.Array
-    normal: jax.Array
+    coef_i: jax.Array
+    coef_j: jax.Array
     c: jax.Array
 
 
@@ -137,36 +138,39 @@ def _unrolled(n_agents: int) -> bool:
 
 
 def _sizes(prob: _Problem) -> tuple[int, int]:
-    n_pairs = prob.normal.shape[0]
+    n_pairs = prob.coef_i.shape[0]
     n_agents = (prob.hd.shape[0] - 1) // 2
     return n_agents, n_pairs
 
 
-def _pair_difference(v_u: jax.Array) -> jax.Array:
-    """``v_i - v_j`` for every pair, ``v_u (N, ..., B) -> (P, ..., B)``: static slices (one fused loop) up to
-    ``UNROLL_MAX_AGENTS``, one gather above (a graph whose size does not grow with N)."""
+def _pair_gather(v_u: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(v_i, v_j)`` of every pair, ``v_u (N, ..., B) -> 2 x (P, ..., B)``: static slices (fused) up to
+    ``UNROLL_MAX_AGENTS``, one gather each above (a graph whose size does not grow with N)."""
     n_agents = v_u.shape[0]
     if n_agents < 2:
-        return jnp.zeros((0, *v_u.shape[1:]), v_u.dtype)
+        empty = jnp.zeros((0, *v_u.shape[1:]), v_u.dtype)
+        return empty, empty
     if not _unrolled(n_agents):
         ii, jj = pair_indices(n_agents)
-        return v_u[ii] - v_u[jj]
-    return jnp.concatenate([v_u[i : i + 1] - v_u[i + 1 :] for i in range(n_agents - 1)], axis=0)
+        return v_u[ii], v_u[jj]
+    first = [jnp.broadcast_to(v_u[i : i + 1], (n_agents - 1 - i, *v_u.shape[1:])) for i in range(n_agents - 1)]
+    second = [v_u[i + 1 :] for i in range(n_agents - 1)]
+    return jnp.concatenate(first, axis=0), jnp.concatenate(second, axis=0)
 
 
-def _pair_scatter(values: jax.Array, n_agents: int, sign: float) -> jax.Array:
-    """``out_k = sum_{pairs (k, l)} v_p + sign * sum_{pairs (i, k)} v_p``: ``(P, ..., B) -> (N, ..., B)``
+def _pair_scatter(first: jax.Array, second: jax.Array, n_agents: int) -> jax.Array:
+    """``out_k = sum_{pairs (k, l)} first_p + sum_{pairs (i, k)} second_p``: ``2 x (P, ..., B) -> (N, ..., B)``
     (unrolled slices up to ``UNROLL_MAX_AGENTS``, two segment sums above)."""
     if not _unrolled(n_agents):
         ii, jj = pair_indices(n_agents)
-        first = jax.ops.segment_sum(values, ii, n_agents, indices_are_sorted=True)
-        return first + sign * jax.ops.segment_sum(values, jj, n_agents)
+        return (jax.ops.segment_sum(first, ii, n_agents, indices_are_sorted=True)
+                + jax.ops.segment_sum(second, jj, n_agents))
     out = []
     for k in range(n_agents):
         start = _pair_start(n_agents, k)
-        total = jnp.sum(values[start : start + n_agents - 1 - k], axis=0)
+        total = jnp.sum(first[start : start + n_agents - 1 - k], axis=0)
         for i in range(k):
-            total = total + sign * values[_pair_index(n_agents, i, k)]
+            total = total + second[_pair_index(n_agents, i, k)]
         out.append(total)
     return jnp.stack(out, axis=0)
 
@@ -181,8 +185,8 @@ def _apply_a(prob: _Problem, v: jax.Array) -> jax.Array:
     """``A v`` for ``v (n, B)`` -> ``(m, B)``."""
     n_agents, _ = _sizes(prob)
     v_e = v[-1:]
-    diff = _pair_difference(v[:-1].reshape(n_agents, 2, -1))  # (P, 2, B)
-    pair = -(jnp.sum(prob.normal * diff, axis=1) + v_e)
+    v_i, v_j = _pair_gather(v[:-1].reshape(n_agents, 2, -1))  # (P, 2, B) each
+    pair = -(jnp.sum(prob.coef_i * v_i + prob.coef_j * v_j, axis=1) + v_e)
     return jnp.concatenate([pair, v[:-1], -v[:-1], -v_e], axis=0)
 
 
@@ -190,7 +194,7 @@ def _apply_at(prob: _Problem, t: jax.Array) -> jax.Array:
     """``A' t`` for ``t (m, B)`` -> ``(n, B)``."""
     n_agents, _ = _sizes(prob)
     t_pair, t_up, t_lo, t_eps = _split(prob, t)
-    scatter = _pair_scatter(prob.normal * t_pair[:, None], n_agents, -1.0)  # (N, 2, B)
+    scatter = _pair_scatter(prob.coef_i * t_pair[:, None], prob.coef_j * t_pair[:, None], n_agents)  # (N, 2, B)
     u_part = -scatter.reshape(2 * n_agents, -1) + t_up - t_lo
     e_part = -jnp.sum(t_pair, axis=0, keepdims=True) - t_eps
     return jnp.concatenate([u_part, e_part], axis=0)
@@ -200,7 +204,8 @@ def _apply_abs_at(prob: _Problem, t: jax.Array) -> jax.Array:
     """``|A|' |t|`` (the scale of ``A' t`` before cancellation, for round-off-aware residuals): ``(n, B)``."""
     n_agents, _ = _sizes(prob)
     t_pair, t_up, t_lo, t_eps = _split(prob, jnp.abs(t))
-    scatter = _pair_scatter(jnp.abs(prob.normal) * t_pair[:, None], n_agents, 1.0)  # (N, 2, B)
+    scatter = _pair_scatter(jnp.abs(prob.coef_i) * t_pair[:, None], jnp.abs(prob.coef_j) * t_pair[:, None],
+                            n_agents)  # (N, 2, B)
     u_part = scatter.reshape(2 * n_agents, -1) + t_up + t_lo
     e_part = jnp.sum(t_pair, axis=0, keepdims=True) + t_eps
     return jnp.concatenate([u_part, e_part], axis=0)
@@ -210,42 +215,49 @@ def _apply_abs_at(prob: _Problem, t: jax.Array) -> jax.Array:
 def _entry_matrix(n_agents: int) -> np.ndarray:
     """``(n, n)`` static gather index: ``K[r, c] = table[index[r, c]]`` for the rows of ``_entry_table``.
 
-    Table rows: ``-w n_x n_x, -w n_x n_y, -w n_y n_y`` per pair (3P), the same three of every agent's diagonal
-    block (3N), the (eps, u) entries (2N), ``K[eps, eps]`` (1).
+    Table rows: the (u_i, u_j) block ``w c_i c_j'`` per pair as ``xx, xy, yx, yy`` (4P; not symmetric for
+    coupled rows, its transpose fills (u_j, u_i)), the ``xx, xy, yy`` of every agent's diagonal block (3N), the
+    (eps, u) entries (2N), ``K[eps, eps]`` (1).
     """
     n_pairs = n_agents * (n_agents - 1) // 2
     n_u = 2 * n_agents
-    diag0, eps0, ee = 3 * n_pairs, 3 * n_pairs + 3 * n_agents, 3 * n_pairs + 5 * n_agents
+    diag0, eps0, ee = 4 * n_pairs, 4 * n_pairs + 3 * n_agents, 4 * n_pairs + 5 * n_agents
     entry = np.zeros((n_u + 1, n_u + 1), np.int32)
-    sym = ((0, 1), (1, 2))  # component pair (a, b) -> which of xx, xy, yy
+    sym = ((0, 1), (1, 2))  # component pair (a, b) of a symmetric block -> which of xx, xy, yy
     for i in range(n_agents):
         for a in range(2):
             for b in range(2):
                 entry[2 * i + a, 2 * i + b] = diag0 + 3 * i + sym[a][b]
                 for k in range(i + 1, n_agents):
                     p = _pair_index(n_agents, i, k)
-                    entry[2 * k + a, 2 * i + b] = entry[2 * i + b, 2 * k + a] = 3 * p + sym[a][b]
+                    entry[2 * i + a, 2 * k + b] = entry[2 * k + b, 2 * i + a] = 4 * p + 2 * a + b
             entry[n_u, 2 * i + a] = entry[2 * i + a, n_u] = eps0 + 2 * i + a
     entry[n_u, n_u] = ee
     return entry
 
 
 def _entry_table(prob: _Problem, w: jax.Array) -> jax.Array:
-    """The distinct entries of ``K = H + A' diag(w) A`` as ``(3P + 5N + 1, B)`` (see ``_entry_matrix``)."""
+    """The distinct entries of ``K = H + A' diag(w) A`` as ``(4P + 5N + 1, B)`` (see ``_entry_matrix``).
+
+    Pair row ``a_p = -[c_i at u_i, c_j at u_j, 1 at eps]`` adds ``w c_i c_i'`` to agent i's diagonal block,
+    ``w c_j c_j'`` to agent j's, ``w c_i c_j'`` at (u_i, u_j), ``w c_i`` / ``w c_j`` at (eps, u_i) / (eps, u_j)
+    and ``w`` at (eps, eps)."""
     n_agents, _ = _sizes(prob)
     w_pair, w_up, w_lo, w_eps = _split(prob, w)
-    nx, ny = prob.normal[:, 0], prob.normal[:, 1]
-    wx, wy = w_pair * nx, w_pair * ny
-    outer = jnp.stack([wx * nx, wx * ny, wy * ny], axis=1)  # (P, 3, B)
+    ix, iy = prob.coef_i[:, 0], prob.coef_i[:, 1]
+    jx, jy = prob.coef_j[:, 0], prob.coef_j[:, 1]
+    wix, wiy, wjx, wjy = w_pair * ix, w_pair * iy, w_pair * jx, w_pair * jy
+    cross = jnp.stack([wix * jx, wix * jy, wiy * jx, wiy * jy], axis=1)  # (P, 4, B)
+    own_i = jnp.stack([wix * ix, wix * iy, wiy * iy], axis=1)  # (P, 3, B)
+    own_j = jnp.stack([wjx * jx, wjx * jy, wjy * jy], axis=1)
     box = (prob.hd[:-1] + w_up + w_lo).reshape(n_agents, 2, -1)
-    agent = _pair_scatter(outer, n_agents, 1.0)
+    agent = _pair_scatter(own_i, own_j, n_agents)
     agent = agent + jnp.stack([box[:, 0], jnp.zeros_like(box[:, 0]), box[:, 1]], axis=1)
-    # Pair row a_p = -[n_p at i, -n_p at j, 1 at eps]: the (eps, u_i) entry is +w_p n_p, (eps, u_j) is -w_p n_p.
-    eps_col = _pair_scatter(jnp.stack([wx, wy], axis=1), n_agents, -1.0)
+    eps_col = _pair_scatter(jnp.stack([wix, wiy], axis=1), jnp.stack([wjx, wjy], axis=1), n_agents)
     k_ee = prob.hd[-1:] + jnp.sum(w_pair, axis=0, keepdims=True) + w_eps
     batch = prob.hd.shape[-1]
     return jnp.concatenate(
-        [-outer.reshape(-1, batch), agent.reshape(-1, batch), eps_col.reshape(-1, batch), k_ee], axis=0
+        [cross.reshape(-1, batch), agent.reshape(-1, batch), eps_col.reshape(-1, batch), k_ee], axis=0
     )
 
 
@@ -428,13 +440,14 @@ def _row_curvature(prob: _Problem) -> jax.Array:
     ``x`` by at most about ``dz / curvature_r``."""
     n_agents, _ = _sizes(prob)
     agent = prob.hd[:-1:2]  # (N, B): x and y share the agent's weight
-    if n_agents > 1 and not _unrolled(n_agents):
-        ii, jj = pair_indices(n_agents)
-        pair = jnp.minimum(agent[ii], agent[jj])
-    elif n_agents > 1:
-        pair = jnp.concatenate([jnp.minimum(agent[i : i + 1], agent[i + 1 :]) for i in range(n_agents - 1)], axis=0)
-    else:
-        pair = jnp.zeros((0, *agent.shape[1:]), agent.dtype)
+    h_i, h_j = _pair_gather(agent)
+
+    def per_unit(h_k, coef):  # H_k / |c_k|: how little x_k moves per unit multiplier (inf: the row skips agent k)
+        size = jnp.sqrt(jnp.sum(coef**2, axis=1))
+        return jnp.where(size > 0, h_k / jnp.where(size > 0, size, 1.0), jnp.inf)
+
+    pair = jnp.minimum(per_unit(h_i, prob.coef_i), per_unit(h_j, prob.coef_j))
+    pair = jnp.where(jnp.isfinite(pair), pair, jnp.minimum(h_i, h_j))  # inert rows: as a unit difference row
     return jnp.concatenate([pair, prob.hd[:-1], prob.hd[:-1], prob.hd[-1:]], axis=0)
 
 
@@ -568,10 +581,10 @@ def _solve_with_fallback(prob: _Problem, n_iterations: int, tol: float):
 
 @lru_cache(maxsize=None)
 def _iterate_kernel(n_iterations: int, tol: float | None, resolve: bool):
-    """``(hd, f, normal, c) -> (x, s, z, resolved)``, batch-last, with the batch-folding vmap rule."""
+    """``(hd, f, coef_i, coef_j, c) -> (x, s, z, resolved)``, batch-last, with the batch-folding vmap rule."""
 
-    def kernel(hd, f, normal, c):
-        prob = _Problem(hd, f, normal, c)
+    def kernel(hd, f, coef_i, coef_j, c):
+        prob = _Problem(hd, f, coef_i, coef_j, c)
         if not resolve:
             x, s, z = _iterate(prob, n_iterations)
             return x, s, z, jnp.zeros_like(x[0])
@@ -618,10 +631,12 @@ def _adjoint(res: _Residuals, x_bar: jax.Array, z_bar: jax.Array):
     hd_bar = -lam_x * x
     f_bar = -lam_x
     c_bar = lam_c
-    lam_diff = _pair_difference(lam_x[:-1].reshape(n_agents, 2, -1))  # (P, 2, B)
-    x_diff = _pair_difference(x[:-1].reshape(n_agents, 2, -1))
-    normal_bar = z[:n_pairs, None] * lam_diff + lam_c[:n_pairs, None] * x_diff
-    return hd_bar, f_bar, normal_bar, c_bar
+    lam_i, lam_j = _pair_gather(lam_x[:-1].reshape(n_agents, 2, -1))  # (P, 2, B) each
+    x_i, x_j = _pair_gather(x[:-1].reshape(n_agents, 2, -1))
+    z_pair, lam_pair = z[:n_pairs, None], lam_c[:n_pairs, None]
+    coef_i_bar = z_pair * lam_i + lam_pair * x_i
+    coef_j_bar = z_pair * lam_j + lam_pair * x_j
+    return hd_bar, f_bar, coef_i_bar, coef_j_bar, c_bar
 
 
 def _polish(prob: _Problem, x, s, z, gap_threshold=None):
@@ -631,9 +646,9 @@ def _polish(prob: _Problem, x, s, z, gap_threshold=None):
     where it lowers the residual (a wrong active set gives negative multipliers or violated rows, hence a larger
     residual).
 
-    The gap guesses are for scenes whose multipliers span many orders of magnitude (gamma 1e-4 next to 1e4 with
-    u_des 1e3: the rows of the weak agents bind with multipliers ~1e-4 next to slack rows at ~1e5). The global
-    centring keeps such rows 1e-2 away from tight long after the rest has converged, so ``z > s`` misses them."""
+    The gap guesses are for scenes whose multipliers span many orders of magnitude (tiny gammas beside huge ones:
+    the weak agents' rows bind with tiny multipliers beside large ones). The global centring keeps such rows away
+    from tight long after the rest has converged, so ``z > s`` misses them (issue 18; docs/filter.md)."""
     if gap_threshold is None:
         active = z > s
     else:
@@ -655,15 +670,15 @@ _adjoint_factor_kernel = _batch_last_vmap(_adjoint_factor)
 _adjoint_kernel = _batch_last_vmap(_adjoint)
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6))
-def _solve_batch_last(hd, f, normal, c, n_iterations, tol, resolve):
-    x, _, z, resolved = _iterate_kernel(n_iterations, tol, resolve)(hd, f, normal, c)
+@partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7))
+def _solve_batch_last(hd, f, coef_i, coef_j, c, n_iterations, tol, resolve):
+    x, _, z, resolved = _iterate_kernel(n_iterations, tol, resolve)(hd, f, coef_i, coef_j, c)
     return x, z, resolved
 
 
-def _solve_fwd(hd, f, normal, c, n_iterations, tol, resolve):
-    prob = _Problem(hd, f, normal, c)
-    x, s, z, resolved = _iterate_kernel(n_iterations, tol, resolve)(hd, f, normal, c)
+def _solve_fwd(hd, f, coef_i, coef_j, c, n_iterations, tol, resolve):
+    prob = _Problem(hd, f, coef_i, coef_j, c)
+    x, s, z, resolved = _iterate_kernel(n_iterations, tol, resolve)(hd, f, coef_i, coef_j, c)
     w, factor = _adjoint_factor_kernel(prob, s, z)
     return (x, z, resolved), _Residuals(prob, x, z, w, factor)
 
@@ -696,7 +711,8 @@ def solve_structured_batch(qp, params) -> tuple[jax.Array, jax.Array, jax.Array,
     x, z, resolved = _solve_batch_last(
         qp.hess_diag.T,
         qp.linear.T,
-        jnp.transpose(qp.rows.normal.astype(dtype), (1, 2, 0)),
+        jnp.transpose(qp.rows.coef_i.astype(dtype), (1, 2, 0)),
+        jnp.transpose(qp.rows.coef_j.astype(dtype), (1, 2, 0)),
         c.T,
         int(n_iterations),
         params.tol,
@@ -722,7 +738,8 @@ def structured_kkt_residual(qp, x: jax.Array, duals: jax.Array) -> tuple[jax.Arr
     the pair structure, no dense A; ``inf`` when not finite) and the scale-relative ``scaled_residual``."""
     dtype = qp.hess_diag.dtype
     c = _constraint_rhs(jax.tree_util.tree_map(lambda a: a[None], qp.rows), qp.lower[None], qp.upper[None])[0]
-    prob = _Problem(qp.hess_diag[:, None], qp.linear[:, None], qp.rows.normal.astype(dtype)[:, :, None], c[:, None])
+    prob = _Problem(qp.hess_diag[:, None], qp.linear[:, None], qp.rows.coef_i.astype(dtype)[:, :, None],
+                    qp.rows.coef_j.astype(dtype)[:, :, None], c[:, None])
     z = duals[:, None]
     x = x[:, None]
     stationarity = prob.hd * x + prob.f + _apply_at(prob, z)

@@ -1,7 +1,9 @@
 """An independent float64 reference for the filter QP, and the scene generators of the property suite.
 
 The reference rebuilds the dense problem from ``build_qp`` (whose rows ``tests/test_cbf.py`` checks against the
-formulas) and solves it with Clarabel at the tightest of 1e-12 / 1e-10 / 1e-8 that it reports solved, then
+formulas), or takes a ``FilterQP`` with any rows (``reference_qp_solution``: coupled rows ``c_i.u_i + c_j.u_j``,
+its dense form built here in NumPy), and solves it with Clarabel at the tightest of 1e-12 / 1e-10 / 1e-8 that it
+reports solved, then
 polishes it on active sets guessed from Clarabel's point (exact equality-constrained KKT solves, kept only if
 feasible with non-negative multipliers; the lowest objective of those wins).
 """
@@ -12,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
-from resp_env.filter import FilterParams, build_qp, dense_inequalities
+from resp_env.filter import FilterParams, build_qp
 
 
 def _polish_on(hess, lin, a, c, active):
@@ -46,8 +48,34 @@ def reference_solution(u_des, states, gamma, present, radii, params=FilterParams
         f64 = lambda v: None if v is None else jnp.asarray(np.asarray(v, np.float64))  # noqa: E731
         qp, _ = build_qp(f64(u_des), f64(states), f64(gamma), jnp.asarray(present), f64(radii), params, f64(lower),
                          f64(upper))
-        a, c = (np.asarray(v, np.float64) for v in dense_inequalities(qp))
-        hess, lin = np.asarray(qp.hess_diag, np.float64), np.asarray(qp.linear, np.float64)
+    return reference_qp_solution(qp)
+
+
+def dense_problem(qp):
+    """``A x <= c`` of one ``FilterQP`` built here in NumPy from the row coefficients (independent of
+    ``resp_env.filter.dense_inequalities``): pair rows ``-(c_i.u_i + c_j.u_j + eps) <= h``, the box, ``-eps <= 0``."""
+    coef_i, coef_j = (np.asarray(v, np.float64) for v in (qp.rows.coef_i, qp.rows.coef_j))
+    n_agents = qp.lower.shape[0]
+    n = 2 * n_agents + 1
+    pairs = list(zip(*np.triu_indices(n_agents, k=1)))
+    a = np.zeros((len(pairs) + 4 * n_agents + 1, n))
+    for p, (i, j) in enumerate(pairs):
+        a[p, 2 * i : 2 * i + 2] = -coef_i[p]
+        a[p, 2 * j : 2 * j + 2] = -coef_j[p]
+        a[p, -1] = -1.0
+    a[len(pairs) : len(pairs) + 2 * n_agents, : 2 * n_agents] = np.eye(2 * n_agents)
+    a[len(pairs) + 2 * n_agents : -1, : 2 * n_agents] = -np.eye(2 * n_agents)
+    a[-1, -1] = -1.0
+    c = np.concatenate([np.asarray(qp.rows.h, np.float64), np.asarray(qp.upper, np.float64).reshape(-1),
+                        -np.asarray(qp.lower, np.float64).reshape(-1), [0.0]])
+    return a, c
+
+
+def reference_qp_solution(qp):
+    """``(u (N, 2), slack)`` of one ``FilterQP`` (any rows, e.g. coupled ones) in float64, or ``None`` when
+    Clarabel finds it infeasible. The dense problem is ``resp_env.filter.dense_inequalities``."""
+    a, c = dense_problem(qp)
+    hess, lin = np.asarray(qp.hess_diag, np.float64), np.asarray(qp.linear, np.float64)
     # The tightest tolerance Clarabel reaches: at 1e-12 it sometimes stops with InsufficientProgress at a point
     # worse than ours by 1e-3 in the objective, so step down until it reports Solved.
     for tol in (1e-12, 1e-10, 1e-8):
@@ -66,7 +94,7 @@ def reference_solution(u_des, states, gamma, present, radii, params=FilterParams
     else:
         raise RuntimeError(f"Clarabel did not solve the reference QP: {status}")
     x = _polish(hess, lin, a, c, np.asarray(solution.x))
-    n = len(present)
+    n = qp.lower.shape[0]
     return x[: 2 * n].reshape(n, 2), float(x[-1])
 
 

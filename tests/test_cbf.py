@@ -45,6 +45,7 @@ def test_rows_are_normalised_hocbf():
         row = float(rows.normal[p] @ (u[i] - u[j]) + rows.h[p])
         np.testing.assert_allclose(row, condition / (2 * np.linalg.norm(dp)), rtol=1e-10)
         np.testing.assert_allclose(np.linalg.norm(rows.normal[p]), 1.0, rtol=1e-12)
+        np.testing.assert_array_equal(np.asarray(rows.coef_j[p]), -np.asarray(rows.coef_i[p]))  # a difference row
         np.testing.assert_allclose(float(rows.b[p]), b, rtol=1e-10)
 
 
@@ -56,5 +57,6 @@ def test_absent_pairs_are_inert_and_coincident_agents_finite():
     assert np.all(np.isfinite(np.asarray(rows.h))) and np.all(np.isfinite(np.asarray(rows.normal)))
     absent = ~np.asarray(rows.present)
     assert absent.sum() == 3
-    np.testing.assert_array_equal(np.asarray(rows.normal)[absent], 0.0)
+    np.testing.assert_array_equal(np.asarray(rows.coef_i)[absent], 0.0)
+    np.testing.assert_array_equal(np.asarray(rows.coef_j)[absent], 0.0)
     assert np.all(np.asarray(rows.h)[absent] > 0.0)

@@ -14,7 +14,7 @@ from scipy import sparse
 
 from resp_env import FilterParams, batched_filter, responsibility_filter
 from resp_env.filter import build_qp, dense_inequalities
-from resp_env.cbf import pair_indices
+from resp_env.cbf import pair_condition, pair_indices
 from resp_env.desired import DesiredContext, linear_feedback
 from resp_env.dynamics import step
 
@@ -104,9 +104,8 @@ def test_n_range_kkt_feasibility_osqp_and_padding():
     active = np.asarray(res.diagnostics.active_pairs.sum(-1))
     assert np.all(active[np.array(N_RANGE) >= 4] >= 1) and active.sum() >= 10
     qps = _qps(args)
-    ii, jj = pair_indices(N_MAX)
     u = np.asarray(res.u)
-    rows = np.sum(np.asarray(qps.rows.normal) * (u[:, ii] - u[:, jj]), -1) + np.asarray(qps.rows.h)
+    rows = np.asarray(pair_condition(qps.rows, res.u))
     assert np.all(rows + np.asarray(res.slack)[:, None] >= -1e-7)
     assert np.all(np.abs(u) <= PARAMS.u_max + 1e-7)
     _check_against_osqp(args, res, atol=1e-5)
