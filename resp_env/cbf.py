@@ -123,7 +123,7 @@ class CBFParams(eqx.Module):
     follow_a2: float = eqx.field(static=True, default=1.0)
     follow_gap: float = eqx.field(static=True, default=1.0)
     path_tolerance: float = eqx.field(static=True, default=1.0)
-    order_tie: float = eqx.field(static=True, default=0.05)
+    order_tie: float = eqx.field(static=True, default=0.5)
 
     def __check_init__(self) -> None:
         if self.kind not in CBF_KINDS:
@@ -303,11 +303,20 @@ def pair_rows(
     present: Bool[Array, "... N"],
     params: CBFParams = CBFParams(),
     offsets: Float[Array, "... N K 2"] | None = None,
+    paths: Float[Array, "... N W 2"] | None = None,
+    path_mask: Bool[Array, "... N W"] | None = None,
+    weights: Float[Array, "... N"] | None = None,
+    u0: Float[Array, "... N 2"] | None = None,
 ) -> PairRows:
     """Normalised CBF rows of ``params.kind`` for every pair; broadcasts over leading batch axes.
 
     ``offsets``: optional disc centres per agent relative to its centre (world frame); the row of a pair is taken
     between its closest discs (``radii`` is then the radius of each disc).
+
+    ``conflict_point`` kind only (``resp_env.conflict_point``; ignored by the others): ``paths (..., N, W, 2)``
+    with ``path_mask (..., N, W)`` (default all valid), each agent's path ahead; ``weights = gamma + beta1
+    (..., N)`` and ``u0 (..., N, 2)`` (the unconstrained optimum) choose the order at crossings (default: equal
+    weights, ``u0 = 0``: the earlier arrival passes). Without ``paths`` the kind is its braking backstop.
     """
     n_agents = states.shape[-2]
     ii, jj = pair_indices(n_agents)
@@ -329,7 +338,32 @@ def pair_rows(
     # and NaN gradients through min_distance.
     distance = jnp.where(dist_sq > 0, jnp.sqrt(jnp.where(dist_sq > 0, dist_sq, 1.0)), 0.0) - r
     rows = difference_rows(normal, h, dist_sq - r**2, distance, pair_present)
+    if params.kind == "conflict_point" and paths is not None:
+        rows = _with_conflict_rows(rows, states, radii, params, dp, paths, path_mask, weights, u0)
     return inert_absent(rows, params.inert_h)
+
+
+def _with_conflict_rows(rows: PairRows, states, radii, params: CBFParams, dp, paths, path_mask, weights, u0) -> PairRows:
+    """``rows`` (the braking backstop) replaced by the ``conflict_point`` rows (vmapped over leading axes)."""
+    from resp_env.conflict_point import conflict_point_rows
+
+    lead = states.shape[:-2]
+    if path_mask is None:
+        path_mask = jnp.ones(paths.shape[:-1], bool)
+    if weights is None:
+        weights = jnp.ones(states.shape[:-1], states.dtype)
+    if u0 is None:
+        u0 = jnp.zeros(states.shape[:-1] + (2,), states.dtype)
+    args = [jnp.broadcast_to(a, lead + a.shape[a.ndim - tail:])
+            for a, tail in ((states, 2), (radii, 1), (paths, 3), (path_mask, 2), (weights, 1), (u0, 2), (dp, 2))]
+    flat = [a.reshape((-1,) + a.shape[len(lead):]) for a in args]
+
+    def one(s, r, p, m, w, u, d):
+        return conflict_point_rows(s, r, params, p, m, w, u, d)
+
+    cp = jax.vmap(one)(*flat) if lead else one(*[a[0] for a in flat])
+    unflat = (lambda x: x.reshape(lead + x.shape[1:])) if lead else (lambda x: x)
+    return dataclasses.replace(rows, coef_i=unflat(cp.coef_i), coef_j=unflat(cp.coef_j), h=unflat(cp.h))
 
 
 def pair_condition(

@@ -231,7 +231,6 @@ def _normalise(c_i, c_j, h):
 def conflict_point_rows(
     states: Float[Array, "N 4"],
     radii: Float[Array, "N"],
-    present: Bool[Array, "N"],
     params: CBFParams,
     paths: Float[Array, "N W 2"],
     path_mask: Bool[Array, "N W"],

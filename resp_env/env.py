@@ -278,7 +278,9 @@ def step(
     no_flag = jnp.zeros((), bool)
     if params.use_filter:
         # The filter never returns an unconverged solve: it re-solves, then falls back (resp_env.filter).
-        result = responsibility_filter(u_des, state.states, gamma, present, state.radii, params.filter, lower, upper)
+        # The routes are the paths ahead of the conflict_point kind (ignored by the other kinds).
+        result = responsibility_filter(u_des, state.states, gamma, present, state.radii, params.filter, lower, upper,
+                                       paths=state.route)
         u_safe, slack = result.u, result.slack
         filter_ok = result.diagnostics.converged
         filter_resolved, filter_fallback = result.diagnostics.resolved, result.diagnostics.fallback

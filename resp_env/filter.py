@@ -170,9 +170,13 @@ def build_qp(
     params: FilterParams,
     lower: Float[Array, "N 2"] | None = None,
     upper: Float[Array, "N 2"] | None = None,
+    paths: Float[Array, "N W 2"] | None = None,
+    path_mask: Bool[Array, "N W"] | None = None,
 ) -> tuple[FilterQP, Bool[Array, "N"]]:
     """Assemble the structured QP of one scene (weights normalised by ``W``, module docstring); also returns
-    which gammas were clipped into ``params.gamma_range``."""
+    which gammas were clipped into ``params.gamma_range``. ``paths``, ``path_mask``: the agents' paths ahead,
+    used by the ``conflict_point`` kind (``resp_env.cbf.pair_rows``), which also gets the weights and the
+    unconstrained optimum to choose the order at crossings."""
     n_agents = states.shape[0]
     dtype = states.dtype
     if lower is None or upper is None:
@@ -191,7 +195,8 @@ def build_qp(
     hess = jnp.concatenate([hess_u, jnp.full((1,), 2.0 * params.beta2, dtype)])
     lin_u = (-2.0 * jnp.where(present, gamma_eff / scale, 0.0)[:, None] * u_des).reshape(-1)
     lin = jnp.concatenate([lin_u, jnp.zeros((1,), dtype)])
-    rows = pair_rows(states, radii, present, params.cbf)
+    u_free = jnp.where(present, gamma_eff / weight, 0.0)[:, None] * u_des  # unconstrained optimum
+    rows = pair_rows(states, radii, present, params.cbf, paths=paths, path_mask=path_mask, weights=weight, u0=u_free)
     return FilterQP(hess_diag=hess.astype(dtype), linear=lin.astype(dtype), rows=rows, lower=lower, upper=upper), clamped
 
 
@@ -354,17 +359,20 @@ def responsibility_filter(
     params: FilterParams = FilterParams(),
     lower: Float[Array, "N 2"] | None = None,
     upper: Float[Array, "N 2"] | None = None,
+    paths: Float[Array, "N W 2"] | None = None,
+    path_mask: Bool[Array, "N W"] | None = None,
 ) -> FilterResult:
     """Project the desired controls of one scene onto the safe set: ``proj(u_des; x, gamma)``.
 
     Shapes: ``u_des (N, 2)``, ``states (N, 4)`` rows ``[px, py, vx, vy]``, ``gamma (N,)``, ``present (N,)``,
-    ``radii (N,)`` (disc radius per agent, m), optional per-agent boxes ``lower, upper (N, 2)``.
+    ``radii (N,)`` (disc radius per agent, m), optional per-agent boxes ``lower, upper (N, 2)``, optional paths
+    ahead ``paths (N, W, 2)`` with ``path_mask (N, W)`` (the ``conflict_point`` kind's; ignored by the others).
     For a batch of scenes use ``batched_filter`` or ``jax.vmap`` (the same computation).
     """
     _check_solver(params)
-    inputs_finite, agent_finite, (u_des, states, gamma, radii, lower, upper) = _sanitise(
-        present, u_des, states, gamma, radii, lower, upper)
-    qp, clamped = build_qp(u_des, states, gamma, present, radii, params, lower, upper)
+    inputs_finite, agent_finite, (u_des, states, gamma, radii, lower, upper, paths) = _sanitise(
+        present, u_des, states, gamma, radii, lower, upper, paths)
+    qp, clamped = build_qp(u_des, states, gamma, present, radii, params, lower, upper, paths, path_mask)
     if states.shape[0] < 2:
         return _unconstrained(qp, clamped, present, u_des, params, inputs_finite)
     # Pairs touching an agent with non-finite inputs are ignored by the fallback and the distance diagnostics.
@@ -402,12 +410,14 @@ def batched_filter(
     params: FilterParams = FilterParams(),
     lower: Float[Array, "B N 2"] | None = None,
     upper: Float[Array, "B N 2"] | None = None,
+    paths: Float[Array, "B N W 2"] | None = None,
+    path_mask: Bool[Array, "B N W"] | None = None,
 ) -> FilterResult:
     """``responsibility_filter`` over a leading batch axis of scenes (every output gains a leading ``B``).
 
     It is a plain ``jax.vmap``: under vmap the structured solver folds the mapped axis into its batch-last kernel
     (``structured_qp``'s ``custom_vmap``), so nested or outer vmaps (e.g. over environments) run it too.
     """
-    return jax.vmap(responsibility_filter, in_axes=(0, 0, 0, 0, 0, None, 0, 0))(
-        u_des, states, gamma, present, radii, params, lower, upper
+    return jax.vmap(responsibility_filter, in_axes=(0, 0, 0, 0, 0, None, 0, 0, 0, 0))(
+        u_des, states, gamma, present, radii, params, lower, upper, paths, path_mask
     )

@@ -34,7 +34,7 @@ def _rows(states, paths, gamma, u_des, params=PARAMS, radii=1.0, mask=None):
     gamma = jnp.asarray(gamma, jnp.float64)
     w = gamma + BETA1
     u0 = (gamma / w)[:, None] * jnp.asarray(u_des, jnp.float64)
-    return _ROWS(states, jnp.full(n, radii), jnp.ones(n, bool), params, paths, mask, w, u0)
+    return _ROWS(states, jnp.full(n, radii), params, paths, mask, w, u0)
 
 
 def _crossing_scene(s=(20.0, 20.0), v=(4.0, 4.0)):
