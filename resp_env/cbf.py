@@ -97,7 +97,8 @@ class CBFParams(eqx.Module):
     conflict row must be reachable, else the braking backstop is used), ``follow_a1``, ``follow_a2`` (1/s, 1/s^2:
     the following row's gains), ``follow_gap`` (m: the following distance beyond ``r_i + r_j + margin``),
     ``path_tolerance`` (m: lateral distance under which an agent counts as on another's path), ``order_tie``
-    (relative cost difference under which the two orders tie and the earlier arrival passes). The braking
+    (relative cost difference under which the two orders tie and the earlier arrival passes), ``backstop_margin``
+    (m/s: a pair whose braking barrier is below it gets the braking row). The braking
     backstop uses ``alpha``, ``brake_accel`` and ``brake_speed_floor``.
     """
 
@@ -123,7 +124,8 @@ class CBFParams(eqx.Module):
     follow_a2: float = eqx.field(static=True, default=1.0)
     follow_gap: float = eqx.field(static=True, default=1.0)
     path_tolerance: float = eqx.field(static=True, default=1.0)
-    order_tie: float = eqx.field(static=True, default=0.5)
+    backstop_margin: float = eqx.field(static=True, default=1.0)
+    order_tie: float = eqx.field(static=True, default=0.2)
 
     def __check_init__(self) -> None:
         if self.kind not in CBF_KINDS:

@@ -56,7 +56,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from resp_env.cbf import CBFParams, _braking_barrier, _braking_rows, pair_indices
+from resp_env.cbf import CBFParams, _braking_barrier, _braking_rows, pair_incidence, pair_indices
 
 MIN_SEGMENT = 1e-6  # m: shorter segments (padding) are skipped
 MIN_SIN = 0.5  # floor of sin(theta) in the zone half-length c = r / sin(theta) (merges meet at small angles)
@@ -190,12 +190,16 @@ def _order_cost(c_y, c_p, drift, u0_y, u0_p, w_y, w_p):
     return jnp.maximum(-value, 0.0) ** 2 / jnp.maximum(spread, 1e-12)
 
 
-def choose_passer(cost_i_passes, cost_j_passes, eta_i, eta_j, i_can_yield, j_can_yield, tie: float):
-    """``True`` where agent i passes first (module docstring: feasibility, then cost, then earlier arrival)."""
+def choose_passer(cost_i_passes, cost_j_passes, eta_i, eta_j, i_can_yield, j_can_yield, tie: float,
+                  both_stopped=None, i_outranks_j=None):
+    """``True`` where agent i passes first (module docstring: feasibility, then, where both are stopped, the
+    weight ranking ``i_outranks_j``, then cost, then earlier arrival)."""
     by_arrival = eta_i <= eta_j
     gap = cost_j_passes - cost_i_passes
     tied = jnp.abs(gap) <= tie * jnp.maximum(cost_i_passes, cost_j_passes) + 1e-9
     by_cost = jnp.where(tied, by_arrival, gap > 0)
+    if both_stopped is not None:
+        by_cost = jnp.where(both_stopped, i_outranks_j, by_cost)
     both = i_can_yield & j_can_yield
     neither = ~i_can_yield & ~j_can_yield
     return jnp.where(both, by_cost, jnp.where(neither, by_arrival, j_can_yield))
@@ -285,12 +289,21 @@ def conflict_point_rows(
     cost_ip = _order_cost(cy_ip, cp_ip, dr_ip, u0[jj], u0[ii], w_j, w_i)
     cost_jp = _order_cost(cy_jp, cp_jp, dr_jp, u0[ii], u0[jj], w_i, w_j)
     brake = params.conflict_brake
-    can_yield_i = jnp.maximum(v_i, 0.0) ** 2 <= 2.0 * brake * (s_i - zone)
-    can_yield_j = jnp.maximum(v_j, 0.0) ** 2 <= 2.0 * brake * (s_j - zone)
+    # An agent inside any crossing's zone blocks that crossing: it may not stop to yield anywhere else.
+    inside = crossing_pair & (jnp.abs(jnp.stack([s_i, s_j])) < zone)  # (2, P)
+    incidence = jnp.asarray(pair_incidence(n), states.dtype)  # (2, P, N)
+    in_zone = jnp.einsum("kp,kpn->n", inside.astype(states.dtype), incidence) > 0
+    can_yield_i = (jnp.maximum(v_i, 0.0) ** 2 <= 2.0 * brake * (s_i - zone)) & ~in_zone[ii]
+    can_yield_j = (jnp.maximum(v_j, 0.0) ** 2 <= 2.0 * brake * (s_j - zone)) & ~in_zone[jj]
     v_f = params.conflict_speed_floor
     eta_i, eta_j = s_i / jnp.maximum(v_i, v_f), s_j / jnp.maximum(v_j, v_f)
+    # Both (nearly) stopped: the higher weight (less responsible) goes first, ties by slot: a total order, so the
+    # stopped agents' orders have no cycle (deadlock).
+    both_stopped = (v_i < v_f) & (v_j < v_f)
+    i_outranks_j = (w_i > w_j) | ((w_i == w_j) & (ii < jj))
     i_first = jax.lax.stop_gradient(
-        choose_passer(cost_ip, cost_jp, eta_i, eta_j, can_yield_i, can_yield_j, params.order_tie))
+        choose_passer(cost_ip, cost_jp, eta_i, eta_j, can_yield_i, can_yield_j, params.order_tie, both_stopped,
+                      i_outranks_j))
     ip = i_first[:, None]
     cr_i = jnp.where(ip, cp_ip, cy_jp)  # coefficient of u_i
     cr_j = jnp.where(ip, cy_ip, cp_jp)
@@ -314,7 +327,7 @@ def conflict_point_rows(
     bk_n, bk_h = _braking_rows(dp, dv, r, dist, params)
     bk_margin = _braking_barrier(jnp.sum(dp * dv, -1) / dist, dist - r, params)
     reachable = drift + brake * (jnp.sum(jnp.abs(c_i), -1) + jnp.sum(jnp.abs(c_j), -1)) >= 0
-    use = has_row & reachable & (margin <= bk_margin) & (bk_margin > 0)
+    use = has_row & reachable & (margin <= bk_margin) & (bk_margin > params.backstop_margin)
     c_i, c_j, h = _normalise(c_i, c_j, drift)
     relation = jnp.where(following, RELATION_FOLLOWING, jnp.where(crossing_pair, RELATION_CROSSING, RELATION_NONE))
     return ConflictRows(

@@ -181,6 +181,9 @@ def test_order_rule_feasibility_ties_and_arrival():
     np.testing.assert_array_equal(choose_passer(cost, other, eta_i, eta_j, ~yes, yes, 0.05), [True] * 4)
     np.testing.assert_array_equal(choose_passer(cost, other, eta_i, eta_j, yes, ~yes, 0.05), [False] * 4)
     np.testing.assert_array_equal(choose_passer(cost, other, eta_i, eta_j, ~yes, ~yes, 0.05), [False, False, True, True])
+    # Both stopped: the weight ranking decides (a total order: no cycle of orders among stopped agents).
+    ranks = jnp.array([False, True, False, True])
+    np.testing.assert_array_equal(choose_passer(cost, other, eta_i, eta_j, yes, yes, 0.05, yes, ranks), ranks)
 
 
 def test_committed_agent_passes_and_cleared_crossing_has_no_row():

@@ -1,0 +1,67 @@
+"""Closed-loop checks of the intersection by CBF kind: collisions, deadlocks and throughput of batched rollouts
+(the ``conflict_point`` check of docs/filter.md; ``bench/intersection_throughput.py`` and
+tests/test_conflict_point_env.py use it)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from resp_env.env_types import GAMMA_RANGE, EnvParams
+from resp_env.gamma_sampler import GammaSampler
+from resp_env.rollout import rollout_jit
+from scenarios.registry import make_scenario
+
+LOW_GAMMA = 0.1
+"""The low extreme of the deadlock check. Below it the objective itself stops agents (``u0 = gamma / (gamma +
+beta1) u_des``: gamma 0 coasts, so an agent that has yielded to rest never restarts; the floor -0.09 drives
+backwards at ``-9 u_des``), so "every agent leaves" is not the filter's to guarantee there."""
+LEAVE_S = 25.0
+"""Agents that entered at least this long before the end of the episode must have left it."""
+
+
+def with_cbf_kind(scenario, kind: str, **overrides) -> EnvParams:
+    """The scenario's default params (its default filter) with only the CBF kind replaced."""
+    default = scenario.default_params().filter
+    cbf = dataclasses.replace(default.cbf, kind=kind)
+    return scenario.default_params(filter=dataclasses.replace(default, cbf=cbf), **overrides)
+
+
+def mixed_gamma_policy(key, obs, state, params):
+    """Per agent (``state.gamma ~ U(0, 1)`` per episode): a third at the top of the action range (1e4), a third at
+    ``LOW_GAMMA``, a third log-uniform between them."""
+    g = state.gamma
+    lo, hi = np.log(LOW_GAMMA), np.log(GAMMA_RANGE[1])
+    between = jnp.exp(lo + (hi - lo) * (3.0 * g - 1.0))
+    return jnp.where(g < 1 / 3, LOW_GAMMA, jnp.where(g > 2 / 3, GAMMA_RANGE[1], between))
+
+def intersection_closed_loop(kind: str, n_envs: int, n_steps: int, policy=mixed_gamma_policy, seed: int = 7,
+                             max_episode_agents: int | None = 10, **config) -> dict:
+    """``n_envs`` episodes of ``n_steps`` (one batched rollout) of the intersection (``intersection_v0``'s
+    scenario and defaults, ``config`` overriding its ``IntersectionConfig``; arrivals capped at
+    ``max_episode_agents``) on ``kind``, gammas from ``policy``. Returns colliding episodes, the min clearance (m),
+    the agents that entered at least ``LEAVE_S`` before the end and neither left nor collided (deadlocked), agents
+    through per simulated minute, fallback steps and the max slack."""
+    scenario = make_scenario("intersection", **config)
+    params = with_cbf_kind(scenario, kind, horizon=n_steps, max_episode_agents=max_episode_agents,
+                           gamma=GammaSampler(kind="uniform", low=0.0, high=1.0))
+    _, traj = rollout_jit(jax.random.PRNGKey(seed), params, scenario, policy, n_envs, n_steps)
+    collided = np.asarray(traj.collided)
+    ids, acted, arrived = np.asarray(traj.agent_id[:-1]), np.asarray(traj.acted), np.asarray(traj.arrived)
+    latest_entry = n_steps - int(round(LEAVE_S / params.dt))
+    stuck = 0
+    for b in range(n_envs):
+        entered_early = set(ids[:latest_entry, b][acted[:latest_entry, b]].tolist())
+        gone = set(ids[:, b][arrived[:, b] | collided[:, b]].tolist())
+        stuck += len(entered_early - gone)
+    return {
+        "colliding_episodes": int(collided.any(axis=(0, 2)).sum()),
+        "min_clearance_m": float(np.asarray(traj.min_distance).min()),
+        "deadlocked_agents": stuck,
+        "agents_through_per_minute": float(arrived.sum() / n_envs / (n_steps * params.dt / 60.0)),
+        "fallback_steps": int(np.asarray(traj.filter_fallback).sum()),
+        "max_slack": float(np.asarray(traj.slack).max()),
+    }

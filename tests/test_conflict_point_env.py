@@ -1,0 +1,68 @@
+"""The intersection on the ``conflict_point`` kind: agents negotiate the order at the crossing point, and gamma
+decides it (default suite: a two-agent crossing), plus the closed-loop check of docs/filter.md (slow)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from resp_env.rollout import episode
+from resp_env.types import Scene
+from scenarios import make_scenario
+from scenarios.closed_loop import intersection_closed_loop, with_cbf_kind
+from scenarios.intersection import route_table
+
+
+def _crossing_scene(config):
+    """Agent 0 from the west and agent 1 from the south, both going straight at 4 m/s and both 22 m before the
+    crossing of their lanes at (lane_offset, -lane_offset): the same arrival time, so only gamma tells them apart."""
+    route = jnp.asarray(route_table(config)[jnp.array([0, 1]), 0])
+    inward = (route[:, 1] - route[:, 0]) / jnp.linalg.norm(route[:, 1] - route[:, 0], axis=-1, keepdims=True)
+    to_box = jnp.array([20.0, 24.0]) - config.box_half  # centre distances 20 and 24 m: 22 m to the crossing each
+    position = route[:, 1] - inward * to_box[:, None]
+    route = route.at[:, 0].set(position)
+    speed = jnp.full(2, 4.0)
+    return Scene(states=jnp.concatenate([position, inward * speed[:, None]], -1), present=jnp.ones(2, bool),
+                 radii=jnp.full(2, config.radius), route=route, desired_speed=speed, u_des=jnp.zeros((2, 2)),
+                 agent_id=jnp.arange(2, dtype=jnp.int32))
+
+
+def test_swapping_gammas_swaps_who_passes_first():
+    scenario = make_scenario("intersection", max_agents=2, n_initial=2, arrival_process="none")
+    config = scenario.config
+    n_steps = 90
+    params = with_cbf_kind(scenario, "conflict_point", horizon=n_steps)
+    scene = _crossing_scene(config)
+
+    @jax.jit
+    def crossing_steps(gammas):
+        def one(gamma):
+            _, traj = episode(jax.random.PRNGKey(0), params, scene, lambda k, o, s, p: gamma, n_steps)
+            position = traj.states[:-1, :, :2]
+            # past the crossing: agent 0 (heading +x) beyond x = o, agent 1 (heading +y) beyond y = -o
+            past = jnp.stack([position[:, 0, 0] > config.lane_offset, position[:, 1, 1] > -config.lane_offset], -1)
+            return jnp.argmax(past, axis=0), jnp.any(past, axis=0), jnp.min(traj.min_distance), jnp.any(traj.collided)
+
+        return jax.vmap(one)(gammas)
+
+    steps, passed, clearance, collided = crossing_steps(jnp.array([[10.0, 0.5], [0.5, 10.0]]))
+    steps, passed = np.asarray(steps), np.asarray(passed)
+    assert passed.all() and not np.asarray(collided).any() and float(np.min(clearance)) > 0.0
+    # The higher gamma (less responsible) passes first, and swapping the gammas swaps the order.
+    assert steps[0, 0] < steps[0, 1], steps
+    assert steps[1, 1] < steps[1, 0], steps
+
+
+EPISODES, STEPS = 1000, 400
+
+
+@pytest.mark.slow
+def test_thousand_intersection_episodes_no_collision_no_deadlock():
+    """1,000 episodes (one batched rollout) of the intersection on ``conflict_point`` with arrivals, gammas per
+    agent at the extremes 0.1 / 1e4 and log-uniform between (``scenarios.closed_loop``): no collision, no agent
+    that entered at least 25 s before the end still inside, no fallback."""
+    with jax.enable_x64(False):
+        summary = intersection_closed_loop("conflict_point", EPISODES, STEPS)
+    assert summary["colliding_episodes"] == 0, summary
+    assert summary["deadlocked_agents"] == 0, summary
+    assert summary["fallback_steps"] == 0, summary
