@@ -211,7 +211,8 @@ class MLPCVAE(ResponsibilityModel):
     def filter_controls(self, gamma: Float[Array, "N"], sample: SceneSample) -> FilterResult:
         """Problem 2 on this scene with the given gamma: ``u_hat = proj(u_des; s, gamma)``."""
         return responsibility_filter(
-            sample.u_des, sample.states, gamma, sample.present, sample.radii, self.filter_params
+            sample.u_des, sample.states, gamma, sample.present, sample.radii, self.filter_params,
+            paths=sample.path, path_mask=sample.path_mask,
         )
 
     def sigma(self) -> Float[Array, "N 2"]:

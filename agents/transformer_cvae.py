@@ -295,7 +295,7 @@ class TransformerCVAE(ResponsibilityModel):
         gamma = self._gamma(raw, present)
         result: FilterResult = responsibility_filter(
             jnp.where(present[:, None], sample.u_des, 0.0), sample.states, gamma, present, sample.radii,
-            self.filter_params,
+            self.filter_params, paths=sample.path, path_mask=sample.path_mask,
         )
         return Prediction(gamma=gamma, u_hat=result.u, slack=result.slack)
 

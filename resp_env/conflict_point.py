@@ -31,8 +31,8 @@ Per unordered pair (i, j), vectorised over pairs, one of three relations (docs/f
 
 Every pair also has the ``braking`` barrier (``resp_env.cbf``) as its safety backstop: the pair's single row is
 the braking row when it has no conflict row, when the conflict row cannot be met inside the box ``|u_c| <=
-conflict_brake`` (``h + conflict_brake (|c_i|_1 + |c_j|_1) < 0``), when the braking barrier is violated
-(``h_braking <= 0``: a pair in danger of contact is kept apart first), or when it is the smaller of the two
+conflict_brake`` (``h + conflict_brake (|c_i|_1 + |c_j|_1) < 0``), when the braking barrier is below
+``backstop_margin`` (m/s: a pair close to needing its braking row is kept apart first), or when it is the smaller of the two
 "speed margins" (``h / (tau_p + Delta)`` for A, ``bd + (follow_a2 / follow_a1) b`` for B, ``h`` for the
 braking barrier, all m/s): the row of the minimum of the barriers. Pairs without a path (either mask empty) get
 only the braking row.
@@ -42,9 +42,11 @@ single-row QP in closed form, ``cost = max(0, -(c . u0 + h))^2 / sum_k |c_k|^2 /
 beta1`` and ``u0_k = gamma_k / w_k udes_k`` (the unconstrained optimum); the cheaper order is kept
 (``stop_gradient``: the choice is piecewise constant). Ties (costs within ``order_tie`` relative, e.g. both 0):
 the earlier arrival (smaller ``s / max(v, v_f)``) passes. Feasibility fixes the order first: an agent that can no
-longer stop before the zone, ``max(v, 0)^2 > 2 conflict_brake (s - c)``, cannot yield, so it passes; this is what
-keeps the order from chattering once a yielder has committed (the other agent can then no longer take the other
-order). If neither can yield, the earlier arrival passes.
+longer stop before the zone, ``max(v, 0)^2 > 2 conflict_brake (s - c)``, or that stands inside any crossing's zone
+(``|s| < c`` in one of its pairs: it blocks that crossing), cannot yield, so it passes; this is what keeps the
+order from chattering once a yielder has committed (the other agent can then no longer take the other order). If
+neither can yield, the earlier arrival passes. Where both agents are (nearly) stopped (``v < v_f``), the higher
+weight passes, ties by slot: a total order, so stopped agents' orders have no cycle (no gridlock).
 
 Rows are returned normalised, ``|c_i|^2 + |c_j|^2 = 2`` (the braking row's ``c_j = -c_i``, ``|c_i| = 1``).
 """

@@ -89,7 +89,7 @@ def test_crossing_row_is_hdot_plus_alpha_h(speeds):
     t0, t1 = np.array([1.0, 0.0]), np.array([np.cos(theta), np.sin(theta)])
     a0, a1 = np.array([-40.0, 0.0]), -40.0 * t1
     paths = np.stack([_straight(a0, t0, 80), _straight(a1, t1, 80)])
-    r, zone = 2.2, 2.2 / np.sin(theta)
+    zone = 2.2 / np.sin(theta)  # (r_i + r_j + margin) / sin(theta)
     checked = set()
     for _ in range(4):
         s_true = rng.uniform(10, 25, 2)
