@@ -19,8 +19,13 @@ LOW_GAMMA = 0.1
 """The low extreme of the deadlock check. Below it the objective itself stops agents (``u0 = gamma / (gamma +
 beta1) u_des``: gamma 0 coasts, so an agent that has yielded to rest never restarts; the floor -0.09 drives
 backwards at ``-9 u_des``), so "every agent leaves" is not the filter's to guarantee there."""
-LEAVE_S = 25.0
-"""Agents that entered at least this long before the end of the episode must have left it."""
+LEAVE_S = 35.0
+"""Agents that entered at least this long before the end of the episode must have left it (free flow through
+the intersection takes 12-20 s; an agent with gamma 0.1 that yields to everybody took over 25 s)."""
+GRIDLOCK_S = 10.0
+"""An agent still present at the end that moved slower than ``GRIDLOCK_SPEED`` for the last ``GRIDLOCK_S`` is
+gridlocked."""
+GRIDLOCK_SPEED = 0.2
 
 
 def with_cbf_kind(scenario, kind: str, **overrides) -> EnvParams:
@@ -43,8 +48,9 @@ def intersection_closed_loop(kind: str, n_envs: int, n_steps: int, policy=mixed_
     """``n_envs`` episodes of ``n_steps`` (one batched rollout) of the intersection (``intersection_v0``'s
     scenario and defaults, ``config`` overriding its ``IntersectionConfig``; arrivals capped at
     ``max_episode_agents``) on ``kind``, gammas from ``policy``. Returns colliding episodes, the min clearance (m),
-    the agents that entered at least ``LEAVE_S`` before the end and neither left nor collided (deadlocked), agents
-    through per simulated minute, fallback steps and the max slack."""
+    the agents that entered at least ``LEAVE_S`` before the end and neither left nor collided (deadlocked), the
+    agents present at the end that stood still for the last ``GRIDLOCK_S`` (gridlocked), agents through per
+    simulated minute, fallback steps and the max slack."""
     scenario = make_scenario("intersection", **config)
     params = with_cbf_kind(scenario, kind, horizon=n_steps, max_episode_agents=max_episode_agents,
                            gamma=GammaSampler(kind="uniform", low=0.0, high=1.0))
@@ -57,10 +63,16 @@ def intersection_closed_loop(kind: str, n_envs: int, n_steps: int, policy=mixed_
         entered_early = set(ids[:latest_entry, b][acted[:latest_entry, b]].tolist())
         gone = set(ids[:, b][arrived[:, b] | collided[:, b]].tolist())
         stuck += len(entered_early - gone)
+    tail = int(round(GRIDLOCK_S / params.dt))
+    speed = np.linalg.norm(np.asarray(traj.states[-tail - 1:-1, ..., 2:]), axis=-1)  # (tail, B, N)
+    present = np.asarray(traj.present[-tail - 1:-1])
+    same = (ids[-tail:] == ids[-1:]).all(axis=0)  # the same agent held the slot all along
+    gridlocked = present.all(axis=0) & same & (speed < GRIDLOCK_SPEED).all(axis=0)
     return {
         "colliding_episodes": int(collided.any(axis=(0, 2)).sum()),
         "min_clearance_m": float(np.asarray(traj.min_distance).min()),
         "deadlocked_agents": stuck,
+        "gridlocked_agents": int(gridlocked.sum()),
         "agents_through_per_minute": float(arrived.sum() / n_envs / (n_steps * params.dt / 60.0)),
         "fallback_steps": int(np.asarray(traj.filter_fallback).sum()),
         "max_slack": float(np.asarray(traj.slack).max()),

@@ -53,16 +53,18 @@ def test_swapping_gammas_swaps_who_passes_first():
     assert steps[1, 1] < steps[1, 0], steps
 
 
-EPISODES, STEPS = 1000, 400
+EPISODES, STEPS = 1000, 500
 
 
 @pytest.mark.slow
 def test_thousand_intersection_episodes_no_collision_no_deadlock():
     """1,000 episodes (one batched rollout) of the intersection on ``conflict_point`` with arrivals, gammas per
     agent at the extremes 0.1 / 1e4 and log-uniform between (``scenarios.closed_loop``): no collision, no agent
-    that entered at least 25 s before the end still inside, no fallback."""
+    that entered at least 35 s before the end still inside, none standing still for the last 10 s, no
+    fallback."""
     with jax.enable_x64(False):
         summary = intersection_closed_loop("conflict_point", EPISODES, STEPS)
     assert summary["colliding_episodes"] == 0, summary
     assert summary["deadlocked_agents"] == 0, summary
+    assert summary["gridlocked_agents"] == 0, summary
     assert summary["fallback_steps"] == 0, summary
