@@ -142,7 +142,8 @@ class CBFParams(eqx.Module):
 
     def with_gain(self, gain: float) -> "CBFParams":
         """The same CBF with its class-K gain set to ``gain`` (1/s): ``a1 = a2`` of the distance HOCBF, ``alpha``
-        of the other kinds (``conflict_point``: ``conflict_alpha`` and its backstop's ``alpha``). The one place that maps a gain onto a kind."""
+        of the other kinds (``conflict_point``: ``conflict_alpha`` and its backstop's ``alpha``). The one place that
+        maps a gain onto a kind."""
         if self.kind == "distance":
             return dataclasses.replace(self, a1=gain, a2=gain)
         if self.kind == "conflict_point":  # the crossing row's and its braking backstop's
