@@ -1,12 +1,16 @@
 """Pairwise control barrier function rows for double integrators (the paper's G and h), in three families.
 
-Every family gives, for each unordered pair i < j, ONE row that is affine in the relative control
-``u_i - u_j`` with a unit-norm coefficient (so the structured solver, its box/slack handling and its implicit
-gradients are the same for all of them):
+The filter's general row couples each agent's own control: for each unordered pair i < j, ONE row
+
+    c_i . u_i + c_j . u_j + h >= -eps,      |c_i|^2 + |c_j|^2 = 2,
+
+(``PairRows.coef_i``, ``PairRows.coef_j``; the normalisation keeps the slack ``eps`` in the same units, and the
+solver's scaling the same, for every kind). The families below are all *difference rows*, affine in the relative
+control ``u_i - u_j`` with a unit-norm normal ``n``: ``c_i = n``, ``c_j = -n`` (``difference_rows``), i.e.
 
     n_p . (u_i - u_j) + h_p >= -eps,      |n_p| = 1,
 
-and the slack ``eps`` is in m/s^2 along ``n_p``. Notation: ``dp = p_i - p_j``, ``dv = v_i - v_j``,
+with the slack in m/s^2 along ``n_p``. Notation: ``dp = p_i - p_j``, ``dv = v_i - v_j``,
 ``da = u_i - u_j``, ``D = |dp|``, safety radius ``r_ij = radius_i + radius_j + margin``. The family is chosen by
 ``CBFParams.kind``:
 
@@ -16,8 +20,8 @@ and the slack ``eps`` is in m/s^2 along ``n_p``. Notation: ``dp = p_i - p_j``, `
 
 divided by ``2 D``: ``n = dp / D``, ``h = (2 |dv|^2 + 2 (a1 + a2) dp.dv + a1 a2 b) / (2 D)``. It needs
 ``b >= 0`` and ``bd + a1 b >= 0`` at the start; with a zero-order hold at ``dt`` the guarantee is approximate,
-which the radius ``margin`` absorbs. It binds only when a pair is already close (on recorded traffic with gains
-4: 0.2-0.3% of pairs), which makes gamma a per-agent gain on u_des rather than a responsibility.
+which the radius ``margin`` absorbs. It binds only when a pair is already close (how rarely on recorded traffic:
+docs/filter.md, "CBF kinds"), which makes gamma a per-agent gain on u_des rather than a responsibility.
 
 ``"collision_cone"`` (C3BF family). With ``s = sqrt(D^2 - r^2)`` the pair is safe while its relative velocity
 points outside the cone of half-angle ``asin(r / D)`` around ``-dp``:
@@ -37,8 +41,8 @@ Finite rows everywhere (documented regularisations, both exact CBFs of the regul
   ``h = dp.dv + V_q s0`` (overlapping pairs count as closing while ``dp.dv < -V_q s0``). ``|c| >= D - s V_q / sqrt(V^2 + v0^2) > 0`` for
   ``D > 0``; ``D`` and ``|c|`` are floored at ``min_distance`` (coincident agents).
 
-It fires for pairs whose relative velocity points at each other at any distance (10-15% of recorded pairs within
-30 m), which is exactly the situation in which somebody must yield.
+It fires for pairs whose relative velocity points at each other at any distance (how often on recorded
+traffic: docs/filter.md), which is exactly the situation in which somebody must yield.
 
 ``"collision_cone_horizon"``: the cone rows with far-future conflicts relaxed. The constant-velocity time at
 which the discs would first touch, ``t_c = s^2 / (-dp.dv + sqrt((dp.dv)^2 - V^2 s^2))`` (the smaller root of
@@ -46,12 +50,10 @@ which the discs would first touch, ``t_c = s^2 / (-dp.dv + sqrt((dp.dv)^2 - V^2 
 sqrt(max(0, (dp.dv)^2 - V^2 s^2) + (v0 s0)^2))``: exact for pairs inside the cone, ``s / V`` on its boundary,
 large for pairs that are separating or closing slowly. With ``q = max(0, t_c - tau) / horizon_width``, ``h`` gains
 ``horizon_relax * q^2 / (1 + q^2)`` (m/s^2; C^1 at ``t_c = tau``, ``tau = horizon_s``; saturating, because rows
-with ``h`` in the thousands wreck the interior point's scaling: an unbounded ``q^2`` left slacks of 40-90 m/s^2
-and 1 collision in 64 intersection episodes), so pairs that would touch only beyond
+with ``h`` in the thousands wreck the interior point's scaling: docs/filter.md), so pairs that would touch only beyond
 ``tau`` seconds do not dominate the filter, while pairs on a collision course within ``tau`` keep the exact cone
-row. (The time of closest approach ``-dp.dv / |dv|^2`` would be the wrong clock here: a follower closing at
-0.3 m/s on a queue 5 m ahead reaches it long before its closest approach, and relaxing it collided in 10 of 64
-corridor episodes.)
+row. (The time of closest approach ``-dp.dv / |dv|^2`` would be the wrong clock here: a follower closing slowly
+on a queue ahead reaches it long before its closest approach; docs/filter.md records what relaxing it cost.)
 
 Geometry: ``radii (N,)`` are disc radii. Vehicles may be covered by several discs along their heading
 (``resp_env.geometry``): pass ``offsets (N, K, 2)`` (world-frame disc centres relative to the agent's centre);
@@ -59,8 +61,9 @@ each pair's row is then taken between its two closest discs (the choice is piece
 flow through the chosen discs' positions), with the discs moving at the agent's velocity (rotation within a step
 neglected).
 
-Absent (padded) agents make their pairs inert: ``G = 0`` and ``h = inert_h > 0`` (never ``inf``, which turns
-interior-point solvers to NaN), so they cannot bind and cannot change the solution of present agents.
+Absent (padded) agents make their pairs inert: both coefficients 0 and ``h = inert_h > 0`` (never ``inf``, which
+turns interior-point solvers to NaN), so they cannot bind and cannot change the solution of present agents
+(``inert_absent``).
 """
 
 from __future__ import annotations
@@ -86,6 +89,17 @@ class CBFParams(eqx.Module):
     ``brake_accel`` (m/s^2): the deceleration each agent of a pair is assumed to contribute in the ``braking``
     barrier (keep it <= the filter's ``u_max``; half of it leaves room for agents in several conflicts);
     ``brake_speed_floor`` (m/s): that barrier's regularisation at contact.
+
+    ``conflict_point`` kind (``resp_env.conflict_point``, docs/filter.md): ``conflict_headway`` (Delta, s: the
+    yielder reaches the conflict zone this long after the passer has left it), ``conflict_alpha`` (1/s: the
+    crossing row's gain), ``conflict_speed_floor`` (v_f, m/s: speeds along the path below it count as v_f in the
+    arrival time), ``conflict_brake`` (m/s^2: the braking an agent may use to yield, and the box under which a
+    conflict row must be reachable, else the braking backstop is used), ``follow_a1``, ``follow_a2`` (1/s, 1/s^2:
+    the following row's gains), ``follow_gap`` (m: the following distance beyond ``r_i + r_j + margin``),
+    ``path_tolerance`` (m: lateral distance under which an agent counts as on another's path), ``order_tie``
+    (relative cost difference under which the two orders tie and the earlier arrival passes), ``backstop_margin``
+    (m/s: a pair whose braking barrier is below it gets the braking row). The braking
+    backstop uses ``alpha``, ``brake_accel`` and ``brake_speed_floor``.
     """
 
     a1: float = eqx.field(static=True, default=1.0)
@@ -102,6 +116,16 @@ class CBFParams(eqx.Module):
     horizon_relax: float = eqx.field(static=True, default=20.0)
     brake_accel: float = eqx.field(static=True, default=2.5)
     brake_speed_floor: float = eqx.field(static=True, default=0.1)
+    conflict_headway: float = eqx.field(static=True, default=1.0)
+    conflict_alpha: float = eqx.field(static=True, default=1.0)
+    conflict_speed_floor: float = eqx.field(static=True, default=0.5)
+    conflict_brake: float = eqx.field(static=True, default=4.0)
+    follow_a1: float = eqx.field(static=True, default=2.0)
+    follow_a2: float = eqx.field(static=True, default=1.0)
+    follow_gap: float = eqx.field(static=True, default=1.0)
+    path_tolerance: float = eqx.field(static=True, default=1.0)
+    backstop_margin: float = eqx.field(static=True, default=1.0)
+    order_tie: float = eqx.field(static=True, default=0.2)
 
     def __check_init__(self) -> None:
         if self.kind not in CBF_KINDS:
@@ -118,9 +142,12 @@ class CBFParams(eqx.Module):
 
     def with_gain(self, gain: float) -> "CBFParams":
         """The same CBF with its class-K gain set to ``gain`` (1/s): ``a1 = a2`` of the distance HOCBF, ``alpha``
-        of the other kinds. The one place that maps a gain onto a kind."""
+        of the other kinds (``conflict_point``: ``conflict_alpha`` and its backstop's ``alpha``). The one place that
+        maps a gain onto a kind."""
         if self.kind == "distance":
             return dataclasses.replace(self, a1=gain, a2=gain)
+        if self.kind == "conflict_point":  # the crossing row's and its braking backstop's
+            return dataclasses.replace(self, conflict_alpha=gain, alpha=gain)
         return dataclasses.replace(self, alpha=gain)
 
     @property
@@ -143,18 +170,61 @@ def known_fields(cls: type, values: dict) -> dict:
 class PairRows(eqx.Module):
     """The C(N,2) pair constraints in structured form (pairs in the paper's order (1,2), (1,3), ..., (N-1,N)).
 
-    Row p couples agents ``i = pair_i[p]`` and ``j = pair_j[p]`` as ``normal[p].u_i - normal[p].u_j + h[p] >= -eps``.
+    Row p couples agents ``i = pair_i[p]`` and ``j = pair_j[p]`` (``pair_indices``) as
+    ``coef_i[p] . u_i + coef_j[p] . u_j + h[p] >= -eps``, each agent's own control with its own coefficient.
+    Convention for every kind: ``|coef_i|^2 + |coef_j|^2 = 2`` on present pairs (``normalise_coefficients``), so a
+    difference row (``coef_j = -coef_i``, ``difference_rows``) has ``|coef_i| = 1``; absent pairs have both
+    coefficients 0 and ``h = inert_h`` (``inert_absent``).
 
-    Shapes (P = N (N - 1) / 2): ``normal (..., P, 2)``, ``h (..., P)``, ``b (..., P)`` (barrier value
+    Shapes (P = N (N - 1) / 2): ``coef_i, coef_j (..., P, 2)``, ``h (..., P)``, ``b (..., P)`` (barrier value
     ``|dp|^2 - r^2``, m^2, for every kind), ``distance (..., P)`` (centre distance minus r_ij, m, between the
     closest discs), ``present (..., P)`` (both agents present).
     """
 
-    normal: Float[Array, "... P 2"]
+    coef_i: Float[Array, "... P 2"]
+    coef_j: Float[Array, "... P 2"]
     h: Float[Array, "... P"]
     b: Float[Array, "... P"]
     distance: Float[Array, "... P"]
     present: Bool[Array, "... P"]
+
+    @property
+    def normal(self) -> Float[Array, "... P 2"]:
+        """``coef_i``: the normal ``n`` of a difference row ``n . (u_i - u_j) + h`` (read-only; meaningful only for
+        rows with ``coef_j = -coef_i``)."""
+        return self.coef_i
+
+
+def difference_rows(
+    normal: Float[Array, "... P 2"],
+    h: Float[Array, "... P"],
+    b: Float[Array, "... P"],
+    distance: Float[Array, "... P"],
+    present: Bool[Array, "... P"],
+) -> PairRows:
+    """Rows ``normal . (u_i - u_j) + h`` in the general form: ``coef_i = normal``, ``coef_j = -normal`` (pass a
+    unit ``normal``; absent pairs are not masked here, see ``inert_absent``)."""
+    return PairRows(coef_i=normal, coef_j=-normal, h=h, b=b, distance=distance, present=present)
+
+
+def normalise_coefficients(
+    coef_i: Float[Array, "... P 2"], coef_j: Float[Array, "... P 2"], h: Float[Array, "... P"], floor: float
+) -> tuple[Array, Array, Array]:
+    """``(coef_i, coef_j, h) / s`` with ``s = sqrt((|coef_i|^2 + |coef_j|^2) / 2)`` floored at ``floor``: the
+    row convention ``|coef_i|^2 + |coef_j|^2 = 2`` (a positive scale changes no constraint, only the slack's units)."""
+    scale = jnp.sqrt(jnp.maximum((jnp.sum(coef_i**2, axis=-1) + jnp.sum(coef_j**2, axis=-1)) / 2.0, floor**2))
+    return coef_i / scale[..., None], coef_j / scale[..., None], h / scale
+
+
+def inert_absent(rows: PairRows, inert_h: float) -> PairRows:
+    """``rows`` with every absent pair (``~rows.present``) made inert: both coefficients 0, ``h = inert_h``."""
+    keep = rows.present[..., None]
+    return dataclasses.replace(
+        rows,
+        coef_i=jnp.where(keep, rows.coef_i, 0.0),
+        coef_j=jnp.where(keep, rows.coef_j, 0.0),
+        h=jnp.where(rows.present, rows.h, inert_h),
+    )
 
 
 @lru_cache(maxsize=None)
@@ -241,11 +311,20 @@ def pair_rows(
     present: Bool[Array, "... N"],
     params: CBFParams = CBFParams(),
     offsets: Float[Array, "... N K 2"] | None = None,
+    paths: Float[Array, "... N W 2"] | None = None,
+    path_mask: Bool[Array, "... N W"] | None = None,
+    weights: Float[Array, "... N"] | None = None,
+    u0: Float[Array, "... N 2"] | None = None,
 ) -> PairRows:
     """Normalised CBF rows of ``params.kind`` for every pair; broadcasts over leading batch axes.
 
     ``offsets``: optional disc centres per agent relative to its centre (world frame); the row of a pair is taken
     between its closest discs (``radii`` is then the radius of each disc).
+
+    ``conflict_point`` kind only (``resp_env.conflict_point``; ignored by the others): ``paths (..., N, W, 2)``
+    with ``path_mask (..., N, W)`` (default all valid), each agent's path ahead; ``weights = gamma + beta1
+    (..., N)`` and ``u0 (..., N, 2)`` (the unconstrained optimum) choose the order at crossings (default: equal
+    weights, ``u0 = 0``: the earlier arrival passes). Without ``paths`` the kind is its braking backstop.
     """
     n_agents = states.shape[-2]
     ii, jj = pair_indices(n_agents)
@@ -258,38 +337,69 @@ def pair_rows(
     dist = jnp.sqrt(jnp.maximum(dist_sq, params.min_distance**2))
     if params.kind == "distance":
         normal, h = _distance_rows(dp, dv, r, dist, params)
-    elif params.kind == "braking":
+    elif params.kind in ("braking", "conflict_point"):  # conflict_point without paths: its braking backstop
         normal, h = _braking_rows(dp, dv, r, dist, params)
     else:
         normal, h = _cone_rows(dp, dv, r, dist, params)
     pair_present = present[..., ii] & present[..., jj]
-    normal = jnp.where(pair_present[..., None], normal, 0.0)
-    h = jnp.where(pair_present, h, params.inert_h)
     # sqrt only of positive values: coincident (e.g. padded) agents would otherwise give an infinite derivative
     # and NaN gradients through min_distance.
     distance = jnp.where(dist_sq > 0, jnp.sqrt(jnp.where(dist_sq > 0, dist_sq, 1.0)), 0.0) - r
-    return PairRows(normal=normal, h=h, b=dist_sq - r**2, distance=distance, present=pair_present)
+    rows = difference_rows(normal, h, dist_sq - r**2, distance, pair_present)
+    if params.kind == "conflict_point" and paths is not None:
+        rows = _with_conflict_rows(rows, states, radii, params, dp, paths, path_mask, weights, u0)
+    return inert_absent(rows, params.inert_h)
+
+
+def _with_conflict_rows(rows: PairRows, states, radii, params: CBFParams, dp, paths, path_mask, weights, u0) -> PairRows:
+    """``rows`` (the braking backstop) replaced by the ``conflict_point`` rows (vmapped over leading axes)."""
+    from resp_env.conflict_point import conflict_point_rows
+
+    lead = states.shape[:-2]
+    if path_mask is None:
+        path_mask = jnp.ones(paths.shape[:-1], bool)
+    if weights is None:
+        weights = jnp.ones(states.shape[:-1], states.dtype)
+    if u0 is None:
+        u0 = jnp.zeros(states.shape[:-1] + (2,), states.dtype)
+    args = [jnp.broadcast_to(a, lead + a.shape[a.ndim - tail:])
+            for a, tail in ((states, 2), (radii, 1), (paths, 3), (path_mask, 2), (weights, 1), (u0, 2), (dp, 2))]
+    flat = [a.reshape((-1,) + a.shape[len(lead):]) for a in args]
+
+    def one(s, r, p, m, w, u, d):
+        return conflict_point_rows(s, r, params, p, m, w, u, d)
+
+    cp = jax.vmap(one)(*flat) if lead else one(*[a[0] for a in flat])
+    unflat = (lambda x: x.reshape(lead + x.shape[1:])) if lead else (lambda x: x)
+    return dataclasses.replace(rows, coef_i=unflat(cp.coef_i), coef_j=unflat(cp.coef_j), h=unflat(cp.h))
 
 
 def pair_condition(
     rows: PairRows, u: Float[Array, "... N 2"]
 ) -> Float[Array, "... P"]:
-    """Row values ``n_p.(u_i - u_j) + h_p`` of controls ``u`` (negative: the condition is violated)."""
+    """Row values ``c_i.u_i + c_j.u_j + h`` of controls ``u`` (negative: the condition is violated)."""
     ii, jj = pair_indices(u.shape[-2])
-    return jnp.sum(rows.normal * (u[..., ii, :] - u[..., jj, :]), axis=-1) + rows.h
+    return jnp.sum(rows.coef_i * u[..., ii, :] + rows.coef_j * u[..., jj, :], axis=-1) + rows.h
+
+
+@lru_cache(maxsize=None)
+def pair_incidence(n_agents: int) -> np.ndarray:
+    """``(2, P, N)`` 0/1: ``[0, p, pair_i[p]] = 1`` and ``[1, p, pair_j[p]] = 1`` (which agent each coefficient
+    belongs to; matmuls with it replace scatters)."""
+    ii, jj = pair_indices(n_agents)
+    out = np.zeros((2, len(ii), n_agents), np.float32)
+    out[0, np.arange(len(ii)), ii] = 1.0
+    out[1, np.arange(len(ii)), jj] = 1.0
+    return out
 
 
 def dense_constraint_matrix(rows: PairRows) -> Float[Array, "... P 2N"]:
-    """The paper's dense ``G`` (C(N,2) x 2N): row p holds ``n_p`` in agent i's columns and ``-n_p`` in agent j's."""
+    """The paper's dense ``G`` (C(N,2) x 2N): row p holds ``coef_i[p]`` in agent i's columns and ``coef_j[p]``
+    in agent j's."""
     n_pairs = rows.h.shape[-1]
     n_agents = int(round((1 + np.sqrt(1 + 8 * n_pairs)) / 2))
-    ii, jj = pair_indices(n_agents)
-    sel_i = np.zeros((n_pairs, n_agents), np.float32)
-    sel_j = np.zeros((n_pairs, n_agents), np.float32)
-    sel_i[np.arange(n_pairs), ii] = 1.0
-    sel_j[np.arange(n_pairs), jj] = 1.0
-    sel = jnp.asarray(sel_i - sel_j, dtype=rows.normal.dtype)  # (P, N)
-    g = sel[..., :, :, None] * rows.normal[..., :, None, :]  # (..., P, N, 2)
+    sel = jnp.asarray(pair_incidence(n_agents), dtype=rows.coef_i.dtype)  # (2, P, N)
+    g = sel[0, :, :, None] * rows.coef_i[..., :, None, :] + sel[1, :, :, None] * rows.coef_j[..., :, None, :]
     return g.reshape(*g.shape[:-2], n_agents * 2)
 
 
@@ -313,7 +423,7 @@ def start_conditions(
     closing = jnp.sum(dp * dv, axis=-1)
     if params.kind == "distance":
         barrier = 2.0 * closing + params.a1 * (dist_sq - r**2)
-    elif params.kind == "braking":
+    elif params.kind in ("braking", "conflict_point"):  # conflict_point: its braking backstop
         barrier = _braking_barrier(closing / dist, gap, params)
     else:
         speed_reg = jnp.sqrt(jnp.sum(dv**2, axis=-1) + params.cone_speed_floor**2)

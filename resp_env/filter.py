@@ -25,8 +25,9 @@ No unconverged solve is returned silently. ``diagnostics.converged`` is a scale-
 re-solves a batch's failures with more iterations (in float64 when JAX has it enabled) and reports
 ``diagnostics.resolved``; a scene that still fails gets the safe fallback (``safe_fallback``): the clipped
 desired control when it satisfies every CBF row, else for every agent the control in its box that maximises
-the violation-weighted sum of its violated rows (maximal braking along the lines of centres of the pairs in
-conflict; agents in no conflict coast, ``u = 0`` clipped into the box). ``diagnostics.fallback`` says so.
+the violation-weighted sum of its violated rows, each agent pushed along its own coefficient in them (for
+difference rows: maximal braking along the lines of centres of the pairs in conflict; agents in no conflict
+coast, ``u = 0`` clipped into the box). ``diagnostics.fallback`` says so.
 
 Two solvers share this problem statement: ``"structured"`` (default; a batched primal-dual interior point that
 uses the diagonal Hessian and the two-agent pair rows, ``resp_env.structured_qp``) and ``"qpax"`` (the dense
@@ -40,11 +41,11 @@ import dataclasses
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 import qpax
 from jaxtyping import Array, Bool, Float, Int
 
-from resp_env.cbf import CBFParams, PairRows, known_fields, dense_constraint_matrix, pair_indices, pair_rows
+from resp_env.cbf import (CBFParams, PairRows, dense_constraint_matrix, known_fields, pair_condition, pair_incidence,
+                          pair_indices, pair_rows)
 
 from resp_env.names import DEFAULT_SOLVER, OBJECTIVES, SOLVERS  # the one spelling of the names
 GAMMA_MAX = 1e4
@@ -123,7 +124,7 @@ class FilterQP(eqx.Module):
 
     Variables ``x = [u_1x, u_1y, ..., u_Nx, u_Ny, eps]`` (n = 2N + 1). Objective ``0.5 x'Hx + f'x`` with diagonal
     ``H = hess_diag (n,)`` (agents' entries normalised by ``W``, module docstring); pair constraints
-    ``normal_p.(u_i - u_j) + h_p + eps >= 0``; ``lower <= u <= upper``
+    ``coef_i[p].u_i + coef_j[p].u_j + h_p + eps >= 0`` (``PairRows``); ``lower <= u <= upper``
     (``(N, 2)`` each); ``eps >= 0``.
     """
 
@@ -189,9 +190,14 @@ def build_qp(
     lower: Float[Array, "N 2"] | None = None,
     upper: Float[Array, "N 2"] | None = None,
     offsets: Float[Array, "N K 2"] | None = None,
+    paths: Float[Array, "N W 2"] | None = None,
+    path_mask: Bool[Array, "N W"] | None = None,
 ) -> tuple[FilterQP, Bool[Array, "N"]]:
     """Assemble the structured QP of one scene (weights normalised by ``W``, module docstring); also returns
-    which gammas were clipped into ``params.gamma_range``. ``offsets``: disc centres per agent (``pair_rows``)."""
+    which gammas were clipped into ``params.gamma_range``. ``offsets``: disc centres per agent (``pair_rows``).
+    ``paths``, ``path_mask``: the agents' paths ahead, used by the ``conflict_point`` kind
+    (``resp_env.cbf.pair_rows``), which also gets the weights and the unconstrained optimum to choose the order at
+    crossings."""
     n_agents = states.shape[0]
     dtype = states.dtype
     if lower is None or upper is None:
@@ -210,7 +216,9 @@ def build_qp(
     hess = jnp.concatenate([hess_u, jnp.full((1,), 2.0 * params.beta2, dtype)])
     lin_u = (-2.0 * jnp.where(present, gamma_eff / scale, 0.0)[:, None] * u_des).reshape(-1)
     lin = jnp.concatenate([lin_u, jnp.zeros((1,), dtype)])
-    rows = pair_rows(states, radii, present, params.cbf, offsets)
+    u_free = jnp.where(present, gamma_eff / weight, 0.0)[:, None] * u_des  # unconstrained optimum
+    rows = pair_rows(states, radii, present, params.cbf, offsets, paths=paths, path_mask=path_mask, weights=weight,
+                     u0=u_free)
     return FilterQP(hess_diag=hess.astype(dtype), linear=lin.astype(dtype), rows=rows, lower=lower, upper=upper), clamped
 
 
@@ -265,27 +273,19 @@ def _check_solver(params: FilterParams) -> None:
 
 
 def pair_values(qp: FilterQP, u: Float[Array, "N 2"]) -> Float[Array, "P"]:
-    """``G u + h`` row by row (``>= -eps`` is the constraint)."""
-    ii, jj = pair_indices(u.shape[0])
-    return jnp.sum(qp.rows.normal * (u[ii] - u[jj]), -1) + qp.rows.h
-
-
-def _incidence(n_agents: int) -> np.ndarray:
-    """``(P, N)``: +1 at each pair's first agent, -1 at its second."""
-    ii, jj = pair_indices(n_agents)
-    out = np.zeros((len(ii), n_agents), np.float32)
-    out[np.arange(len(ii)), ii] = 1.0
-    out[np.arange(len(ii)), jj] = -1.0
-    return out
+    """``G u + h`` row by row (``>= -eps`` is the constraint; ``resp_env.cbf.pair_condition``)."""
+    return pair_condition(qp.rows, u)
 
 
 def safe_fallback_control(qp: FilterQP, u_des: Float[Array, "N 2"], present: Bool[Array, "N"]) -> Float[Array, "N 2"]:
     """The fallback for a scene whose solve failed (module docstring), always finite for finite boxes.
 
     ``u_c = clip(u_des)`` when it satisfies every present CBF row. Otherwise, with ``omega_p`` the violation of
-    row p at ``u_c``, agent i takes the box corner that maximises ``sum_p omega_p n_p . (u_i - u_j)`` over its
-    box: per component the upper bound where ``d_i = sum_p +-omega_p n_p`` is positive, the lower where it is
-    negative, and ``clip(0)`` where it is 0 (agents in no violated pair). Non-finite inputs count as 0.
+    row p at ``u_c``, agent k takes the box corner that maximises ``sum_p omega_p (c_i . u_i + c_j . u_j)`` over
+    its box, i.e. it is pushed along its own coefficients: per component the upper bound where
+    ``d_k = sum_{p: i_p = k} omega_p c_i[p] + sum_{p: j_p = k} omega_p c_j[p]`` is positive, the lower where it is
+    negative, and ``clip(0)`` where it is 0 (agents in no violated pair, or with a zero coefficient in all of
+    theirs). Non-finite inputs count as 0.
     """
     n_agents = u_des.shape[0]
     lower = jnp.nan_to_num(qp.lower, nan=0.0)
@@ -297,9 +297,9 @@ def safe_fallback_control(qp: FilterQP, u_des: Float[Array, "N 2"], present: Boo
     rows = qp.rows
     values = pair_values(qp, u_clip)
     violation = jnp.where(rows.present & jnp.isfinite(values), jnp.maximum(-values, 0.0), 0.0)
-    push = jnp.where(jnp.isfinite(rows.normal), rows.normal, 0.0) * violation[:, None]
+    push = jnp.stack([jnp.where(jnp.isfinite(c), c, 0.0) for c in (rows.coef_i, rows.coef_j)]) * violation[:, None]
     # Incidence matmul, not a scatter: this runs for every scene (selected by where), and XLA's scatter is slow.
-    direction = jnp.einsum("pn,pc->nc", _incidence(n_agents).astype(u_des.dtype), push)
+    direction = jnp.einsum("spn,spc->nc", pair_incidence(n_agents).astype(u_des.dtype), push)
     coast = jnp.clip(jnp.zeros_like(u_clip), lower, upper)
     brake = jnp.where(direction > 0, upper, jnp.where(direction < 0, lower, coast))
     brake = jnp.where(present[:, None], brake, 0.0)
@@ -382,6 +382,8 @@ def responsibility_filter(
     lower: Float[Array, "N 2"] | None = None,
     upper: Float[Array, "N 2"] | None = None,
     offsets: Float[Array, "N K 2"] | None = None,
+    paths: Float[Array, "N W 2"] | None = None,
+    path_mask: Bool[Array, "N W"] | None = None,
 ) -> FilterResult:
     """Project the desired controls of one scene onto the safe set: ``proj(u_des; x, gamma)``.
 
@@ -389,12 +391,14 @@ def responsibility_filter(
     ``radii (N,)`` (disc radius per agent, m), optional per-agent boxes ``lower, upper (N, 2)``, optional
     ``offsets (N, K, 2)``: K disc centres per agent relative to its centre (world frame, ``resp_env.geometry``);
     each pair's row is then taken between its closest discs (``resp_env.cbf.pair_rows``) and ``radii`` is each
-    disc's radius. For a batch of scenes use ``batched_filter`` or ``jax.vmap`` (the same computation).
+    disc's radius. Optional paths ahead ``paths (N, W, 2)`` with ``path_mask (N, W)`` (the ``conflict_point``
+    kind's; ignored by the others). For a batch of scenes use ``batched_filter`` or ``jax.vmap`` (the same
+    computation).
     """
     _check_solver(params)
-    inputs_finite, agent_finite, (u_des, states, gamma, radii, lower, upper, offsets) = _sanitise(
-        present, u_des, states, gamma, radii, lower, upper, offsets)
-    qp, clamped = build_qp(u_des, states, gamma, present, radii, params, lower, upper, offsets)
+    inputs_finite, agent_finite, (u_des, states, gamma, radii, lower, upper, offsets, paths) = _sanitise(
+        present, u_des, states, gamma, radii, lower, upper, offsets, paths)
+    qp, clamped = build_qp(u_des, states, gamma, present, radii, params, lower, upper, offsets, paths, path_mask)
     if states.shape[0] < 2:
         return _unconstrained(qp, clamped, present, u_des, params, inputs_finite)
     # Pairs touching an agent with non-finite inputs are ignored by the fallback and the distance diagnostics.
@@ -433,12 +437,14 @@ def batched_filter(
     lower: Float[Array, "B N 2"] | None = None,
     upper: Float[Array, "B N 2"] | None = None,
     offsets: Float[Array, "B N K 2"] | None = None,
+    paths: Float[Array, "B N W 2"] | None = None,
+    path_mask: Bool[Array, "B N W"] | None = None,
 ) -> FilterResult:
     """``responsibility_filter`` over a leading batch axis of scenes (every output gains a leading ``B``).
 
     It is a plain ``jax.vmap``: under vmap the structured solver folds the mapped axis into its batch-last kernel
     (``structured_qp``'s ``custom_vmap``), so nested or outer vmaps (e.g. over environments) run it too.
     """
-    return jax.vmap(responsibility_filter, in_axes=(0, 0, 0, 0, 0, None, 0, 0, 0))(
-        u_des, states, gamma, present, radii, params, lower, upper, offsets
+    return jax.vmap(responsibility_filter, in_axes=(0, 0, 0, 0, 0, None, 0, 0, 0, 0, 0))(
+        u_des, states, gamma, present, radii, params, lower, upper, offsets, paths, path_mask
     )
