@@ -24,20 +24,6 @@ from training.data.cache import load_scene_set
 from training.data.export import export_rollout
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _no_persistent_cache():
-    """The CLI turns on JAX's persistent compilation cache; the suite must not write one into the home folder."""
-    import os
-
-    before = os.environ.get("RESP_COMPILATION_CACHE")
-    os.environ["RESP_COMPILATION_CACHE"] = "off"
-    yield
-    if before is None:
-        os.environ.pop("RESP_COMPILATION_CACHE")
-    else:
-        os.environ["RESP_COMPILATION_CACHE"] = before
-
-
 N_FRAMES = 100
 STEPS = 30
 
