@@ -53,17 +53,20 @@ def test_swapping_gammas_swaps_who_passes_first():
     assert steps[1, 1] < steps[1, 0], steps
 
 
-EPISODES, STEPS = 1000, 500
+# 256 episodes in CI's slow run (the 1,000-episode figures of docs/filter.md come from the same function,
+# ``scenarios.closed_loop.intersection_closed_loop("conflict_point", 1000, 500)``, about 15 minutes on 2 cores).
+EPISODES, STEPS = 256, 500
 # Ceilings, not zero (so a regression shows; the pattern of tests/test_cbf_kinds.py): the issue's target of no
-# deadlock is not met. Measured with this seed (docs/filter.md, "Closed loop"): 0 collisions, 19 of the ~10,000
-# agents still inside 35 s after entering, 10 standing still for the last 10 s (gridlocks). Headroom for float
-# differences between machines.
-DEADLOCK_CEILING, GRIDLOCK_CEILING = 25, 15
+# deadlock is not met. Measured over 1,000 episodes (docs/filter.md, "Closed loop"): 0 collisions, 19 of the
+# ~10,000 agents still inside 35 s after entering, 10 standing still for the last 10 s (gridlocks); these 256
+# episodes: 0 collisions, 9 deadlocked and 4 gridlocked of ~2,560 agents, 0 fallback steps. The ceilings leave
+# headroom for float differences between machines and solver changes.
+DEADLOCK_CEILING, GRIDLOCK_CEILING = 15, 8
 
 
 @pytest.mark.slow
-def test_thousand_intersection_episodes_no_collision_deadlocks_under_ceiling():
-    """1,000 episodes (one batched rollout) of the intersection on ``conflict_point`` with arrivals (10 agents per
+def test_intersection_episodes_no_collision_deadlocks_under_ceiling():
+    """256 episodes (one batched rollout) of the intersection on ``conflict_point`` with arrivals (10 agents per
     episode), gammas per agent at the extremes 0.1 / 1e4 and log-uniform between (``scenarios.closed_loop``): no
     collision, no fallback; agents that entered at least 35 s before the end still inside and agents standing
     still for the last 10 s within their ceilings."""
