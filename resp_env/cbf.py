@@ -1,4 +1,4 @@
-"""Pairwise control barrier function rows for double integrators (the paper's G and h), in three families.
+"""Pairwise control barrier function rows for double integrators (the paper's G and h), in several families.
 
 The filter's general row couples each agent's own control: for each unordered pair i < j, ONE row
 
@@ -314,9 +314,11 @@ def pair_rows(
 def pair_condition(
     rows: PairRows, u: Float[Array, "... N 2"]
 ) -> Float[Array, "... P"]:
-    """Row values ``c_i.u_i + c_j.u_j + h`` of controls ``u`` (negative: the condition is violated)."""
+    """Row values ``c_i.u_i + c_j.u_j + h`` of controls ``u`` (negative: the condition is violated), evaluated as
+    ``c_i.(u_i - u_j) + (c_i + c_j).u_j + h`` so that a difference row rounds exactly as ``n.(u_i - u_j) + h``."""
     ii, jj = pair_indices(u.shape[-2])
-    return jnp.sum(rows.coef_i * u[..., ii, :] + rows.coef_j * u[..., jj, :], axis=-1) + rows.h
+    u_i, u_j = u[..., ii, :], u[..., jj, :]
+    return jnp.sum(rows.coef_i * (u_i - u_j) + (rows.coef_i + rows.coef_j) * u_j, axis=-1) + rows.h
 
 
 @lru_cache(maxsize=None)
