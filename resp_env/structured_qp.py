@@ -105,12 +105,6 @@ class _Problem(NamedTuple):
     coef_i: jax.Array
     coef_j: jax.Array
     c: jax.Array
-    coef_sum: jax.Array  # coef_i + coef_j (0 for difference rows), derived once per solve (``_problem``)
-
-
-def _problem(hd, f, coef_i, coef_j, c) -> _Problem:
-    """``_Problem`` with its derived ``coef_sum`` (``_pair_combine`` uses it inside the iteration loop)."""
-    return _Problem(hd, f, coef_i, coef_j, c, coef_i + coef_j)
 
 
 class _Factor(NamedTuple):
@@ -165,19 +159,19 @@ def _pair_gather(v_u: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 
 def _pair_combine(prob: _Problem, v_u: jax.Array) -> jax.Array:
-    """``c_i . v_i + c_j . v_j`` of every pair, ``v_u (N, 2, B) -> (P, B)``, evaluated as
-    ``c_i . (v_i - v_j) + (c_i + c_j) . v_j``: for a difference row (``c_j = -c_i``) the second term is exactly 0,
-    so those rows round exactly as ``n . (v_i - v_j)`` did (the difference-row solver's numerics are unchanged).
-    One fused block per agent i (its pairs with later agents) up to ``UNROLL_MAX_AGENTS``, gathers above."""
+    """``c_i . v_i + c_j . v_j`` of every pair, ``v_u (N, 2, B) -> (P, B)``: one fused block per agent i (its pairs
+    with later agents) up to ``UNROLL_MAX_AGENTS``, gathers above. (The form ``c_i . (v_i - v_j) + (c_i + c_j) .
+    v_j``, which rounds difference rows exactly as ``n . (v_i - v_j)``, cost ~10% of the N = 6 bench: this runs
+    three times per Newton step; docs/filter.md.)"""
     n_agents = v_u.shape[0]
     if n_agents < 2 or not _unrolled(n_agents):
         v_i, v_j = _pair_gather(v_u)
-        return jnp.sum(prob.coef_i * (v_i - v_j) + prob.coef_sum * v_j, axis=1)
+        return jnp.sum(prob.coef_i * v_i + prob.coef_j * v_j, axis=1)
     blocks = []
     for i in range(n_agents - 1):
         start, stop = _pair_start(n_agents, i), _pair_start(n_agents, i + 1)
         v_i, v_j = v_u[i : i + 1], v_u[i + 1 :]
-        blocks.append(jnp.sum(prob.coef_i[start:stop] * (v_i - v_j) + prob.coef_sum[start:stop] * v_j, axis=1))
+        blocks.append(jnp.sum(prob.coef_i[start:stop] * v_i + prob.coef_j[start:stop] * v_j, axis=1))
     return jnp.concatenate(blocks, axis=0)
 
 
@@ -608,7 +602,7 @@ def _iterate_kernel(n_iterations: int, tol: float | None, resolve: bool):
     """``(hd, f, coef_i, coef_j, c) -> (x, s, z, resolved)``, batch-last, with the batch-folding vmap rule."""
 
     def kernel(hd, f, coef_i, coef_j, c):
-        prob = _problem(hd, f, coef_i, coef_j, c)
+        prob = _Problem(hd, f, coef_i, coef_j, c)
         if not resolve:
             x, s, z = _iterate(prob, n_iterations)
             return x, s, z, jnp.zeros_like(x[0])
@@ -701,7 +695,7 @@ def _solve_batch_last(hd, f, coef_i, coef_j, c, n_iterations, tol, resolve):
 
 
 def _solve_fwd(hd, f, coef_i, coef_j, c, n_iterations, tol, resolve):
-    prob = _problem(hd, f, coef_i, coef_j, c)
+    prob = _Problem(hd, f, coef_i, coef_j, c)
     x, s, z, resolved = _iterate_kernel(n_iterations, tol, resolve)(hd, f, coef_i, coef_j, c)
     w, factor = _adjoint_factor_kernel(prob, s, z)
     return (x, z, resolved), _Residuals(prob, x, z, w, factor)
@@ -762,7 +756,7 @@ def structured_kkt_residual(qp, x: jax.Array, duals: jax.Array) -> tuple[jax.Arr
     the pair structure, no dense A; ``inf`` when not finite) and the scale-relative ``scaled_residual``."""
     dtype = qp.hess_diag.dtype
     c = _constraint_rhs(jax.tree_util.tree_map(lambda a: a[None], qp.rows), qp.lower[None], qp.upper[None])[0]
-    prob = _problem(qp.hess_diag[:, None], qp.linear[:, None], qp.rows.coef_i.astype(dtype)[:, :, None],
+    prob = _Problem(qp.hess_diag[:, None], qp.linear[:, None], qp.rows.coef_i.astype(dtype)[:, :, None],
                     qp.rows.coef_j.astype(dtype)[:, :, None], c[:, None])
     z = duals[:, None]
     x = x[:, None]
