@@ -69,7 +69,6 @@ turns interior-point solvers to NaN), so they cannot bind and cannot change the 
 from __future__ import annotations
 
 import dataclasses
-from functools import lru_cache
 
 import equinox as eqx
 import jax
@@ -78,6 +77,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from resp_env.names import CBF_KINDS  # the one spelling of the names
+from resp_env.pair_barriers import _braking_barrier, _braking_rows, pair_incidence, pair_indices  # noqa: F401 (re-exported)
 
 
 class CBFParams(eqx.Module):
@@ -227,13 +227,6 @@ def inert_absent(rows: PairRows, inert_h: float) -> PairRows:
     )
 
 
-@lru_cache(maxsize=None)
-def pair_indices(n_agents: int) -> tuple[np.ndarray, np.ndarray]:
-    """Static ``(i, j)`` index arrays of the unordered pairs i < j, in the paper's row order."""
-    i, j = np.triu_indices(n_agents, k=1)
-    return i.astype(np.int32), j.astype(np.int32)
-
-
 def _safe_norm(x: Array, floor: float) -> Array:
     """``max(|x|, floor)`` over the last axis with a finite gradient at ``x = 0``."""
     sq = jnp.sum(x**2, axis=-1)
@@ -281,28 +274,6 @@ def _cone_rows(dp, dv, r, dist, params: CBFParams):
         relax = 0.0
     scale = _safe_norm(coefficient, params.min_distance)
     return coefficient / scale[..., None], drift / scale + relax
-
-
-def _braking_barrier(range_rate: Array, gap: Array, params: CBFParams) -> Array:
-    """``h_q = sqrt(4 a g + c0^2) - c0 + Ddot`` (``g = max(D - r, 0)``, ``a = brake_accel``, ``c0 =
-    brake_speed_floor``): at most the exact ``sqrt(4 a g) + Ddot``, so ``h_q >= 0`` still means the pair can stop
-    closing before contact with a relative deceleration ``2 a``."""
-    c0 = params.brake_speed_floor
-    return jnp.sqrt(4.0 * params.brake_accel * jnp.maximum(gap, 0.0) + c0**2) - c0 + range_rate
-
-
-def _braking_rows(dp, dv, r, dist, params: CBFParams):
-    """Rows of the braking-distance barrier (``"braking"``, docs/filter.md): ``hdot + alpha h >= -eps`` with
-    ``hdot = n.da + (|dv|^2 - Ddot^2) / D + 2 a Ddot / sqrt(4 a g + c0^2)`` (the last term 0 inside contact),
-    ``n = dp / D`` (already unit norm). On ``h = 0`` the row holds with ``n.da = 2 a``, i.e. each agent of the
-    pair accelerating ``a`` apart, which the box allows when ``a <= u_max``."""
-    gap = dist - r
-    range_rate = jnp.sum(dp * dv, axis=-1) / dist
-    root = jnp.sqrt(4.0 * params.brake_accel * jnp.maximum(gap, 0.0) + params.brake_speed_floor**2)
-    h = _braking_barrier(range_rate, gap, params)
-    tangential = (jnp.sum(dv**2, axis=-1) - range_rate**2) / dist
-    shrink = jnp.where(gap > 0.0, 2.0 * params.brake_accel * range_rate / root, 0.0)
-    return dp / dist[..., None], tangential + shrink + params.alpha * h
 
 
 def pair_rows(
@@ -382,17 +353,6 @@ def pair_condition(
     ii, jj = pair_indices(u.shape[-2])
     u_i, u_j = u[..., ii, :], u[..., jj, :]
     return jnp.sum(rows.coef_i * (u_i - u_j) + (rows.coef_i + rows.coef_j) * u_j, axis=-1) + rows.h
-
-
-@lru_cache(maxsize=None)
-def pair_incidence(n_agents: int) -> np.ndarray:
-    """``(2, P, N)`` 0/1: ``[0, p, pair_i[p]] = 1`` and ``[1, p, pair_j[p]] = 1`` (which agent each coefficient
-    belongs to; matmuls with it replace scatters)."""
-    ii, jj = pair_indices(n_agents)
-    out = np.zeros((2, len(ii), n_agents), np.float32)
-    out[0, np.arange(len(ii)), ii] = 1.0
-    out[1, np.arange(len(ii)), jj] = 1.0
-    return out
 
 
 def dense_constraint_matrix(rows: PairRows) -> Float[Array, "... P 2N"]:

@@ -3,9 +3,10 @@
 Folder: ``$RESP_COMPILATION_CACHE`` when it names a folder, else ``$XDG_CACHE_HOME/resp/jax`` (default
 ``~/.cache/resp/jax``). Off: ``RESP_COMPILATION_CACHE=0`` (or ``off`` / ``false``). A folder the user gave jax
 itself (``JAX_COMPILATION_CACHE_DIR`` or ``jax.config.update("jax_compilation_cache_dir", ...)``) wins and is
-left alone. The test suite points it at one folder per checkout in the temporary folder (``tests/conftest.py``), shared by
-the default and the slow run, so modules and processes that compile the same program load it instead. jax keys each entry by the program, the jax/XLA versions and the backend, so a stale entry is never
-loaded; delete the folder to reclaim the space.
+left alone. The test suite points it at one folder per checkout in the temporary folder (``tests/conftest.py``),
+shared by the default and the slow run, so modules and processes that compile the same program load it instead.
+jax keys each entry by the program, the jax/XLA versions and the backend, so a stale entry is never loaded; delete
+the folder to reclaim the space.
 """
 
 from __future__ import annotations
