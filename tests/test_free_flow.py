@@ -112,6 +112,8 @@ def test_following_free_flow_reproduces_free_driving(recording, tmp_path):
 
 
 def _index(x, keep):
+    if x is None:  # optional fields (e.g. SceneSample.path without routes)
+        return None
     if dataclasses.is_dataclass(x) or hasattr(x, "__dataclass_fields__"):
         return type(x)(**{f.name: _index(getattr(x, f.name), keep) for f in dataclasses.fields(x)})
     return np.asarray(x)[keep]

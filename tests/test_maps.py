@@ -136,10 +136,8 @@ def test_causal_route_uses_the_past_only(crossing):
     rows = np.flatnonzero(table.track == k)[:60]
     keep = np.ones(table.n_rows, bool)
     keep[np.flatnonzero(table.track == k)[60:]] = False
-    from training.data.scenes import select_rows
-
-    cut = match_routes(select_rows(table, keep), road)
-    cut_rows = np.flatnonzero(select_rows(table, keep).track == k)
+    cut = match_routes(table.select(keep), road)
+    cut_rows = np.flatnonzero(table.select(keep).track == k)
     np.testing.assert_array_equal(cut.causal_lanelet[cut_rows], routes.causal_lanelet[rows])
     np.testing.assert_array_equal(cut.candidate_path[cut.causal[cut_rows]], routes.candidate_path[routes.causal[rows]])
 
