@@ -77,7 +77,8 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from resp_env.names import CBF_KINDS  # the one spelling of the names
-from resp_env.pair_barriers import _braking_barrier, _braking_rows, pair_incidence, pair_indices  # noqa: F401 (re-exported)
+from resp_env.pair_barriers import (  # noqa: F401 (re-exported)
+    _braking_barrier, _braking_rows, normalise_coefficients, pair_incidence, pair_indices)
 
 
 class CBFParams(eqx.Module):
@@ -205,15 +206,6 @@ def difference_rows(
     """Rows ``normal . (u_i - u_j) + h`` in the general form: ``coef_i = normal``, ``coef_j = -normal`` (pass a
     unit ``normal``; absent pairs are not masked here, see ``inert_absent``)."""
     return PairRows(coef_i=normal, coef_j=-normal, h=h, b=b, distance=distance, present=present)
-
-
-def normalise_coefficients(
-    coef_i: Float[Array, "... P 2"], coef_j: Float[Array, "... P 2"], h: Float[Array, "... P"], floor: float
-) -> tuple[Array, Array, Array]:
-    """``(coef_i, coef_j, h) / s`` with ``s = sqrt((|coef_i|^2 + |coef_j|^2) / 2)`` floored at ``floor``: the
-    row convention ``|coef_i|^2 + |coef_j|^2 = 2`` (a positive scale changes no constraint, only the slack's units)."""
-    scale = jnp.sqrt(jnp.maximum((jnp.sum(coef_i**2, axis=-1) + jnp.sum(coef_j**2, axis=-1)) / 2.0, floor**2))
-    return coef_i / scale[..., None], coef_j / scale[..., None], h / scale
 
 
 def inert_absent(rows: PairRows, inert_h: float) -> PairRows:

@@ -60,7 +60,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from resp_env.pair_barriers import _braking_barrier, _braking_rows, pair_incidence, pair_indices
+from resp_env.pair_barriers import _braking_barrier, _braking_rows, normalise_coefficients, pair_incidence, pair_indices
 
 if TYPE_CHECKING:
     from resp_env.cbf import CBFParams
@@ -234,11 +234,6 @@ class ConflictRows(eqx.Module):
     v_j: Float[Array, "P"]
 
 
-def _normalise(c_i, c_j, h):
-    scale = jnp.sqrt(jnp.maximum((jnp.sum(c_i**2, -1) + jnp.sum(c_j**2, -1)) / 2.0, 1e-12))
-    return c_i / scale[..., None], c_j / scale[..., None], h / scale
-
-
 def conflict_point_rows(
     states: Float[Array, "N 4"],
     radii: Float[Array, "N"],
@@ -335,7 +330,7 @@ def conflict_point_rows(
     bk_margin = _braking_barrier(jnp.sum(dp * dv, -1) / dist, dist - r, params)
     reachable = drift + brake * (jnp.sum(jnp.abs(c_i), -1) + jnp.sum(jnp.abs(c_j), -1)) >= 0
     use = has_row & reachable & (margin <= bk_margin) & (bk_margin > params.backstop_margin)
-    c_i, c_j, h = _normalise(c_i, c_j, drift)
+    c_i, c_j, h = normalise_coefficients(c_i, c_j, drift, 1e-6)
     relation = jnp.where(following, RELATION_FOLLOWING, jnp.where(crossing_pair, RELATION_CROSSING, RELATION_NONE))
     return ConflictRows(
         coef_i=jnp.where(use[:, None], c_i, bk_n),

@@ -1,4 +1,4 @@
-"""Pair bookkeeping and the braking-distance barrier, shared by ``resp_env.cbf`` (every kind's rows) and
+"""Pair bookkeeping, the row normalisation and the braking-distance barrier, shared by ``resp_env.cbf`` (every kind's rows) and
 ``resp_env.conflict_point`` (its backstop), in a module of their own so that neither imports the other's
 dispatcher (``pair_rows`` dispatches to the conflict-point rows). ``params`` is a ``resp_env.cbf.CBFParams``."""
 
@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array
+from jaxtyping import Array, Float
 
 if TYPE_CHECKING:
     from resp_env.cbf import CBFParams
@@ -53,3 +53,12 @@ def _braking_rows(dp, dv, r, dist, params: CBFParams):
     tangential = (jnp.sum(dv**2, axis=-1) - range_rate**2) / dist
     shrink = jnp.where(gap > 0.0, 2.0 * params.brake_accel * range_rate / root, 0.0)
     return dp / dist[..., None], tangential + shrink + params.alpha * h
+
+
+def normalise_coefficients(
+    coef_i: Float[Array, "... P 2"], coef_j: Float[Array, "... P 2"], h: Float[Array, "... P"], floor: float
+) -> tuple[Array, Array, Array]:
+    """``(coef_i, coef_j, h) / s`` with ``s = sqrt((|coef_i|^2 + |coef_j|^2) / 2)`` floored at ``floor``: the
+    row convention ``|coef_i|^2 + |coef_j|^2 = 2`` (a positive scale changes no constraint, only the slack's units)."""
+    scale = jnp.sqrt(jnp.maximum((jnp.sum(coef_i**2, axis=-1) + jnp.sum(coef_j**2, axis=-1)) / 2.0, floor**2))
+    return coef_i / scale[..., None], coef_j / scale[..., None], h / scale
