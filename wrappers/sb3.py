@@ -33,7 +33,11 @@ from typing import Any
 import gymnasium
 import numpy as np
 from gymnasium.vector import AutoresetMode
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
+try:
+    from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
+except ImportError as error:  # an optional extra: say how to get it
+    raise ImportError("wrappers.sb3 needs Stable-Baselines3: install a CPU torch first, then pip install -e '.[sb3]'"
+                      ) from error
 
 SEED_MODULUS = 2**32
 _SKIPPED_INFOS = ("final_obs", "final_info")
