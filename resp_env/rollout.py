@@ -262,3 +262,42 @@ def rollout(
 
 rollout_jit = jax.jit(rollout, static_argnames=("params", "scenario", "policy", "n_envs", "n_steps"))
 """``rollout`` compiled once per (params, scenario, policy, n_envs, n_steps)."""
+
+rollout_episodes_jit = eqx.filter_jit(rollout_episodes)
+"""``rollout_episodes`` compiled once per (number of keys, params, scenario, policy, n_steps); a policy may hold
+arrays (an Equinox module): they are traced, so new weights or gammas compile nothing."""
+
+
+def rollout_in_chunks(
+    key: jax.Array,
+    params: EnvParams,
+    scenario: ScenarioLike,
+    policy: Policy | StatefulPolicy | None,
+    n_envs: int,
+    n_steps: int,
+    chunk: int,
+) -> tuple[EnvState, Trajectory]:
+    """``rollout(key, ..., n_envs, n_steps)``'s episodes (environment b's key is ``jax.random.split(key,
+    n_envs)[b]``), run ``chunk`` environments at a time by ONE compiled program (``rollout_episodes_jit`` on
+    ``chunk`` keys; the last chunk is padded with repeats of its last key and cut).
+
+    Why: the batch size is part of a compiled program, so 1,000 episodes in one batch compile a program of their
+    own; in chunks, any number of episodes reuses the program of ``chunk`` (compiled once, or loaded from the
+    persistent cache), and memory stays that of one chunk. Returns what ``rollout`` returns: final states
+    ``(n_envs, ...)`` and a time-major ``(T, n_envs, ...)`` trajectory (per-environment results equal ``rollout``'s
+    up to float32 rounding: the same keys, the same step)."""
+    _check_steps(n_steps, n_envs)
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    keys = jax.random.split(key, n_envs)
+    pad = -n_envs % chunk
+    if pad:
+        keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)])
+    finals, trajectories = [], []
+    for start in range(0, n_envs + pad, chunk):
+        final, trajectory = rollout_episodes_jit(keys[start:start + chunk], params, scenario, policy, n_steps)
+        finals.append(final)
+        trajectories.append(trajectory)
+    final = jax.tree_util.tree_map(lambda *leaves: jnp.concatenate(leaves, axis=0)[:n_envs], *finals)
+    trajectory = jax.tree_util.tree_map(lambda *leaves: jnp.concatenate(leaves, axis=1)[:, :n_envs], *trajectories)
+    return final, trajectory

@@ -15,8 +15,9 @@ def _test_run_cache_dir() -> Path:
     """One persistent XLA compilation cache for the whole test run (the README's command runs two pytest
     processes, the default suite then the slow marker), in the temporary folder, one per checkout.
 
-    Why: each module's executables are dropped when it ends (below), and many modules compile the same programs
-    (the filter, the env step, the rollout); with the cache a later module or the slow run loads them instead of
+    Why: many modules compile the same programs (the filter, the env step, the rollout), the slow run repeats
+    many of the default run's, xdist workers are separate processes, and a module's executables are dropped when
+    the process gets crowded (below); with the cache a later module, worker or run loads them instead of
     compiling again. jax keys every entry by the program, the jax/XLA versions and the backend, so an entry can
     never stand in for a different program; tests that count compilations count the in-process jit caches,
     which this does not change. ``RESP_COMPILATION_CACHE`` set by the caller wins (``0`` turns it off)."""
@@ -39,6 +40,15 @@ _compilation_cache.configure()
 # add up over a suite).
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 
+# Count what the run compiles (traces, XLA programs, persistent-cache loads), per test: tests/compile_stats.py.
+import compile_stats  # noqa: E402
+
+compile_stats.install()
+
+
+def pytest_configure(config):
+    config.pluginmanager.register(compile_stats, "resp_compile_stats")
+
 
 @pytest.fixture(autouse=True, scope="module")
 def _module_precision(request):
@@ -47,9 +57,33 @@ def _module_precision(request):
             yield
     else:
         yield
-    # One process compiles hundreds of XLA executables over the suite; keeping them all aborted LLVM inside a
-    # late compile (memory maps). Each module's executables are dropped when the module ends.
-    jax.clear_caches()
+    _drop_executables_if_crowded()
+
+
+# One process compiles about a thousand XLA programs over a run. Keeping every one is what makes a program that
+# several modules share compile (trace, lower, build) once; but each executable holds memory maps, and a process
+# that reaches the kernel's limit (vm.max_map_count, 65,530 by default; .ci/run raises it where it may) aborts
+# inside LLVM. So a module's executables are kept while the process is well inside both limits, and all are
+# dropped (jax.clear_caches) at the end of the first module that leaves it crowded.
+_MAP_SHARE = 0.4  # of vm.max_map_count
+_RSS_LIMIT_BYTES = 6 * 2**30  # two xdist workers on a 24 GiB machine, with room for the compiler
+
+
+def _process_usage() -> tuple[int, int, int]:
+    """(memory maps, maps allowed, resident bytes) of this process; zeros where /proc does not tell."""
+    try:
+        maps = sum(1 for _ in open("/proc/self/maps"))
+        allowed = int(Path("/proc/sys/vm/max_map_count").read_text())
+        rss_pages = int(Path("/proc/self/statm").read_text().split()[1])
+        return maps, allowed, rss_pages * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError):
+        return 0, 0, 0
+
+
+def _drop_executables_if_crowded() -> None:
+    maps, allowed, rss = _process_usage()
+    if not allowed or maps > _MAP_SHARE * allowed or rss > _RSS_LIMIT_BYTES:
+        jax.clear_caches()
 
 
 @pytest.fixture(scope="session")
@@ -71,3 +105,27 @@ def assert_pngs(folder, names) -> None:
         assert path.is_file(), f"{path} was not written"
         head = path.read_bytes()[:8]
         assert head == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 1000, f"{path} is not a non-empty PNG"
+
+
+# pytest-xdist (`-n 2`, the README's command): each worker is a process with its own session fixtures and its own
+# in-process jit caches (the persistent compilation cache is shared). Work goes out a whole test file at a time, so
+# a module's fixtures and compiled programs are built once; files that share an expensive session fixture go out
+# as one unit, so it is built once per run, not once per worker.
+SHARED_UNITS = {
+    "tests/test_cli_bad_input.py": "demo_run",  # both use the session's ``resp demo`` folder (demo_run)
+    "tests/test_cli_synthetic.py": "demo_run",
+}
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_make_scheduler(config, log):
+    from xdist.scheduler import LoadScopeScheduling
+
+    class FileUnits(LoadScopeScheduling):
+        """``--dist loadfile`` with the files of ``SHARED_UNITS`` grouped."""
+
+        def _split_scope(self, nodeid: str) -> str:
+            path = nodeid.split("::", 1)[0]
+            return SHARED_UNITS.get(path, path)
+
+    return FileUnits(config, log)

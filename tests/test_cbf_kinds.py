@@ -165,7 +165,8 @@ def _osqp(qp):
     return solver.solve().x
 
 
-@pytest.mark.parametrize("kind", CONE_KINDS)
+# The horizon-limited cone behind the slow marker (issue 33: about 110 s of compile); the plain cone stays here.
+@pytest.mark.parametrize("kind", ["collision_cone", pytest.param("collision_cone_horizon", marks=pytest.mark.slow)])
 def test_filter_kkt_osqp_and_gradients(kind):
     params = FilterParams(cbf=CBFParams(kind=kind, margin=0.1))
     args = _scenes(7)
@@ -198,8 +199,13 @@ def test_filter_kkt_osqp_and_gradients(kind):
 
 
 # --- closed loop ------------------------------------------------------------------------------------------------
+SMALL_BATCH = 16  # the default suite's episodes per case, and the chunk of the slow 1,000 (one compiled program)
+
+
 def _closed_loop(kind, name, n_envs):
-    from resp_env.rollout import rollout_jit
+    """``n_envs`` episodes, run ``SMALL_BATCH`` at a time: the 1,000-episode checks reuse the small batch's
+    compiled program, and environment b is the same episode at any ``n_envs``."""
+    from resp_env.rollout import rollout_in_chunks
     from scenarios import make_scenario
 
     scenario = (make_scenario("corridor", n_agents=3) if name == "corridor"
@@ -209,7 +215,7 @@ def _closed_loop(kind, name, n_envs):
     default = scenario.default_params().filter
     params = scenario.default_params(horizon=120, filter=dataclasses.replace(
         default, cbf=dataclasses.replace(default.cbf, kind=kind)))
-    _, traj = rollout_jit(jax.random.PRNGKey(1234), params, scenario, None, n_envs, 120)
+    _, traj = rollout_in_chunks(jax.random.PRNGKey(1234), params, scenario, None, n_envs, 120, SMALL_BATCH)
     return traj
 
 
@@ -225,11 +231,14 @@ def _check_collisions(traj, kind, name):
     assert clearance >= (-0.02 if ceiling else 0.0), clearance
 
 
+# Slow marker (issue 33): compiles a rollout per kind and scenario (about 95 s each), which the 1,000-episode
+# checks below then reuse (same file, same worker); assertions unchanged.
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", CONE_KINDS)
 def test_closed_loop_small_batch_no_collision(kind):
     with jax.enable_x64(False):
         for name in ("corridor", "intersection"):
-            _check_collisions(_closed_loop(kind, name, 16), kind, name)
+            _check_collisions(_closed_loop(kind, name, SMALL_BATCH), kind, name)
 
 
 # Every kind other than the distance HOCBF (tests/test_env.py runs that one), at the env's default margin. A ceiling

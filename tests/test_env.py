@@ -11,7 +11,7 @@ from resp_env.env import pad_scene, reset, step
 from resp_env.env_export import export_gif
 from resp_env.gamma_sampler import GammaSampler
 from resp_env.observation import OBS_NEIGHBOUR, OBS_OWN, observation_size
-from resp_env.rollout import rollout_jit
+from resp_env.rollout import rollout_in_chunks, rollout_jit
 from scenarios import make_scenario
 from training.data.export import TRACK_COLUMNS, export_trajectory
 
@@ -23,14 +23,28 @@ INTERSECTION_PARAMS = INTERSECTION.default_params(horizon=120)
 N_ENVS, N_STEPS = 16, 120
 
 
+# The module's rollouts run N_ENVS at a time (rollout_in_chunks): the slow 1,000-episode checks reuse these programs.
 @pytest.fixture(scope="module")
 def corridor_rollout():
-    return rollout_jit(jax.random.PRNGKey(0), CORRIDOR_PARAMS, CORRIDOR, None, N_ENVS, N_STEPS)
+    return rollout_in_chunks(jax.random.PRNGKey(0), CORRIDOR_PARAMS, CORRIDOR, None, N_ENVS, N_STEPS, N_ENVS)
 
 
 @pytest.fixture(scope="module")
 def intersection_rollout():
-    return rollout_jit(jax.random.PRNGKey(0), INTERSECTION_PARAMS, INTERSECTION, None, N_ENVS, N_STEPS)
+    return rollout_in_chunks(jax.random.PRNGKey(0), INTERSECTION_PARAMS, INTERSECTION, None, N_ENVS, N_STEPS, N_ENVS)
+
+
+def test_rollout_in_chunks_keeps_each_episode_and_pads_its_last_chunk(corridor_rollout):
+    """Environment b keeps the key ``split(key, n_envs)[b]`` whatever the number of environments and the chunk:
+    21 environments in chunks of 16 (the last padded) start with the 16 of one chunk."""
+    _, sixteen = corridor_rollout
+    final, more = rollout_in_chunks(jax.random.PRNGKey(0), CORRIDOR_PARAMS, CORRIDOR, None, N_ENVS + 5, N_STEPS, N_ENVS)
+    assert final.states.shape[0] == N_ENVS + 5 and more.states.shape[:2] == (N_STEPS + 1, N_ENVS + 5)
+    for a, b in zip(jax.tree_util.tree_leaves(sixteen), jax.tree_util.tree_leaves(more)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[:, :N_ENVS])
+    assert not np.array_equal(np.asarray(more.states[:, N_ENVS:]), np.asarray(more.states[:, :5]))  # not copies
+    with pytest.raises(ValueError, match="chunk"):
+        rollout_in_chunks(jax.random.PRNGKey(0), CORRIDOR_PARAMS, CORRIDOR, None, 4, 5, 0)
 
 
 def test_reset_shapes_and_observation_layout():
@@ -55,7 +69,7 @@ def test_reset_shapes_and_observation_layout():
 
 
 def test_same_seed_same_rollout_and_other_seed_differs(corridor_rollout):
-    _, traj = corridor_rollout
+    _, traj = corridor_rollout  # in chunks: the same episodes as one rollout_jit batch
     _, again = rollout_jit(jax.random.PRNGKey(0), CORRIDOR_PARAMS, CORRIDOR, None, N_ENVS, N_STEPS)
     for a, b in zip(jax.tree_util.tree_leaves(traj), jax.tree_util.tree_leaves(again)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -218,7 +232,8 @@ def test_export_tracks_and_gif(corridor_rollout, tmp_path):
 @pytest.mark.parametrize("name", ["corridor", "intersection"])
 def test_filter_on_thousand_episodes_no_collision(name):
     scenario, params = (CORRIDOR, CORRIDOR_PARAMS) if name == "corridor" else (INTERSECTION, INTERSECTION_PARAMS)
-    _, traj = rollout_jit(jax.random.PRNGKey(1234), params, scenario, None, 1000, N_STEPS)
+    # N_ENVS at a time: the program of the default suite's small batches (compiled once, then from the cache).
+    _, traj = rollout_in_chunks(jax.random.PRNGKey(1234), params, scenario, None, 1000, N_STEPS, N_ENVS)
     assert not np.asarray(traj.collided).any()
     assert float(np.asarray(traj.min_distance).min()) >= 0.0
 

@@ -166,6 +166,9 @@ def trained_run(tmp_path_factory):
     return cache, run
 
 
+# Slow marker (issue 33): the CLI's transformer train + eval end to end compiles a training step and the rollouts
+# (about 170 s); assertions unchanged.
+@pytest.mark.slow
 def test_train_and_eval_transformer_end_to_end(trained_run, capsys):
     from training.cli import main
 

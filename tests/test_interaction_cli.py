@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from conftest import assert_pngs
 from training.cli import main
@@ -10,6 +11,9 @@ from training.data.cache import read_metadata
 from training.data.export import export_rollout
 
 
+# Slow marker (issue 33): the data pipeline end to end compiles the constraint statistics of two CBF kinds
+# (about 90 s); assertions unchanged.
+@pytest.mark.slow
 def test_cli_builds_a_cache_and_plots_its_stats(tmp_path, capsys):
     n_steps = 70
     t = np.arange(n_steps)[:, None]

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from resp_env.rollout import Trajectory
 from conftest import assert_pngs
@@ -10,6 +11,8 @@ from training.cli import main
 from training.simulate import agent_episodes
 
 
+# Slow marker (issue 33): closed-loop episodes, plots and a GIF end to end (about 50 s); assertions unchanged.
+@pytest.mark.slow
 def test_simulate_writes_metrics_plots_and_animation(tmp_path, capsys):
     out = tmp_path / "sim"
     code = main(["simulate", "--scenario", "intersection", "--policy", "fixed:0.5", "--episodes", "3", "--batch", "2",

@@ -121,6 +121,9 @@ def test_wasserstein_helpers():
     assert abs(w1_to_cdf(a, grid, norm.cdf(grid - 1.0)) - 1.0) < 0.05
 
 
+# Slow marker (issue 33): a short CVAE training through the filter (about 135 s);
+# test_loss_falls_and_run_folder_is_complete stays; assertions unchanged.
+@pytest.mark.slow
 def test_short_cvae_training_lowers_the_loss_and_keeps_both_modes(tmp_path):
     train_set = to_scene_samples(generate_corridor(1024, seed=0, progress=False))
     test_set = to_scene_samples(generate_corridor(192, seed=1, progress=False))
