@@ -60,7 +60,7 @@ def _module_precision(request):
     _drop_executables_if_crowded()
 
 
-# One process compiles about a thousand XLA programs over a run. Keeping every one is what makes a program that
+# One process compiles thousands of XLA programs over a run (most of them small). Keeping every one is what makes a program that
 # several modules share compile (trace, lower, build) once; but each executable holds memory maps, and a process
 # that reaches the kernel's limit (vm.max_map_count, 65,530 by default; .ci/run raises it where it may) aborts
 # inside LLVM. So a module's executables are kept while the process is well inside both limits, and all are
@@ -72,7 +72,8 @@ _RSS_LIMIT_BYTES = 6 * 2**30  # two xdist workers on a 24 GiB machine, with room
 def _process_usage() -> tuple[int, int, int]:
     """(memory maps, maps allowed, resident bytes) of this process; zeros where /proc does not tell."""
     try:
-        maps = sum(1 for _ in open("/proc/self/maps"))
+        with open("/proc/self/maps") as handle:
+            maps = sum(1 for _ in handle)
         allowed = int(Path("/proc/sys/vm/max_map_count").read_text())
         rss_pages = int(Path("/proc/self/statm").read_text().split()[1])
         return maps, allowed, rss_pages * os.sysconf("SC_PAGE_SIZE")
