@@ -60,10 +60,10 @@ def _module_precision(request):
     _drop_executables_if_crowded()
 
 
-# One process compiles thousands of XLA programs over a run (most of them small). Keeping every one is what makes a program that
-# several modules share compile (trace, lower, build) once; but each executable holds memory maps, and a process
-# that reaches the kernel's limit (vm.max_map_count, 65,530 by default; .ci/run raises it where it may) aborts
-# inside LLVM. So a module's executables are kept while the process is well inside both limits, and all are
+# One process compiles thousands of XLA programs over a run (most of them small). Keeping every one is what makes a
+# program that several modules share compile (trace, lower, build) once; but each executable holds memory maps, and
+# a process that reaches the kernel's limit (vm.max_map_count, 65,530 by default; .ci/run raises it where it may)
+# aborts inside LLVM. So a module's executables are kept while the process is well inside both limits, and all are
 # dropped (jax.clear_caches) at the end of the first module that leaves it crowded.
 _MAP_SHARE = 0.4  # of vm.max_map_count
 _RSS_LIMIT_BYTES = 6 * 2**30  # two xdist workers on a 24 GiB machine, with room for the compiler

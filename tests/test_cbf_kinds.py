@@ -231,8 +231,8 @@ def _check_collisions(traj, kind, name):
     assert clearance >= (-0.02 if ceiling else 0.0), clearance
 
 
-# Slow marker (issue 33): compiles a rollout per kind and scenario (about 95 s each), which the 1,000-episode
-# checks below then reuse (same file, same worker); assertions unchanged.
+# Slow marker (issue 33): compiles a rollout per kind and scenario (about 95 s each), which the 1,000-episode checks
+# below then reuse (same file, same worker); assertions unchanged.
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", CONE_KINDS)
 def test_closed_loop_small_batch_no_collision(kind):

@@ -295,7 +295,8 @@ def test_vmap_matches_batched_and_unknown_solver():
         responsibility_filter(*(jnp.asarray(a) for a in head_on([1.0, 1.0])), FilterParams(solver="nope"))
 
 
-# Slow marker (issue 33): the only float32 programs of this float64 module (batch 32 and its gradient, about 90 s); assertions unchanged.
+# Slow marker (issue 33): the only float32 programs of this float64 module (batch 32 and its gradient, about 90 s);
+# assertions unchanged.
 @pytest.mark.slow
 def test_float32_supported_tolerance():
     """float32 (resp_env.structured_qp docstring): KKT residual <= 1e-3 (hence converged), controls within 2e-2

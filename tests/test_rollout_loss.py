@@ -29,7 +29,8 @@ def test_masked_displacement_hand_computed():
     assert float(count) == 3.0
 
 
-# Slow marker (issue 33): 12 optimiser steps through the model, the filter and the dynamics (about 140 s of compile); assertions unchanged.
+# Slow marker (issue 33): 12 optimiser steps through the model, the filter and the dynamics (about 140 s of
+# compile); assertions unchanged.
 @pytest.mark.slow
 def test_rollout_loss_finite_differentiable_and_decreasing():
     # 3 of 4 slots present: the padded slot exercises the NaN-safe heading and filter gradients.
