@@ -97,9 +97,14 @@ class CBFParams(eqx.Module):
     arrival time), ``conflict_brake`` (m/s^2: the braking an agent may use to yield, and the box under which a
     conflict row must be reachable, else the braking backstop is used), ``follow_a1``, ``follow_a2`` (1/s, 1/s^2:
     the following row's gains), ``follow_gap`` (m: the following distance beyond ``r_i + r_j + margin``),
-    ``path_tolerance`` (m: lateral distance under which an agent counts as on another's path), ``order_tie``
-    (relative cost difference under which the two orders tie and the earlier arrival passes), ``backstop_margin``
-    (m/s: a pair whose braking barrier is below it gets the braking row). The braking
+    ``path_tolerance`` (m: lateral distance under which an agent counts as on another's path),
+    ``path_lost_distance`` (m: an agent farther than this from its own path has none: braking backstop only),
+    ``conflict_stop_brake`` (m/s^2) and ``conflict_stop_gap`` (m): the yielder's stopping barrier (it can still
+    stop this far before the zone at this deceleration; ``resp_env.conflict_point.yield_row``),
+    ``order_time_per_decade`` (s: the arrival advantage one decade of ``gamma + beta1`` outweighs in the order at a
+    crossing, ``resp_env.conflict_point.order_key``), ``backstop_margin`` (m/s: a pair whose braking barrier is
+    below it gets the braking row). ``order_tie`` is unused since the order is a key (issue 34); it stays so that
+    saved configs load. The braking
     backstop uses ``alpha``, ``brake_accel`` and ``brake_speed_floor``.
     """
 
@@ -127,6 +132,10 @@ class CBFParams(eqx.Module):
     path_tolerance: float = eqx.field(static=True, default=1.0)
     backstop_margin: float = eqx.field(static=True, default=1.0)
     order_tie: float = eqx.field(static=True, default=0.2)
+    order_time_per_decade: float = eqx.field(static=True, default=1.25)
+    path_lost_distance: float = eqx.field(static=True, default=3.0)
+    conflict_stop_brake: float = eqx.field(static=True, default=2.0)
+    conflict_stop_gap: float = eqx.field(static=True, default=2.0)
 
     def __check_init__(self) -> None:
         if self.kind not in CBF_KINDS:
@@ -289,7 +298,6 @@ def pair_rows(
     paths: Float[Array, "... N W 2"] | None = None,
     path_mask: Bool[Array, "... N W"] | None = None,
     weights: Float[Array, "... N"] | None = None,
-    u0: Float[Array, "... N 2"] | None = None,
     pairs: tuple[Int[Array, "P"], Int[Array, "P"]] | None = None,
 ) -> PairRows:
     """Normalised CBF rows of ``params.kind`` for every pair; broadcasts over leading batch axes.
@@ -302,8 +310,8 @@ def pair_rows(
 
     ``conflict_point`` kind only (``resp_env.conflict_point``; ignored by the others): ``paths (..., N, W, 2)``
     with ``path_mask (..., N, W)`` (default all valid), each agent's path ahead; ``weights = gamma + beta1
-    (..., N)`` and ``u0 (..., N, 2)`` (the unconstrained optimum) choose the order at crossings (default: equal
-    weights, ``u0 = 0``: the earlier arrival passes). Without ``paths`` the kind is its braking backstop.
+    (..., N)`` choose the order at crossings (default: equal weights, so the earlier arrival passes). Without
+    ``paths`` the kind is its braking backstop.
     """
     n_agents = states.shape[-2]
     ii, jj = pair_indices(n_agents) if pairs is None else pairs
@@ -328,11 +336,11 @@ def pair_rows(
     if pairs is not None:
         rows = dataclasses.replace(rows, pair_i=jnp.asarray(ii, jnp.int32), pair_j=jnp.asarray(jj, jnp.int32))
     if params.kind == "conflict_point" and paths is not None:
-        rows = _with_conflict_rows(rows, states, radii, params, dp, paths, path_mask, weights, u0, pairs)
+        rows = _with_conflict_rows(rows, states, radii, params, dp, paths, path_mask, weights, pairs)
     return inert_absent(rows, params.inert_h)
 
 
-def _with_conflict_rows(rows: PairRows, states, radii, params: CBFParams, dp, paths, path_mask, weights, u0,
+def _with_conflict_rows(rows: PairRows, states, radii, params: CBFParams, dp, paths, path_mask, weights,
                         pairs=None) -> PairRows:
     """``rows`` (the braking backstop) replaced by the ``conflict_point`` rows (vmapped over leading axes)."""
     from resp_env.conflict_point import conflict_point_rows
@@ -342,14 +350,12 @@ def _with_conflict_rows(rows: PairRows, states, radii, params: CBFParams, dp, pa
         path_mask = jnp.ones(paths.shape[:-1], bool)
     if weights is None:
         weights = jnp.ones(states.shape[:-1], states.dtype)
-    if u0 is None:
-        u0 = jnp.zeros(states.shape[:-1] + (2,), states.dtype)
     args = [jnp.broadcast_to(a, lead + a.shape[a.ndim - tail:])
-            for a, tail in ((states, 2), (radii, 1), (paths, 3), (path_mask, 2), (weights, 1), (u0, 2), (dp, 2))]
+            for a, tail in ((states, 2), (radii, 1), (paths, 3), (path_mask, 2), (weights, 1), (dp, 2))]
     flat = [a.reshape((-1,) + a.shape[len(lead):]) for a in args]
 
-    def one(s, r, p, m, w, u, d):
-        return conflict_point_rows(s, r, params, p, m, w, u, d, pairs)
+    def one(s, r, p, m, w, d):
+        return conflict_point_rows(s, r, params, p, m, w, d, pairs)
 
     cp = jax.vmap(one)(*flat) if lead else one(*[a[0] for a in flat])
     unflat = (lambda x: x.reshape(lead + x.shape[1:])) if lead else (lambda x: x)

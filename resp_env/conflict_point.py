@@ -26,27 +26,38 @@ Per unordered pair (i, j), vectorised over pairs, one of three relations (docs/f
       -(tau_p + Delta) a_y + [v_p > v_f][s_p + c > 0] (v_y (s_p + c) / v_p^2) a_p
           - v_y (1 - [s_p + c > 0] v_p / max(v_p, v_f)) + conflict_alpha h >= 0,
 
-  so below the floor the passer's term vanishes and the drift is exact. The order is chosen per pair (below).
+  so below the floor the passer's term vanishes and the drift is exact. The yielder's row is that of the larger
+  of this barrier and the stopping barrier ``(s_y - c - conflict_stop_gap) - max(v_y, 0)^2 / (2
+  conflict_stop_brake)`` (``yield_row``: it either arrives after the passer has left, or can still stop before
+  the zone; a slow passer no longer holds its yielders to a crawl far out). The order is chosen per pair
+  (below).
 - **none**: no row of its own.
 
 Every pair also has the ``braking`` barrier (``resp_env.cbf``) as its safety backstop: the pair's single row is
 the braking row when it has no conflict row, when the conflict row cannot be met inside the box ``|u_c| <=
 conflict_brake`` (``h + conflict_brake (|c_i|_1 + |c_j|_1) < 0``), when the braking barrier is below
-``backstop_margin`` (m/s: a pair close to needing its braking row is kept apart first), or when it is the smaller of the two
-"speed margins" (``h / (tau_p + Delta)`` for A, ``bd + (follow_a2 / follow_a1) b`` for B, ``h`` for the
-braking barrier, all m/s): the row of the minimum of the barriers. Pairs without a path (either mask empty) get
-only the braking row.
+``backstop_margin`` (m/s: a pair close to needing its braking row is kept apart first), or when it is the
+smaller of the two "speed margins" (``h / (tau_p + Delta)`` for A, ``h / max(v_y / b, Delta)`` for the stopping
+barrier, ``bd + (follow_a2 / follow_a1) b`` for B, ``h`` for the braking barrier, all m/s): the row of the
+minimum of the barriers. Pairs without a path (either mask empty, or the agent farther than
+``path_lost_distance`` from it: pushed out of its lane, its projection would hold a
+crossing it is nowhere near) get only the braking row.
 
-Order (who yields at a crossing), per pair, vectorised: for each order the weighted cost of the two-agent
-single-row QP in closed form, ``cost = max(0, -(c . u0 + h))^2 / sum_k |c_k|^2 / w_k`` with ``w_k = gamma_k +
-beta1`` and ``u0_k = gamma_k / w_k udes_k`` (the unconstrained optimum); the cheaper order is kept
-(``stop_gradient``: the choice is piecewise constant). Ties (costs within ``order_tie`` relative, e.g. both 0):
-the earlier arrival (smaller ``s / max(v, v_f)``) passes. Feasibility fixes the order first: an agent that can no
-longer stop before the zone, ``max(v, 0)^2 > 2 conflict_brake (s - c)``, or that stands inside any crossing's zone
-(``|s| < c`` in one of its pairs: it blocks that crossing), cannot yield, so it passes; this is what keeps the
-order from chattering once a yielder has committed (the other agent can then no longer take the other order). If
-neither can yield, the earlier arrival passes. Where both agents are (nearly) stopped (``v < v_f``), the higher
-weight passes, ties by slot: a total order, so stopped agents' orders have no cycle (no gridlock).
+Order (who yields at a crossing), per pair, vectorised (``choose_passer``): each agent's priority key is its
+arrival time at the crossing less ``order_time_per_decade`` (T) seconds per decade of its weight ``w = gamma +
+beta1``, ``key = s / max(v, v_f) - T log10 w`` (``order_key``), and the smaller key passes (``stop_gradient``: the
+choice is piecewise constant; exact ties: the lower slot). So a weight ratio R overturns an arrival advantage of
+``T log10 R`` seconds at any speed (T = 1.25 s: a ratio of 10 outweighs 1.25 s). Feasibility fixes the order
+first: an agent that can no longer stop before the zone, ``max(v, 0)^2 > 2 conflict_brake (s - c)``, or that
+stands inside any crossing's zone (``|s| < c`` in one of its pairs: it blocks that crossing), cannot yield, so it
+passes; if neither can yield, the earlier arrival passes. Then queues (``queue_consistent_order``): where an
+agent's leader yields to X, the agent yields to X too.
+
+No cycle of waits: in a cycle of yields ``A -> B -> C -> A`` (each yields to the next) the weight terms cancel,
+so a cycle needs ``sum_k (eta_k(yield) - eta_k(pass)) > 0`` over its agents. An agent's arrival times at its
+crossings share its speed, so ``eta_k(yield) < eta_k(pass)`` exactly when it meets the crossing it yields at
+before the one it passes at; a deadlock (every agent stopped before the crossing where it yields, so never
+reaching the one where it passes) makes every term negative: the keys never form one.
 
 Rows are returned normalised, ``|c_i|^2 + |c_j|^2 = 2`` (the braking row's ``c_j = -c_i``, ``|c_i| = 1``).
 """
@@ -183,6 +194,33 @@ def crossing_row(s_y, v_y, t_y, s_p, v_p, t_p, zone, params: CBFParams):
     return c_y, c_p, drift, h, tau_p
 
 
+def stop_row(s_y, v_y, t_y, zone, params: CBFParams):
+    """The yielder can still stop before the zone at ``conflict_stop_brake``: ``h = (s_y - c - conflict_stop_gap)
+    - max(v_y, 0)^2 / (2 b)``; its row ``hdot + conflict_alpha h >= 0`` is ``-(max(v_y, 0) / b) a_y - v_y +
+    conflict_alpha h`` (exact: ``ds/dt = -v``). Returns ``(c_y, drift, h)``."""
+    b = params.conflict_stop_brake
+    moving = jnp.maximum(v_y, 0.0)
+    h = (s_y - zone - params.conflict_stop_gap) - moving**2 / (2.0 * b)
+    return -(moving / b)[..., None] * t_y, -v_y + params.conflict_alpha * h, h
+
+
+def yield_row(s_y, v_y, t_y, s_p, v_p, t_p, zone, params: CBFParams):
+    """The yielder's row for the order "p passes, y yields": of the arrival-time barrier (``crossing_row``) and
+    the stopping barrier (``stop_row``) the larger one's (the union of their safe sets: the yielder either reaches
+    the zone after the passer has left it, or can still stop before it; the max of two barriers stays a barrier
+    when the larger one's condition holds). Without the stopping barrier a slow passer (``tau_p`` long) held its
+    yielders to a crawl tens of metres out, and a cycle of slow passers crawled for tens of seconds (issue 34).
+    Returns ``(c_y, c_p, drift, margin)``, unnormalised; ``margin`` (m/s) compares with the braking backstop."""
+    c_y, c_p, drift, h, tau_p = crossing_row(s_y, v_y, t_y, s_p, v_p, t_p, zone, params)
+    stop_c_y, stop_drift, stop_h = stop_row(s_y, v_y, t_y, zone, params)
+    stopping = stop_h > h
+    margin = jnp.where(stopping, stop_h / jnp.maximum(jnp.maximum(v_y, 0.0) / params.conflict_stop_brake,
+                                                       params.conflict_headway),
+                       h / (tau_p + params.conflict_headway))
+    return (jnp.where(stopping[..., None], stop_c_y, c_y), jnp.where(stopping[..., None], 0.0, c_p),
+            jnp.where(stopping, stop_drift, drift), margin)
+
+
 def following_row(g, v_y, t_y, v_p_star, t_star, d, params: CBFParams):
     """Form B: ``(c_y, c_p, drift, b, bd)`` of ``a_p* - a_y + a1 bd + a2 b >= 0`` (``b = g - d``)."""
     b = g - d
@@ -191,26 +229,48 @@ def following_row(g, v_y, t_y, v_p_star, t_star, d, params: CBFParams):
     return -t_y, t_star, drift, b, bd
 
 
-def _order_cost(c_y, c_p, drift, u0_y, u0_p, w_y, w_p):
-    """Weighted cost of the two-agent QP with this single row, in closed form (module docstring)."""
-    value = jnp.sum(c_y * u0_y, -1) + jnp.sum(c_p * u0_p, -1) + drift
-    spread = jnp.sum(c_y**2, -1) / w_y + jnp.sum(c_p**2, -1) / w_p
-    return jnp.maximum(-value, 0.0) ** 2 / jnp.maximum(spread, 1e-12)
+def order_key(eta: Array, weight: Array, time_per_decade: float) -> Array:
+    """The priority key of an agent at a crossing (the smaller passes): its arrival time ``eta`` (s) less
+    ``time_per_decade`` seconds per decade of its weight ``w = gamma + beta1``. A weight ratio ``R`` overturns an
+    arrival advantage of ``time_per_decade log10(R)`` seconds, whatever the speeds (docs/filter.md, "Who
+    yields")."""
+    return eta - time_per_decade * jnp.log10(jnp.maximum(weight, 1e-30))
 
 
-def choose_passer(cost_i_passes, cost_j_passes, eta_i, eta_j, i_can_yield, j_can_yield, tie: float,
-                  both_stopped=None, i_outranks_j=None):
-    """``True`` where agent i passes first (module docstring: feasibility, then, where both are stopped, the
-    weight ranking ``i_outranks_j``, then cost, then earlier arrival)."""
+def choose_passer(key_i, key_j, eta_i, eta_j, i_can_yield, j_can_yield):
+    """``True`` where agent i (the pair's lower slot) passes first: feasibility, then the smaller ``order_key``
+    (exact ties: agent i); where neither can yield, the earlier arrival ``eta`` (module docstring)."""
+    by_key = key_i <= key_j
     by_arrival = eta_i <= eta_j
-    gap = cost_j_passes - cost_i_passes
-    tied = jnp.abs(gap) <= tie * jnp.maximum(cost_i_passes, cost_j_passes) + 1e-9
-    by_cost = jnp.where(tied, by_arrival, gap > 0)
-    if both_stopped is not None:
-        by_cost = jnp.where(both_stopped, i_outranks_j, by_cost)
     both = i_can_yield & j_can_yield
     neither = ~i_can_yield & ~j_can_yield
-    return jnp.where(both, by_cost, jnp.where(neither, by_arrival, j_can_yield))
+    return jnp.where(both, by_key, jnp.where(neither, by_arrival, j_can_yield))
+
+
+QUEUE_DEPTH = 3  # rounds of inheritance: a yield passes down a queue this many followers deep
+
+
+def queue_consistent_order(i_first, crossing, can_yield_i, can_yield_j, j_leads, i_leads, incidence):
+    """``i_first (P,)`` made consistent along queues: a follower cannot cross before its leader, so where an
+    agent's leader (an agent ahead on its path, the ``following`` relation) yields to X, the follower yields to X
+    too (where it still can stop). Without this, X yields to the follower, stuck behind its leader, while the
+    leader waits for X: a cycle of waits through a queue (issue 34). ``incidence (2, P, N)``; a pair where both
+    agents inherit a yield keeps its order. ``QUEUE_DEPTH`` rounds (a fixed count, not a loop over agents)."""
+    e_i, e_j = incidence[0], incidence[1]
+    dtype = e_i.dtype
+    # leads[a, b]: a is ahead of b on b's path.
+    leads = (jnp.einsum("pa,p,pb->ab", e_j, j_leads.astype(dtype), e_i)
+             + jnp.einsum("pa,p,pb->ab", e_i, i_leads.astype(dtype), e_j)) > 0
+    order = i_first
+    for _ in range(QUEUE_DEPTH):
+        # yields[a, b]: a yields to b at their crossing.
+        yields = (jnp.einsum("pa,p,pb->ab", e_j, (crossing & order).astype(dtype), e_i)
+                  + jnp.einsum("pa,p,pb->ab", e_i, (crossing & ~order).astype(dtype), e_j))
+        inherited = jnp.einsum("la,lb->ab", leads.astype(dtype), yields) > 0  # a leader of a yields to b
+        inherit_i = crossing & can_yield_i & (jnp.einsum("pa,ab,pb->p", e_i, inherited.astype(dtype), e_j) > 0)
+        inherit_j = crossing & can_yield_j & (jnp.einsum("pa,ab,pb->p", e_j, inherited.astype(dtype), e_i) > 0)
+        order = jnp.where(inherit_i & ~inherit_j, False, jnp.where(inherit_j & ~inherit_i, True, i_first))
+    return order
 
 
 class ConflictRows(eqx.Module):
@@ -242,19 +302,20 @@ def conflict_point_rows(
     paths: Float[Array, "N W 2"],
     path_mask: Bool[Array, "N W"],
     weights: Float[Array, "N"],
-    u0: Float[Array, "N 2"],
     disc_dp: Float[Array, "P 2"] | None = None,
     pairs: tuple[Array, Array] | None = None,
 ) -> ConflictRows:
-    """Rows of one scene (module docstring). ``weights = gamma + beta1`` and ``u0`` (the unconstrained optimum)
-    decide the order at crossings. ``disc_dp``: the braking backstop's ``p_i - p_j`` between the pair's closest
+    """Rows of one scene (module docstring). ``weights = gamma + beta1`` decide the order at crossings
+    (``order_key``). ``disc_dp``: the braking backstop's ``p_i - p_j`` between the pair's closest
     discs (``resp_env.cbf.pair_rows`` with ``offsets``; default the centres). Absent pairs are not masked here
     (``pair_rows`` does). ``pairs``: run-time ``(i, j)`` of pruned row slots (default all C(N,2) pairs)."""
     n = states.shape[0]
     ii, jj = pair_indices(n) if pairs is None else pairs
     pos, vel = states[:, :2], states[:, 2:]
     seg = segments(paths, path_mask)
-    s0, tangent, _, has_path = project(pos, seg)
+    s0, tangent, lateral, has_path = project(pos, seg)
+    # An agent far off its path (pushed out of its lane) is not where its path says: its crossings are unknown.
+    has_path = has_path & (lateral <= params.path_lost_distance)
     speed = jnp.sum(vel * tangent, -1)
     seg_i = jax.tree_util.tree_map(lambda x: x[ii], seg)
     seg_j = jax.tree_util.tree_map(lambda x: x[jj], seg)
@@ -287,11 +348,9 @@ def conflict_point_rows(
     v_i, v_j = speed[ii], speed[jj]
     t_i, t_j = tangent[ii], tangent[jj]
     # Order "i passes" (y = j) and "j passes" (y = i).
-    cy_ip, cp_ip, dr_ip, h_ip, tau_i = crossing_row(s_j, v_j, t_j, s_i, v_i, t_i, zone, params)
-    cy_jp, cp_jp, dr_jp, h_jp, tau_j = crossing_row(s_i, v_i, t_i, s_j, v_j, t_j, zone, params)
+    cy_ip, cp_ip, dr_ip, m_ip = yield_row(s_j, v_j, t_j, s_i, v_i, t_i, zone, params)
+    cy_jp, cp_jp, dr_jp, m_jp = yield_row(s_i, v_i, t_i, s_j, v_j, t_j, zone, params)
     w_i, w_j = weights[ii], weights[jj]
-    cost_ip = _order_cost(cy_ip, cp_ip, dr_ip, u0[jj], u0[ii], w_j, w_i)
-    cost_jp = _order_cost(cy_jp, cp_jp, dr_jp, u0[ii], u0[jj], w_i, w_j)
     brake = params.conflict_brake
     # An agent inside any crossing's zone blocks that crossing: it may not stop to yield anywhere else.
     inside = crossing_pair & (jnp.abs(jnp.stack([s_i, s_j])) < zone)  # (2, P)
@@ -300,18 +359,17 @@ def conflict_point_rows(
     can_yield_j = (jnp.maximum(v_j, 0.0) ** 2 <= 2.0 * brake * (s_j - zone)) & ~in_zone[jj]
     v_f = params.conflict_speed_floor
     eta_i, eta_j = s_i / jnp.maximum(v_i, v_f), s_j / jnp.maximum(v_j, v_f)
-    # Both (nearly) stopped: the higher weight (less responsible) goes first, ties by slot: a total order, so the
-    # stopped agents' orders have no cycle (deadlock).
-    both_stopped = (v_i < v_f) & (v_j < v_f)
-    i_outranks_j = (w_i > w_j) | ((w_i == w_j) & (ii < jj))
-    i_first = jax.lax.stop_gradient(
-        choose_passer(cost_ip, cost_jp, eta_i, eta_j, can_yield_i, can_yield_j, params.order_tie, both_stopped,
-                      i_outranks_j))
+    key_i = order_key(eta_i, w_i, params.order_time_per_decade)
+    key_j = order_key(eta_j, w_j, params.order_time_per_decade)
+    i_first = choose_passer(key_i, key_j, eta_i, eta_j, can_yield_i, can_yield_j)
+    incidence = pair_incidence_of(ii, jj, n, states.dtype)
+    i_first = jax.lax.stop_gradient(queue_consistent_order(
+        i_first, crossing_pair, can_yield_i, can_yield_j, j_leads, i_leads, incidence))
     ip = i_first[:, None]
     cr_i = jnp.where(ip, cp_ip, cy_jp)  # coefficient of u_i
     cr_j = jnp.where(ip, cy_ip, cp_jp)
     cr_drift = jnp.where(i_first, dr_ip, dr_jp)
-    cr_margin = jnp.where(i_first, h_ip / (tau_i + params.conflict_headway), h_jp / (tau_j + params.conflict_headway))
+    cr_margin = jnp.where(i_first, m_ip, m_jp)
 
     # Form B in (i, j) orientation.
     fb_i = jnp.where(j_leads[:, None], fb_y, fb_p)

@@ -232,9 +232,8 @@ def build_qp(
     hess = jnp.concatenate([hess_u, jnp.full((1,), 2.0 * params.beta2, dtype)])
     lin_u = (-2.0 * jnp.where(present, gamma_eff / scale, 0.0)[:, None] * u_des).reshape(-1)
     lin = jnp.concatenate([lin_u, jnp.zeros((1,), dtype)])
-    u_free = jnp.where(present, gamma_eff / weight, 0.0)[:, None] * u_des  # unconstrained optimum
     rows = pair_rows(states, radii, present, params.cbf, offsets, paths=paths, path_mask=path_mask, weights=weight,
-                     u0=u_free, pairs=pairs)
+                     pairs=pairs)
     return FilterQP(hess_diag=hess.astype(dtype), linear=lin.astype(dtype), rows=rows, lower=lower, upper=upper), clamped
 
 
@@ -291,6 +290,35 @@ def _check_solver(params: FilterParams) -> None:
 def pair_values(qp: FilterQP, u: Float[Array, "N 2"]) -> Float[Array, "P"]:
     """``G u + h`` row by row (``>= -eps`` is the constraint; ``resp_env.cbf.pair_condition``)."""
     return pair_condition(qp.rows, u)
+
+
+def binding_pairs(
+    u_des: Float[Array, "N 2"],
+    states: Float[Array, "N 4"],
+    gamma: Float[Array, "N"],
+    present: Bool[Array, "N"],
+    radii: Float[Array, "N"],
+    params: FilterParams = FilterParams(),
+    lower: Float[Array, "N 2"] | None = None,
+    upper: Float[Array, "N 2"] | None = None,
+    offsets: Float[Array, "N K 2"] | None = None,
+    paths: Float[Array, "N W 2"] | None = None,
+    path_mask: Bool[Array, "N W"] | None = None,
+    tolerance: float = 1e-6,
+    at: Float[Array, "N 2"] | None = None,
+) -> Bool[Array, "P"]:
+    """Which of the C(N,2) pair rows bind: the rows the filter itself builds from these inputs (``build_qp``,
+    the same arguments as ``responsibility_filter``, paths and weights included, so the ``conflict_point`` kind
+    gets its crossing rows and its order), violated by more than ``tolerance`` at the unconstrained optimum
+    ``clip(gamma / (gamma + beta1) u_des)`` (the solution where no row binds), or at the controls ``at (N, 2)``
+    (e.g. recorded ones). The one place outside the filter
+    that tells whether gamma can change what a pair does (``training.counterfactual_outcomes.pair_row_binds``,
+    the data statistics). Where a single row binds it is exactly the filter's active row
+    (``FilterDiagnostics.active_pairs``; tests/test_filter_basics.py)."""
+    qp, _ = build_qp(u_des, states, gamma, present, radii, params, lower, upper, offsets, paths, path_mask)
+    if at is None:
+        at = jnp.clip(-qp.linear[:-1] / qp.hess_diag[:-1], qp.lower.reshape(-1), qp.upper.reshape(-1)).reshape(-1, 2)
+    return qp.rows.present & (pair_values(qp, at) < -tolerance)
 
 
 def safe_fallback_control(qp: FilterQP, u_des: Float[Array, "N 2"], present: Bool[Array, "N"]) -> Float[Array, "N 2"]:

@@ -10,6 +10,7 @@ from resp_env.rollout import episode
 from resp_env.types import Scene
 from scenarios import make_scenario
 from scenarios.closed_loop import intersection_closed_loop, with_cbf_kind
+from scenarios.crossing_encounters import EncounterConfig, crossing_encounters, encounter_params, passing_order
 from scenarios.intersection import route_table
 
 
@@ -53,15 +54,44 @@ def test_swapping_gammas_swaps_who_passes_first():
     assert steps[1, 1] < steps[1, 0], steps
 
 
+@pytest.fixture(scope="module")
+def encounter_order():
+    """Issue 34's protocol (scenarios.crossing_encounters) on ``conflict_point``, three draws of 256 encounters
+    (512 worlds each, one compiled rollout): gamma ratios 10-100 with arrival gaps under 1 s, equal gammas, and a
+    ratio of exactly 10 with gaps of 1.5-3 s."""
+    params = encounter_params("conflict_point")
+    draws = {"ratio_10_100": EncounterConfig(seed=0), "equal": EncounterConfig(ratio_range=(1.0, 1.0), seed=1),
+             "ratio_10_far": EncounterConfig(ratio_range=(10.0, 10.0), min_gap_s=1.5, max_gap_s=3.0, seed=2)}
+    with jax.enable_x64(False):
+        return {name: passing_order(params, crossing_encounters(cfg)) for name, cfg in draws.items()}
+
+
+def test_gamma_decides_who_passes_first_against_arrival_gaps_under_one_second(encounter_order):
+    result = encounter_order["ratio_10_100"]
+    assert result["higher_gamma_first"] >= 0.9, result
+    assert result["swap_flips"] >= 0.8, result
+    for gap_bin, cell in result["swap_flips_by_gap_s"].items():
+        assert cell["swap_flips"] >= 0.6, (gap_bin, cell)
+    assert result["collisions"] == 0 and result["never_passed"] == 0, result
+    assert result["longest_stop_s"] <= 10.0, result
+
+
+def test_equal_gammas_and_long_gaps_let_the_earlier_arrival_pass(encounter_order):
+    """Gamma trades against time, it does not dictate: equal gammas, and a ratio of 10 against 1.5-3 s."""
+    for name in ("equal", "ratio_10_far"):
+        result = encounter_order[name]
+        assert result["earlier_arrival_first"] >= 0.95, (name, result)
+        assert result["collisions"] == 0 and result["longest_stop_s"] <= 10.0, (name, result)
+
+
 # 256 episodes in CI's slow run (the 1,000-episode figures of docs/filter.md come from the same function,
 # ``scenarios.closed_loop.intersection_closed_loop("conflict_point", 1000, 500)``, about 15 minutes on 2 cores).
 EPISODES, STEPS = 256, 500
-# Ceilings, not zero (so a regression shows; the pattern of tests/test_cbf_kinds.py): the issue's target of no
-# deadlock is not met. Measured over 1,000 episodes (docs/filter.md, "Closed loop"): 0 collisions, 19 of the
-# ~10,000 agents still inside 35 s after entering, 10 standing still for the last 10 s (gridlocks); these 256
-# episodes: 0 collisions, 9 deadlocked and 4 gridlocked of ~2,560 agents, 0 fallback steps. The ceilings leave
-# headroom for float differences between machines and solver changes.
-DEADLOCK_CEILING, GRIDLOCK_CEILING = 15, 8
+# The issue's target, zero. Measured over 1,000 episodes (docs/filter.md, "Closed loop"), seeds 7 and 11, the
+# paper's objective and constraint_only: 0 collisions, 0 deadlocked and 0 gridlocked agents of ~10,000 each; these
+# 256 episodes: 0 / 0 / 0 and 0 fallback steps. (Before issue 34's order key, queue rule, stopping barrier and lost
+# paths: 19 deadlocked and 10 gridlocked of ~10,000, and these 256 episodes 9 and 4.)
+DEADLOCK_CEILING, GRIDLOCK_CEILING = 0, 0
 # Fallback steps (a solve still unconverged after the re-solve, replaced by the safe fallback and reported): 0 of
 # the 128,000 steps where the ceilings above were measured, 2 on an AMD EPYC machine of the same kind (same code,
 # seeds and jax; XLA:CPU compiles for the host's instruction set, so float32 rounding differs): a ceiling, not zero,
@@ -70,11 +100,11 @@ FALLBACK_CEILING = 4
 
 
 @pytest.mark.slow
-def test_intersection_episodes_no_collision_deadlocks_under_ceiling():
+def test_intersection_episodes_no_collision_no_deadlock():
     """256 episodes (one batched rollout) of the intersection on ``conflict_point`` with arrivals (10 agents per
     episode), gammas per agent at the extremes 0.1 / 1e4 and log-uniform between (``scenarios.closed_loop``): no
-    collision; fallback steps, agents that entered at least 35 s before the end still inside and agents standing
-    still for the last 10 s within their ceilings."""
+    collision, no agent that entered at least 35 s before the end still inside, none standing still for the last
+    10 s; fallback steps within their ceiling."""
     with jax.enable_x64(False):
         summary = intersection_closed_loop("conflict_point", EPISODES, STEPS)
     assert summary["colliding_episodes"] == 0, summary

@@ -138,23 +138,26 @@ def pair_gap(traj, a: int, b: int) -> float:
 def pair_row_binds(traj, a: int, b: int, filter_params) -> bool:
     """Does the CBF row of pair ``(a, b)`` bind at some step of the replay: would the two agents' unconstrained
     optima ``u0 = clip(gamma / (gamma + beta1) u_des)`` violate it? (If it never binds, no gamma of theirs can
-    change what they do to each other.)"""
+    change what they do to each other.) The rows are the filter's own (``resp_env.filter.binding_pairs``): the
+    replay's routes are the paths ahead, so the ``conflict_point`` kind is measured on its crossing rows, not on
+    its braking backstop."""
+    import jax
     import jax.numpy as jnp
 
-    from resp_env.cbf import pair_condition, pair_indices, pair_rows
+    from resp_env.cbf import pair_indices
+    from resp_env.filter import binding_pairs
 
-    states, present = np.asarray(traj.states)[:-1], np.asarray(traj.acted)
-    gamma = np.asarray(traj.gamma, np.float64)[..., None]
-    beta1, u_max = float(filter_params.beta1), float(filter_params.u_max)
-    u0 = np.clip(gamma / (gamma + beta1) * np.asarray(traj.u_des), -u_max, u_max)
-    rows = pair_rows(jnp.asarray(states), jnp.asarray(np.asarray(traj.radii)[:-1]), jnp.asarray(present),
-                     filter_params.cbf)
-    values = np.asarray(pair_condition(rows, jnp.asarray(u0, states.dtype)))
+    states, present = jnp.asarray(np.asarray(traj.states)[:-1]), jnp.asarray(np.asarray(traj.acted))
+    gamma = jnp.asarray(np.asarray(traj.gamma), states.dtype)
+    u_des = jnp.asarray(np.asarray(traj.u_des), states.dtype)
+    radii = jnp.asarray(np.asarray(traj.radii)[:-1], states.dtype)
+    route = jnp.asarray(np.asarray(traj.route)[:-1], states.dtype)
+    binds = np.asarray(jax.vmap(lambda u, x, g, m, r, p: binding_pairs(u, x, g, m, r, filter_params, paths=p))(
+        u_des, states, gamma, present, radii, route))
     ii, jj = pair_indices(states.shape[1])
     lo, hi = min(a, b), max(a, b)
     p = int(np.flatnonzero((ii == lo) & (jj == hi))[0])
-    both = present[:, a] & present[:, b]
-    return bool((both & (values[:, p] < -1e-6)).any())
+    return bool(binds[:, p].any())
 
 
 __all__ = ["OFF_ROUTE_TOLERANCE", "REVERSE_TOLERANCE", "agent_outcomes", "arrival_time", "delay", "pair_gap",

@@ -181,10 +181,10 @@ BUCKET = 32  # scenes are padded (absent agents) to a multiple of this: fits of 
 @functools.partial(jax.jit, static_argnames=("params", "learning_rate", "lo", "hi"))
 def _fit_step(log_g, opt_state, data, params: FilterParams, learning_rate: float, lo: float, hi: float):
     """One projected Adam step on ``log_g (B, N)``; also the loss per scene and the filter's output before it."""
-    u_des, states, u_rec, present, radii = data
+    u_des, states, u_rec, present, radii, paths, path_mask = data
 
     def total(g):
-        out = batched_filter(u_des, states, jnp.exp(g), present, radii, params)
+        out = batched_filter(u_des, states, jnp.exp(g), present, radii, params, paths=paths, path_mask=path_mask)
         per_scene = jax.vmap(_scene_loss)(out.u, u_rec, present)
         return jnp.sum(per_scene), (per_scene, out)
 
@@ -197,12 +197,15 @@ def _fit_step(log_g, opt_state, data, params: FilterParams, learning_rate: float
 
 
 def fit_gamma(u_des, states, u_rec, present, radii, params: FilterParams, log_range, starts, steps: int,
-              learning_rate: float, progress: bool = False, desc: str = "oracle fit") -> FitResult:
+              learning_rate: float, progress: bool = False, desc: str = "oracle fit", paths=None,
+              path_mask=None) -> FitResult:
     """Projected Adam on ``log gamma`` per scene, from each start, all scenes and starts in one batch (one
     compile, shared by fits of the same settings and padded size; the last evaluation reuses the step); each
     scene keeps its better start.
 
-    Shapes: ``u_des, u_rec (B, N, 2)``, ``states (B, N, 4)``, ``present, radii (B, N)``, ``starts (S, B, N)``.
+    Shapes: ``u_des, u_rec (B, N, 2)``, ``states (B, N, 4)``, ``present, radii (B, N)``, ``starts (S, B, N)``;
+    optional ``paths (B, N, W, 2)`` with ``path_mask (B, N, W)``, the paths ahead the filter gets (the
+    ``conflict_point`` kind's crossing rows; without them that kind is its braking backstop).
     """
     from training.progress import progress_bar
 
@@ -218,7 +221,8 @@ def fit_gamma(u_des, states, u_rec, present, radii, params: FilterParams, log_ra
         x = np.asarray(x)
         return pad(np.broadcast_to(x, (n_starts,) + x.shape).reshape((-1,) + x.shape[1:]), fill)
 
-    data = (tile(u_des), tile(states), tile(u_rec), tile(present, False), tile(radii, 1))
+    data = (tile(u_des), tile(states), tile(u_rec), tile(present, False), tile(radii, 1),
+            None if paths is None else tile(paths), None if path_mask is None else tile(path_mask, False))
     log_g = pad(np.asarray(starts, np.asarray(u_des).dtype).reshape((-1,) + starts.shape[2:]))
     opt_state = optax.adam(learning_rate).init(log_g)
     history = []
@@ -326,8 +330,9 @@ def oracle(scene_set, config: OracleConfig = OracleConfig(), progress: bool = Fa
     n_scenes, n_agents = present.shape
     starts = _starts((n_scenes, n_agents), log_range, config.seed)
 
+    # The scene paths go to the filter (the conflict_point kind's crossing rows; the other kinds ignore them).
     fit = fit_gamma(u_des, samples.states, u_rec, present, samples.radii, params, log_range, starts, config.steps,
-                    config.learning_rate, progress, "oracle fit")
+                    config.learning_rate, progress, "oracle fit", paths=samples.path, path_mask=samples.path_mask)
     log_g, final, history, all_log_g, u_fit = fit.log_gamma, fit.final, fit.history, fit.starts_log_gamma, fit.u
     active = fit.active
     binding = active.any(-1)

@@ -25,8 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from resp_env.cbf import CBFParams, pair_condition, pair_indices, pair_rows
-from resp_env.filter import FilterParams, FilterResult, responsibility_filter
+from resp_env.cbf import CBFParams, pair_indices
+from resp_env.filter import FilterParams, FilterResult, binding_pairs, responsibility_filter
 from resp_env.geometry import disc_offsets, disc_radius
 
 DEFAULT_FAMILIES = (
@@ -98,7 +98,9 @@ def parse_families(text: str) -> tuple[tuple[str, float], ...]:
 
 def scene_arrays(scene_set, indices: np.ndarray, config: ActivityConfig) -> dict[str, np.ndarray]:
     """World-frame ``states (S, N, 4)``, ``u (S, N, 2)``, ``present (S, N)``, ``radii (S, N)``, ``offsets
-    (S, N, K, 2)`` of the scenes ``indices`` at their time T."""
+    (S, N, K, 2)`` of the scenes ``indices`` at their time T, and each slot's path ahead ``paths (S, N, W, 2)``
+    with ``path_mask (S, N, W)`` (all invalid when the cache has no routes: the ``conflict_point`` kind is then
+    its braking backstop)."""
     table = scene_set.table
     rows = scene_set.scene_rows[indices]
     present = rows >= 0
@@ -111,14 +113,24 @@ def scene_arrays(scene_set, indices: np.ndarray, config: ActivityConfig) -> dict
     radii = disc_radius(length, width, config.geometry, config.pedestrian_radius)
     offsets = disc_offsets(table.psi[safe], length, config.geometry)
     f32 = lambda a: np.where(present[(...,) + (None,) * (a.ndim - 2)], a, 0.0).astype(np.float32)
+    if scene_set.routes is not None:
+        from training.data.routes import paths_ahead
+
+        world, valid = scene_set.scene_paths(indices)
+        s, n, w, _ = world.shape
+        paths = paths_ahead(world.reshape(s * n, w, 2), states[..., :2].reshape(s * n, 2)).reshape(s, n, w, 2)
+        path_mask = np.broadcast_to((valid & present)[..., None], (s, n, w)).copy()
+    else:
+        paths, path_mask = np.zeros(present.shape + (2, 2)), np.zeros(present.shape + (2,), bool)
     return {"states": f32(states), "u": f32(scene_set.control[safe]), "present": present, "radii": f32(radii),
-            "offsets": f32(offsets)}
+            "offsets": f32(offsets), "paths": f32(paths), "path_mask": path_mask}
 
 
-def _filter_one(u, states, present, radii, offsets, params: FilterParams, gamma: float) -> FilterResult:
-    """Filter one scene with every gamma equal to ``gamma``, u_des = ``u`` and the (multi-disc) rows."""
+def _filter_one(u, states, present, radii, offsets, paths, path_mask, params: FilterParams,
+                gamma: float) -> FilterResult:
+    """Filter one scene with every gamma equal to ``gamma``, u_des = ``u``, the (multi-disc) rows and the paths."""
     return responsibility_filter(u, states, jnp.full(present.shape, gamma, u.dtype), present, radii, params,
-                                 offsets=offsets)
+                                 offsets=offsets, paths=paths, path_mask=path_mask)
 
 
 def measure(scene_set, split: str = "test", config: ActivityConfig = ActivityConfig(),
@@ -135,12 +147,18 @@ def measure(scene_set, split: str = "test", config: ActivityConfig = ActivityCon
         fparams = config.family_filter(kind, gain)
 
         @jax.jit
-        def chunk_stats(states, u, present, radii, offsets, fparams=fparams):
-            rows = pair_rows(states, radii, present, fparams.cbf, offsets)
-            value = pair_condition(rows, u)
-            near = rows.present & (jnp.linalg.norm(states[:, ii, :2] - states[:, jj, :2], axis=-1) <= config.pair_range)
-            violated = near & (value < -config.tolerance)
-            result = jax.vmap(lambda *a: _filter_one(*a, fparams, config.gamma))(u, states, present, radii, offsets)
+        def chunk_stats(states, u, present, radii, offsets, paths, path_mask, fparams=fparams):
+            # The filter's own rows (resp_env.filter.binding_pairs: paths and weights as the solve below gets
+            # them), evaluated at the recorded controls.
+            gamma = jnp.full(present.shape, config.gamma, u.dtype)
+            binds = jax.vmap(lambda *a: binding_pairs(a[0], a[1], a[2], a[3], a[4], fparams, offsets=a[5], paths=a[6],
+                                                      path_mask=a[7], tolerance=config.tolerance, at=a[0]))(
+                u, states, gamma, present, radii, offsets, paths, path_mask)
+            pair_present = present[:, ii] & present[:, jj]
+            near = pair_present & (jnp.linalg.norm(states[:, ii, :2] - states[:, jj, :2], axis=-1) <= config.pair_range)
+            violated = near & binds
+            result = jax.vmap(lambda *a: _filter_one(*a, fparams, config.gamma))(u, states, present, radii, offsets,
+                                                                                  paths, path_mask)
             change = jnp.linalg.norm(result.u - u, axis=-1)
             # A scene the filter did not solve got the safe fallback (resp_env.filter): counted, never hidden.
             unsolved = present.any(-1) & ~result.diagnostics.converged
@@ -151,7 +169,7 @@ def measure(scene_set, split: str = "test", config: ActivityConfig = ActivityCon
         n = indices.size
         for start in tqdm(range(0, n, config.chunk), desc=f"{kind}@{gain:g}", disable=not progress):
             sl = slice(start, start + config.chunk)
-            part = [arrays[k][sl] for k in ("states", "u", "present", "radii", "offsets")]
+            part = [arrays[k][sl] for k in ("states", "u", "present", "radii", "offsets", "paths", "path_mask")]
             pad = config.chunk - part[0].shape[0]
             if pad:  # one compiled shape: pad with empty scenes (no present agent counts)
                 part = [np.concatenate([p, np.zeros((pad,) + p.shape[1:], p.dtype)]) for p in part]
