@@ -81,6 +81,9 @@ from resp_env.pair_barriers import (  # noqa: F401 (re-exported)
     _braking_barrier, _braking_rows, normalise_coefficients, pair_incidence, pair_indices)
 
 
+RETIRED_FIELDS = ("order_tie",)  # the conflict-point order's cost tie, before issue 34's order key
+
+
 class CBFParams(eqx.Module):
     """Family, gains and geometry of the pairwise CBF (all static).
 
@@ -103,8 +106,8 @@ class CBFParams(eqx.Module):
     stop this far before the zone at this deceleration; ``resp_env.conflict_point.yield_row``),
     ``order_time_per_decade`` (s: the arrival advantage one decade of ``gamma + beta1`` outweighs in the order at a
     crossing, ``resp_env.conflict_point.order_key``), ``backstop_margin`` (m/s: a pair whose braking barrier is
-    below it gets the braking row). ``order_tie`` is unused since the order is a key (issue 34); it stays so that
-    saved configs load. The braking
+    below it gets the braking row). (``order_tie``, the cost tie of the rule before issue 34, is dropped when a saved
+    config is read: ``from_dict``.) The braking
     backstop uses ``alpha``, ``brake_accel`` and ``brake_speed_floor``.
     """
 
@@ -131,7 +134,6 @@ class CBFParams(eqx.Module):
     follow_gap: float = eqx.field(static=True, default=1.0)
     path_tolerance: float = eqx.field(static=True, default=1.0)
     backstop_margin: float = eqx.field(static=True, default=1.0)
-    order_tie: float = eqx.field(static=True, default=0.2)
     order_time_per_decade: float = eqx.field(static=True, default=1.25)
     path_lost_distance: float = eqx.field(static=True, default=3.0)
     conflict_stop_brake: float = eqx.field(static=True, default=2.0)
@@ -147,7 +149,10 @@ class CBFParams(eqx.Module):
 
     @classmethod
     def from_dict(cls, values: dict) -> "CBFParams":
-        """Inverse of ``to_dict``; missing fields take their defaults, unknown ones raise ``ValueError``."""
+        """Inverse of ``to_dict``; missing fields take their defaults, unknown ones raise ``ValueError``; fields of
+        earlier versions that no longer mean anything (``RETIRED_FIELDS``) are dropped."""
+        if isinstance(values, dict):
+            values = {k: v for k, v in values.items() if k not in RETIRED_FIELDS}
         return cls(**known_fields(cls, values))
 
     def with_gain(self, gain: float) -> "CBFParams":

@@ -25,7 +25,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from resp_env.conflict_point import first_crossing, project, segments
-from resp_env.env_types import EnvParams
+from resp_env.env_types import GAMMA_RANGE, EnvParams
 from resp_env.rollout import episode
 from resp_env.types import Scene
 from scenarios.intersection import IntersectionConfig, IntersectionScenario, route_table
@@ -217,4 +217,7 @@ def encounter_params(kind: str, n_steps: int = 400, cbf_overrides: dict | None =
     scenario = IntersectionScenario(config=encounter_geometry())
     default = scenario.default_params().filter
     cbf = dataclasses.replace(default.cbf, kind=kind, **(cbf_overrides or {}))
-    return scenario.default_params(filter=dataclasses.replace(default, cbf=cbf, **filter_overrides), horizon=n_steps)
+    filter_params = dataclasses.replace(default, cbf=cbf, **filter_overrides)
+    floor, ceiling = filter_params.gamma_range  # gammas the env accepts: within the filter's range
+    return scenario.default_params(filter=filter_params, horizon=n_steps,
+                                   gamma_action_range=(max(GAMMA_RANGE[0], floor), min(GAMMA_RANGE[1], ceiling)))

@@ -361,3 +361,10 @@ def test_an_agent_far_off_its_path_has_no_crossing_row():
     lost = _rows(off, paths, [1.0, 1.0], u_des)
     assert int(on.relation[0]) == RELATION_CROSSING
     assert int(lost.relation[0]) == RELATION_NONE and not bool(lost.uses_conflict_row[0])
+
+
+def test_a_saved_config_with_the_retired_cost_tie_still_loads():
+    saved = CBFParams(kind="conflict_point").to_dict() | {"order_tie": 0.2}  # written before issue 34
+    assert CBFParams.from_dict(saved) == CBFParams(kind="conflict_point")
+    with pytest.raises(ValueError, match="unknown"):
+        CBFParams.from_dict({"order_ties": 0.2})

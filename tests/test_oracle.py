@@ -113,6 +113,7 @@ def test_cli_oracle_end_to_end_on_a_fixture_cache(tmp_path, capsys):
     for entry in (report["yield"]["4"], report["yield"]["window_1_4"]):
         assert {"n_pairs", "auc_oracle", "auc_cv_arrival"} <= set(entry)
     assert report["yield"]["1"]["n_pairs"] >= 1  # 2 yields to 1 at the origin
+    assert 0 <= report["yield_binding_pairs"]["n_pairs"] <= sum(report["yield"][k]["n_pairs"] for k in "1234")
     assert {"loss_change_last_steps", "start_loss_gap_median", "fallbacks"} <= set(report["convergence"])
     assert report["n_scenes"]["random"] == 6 and report["explained_vs_desired"]["all"] is not None
     config = json.loads((out / "config.json").read_text())

@@ -24,7 +24,8 @@ Each at ``all`` (every fitted scene) and ``binding`` (scenes where a present pai
 ``FilterDiagnostics.active_pairs``). ``binding_fraction``: share of fitted scenes with a binding row, and of
 conflict pair scenes (all leads) whose yielder-passer row binds. ``yield``: per lead and over the 1-4 s window,
 ``P(gamma_yielder < gamma_passer)`` of the oracle gamma (``auc_oracle``) next to the constant-velocity-arrival
-heuristic on the same pairs (``training.yield_eval.score_pairs``). ``convergence``: the loss change over the
+heuristic on the same pairs (``training.yield_eval.score_pairs``); ``yield_binding_pairs``: the same AUC over the
+pair scenes whose yielder-passer row binds (all leads pooled), where the row itself identifies gamma. ``convergence``: the loss change over the
 last ``tail`` steps, the disagreement between the two starts, and the filter's re-solves, fallbacks and
 unconverged solves at the fit.
 
@@ -291,7 +292,7 @@ def oracle(scene_set, config: OracleConfig = OracleConfig(), progress: bool = Fa
     from training.conflicts import pair_samples, yield_conflicts
     from training.data.scenes import concatenate_samples
     from training.eval_transformer import cache_settings, with_desired
-    from training.yield_eval import YieldConfig, score_pairs
+    from training.yield_eval import YieldConfig, auc, score_pairs
 
     started = time.perf_counter()
     split = None if config.split == "all" else config.split
@@ -358,15 +359,22 @@ def oracle(scene_set, config: OracleConfig = OracleConfig(), progress: bool = Fa
 
     # Yield: the oracle gamma of the yielder and the passer in each pair scene.
     gamma = np.exp(log_g)
-    per_lead, pair_binding, offset = {}, [], len(random_idx)
+    per_lead, pair_binding, pair_gamma, offset = {}, [], [], len(random_idx)
     for lead, pairs, count in groups[1:]:
         rows = np.arange(offset, offset + count)
         g = np.stack([gamma[rows, pairs.slots[:, 0]], gamma[rows, pairs.slots[:, 1]]], -1).reshape(-1, 2)
         per_lead[lead] = {"keep": pairs.keep, "arrivals": pairs.arrivals, "n_built": pairs.n_built,
                           "gamma": {"oracle": g}}
         pair_binding += [bool(active[r, _pair_row(n_agents, *pairs.slots[k])]) for k, r in enumerate(rows)]
+        pair_gamma.append(g)
         offset += count
     yield_report = score_pairs(per_lead, len(labels.conflicts), yield_config, names=("oracle",))
+    # Where the yielder-passer row binds, gamma is identified by the row itself: the AUC there (all leads pooled)
+    # tells a formulation that identifies few pairs from one that identifies them wrongly.
+    pooled = np.concatenate(pair_gamma) if pair_gamma else np.zeros((0, 2))
+    bound = np.asarray(pair_binding, bool)
+    yield_binding = {"n_pairs": int(bound.sum()),
+                     "auc_oracle": auc(pooled[bound, 0], pooled[bound, 1]) if bound.any() else float("nan")}
 
     best = np.minimum(final[0], final[1])
     gap = np.abs(final[0] - final[1]) / np.maximum(best, 1e-12)
@@ -379,6 +387,7 @@ def oracle(scene_set, config: OracleConfig = OracleConfig(), progress: bool = Fa
         "binding_fraction": {"scenes": float(binding.mean()),
                              "conflict_pairs": float(np.mean(pair_binding)) if pair_binding else float("nan")},
         "yield": yield_report,
+        "yield_binding_pairs": yield_binding,
         "convergence": {
             "steps": config.steps,
             "loss_change_last_steps": float(np.median((best_tail - best) / np.maximum(best_tail, 1e-12))),
