@@ -22,6 +22,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 REVERSE_TOLERANCE = 0.5  # m/s backwards along the route
@@ -135,25 +137,41 @@ def pair_gap(traj, a: int, b: int) -> float:
     return float((np.linalg.norm(pos[:, a] - pos[:, b], axis=-1) - radii[a] - radii[b]).min())
 
 
+@functools.lru_cache(maxsize=None)
+def _binding_program():
+    import jax
+
+    from resp_env.filter import binding_pairs
+
+    @functools.partial(jax.jit, static_argnames="params")
+    def over_time(u_des, states, gamma, present, radii, route, params):
+        return jax.vmap(lambda u, x, g, m, r, p: binding_pairs(u, x, g, m, r, params, paths=p))(
+            u_des, states, gamma, present, radii, route)
+
+    return over_time
+
+
+def _binding_over_time(u_des, states, gamma, present, radii, route, params):
+    """``binding_pairs`` at every step ``(T, P)`` of one replay (one compiled program per shape and params)."""
+    return _binding_program()(u_des, states, gamma, present, radii, route, params=params)
+
+
 def pair_row_binds(traj, a: int, b: int, filter_params) -> bool:
     """Does the CBF row of pair ``(a, b)`` bind at some step of the replay: would the two agents' unconstrained
     optima ``u0 = clip(gamma / (gamma + beta1) u_des)`` violate it? (If it never binds, no gamma of theirs can
     change what they do to each other.) The rows are the filter's own (``resp_env.filter.binding_pairs``): the
     replay's routes are the paths ahead, so the ``conflict_point`` kind is measured on its crossing rows, not on
     its braking backstop."""
-    import jax
     import jax.numpy as jnp
 
     from resp_env.cbf import pair_indices
-    from resp_env.filter import binding_pairs
 
     states, present = jnp.asarray(np.asarray(traj.states)[:-1]), jnp.asarray(np.asarray(traj.acted))
     gamma = jnp.asarray(np.asarray(traj.gamma), states.dtype)
     u_des = jnp.asarray(np.asarray(traj.u_des), states.dtype)
     radii = jnp.asarray(np.asarray(traj.radii)[:-1], states.dtype)
     route = jnp.asarray(np.asarray(traj.route)[:-1], states.dtype)
-    binds = np.asarray(jax.vmap(lambda u, x, g, m, r, p: binding_pairs(u, x, g, m, r, filter_params, paths=p))(
-        u_des, states, gamma, present, radii, route))
+    binds = np.asarray(_binding_over_time(u_des, states, gamma, present, radii, route, filter_params))
     ii, jj = pair_indices(states.shape[1])
     lo, hi = min(a, b), max(a, b)
     p = int(np.flatnonzero((ii == lo) & (jj == hi))[0])
