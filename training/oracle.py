@@ -25,9 +25,9 @@ Each at ``all`` (every fitted scene) and ``binding`` (scenes where a present pai
 conflict pair scenes (all leads) whose yielder-passer row binds. ``yield``: per lead and over the 1-4 s window,
 ``P(gamma_yielder < gamma_passer)`` of the oracle gamma (``auc_oracle``) next to the constant-velocity-arrival
 heuristic on the same pairs (``training.yield_eval.score_pairs``); ``yield_binding_pairs``: the same AUC over the
-pair scenes whose yielder-passer row binds (all leads pooled), where the row itself identifies gamma. ``convergence``: the loss change over the
-last ``tail`` steps, the disagreement between the two starts, and the filter's re-solves, fallbacks and
-unconverged solves at the fit.
+pair scenes whose yielder-passer row binds (all leads pooled), where the row itself identifies gamma.
+``convergence``: the loss change over the last ``tail`` steps, the disagreement between the two starts, and the
+filter's re-solves, fallbacks and unconverged solves at the fit.
 
 Objectives (``OBJECTIVES``): ``"paper"`` (beta1 = 0.1: gamma also shrinks u_des, so it can act as a per-agent
 gain) and ``"constraint_only"`` (beta1 = 1e-6 with the filter's scale-free weights and the convexity margin at
