@@ -226,10 +226,12 @@ def _admit_arrivals(
         mask = spawned.reshape((n,) + (1,) * (chosen.ndim - 1))
         return jnp.where(mask, chosen.astype(current.dtype), current)
 
-    fresh_gamma = params.gamma.sample(k_gamma, state.states, jnp.ones(n, bool))
+    states = take(cand.states, state.states)
+    # An arrival draws its gamma from the scene it enters (state-dependent laws see its own entry state).
+    fresh_gamma = params.gamma.sample(k_gamma, states, jnp.ones(n, bool))
     n_spawned = jnp.sum(spawned).astype(jnp.int32)
     state = EnvState(
-        states=take(cand.states, state.states),
+        states=states,
         present=state.present | spawned,
         agent_id=jnp.where(spawned, new_ids.astype(jnp.int32), state.agent_id),
         radii=take(cand.radii, state.radii),

@@ -10,6 +10,20 @@ relative x-distance ``dx = |px_1 - px_2|``:
 With the defaults the modes are near [0.65, 0.35] / [0.35, 0.65] when the agents are close and reach
 [0.8, 0.2] / [0.2, 0.8] at ``dx >= dx_far``: 50% of scenes in each mode, more skewed as dx grows. The density of
 gamma_1 is available in closed form (``corridor_bimodal_density``) so estimates can be scored against it.
+
+``priority_road``: the synthetic intersection's law (ground truth for "who yields", issue 34). The road along the
+x axis is the major road: an agent whose velocity at entry is closer to the x axis than to the y axis
+(``|vx| >= |vy|``) is on it. Each agent draws its class once, independently:
+
+    assertive with probability p_major (0.8) on the major road, 1 - p_minor (0.2) on the minor road
+    gamma ~ log-uniform [assertive_low, assertive_high] = [10, 30]   if assertive
+    gamma ~ log-uniform [yielding_low, yielding_high]   = [0.3, 1]   otherwise
+
+so an assertive and a yielding agent are 10-100x apart (the gamma ratio at which the conflict-point order key lets
+gamma outweigh an arrival advantage of more than a second), and within a class gamma carries no information. The
+road is visible in a scene (the heading), the class is not: a predictor that knows only the road ranks a random
+major-minor pair's true gammas with AUC ``p_major p_minor + (1 - p_major p_minor - (1 - p_major)(1 - p_minor)) / 2``
+(0.80 at the defaults; ``priority_road_road_auc``); beyond that, gamma shows only in behaviour.
 """
 
 from __future__ import annotations
@@ -64,3 +78,50 @@ def corridor_bimodal_density(
     means = law.mode_means(dx)
     z = (gamma1[..., None] - means) / law.sigma
     return jnp.mean(jnp.exp(-0.5 * z**2) / (law.sigma * jnp.sqrt(2 * jnp.pi)), axis=-1)
+
+
+class PriorityRoadLaw(eqx.Module):
+    """The ``priority_road`` law's settings (module docstring); all static."""
+
+    p_major: float = eqx.field(static=True, default=0.8)
+    p_minor: float = eqx.field(static=True, default=0.8)
+    assertive: tuple[float, float] = eqx.field(static=True, default=(10.0, 30.0))
+    yielding: tuple[float, float] = eqx.field(static=True, default=(0.3, 1.0))
+
+    def __check_init__(self):
+        if not (0.0 <= self.p_major <= 1.0 and 0.0 <= self.p_minor <= 1.0):
+            raise ValueError(f"p_major and p_minor are probabilities, got {self.p_major}, {self.p_minor}")
+        for name, (low, high) in (("assertive", self.assertive), ("yielding", self.yielding)):
+            if not 0.0 < low <= high:
+                raise ValueError(f"{name} gamma range must satisfy 0 < low <= high, got ({low}, {high})")
+        if self.yielding[1] > self.assertive[0]:
+            raise ValueError(f"the yielding range {self.yielding} must lie below the assertive range {self.assertive}")
+
+
+def on_major_road(states: Float[Array, "... N 4"]) -> Array:
+    """``(..., N)`` bool: the agent moves closer to the x axis than to the y axis (``|vx| >= |vy|``)."""
+    return jnp.abs(states[..., 2]) >= jnp.abs(states[..., 3])
+
+
+def sample_priority_road(
+    key: jax.Array, states: Float[Array, "N 4"], law: PriorityRoadLaw = PriorityRoadLaw()
+) -> tuple[Float[Array, "N"], Array]:
+    """Draw every slot's gamma from the ``priority_road`` law; returns ``(gamma (N,), assertive (N,) bool)``."""
+    n = states.shape[0]
+    k_class, k_value = jax.random.split(key)
+    major = on_major_road(states)
+    p_assertive = jnp.where(major, law.p_major, 1.0 - law.p_minor)
+    assertive = jax.random.uniform(k_class, (n,)) < p_assertive
+    low = jnp.where(assertive, law.assertive[0], law.yielding[0])
+    high = jnp.where(assertive, law.assertive[1], law.yielding[1])
+    u = jax.random.uniform(k_value, (n,), states.dtype)
+    gamma = jnp.exp(jnp.log(low) + u * (jnp.log(high) - jnp.log(low)))
+    return gamma.astype(states.dtype), assertive
+
+
+def priority_road_road_auc(law: PriorityRoadLaw = PriorityRoadLaw()) -> float:
+    """AUC with which "the major-road agent has the higher gamma" ranks a major-minor pair's true gammas (ties,
+    i.e. both of one class, count 1/2): the most a scene-only predictor that sees the road can reach."""
+    right = law.p_major * law.p_minor
+    wrong = (1.0 - law.p_major) * (1.0 - law.p_minor)
+    return right + (1.0 - right - wrong) / 2.0

@@ -3,8 +3,10 @@
 Rollouts with sampled gammas are how synthetic datasets with ground-truth gamma are made, so the sampled value is
 kept in ``EnvState.gamma`` and reported in the step infos and trajectories.
 
-Kinds: ``fixed`` (every agent ``value``), ``uniform`` (i.i.d. ``U(low, high)``) and ``corridor_bimodal`` (the
-synthetic experiment's law, ``resp_env.gamma_laws``, conditioned on the first two slots' x-distance).
+Kinds: ``fixed`` (every agent ``value``), ``uniform`` (i.i.d. ``U(low, high)``), ``corridor_bimodal`` (the
+synthetic experiment's law, ``resp_env.gamma_laws``, conditioned on the first two slots' x-distance) and
+``priority_road`` (the synthetic intersection's law: an assertive or a yielding class per agent, likelier assertive
+on the major road, ``resp_env.gamma_laws``). Arrivals draw their gamma from the scene they enter.
 """
 
 from __future__ import annotations
@@ -14,9 +16,14 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from resp_env.gamma_laws import CorridorBimodalLaw, sample_corridor_bimodal
+from resp_env.gamma_laws import (
+    CorridorBimodalLaw,
+    PriorityRoadLaw,
+    sample_corridor_bimodal,
+    sample_priority_road,
+)
 
-GAMMA_KINDS = ("fixed", "uniform", "corridor_bimodal")
+GAMMA_KINDS = ("fixed", "uniform", "corridor_bimodal", "priority_road")
 GAMMA_RESAMPLE = ("episode", "step")
 
 
@@ -29,6 +36,7 @@ class GammaSampler(eqx.Module):
     low: float = eqx.field(static=True, default=0.1)
     high: float = eqx.field(static=True, default=1.0)
     law: CorridorBimodalLaw = eqx.field(static=True, default=CorridorBimodalLaw())
+    priority_law: PriorityRoadLaw = eqx.field(static=True, default=PriorityRoadLaw())
 
     def __check_init__(self):
         if self.kind not in GAMMA_KINDS:
@@ -46,6 +54,8 @@ class GammaSampler(eqx.Module):
             gamma = jnp.full((n,), self.value, dtype)
         elif self.kind == "uniform":
             gamma = jax.random.uniform(key, (n,), dtype, minval=self.low, maxval=self.high)
+        elif self.kind == "priority_road":
+            gamma, _ = sample_priority_road(key, states, self.priority_law)
         else:
             gamma, _ = sample_corridor_bimodal(key, states, self.law)
         return jnp.where(present, gamma, jnp.asarray(self.value, dtype))

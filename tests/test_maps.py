@@ -1,6 +1,6 @@
 """Lanelet2 maps and routes (training.data.maps, training.data.routes) on the project's own crossing fixture.
 
-References are independent of the matcher: the fixture's geometry (``tests/map_fixture.py``, the intersection
+References are independent of the matcher: the fixture's geometry (``training/data/crossing_map.py``, the intersection
 scenario's roads) gives each route's lanelet ids, stop line and conflict points in closed form; tracks are
 exported in the INTERACTION layout and read back by the real-data reader. Tolerances: positions are written with
 3 decimals (1e-3 m); the scenario's turn routes are chords of the fixture's arcs (5 segments per quarter circle of
@@ -14,7 +14,7 @@ import re
 import numpy as np
 import pytest
 
-from map_fixture import write_crossing_map
+from training.data.crossing_map import write_crossing_map
 from scenarios.intersection import ROUTES, IntersectionConfig, route_table
 from training.cli import main
 from training.data.cache import load_scene_set, read_metadata, save_scene_set

@@ -14,12 +14,14 @@ from resp_env.spaces import action_of_gamma
 from wrappers.pettingzoo_env import RespParallelEnv
 from resp_env.rollout import rollout_jit
 from scenarios import make_scenario
+from wrappers.envs import intersection_v0
 
-# The configurations of tests/test_env.py; equal params hash equal, so envs of this module share compiled steps.
+# Equal params hash equal, so envs of this module share compiled steps: the intersection's are the versioned
+# module's (``intersection_v0`` caps an episode's agents), so the direct envs and the module's envs below share
+# one program per roster kind instead of two.
 CORRIDOR = make_scenario("corridor", n_agents=3)
 CORRIDOR_PARAMS = CORRIDOR.default_params(horizon=120)
-INTERSECTION = make_scenario("intersection", max_agents=6, arrival_rate=0.5)
-INTERSECTION_PARAMS = INTERSECTION.default_params(horizon=120)
+INTERSECTION, INTERSECTION_PARAMS = intersection_v0.configure(max_cycles=120, max_agents=6, arrival_rate=0.5)
 
 
 def corridor_env(render_mode=None, fixed_roster=False):

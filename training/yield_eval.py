@@ -17,6 +17,12 @@ averaged over the leads 1-4 s at which the pair is observed):
   ``n_genuine``, ``auc_prior_genuine``, ``auc_cv_arrival_genuine``;
 - ``n_built``: pair scenes built because no cached scene held both agents.
 
+Where the recordings are synthetic with ground truth (``training.data.synthetic_intersection``: a ``true_gamma/``
+file beside every track file), every block also scores the model against the true gammas: ``auc_true`` (the
+recorded yielder has the lower true gamma: how far the simulated order follows gamma), ``auc_prior_vs_true`` /
+``auc_posterior_vs_true`` (the model's gamma ranks the agent with the lower *true* gamma as the more responsible,
+``P(gamma_model[true lower] < gamma_model[true higher])``, ties 1/2).
+
 ``gamma_spread`` reports the standard deviation of gamma across scenes (of the scene-mean), across agents within
 a scene (of the z-mean) and across z samples (per agent), on random test scenes.
 """
@@ -118,7 +124,10 @@ def score_pairs(per_lead: dict, n_conflicts: int, config: YieldConfig = YieldCon
 def yield_test(model, scene_set, samples_fn, config: YieldConfig = YieldConfig(), split: str | None = "test") -> dict:
     """``yield.json``'s content for ``model`` (module docstring). ``samples_fn(samples) -> SceneSample`` gives
     the pair scenes with the model's ``u_des``."""
+    from training.data.synthetic_intersection import true_gamma_table
+
     labels = yield_conflicts(scene_set, config.rules, split)
+    truth = true_gamma_table(scene_set.table)
 
     @jax.jit
     def gammas(sample):
@@ -140,7 +149,25 @@ def yield_test(model, scene_set, samples_fn, config: YieldConfig = YieldConfig()
                 posterior.append((g_post[sy], g_post[sp]))
         per_lead[lead] = {"keep": pairs.keep, "arrivals": pairs.arrivals, "n_built": pairs.n_built,
                           "gamma": {"prior": prior, "posterior": posterior}}
-    return {"labels": labels.to_json()} | score_pairs(per_lead, len(labels.conflicts), config)
+    if truth is None:
+        return {"labels": labels.to_json()} | score_pairs(per_lead, len(labels.conflicts), config)
+    for entry in per_lead.values():
+        keep = np.asarray(entry["keep"], int)
+        true = np.array([[truth[labels.conflicts[i].yielder], truth[labels.conflicts[i].passer]] for i in keep])
+        entry["gamma"] |= {"true": true.reshape(-1, 2)} | _ordered_by_truth(entry["gamma"], true.reshape(-1, 2))
+    names = ("prior", "posterior", "true", "prior_vs_true", "posterior_vs_true")
+    return {"labels": labels.to_json()} | score_pairs(per_lead, len(labels.conflicts), config, names)
+
+
+def _ordered_by_truth(gamma: dict, true: np.ndarray) -> dict:
+    """``{name_vs_true: (K, 2)}``: each pair's model gammas reordered so that column 0 is the agent with the lower
+    true gamma (the yield AUC of these is the AUC against the ground truth)."""
+    swap = true[:, 0] > true[:, 1]
+    out = {}
+    for name in ("prior", "posterior"):
+        g = np.asarray(gamma[name], np.float64).reshape(-1, 2)
+        out[f"{name}_vs_true"] = np.where(swap[:, None], g[:, ::-1], g)
+    return out
 
 
 def gamma_spread(gamma: np.ndarray, present: np.ndarray) -> dict:

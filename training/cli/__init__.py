@@ -26,6 +26,8 @@ COMMANDS: list[tuple[str | None, str, str, str]] = [
     ("data", "scene", "training.cli.agents", "save one scene of a cache (CACHE:INDEX) as a scene file for `resp counterfactual`"),
     ("data", "conflicts", "training.cli.oracle",
      "print labelled conflicts of a cache (who yielded, speeds, distances, arrivals) as tables for a look by eye"),
+    ("data", "synthetic", "training.cli.data",
+     "simulate the intersection with a known gamma law and write it as INTERACTION track files, map and true gammas"),
     ("data", "highway", "training.cli.highway",
      "record highway-env intersection-v0 traffic (10 Hz, every vehicle) as INTERACTION track files"),
     ("train", "mlp", "training.cli.synthetic", "train the MLP responsibility CVAE on a corridor dataset"),

@@ -1,4 +1,5 @@
-"""``resp data interaction`` (recordings -> scene cache) and ``resp data stats`` (distributions of a cache)."""
+"""``resp data interaction`` (recordings -> scene cache), ``resp data stats`` (distributions of a cache) and ``resp data
+synthetic`` (a simulated intersection with known gamma, written as recordings)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import os
 import time
 from pathlib import Path
 
-from resp_env.names import DESIRED_POLICIES
+from resp_env.names import CBF_KINDS, DESIRED_POLICIES
 from training.cli.outputs import add_overwrite_flag, output_dir, output_file
 
 
@@ -57,6 +58,16 @@ def register(cli) -> None:
                    help="comma-separated KIND@GAIN to measure (default: distance@1,2,4, collision_cone@1,2,4, "
                         "collision_cone_horizon@1,2)")
     s.set_defaults(func=run_stats)
+
+    g = cli.command("data", "synthetic")
+    g.add_argument("--out", required=True, help="dataset root to write (recorded_trackfiles/, maps/, true_gamma/)")
+    g.add_argument("--episodes", type=int, default=48, help="simulated episodes, one track file each")
+    g.add_argument("--steps", type=int, default=1200, help="steps per episode (0.1 s)")
+    g.add_argument("--cbf-kind", default="conflict_point", choices=CBF_KINDS, help="constraint family of the simulation")
+    g.add_argument("--arrival-rate", type=float, default=0.2, help="arrivals per second per arm")
+    g.add_argument("--seed", type=int, default=0)
+    add_overwrite_flag(g)
+    g.set_defaults(func=run_synthetic)
 
 
 def run_interaction(args: argparse.Namespace) -> int:
@@ -227,4 +238,25 @@ def run_stats(args: argparse.Namespace) -> int:
         print(f"{'scene ' + str(i):>20}: {' '.join(ids)}")
     print(f"wrote {plots}/acceleration.png, speed.png, agents_per_frame.png, stats.json, scenes.csv "
           f"(agent ids of all {len(agents)} scenes)")
+    return 0
+
+
+def run_synthetic(args: argparse.Namespace) -> int:
+    from training.data.synthetic_intersection import SyntheticIntersectionConfig, write_synthetic_intersection
+    from training.progress import progress_bar
+
+    out = output_dir(args.out, overwrite=args.overwrite)
+    config = SyntheticIntersectionConfig(n_episodes=args.episodes, n_steps=args.steps, seed=args.seed,
+                                         cbf_kind=args.cbf_kind, arrival_rate=args.arrival_rate)
+    bar = progress_bar(total=config.n_episodes, desc="simulating episodes", unit="episode")
+    t0 = time.perf_counter()
+    record = write_synthetic_intersection(out, config, progress=lambda done, _total: bar.update(done - bar.n))
+    bar.close()
+    summary = record["summary"]
+    print(f"{summary['episodes']} episodes x {config.n_steps} steps on {config.cbf_kind} in {time.perf_counter() - t0:.1f} s: "
+          f"{summary['tracks']} tracks ({summary['assertive_tracks']} assertive, {summary['major_road_tracks']} on the "
+          f"major road), {summary['colliding_episodes']} colliding episodes, {summary['fallback_steps']} fallback steps")
+    print(f"wrote {out}/recorded_trackfiles/{config.scenario}/, maps/{config.scenario}.osm, true_gamma/, synthetic.json; "
+          f"next: resp data interaction --root {out} --scenario {config.scenario} --desired-speed {config.desired_speed} "
+          f"--out CACHE.npz")
     return 0

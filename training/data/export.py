@@ -145,16 +145,17 @@ def trajectory_tracks(trajectory: Trajectory, env_index: int, dt: float) -> dict
             "lengths": 2 * radius, "widths": radius}
 
 
-def export_trajectory(trajectory: Trajectory, root: str | os.PathLike, scene_name: str, dt: float) -> list[Path]:
-    """Write one ``vehicle_tracks_NNN.csv`` per environment of ``trajectory`` (NNN = environment index) under
-    ``root/recorded_trackfiles/scene_name`` with 3 decimals; returns the files."""
+def export_trajectory(trajectory: Trajectory, root: str | os.PathLike, scene_name: str, dt: float,
+                      first_file: int = 0) -> list[Path]:
+    """Write one ``vehicle_tracks_NNN.csv`` per environment of ``trajectory`` (NNN = ``first_file`` + environment
+    index) under ``root/recorded_trackfiles/scene_name`` with 3 decimals; returns the files."""
     if not scene_name or os.sep in scene_name:
         raise ValueError(f"scene_name must be a plain directory name, got {scene_name!r}")
     _frame_stride(dt)
     paths = []
     for b in range(trajectory.n_envs):
         tracks = trajectory_tracks(trajectory, b, dt)
-        paths += export_rollout(root, scene_name, agent_types=np.zeros(len(tracks["track_ids"]), int), file_number=b,
+        paths += export_rollout(root, scene_name, agent_types=np.zeros(len(tracks["track_ids"]), int), file_number=first_file + b,
                                 decimals=3, **tracks)
     return paths
 

@@ -1,4 +1,5 @@
-"""A synthetic Lanelet2 map of a 4-way crossing, written by lanelet2's own writer (the project's map fixture).
+"""The Lanelet2 map of the simulated 4-way crossing, written by lanelet2's own writer: the map of the synthetic
+intersection datasets (``training.data.synthetic_intersection``) and the tests' map fixture.
 
 The geometry is ``scenarios.intersection``'s (``IntersectionConfig`` defaults): roads along the axes, right-hand
 traffic with lane centres ``lane_offset`` (2 m) right of the axis, lanes 4 m wide, conflict box
