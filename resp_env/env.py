@@ -92,7 +92,7 @@ def reset(key: jax.Array, params: EnvParams, scenario: ScenarioLike) -> tuple[En
         target_index=jnp.ones(params.max_agents, jnp.int32),
         desired_speed=jnp.asarray(scene.desired_speed, states.dtype),
         u_des=jnp.asarray(scene.u_des, states.dtype),
-        gamma=params.gamma.sample(k_gamma, states, present),
+        gamma=params.gamma.sample(k_gamma, states, present, jnp.asarray(scene.route, states.dtype)),
         time=jnp.zeros((), jnp.int32),
         time_limit=jnp.asarray(params.horizon, jnp.int32),
         next_id=jnp.max(agent_id, initial=-1) + 1,
@@ -227,15 +227,16 @@ def _admit_arrivals(
         return jnp.where(mask, chosen.astype(current.dtype), current)
 
     states = take(cand.states, state.states)
-    # An arrival draws its gamma from the scene it enters (state-dependent laws see its own entry state).
-    fresh_gamma = params.gamma.sample(k_gamma, states, jnp.ones(n, bool))
+    route = take(cand.route, state.route)
+    # An arrival draws its gamma from the scene it enters (state-dependent laws see its own entry state and route).
+    fresh_gamma = params.gamma.sample(k_gamma, states, jnp.ones(n, bool), route)
     n_spawned = jnp.sum(spawned).astype(jnp.int32)
     state = EnvState(
         states=states,
         present=state.present | spawned,
         agent_id=jnp.where(spawned, new_ids.astype(jnp.int32), state.agent_id),
         radii=take(cand.radii, state.radii),
-        route=take(cand.route, state.route),
+        route=route,
         target_index=jnp.where(spawned, 1, state.target_index),
         desired_speed=take(cand.desired_speed, state.desired_speed),
         u_des=take(cand.u_des, state.u_des),
@@ -266,7 +267,7 @@ def step(
     k_gamma, k_arrivals = jax.random.split(key)
     present = state.present
     if params.gamma.resample == "step":
-        state = dataclasses.replace(state, gamma=params.gamma.sample(k_gamma, state.states, present))
+        state = dataclasses.replace(state, gamma=params.gamma.sample(k_gamma, state.states, present, state.route))
     heading = target_heading(state.states[:, :2], state.route, state.target_index)
     # Actions are clipped into their spaces: gammas into gamma_action_range, accelerations into |u_c| <= u_max;
     # the applied control also respects the speed limit (control_bounds), through the filter's box.

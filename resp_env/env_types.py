@@ -171,7 +171,7 @@ class EnvParams(eqx.Module):
       projects the desired policy's controls) or ``"control"`` (action = acceleration ``(N, 2)``, filtered with the
       sampled gamma).
     - ``desired_policy``, ``desired_gain``: name and gain of the ``resp_env.desired`` policy giving u_des.
-    - ``gamma``: the gamma sampler (fixed / uniform / corridor_bimodal; per episode or per step).
+    - ``gamma``: the gamma sampler (fixed / uniform / corridor_bimodal / priority_road; per episode or per step).
     - ``gamma_action_range``: bounds of the responsibility action space (default ``GAMMA_RANGE``); ``step`` clips
       gamma actions into it, and ``control`` actions into ``|u_c| <= filter.u_max``.
     - ``rewards``: reward weights; ``n_neighbours``: neighbours in the observation.

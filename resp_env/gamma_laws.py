@@ -11,19 +11,24 @@ With the defaults the modes are near [0.65, 0.35] / [0.35, 0.65] when the agents
 [0.8, 0.2] / [0.2, 0.8] at ``dx >= dx_far``: 50% of scenes in each mode, more skewed as dx grows. The density of
 gamma_1 is available in closed form (``corridor_bimodal_density``) so estimates can be scored against it.
 
-``priority_road``: the synthetic intersection's law (ground truth for "who yields", issue 34). The road along the
-x axis is the major road: an agent whose velocity at entry is closer to the x axis than to the y axis
-(``|vx| >= |vy|``) is on it. Each agent draws its class once, independently:
+``priority_road``: the synthetic intersection's law (ground truth for "who yields", issue 34). Each agent is on
+the law's priority side or not, by its ``basis``: ``"road"`` (default), the road along the x axis is the major
+road, and an agent whose velocity at entry is closer to the x axis than to the y axis (``|vx| >= |vy|``) is on
+it; ``"route"``, an agent whose route goes straight is (``on_straight_route``: turning traffic gives way, the
+rule of the road for left turns). Each agent draws its class once, independently:
 
-    assertive with probability p_major (0.8) on the major road, 1 - p_minor (0.2) on the minor road
+    assertive with probability p_major (0.8) on the priority side, 1 - p_minor (0.2) off it
     gamma ~ log-uniform [assertive_low, assertive_high] = [10, 30]   if assertive
     gamma ~ log-uniform [yielding_low, yielding_high]   = [0.3, 1]   otherwise
 
 so an assertive and a yielding agent are 10-100x apart (the gamma ratio at which the conflict-point order key lets
 gamma outweigh an arrival advantage of more than a second), and within a class gamma carries no information. The
-road is visible in a scene (the heading), the class is not: a predictor that knows only the road ranks a random
-major-minor pair's true gammas with AUC ``p_major p_minor + (1 - p_major p_minor - (1 - p_major)(1 - p_minor)) / 2``
-(0.80 at the defaults; ``priority_road_road_auc``); beyond that, gamma shows only in behaviour.
+side is in the scene, the class is not: a predictor that knows only the side ranks a random priority / non-priority
+pair's true gammas with AUC ``p_major p_minor + (1 - p_major p_minor - (1 - p_major)(1 - p_minor)) / 2`` (0.80 at
+the defaults; ``priority_road_road_auc``); beyond that, gamma shows only in behaviour. Which side an agent is on
+must be visible to the model for that bound to be reachable: the ``"road"`` basis is an absolute direction, which
+an ego-frame model (``resp_env.features``) does not see at a symmetric crossing; the ``"route"`` basis is the
+shape of the path ahead, which it does.
 """
 
 from __future__ import annotations
@@ -80,6 +85,10 @@ def corridor_bimodal_density(
     return jnp.mean(jnp.exp(-0.5 * z**2) / (law.sigma * jnp.sqrt(2 * jnp.pi)), axis=-1)
 
 
+PRIORITY_BASES = ("road", "route")
+STRAIGHT_ROUTE_DEG = 30.0  # a route whose net heading change is below this goes straight
+
+
 class PriorityRoadLaw(eqx.Module):
     """The ``priority_road`` law's settings (module docstring); all static."""
 
@@ -87,8 +96,11 @@ class PriorityRoadLaw(eqx.Module):
     p_minor: float = eqx.field(static=True, default=0.8)
     assertive: tuple[float, float] = eqx.field(static=True, default=(10.0, 30.0))
     yielding: tuple[float, float] = eqx.field(static=True, default=(0.3, 1.0))
+    basis: str = eqx.field(static=True, default="road")
 
     def __check_init__(self):
+        if self.basis not in PRIORITY_BASES:
+            raise ValueError(f"unknown priority basis {self.basis!r}; choose one of {', '.join(PRIORITY_BASES)}")
         if not (0.0 <= self.p_major <= 1.0 and 0.0 <= self.p_minor <= 1.0):
             raise ValueError(f"p_major and p_minor are probabilities, got {self.p_major}, {self.p_minor}")
         for name, (low, high) in (("assertive", self.assertive), ("yielding", self.yielding)):
@@ -103,14 +115,36 @@ def on_major_road(states: Float[Array, "... N 4"]) -> Array:
     return jnp.abs(states[..., 2]) >= jnp.abs(states[..., 3])
 
 
+def on_straight_route(route: Float[Array, "... N W 2"]) -> Array:
+    """``(..., N)`` bool: the route's net heading change, from its first segment (entry) to the chord from its second
+    waypoint to its last, is below ``STRAIGHT_ROUTE_DEG`` (repeated end points, the padding of shorter routes, do
+    not matter)."""
+    entry = route[..., 1, :] - route[..., 0, :]
+    rest = route[..., -1, :] - route[..., 1, :]
+    cos = jnp.sum(entry * rest, -1) / jnp.maximum(jnp.linalg.norm(entry, axis=-1) * jnp.linalg.norm(rest, axis=-1), 1e-9)
+    return cos >= jnp.cos(jnp.radians(STRAIGHT_ROUTE_DEG))
+
+
+def on_priority_side(states: Float[Array, "... N 4"], route: Float[Array, "... N W 2"] | None,
+                     law: PriorityRoadLaw = PriorityRoadLaw()) -> Array:
+    """``(..., N)`` bool: on the law's priority side (``law.basis``: the major road, or a straight route)."""
+    if law.basis == "road":
+        return on_major_road(states)
+    if route is None:
+        raise ValueError("the priority_road law on the 'route' basis needs the agents' routes")
+    return on_straight_route(route)
+
+
 def sample_priority_road(
-    key: jax.Array, states: Float[Array, "N 4"], law: PriorityRoadLaw = PriorityRoadLaw()
+    key: jax.Array, states: Float[Array, "N 4"], law: PriorityRoadLaw = PriorityRoadLaw(),
+    route: Float[Array, "N W 2"] | None = None,
 ) -> tuple[Float[Array, "N"], Array]:
-    """Draw every slot's gamma from the ``priority_road`` law; returns ``(gamma (N,), assertive (N,) bool)``."""
+    """Draw every slot's gamma from the ``priority_road`` law; returns ``(gamma (N,), assertive (N,) bool)``.
+    ``route`` is needed on the ``"route"`` basis."""
     n = states.shape[0]
     k_class, k_value = jax.random.split(key)
-    major = on_major_road(states)
-    p_assertive = jnp.where(major, law.p_major, 1.0 - law.p_minor)
+    priority = on_priority_side(states, route, law)
+    p_assertive = jnp.where(priority, law.p_major, 1.0 - law.p_minor)
     assertive = jax.random.uniform(k_class, (n,)) < p_assertive
     low = jnp.where(assertive, law.assertive[0], law.yielding[0])
     high = jnp.where(assertive, law.assertive[1], law.yielding[1])

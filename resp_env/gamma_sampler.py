@@ -6,7 +6,8 @@ kept in ``EnvState.gamma`` and reported in the step infos and trajectories.
 Kinds: ``fixed`` (every agent ``value``), ``uniform`` (i.i.d. ``U(low, high)``), ``corridor_bimodal`` (the
 synthetic experiment's law, ``resp_env.gamma_laws``, conditioned on the first two slots' x-distance) and
 ``priority_road`` (the synthetic intersection's law: an assertive or a yielding class per agent, likelier assertive
-on the major road, ``resp_env.gamma_laws``). Arrivals draw their gamma from the scene they enter.
+on the law's priority side, the major road or a straight route, ``resp_env.gamma_laws``). Arrivals draw their
+gamma from the scene they enter.
 """
 
 from __future__ import annotations
@@ -46,8 +47,10 @@ class GammaSampler(eqx.Module):
         if self.kind == "uniform" and not self.low <= self.high:
             raise ValueError(f"uniform gamma needs low <= high, got ({self.low}, {self.high})")
 
-    def sample(self, key: jax.Array, states: Float[Array, "N 4"], present: Bool[Array, "N"]) -> Float[Array, "N"]:
-        """Gamma ``(N,)`` for one scene; absent slots get ``value`` (they are inert in the filter anyway)."""
+    def sample(self, key: jax.Array, states: Float[Array, "N 4"], present: Bool[Array, "N"],
+               route: Float[Array, "N W 2"] | None = None) -> Float[Array, "N"]:
+        """Gamma ``(N,)`` for one scene; absent slots get ``value`` (they are inert in the filter anyway). ``route``:
+        the agents' routes (the ``priority_road`` law on its ``"route"`` basis reads them)."""
         n = states.shape[0]
         dtype = states.dtype
         if self.kind == "fixed":
@@ -55,7 +58,7 @@ class GammaSampler(eqx.Module):
         elif self.kind == "uniform":
             gamma = jax.random.uniform(key, (n,), dtype, minval=self.low, maxval=self.high)
         elif self.kind == "priority_road":
-            gamma, _ = sample_priority_road(key, states, self.priority_law)
+            gamma, _ = sample_priority_road(key, states, self.priority_law, route)
         else:
             gamma, _ = sample_corridor_bimodal(key, states, self.law)
         return jnp.where(present, gamma, jnp.asarray(self.value, dtype))

@@ -47,6 +47,9 @@ class IntersectionConfig(eqx.Module):
     lane_offset: float = eqx.field(static=True, default=2.0)
     radius: float = eqx.field(static=True, default=1.0)
     speed: tuple[float, float] = eqx.field(static=True, default=(3.0, 5.0))
+    # An agent enters at this fraction of its desired speed (1: at it). Below 1 every agent accelerates after it
+    # enters, which shows its gamma through the paper objective's gain (the synthetic dataset's choice).
+    entry_speed_fraction: float = eqx.field(static=True, default=1.0)
     route_probs: tuple[float, float, float] = eqx.field(static=True, default=(0.5, 0.25, 0.25))
     initial_distance: tuple[float, float] = eqx.field(static=True, default=(12.0, 28.0))
     arrival_process: str = eqx.field(static=True, default="poisson")
@@ -66,6 +69,8 @@ class IntersectionConfig(eqx.Module):
             raise ValueError(f"route_probs must be 3 non-negative weights (straight, left, right), got {self.route_probs}")
         if not 0 < self.lane_offset < self.box_half < self.arm_length:
             raise ValueError("need 0 < lane_offset < box_half < arm_length")
+        if not 0.0 < self.entry_speed_fraction <= 1.0:
+            raise ValueError(f"entry_speed_fraction must be in (0, 1], got {self.entry_speed_fraction}")
         if self.n_arc < 2:
             raise ValueError(f"n_arc must be >= 2, got {self.n_arc}")
 
@@ -110,7 +115,7 @@ def _agents_on_arms(key: jax.Array, config: IntersectionConfig, arms: jnp.ndarra
     # Entry point moved to the requested distance along the arm; the route starts there.
     position = route[:, 1] - inward * (distance - config.box_half)[:, None]
     route = route.at[:, 0].set(position)
-    states = jnp.concatenate([position, inward * speed[:, None]], axis=-1)
+    states = jnp.concatenate([position, inward * (config.entry_speed_fraction * speed)[:, None]], axis=-1)
     return Scene(
         states=states,
         present=jnp.ones(m, bool),

@@ -90,7 +90,7 @@ def test_old_flattened_checkpoints_keep_loading(tmp_path):
 
 def _train_args(**flags):
     values = dict(direct_u=False, activation=None, epochs=None, max_steps=None, output_bias=None,
-                  learning_rate=None, free_nats=None, cbf_kind=None, cbf_gain=None, seed=0, paper=False)
+                  learning_rate=None, free_nats=None, cbf_kind=None, cbf_gain=None, cbf_margin=None, seed=0, paper=False)
     values.update(flags)
     return argparse.Namespace(**values)
 
@@ -108,6 +108,17 @@ def test_cbf_gain_sets_the_gain_of_the_active_kind():
     for kind in CBF_KINDS:
         cbf = CBFParams(kind=kind).with_gain(2.5)
         assert (cbf.a1 == cbf.a2 == 2.5) if kind == "distance" else cbf.alpha == 2.5
+
+
+def test_cbf_margin_sets_the_radius_margin_and_refuses_a_negative_one():
+    from training.cli.transformer import transformer_configs
+
+    default, _ = transformer_configs(_train_args(cbf_kind="conflict_point"), "linear_feedback", recommended=True)
+    config, _ = transformer_configs(_train_args(cbf_kind="conflict_point", cbf_margin=0.2), "linear_feedback", recommended=True)
+    assert config.filter.cbf.margin == 0.2 and config.filter.cbf.kind == "conflict_point"
+    assert dataclasses.replace(config.filter.cbf, margin=default.filter.cbf.margin) == default.filter.cbf
+    with pytest.raises(ValueError, match="--cbf-margin"):
+        transformer_configs(_train_args(cbf_margin=-0.1), "linear_feedback", recommended=False)
 
 
 def test_closed_loop_consumers_use_the_checkpoint_filter():

@@ -24,7 +24,8 @@ Each at ``all`` (every fitted scene) and ``binding`` (scenes where a present pai
 ``FilterDiagnostics.active_pairs``). ``binding_fraction``: share of fitted scenes with a binding row, and of
 conflict pair scenes (all leads) whose yielder-passer row binds. ``yield``: per lead and over the 1-4 s window,
 ``P(gamma_yielder < gamma_passer)`` of the oracle gamma (``auc_oracle``) next to the constant-velocity-arrival
-heuristic on the same pairs (``training.yield_eval.score_pairs``); ``yield_binding_pairs``: the same AUC over the
+heuristic on the same pairs (``training.yield_eval.score_with_truth``: on a synthetic dataset also against the
+true gammas, ``auc_oracle_vs_true`` and the ``truth_decisive`` pairs); ``yield_binding_pairs``: the same AUC over the
 pair scenes whose yielder-passer row binds (all leads pooled), where the row itself identifies gamma.
 ``convergence``: the loss change over the last ``tail`` steps, the disagreement between the two starts, and the
 filter's re-solves, fallbacks and unconverged solves at the fit.
@@ -292,7 +293,8 @@ def oracle(scene_set, config: OracleConfig = OracleConfig(), progress: bool = Fa
     from training.conflicts import pair_samples, yield_conflicts
     from training.data.scenes import concatenate_samples
     from training.eval_transformer import cache_settings, with_desired
-    from training.yield_eval import YieldConfig, auc, score_pairs
+    from training.data.synthetic_intersection import true_gamma_table
+    from training.yield_eval import YieldConfig, auc, score_with_truth
 
     started = time.perf_counter()
     split = None if config.split == "all" else config.split
@@ -368,7 +370,7 @@ def oracle(scene_set, config: OracleConfig = OracleConfig(), progress: bool = Fa
         pair_binding += [bool(active[r, _pair_row(n_agents, *pairs.slots[k])]) for k, r in enumerate(rows)]
         pair_gamma.append(g)
         offset += count
-    yield_report = score_pairs(per_lead, len(labels.conflicts), yield_config, names=("oracle",))
+    yield_report = score_with_truth(per_lead, labels, true_gamma_table(scene_set.table), yield_config, ("oracle",))
     # Where the yielder-passer row binds, gamma is identified by the row itself: the AUC there (all leads pooled)
     # tells a formulation that identifies few pairs from one that identifies them wrongly.
     pooled = np.concatenate(pair_gamma) if pair_gamma else np.zeros((0, 2))
@@ -451,6 +453,7 @@ def markdown_table(reports: list[dict]) -> str:
 def plot_oracle(report: dict, path) -> None:
     """Explained shares (left) and the yield AUC per lead and in the window, oracle against the heuristic (right)."""
     from training.run_folder import new_figure, save_figure
+    from training.yield_eval import lead_keys
 
     fig, (left, right) = new_figure(1, 2, figsize=(10, 3.8))
     names = ["vs u_des", "vs gain only"]
@@ -462,7 +465,7 @@ def plot_oracle(report: dict, path) -> None:
     left.set_ylabel("control error explained (1 - MSE fit / MSE ref)")
     left.legend()
     y = report["yield"]
-    leads = sorted(float(k) for k in y if k != "window_1_4")
+    leads = lead_keys(y)
     for key, label in (("auc_oracle", "oracle gamma"), ("auc_cv_arrival", "CV-arrival heuristic")):
         vals = [y[f"{lead:g}"][key] for lead in leads]
         line, = right.plot(leads, [np.nan if v is None else v for v in vals], marker="o", label=label)

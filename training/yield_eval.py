@@ -21,7 +21,9 @@ Where the recordings are synthetic with ground truth (``training.data.synthetic_
 file beside every track file), every block also scores the model against the true gammas: ``auc_true`` (the
 recorded yielder has the lower true gamma: how far the simulated order follows gamma), ``auc_prior_vs_true`` /
 ``auc_posterior_vs_true`` (the model's gamma ranks the agent with the lower *true* gamma as the more responsible,
-``P(gamma_model[true lower] < gamma_model[true higher])``, ties 1/2).
+``P(gamma_model[true lower] < gamma_model[true higher])``, ties 1/2), and ``truth_decisive`` repeats the
+blocks over the pairs whose true gammas are ``DECISIVE_RATIO`` (3x) or more apart: one agent of each class of the
+law, where gamma, not the arrival, should decide.
 
 ``gamma_spread`` reports the standard deviation of gamma across scenes (of the scene-mean), across agents within
 a scene (of the z-mean) and across z samples (per agent), on random test scenes.
@@ -41,6 +43,10 @@ FRAMES_PER_S = 10
 WINDOW = "window_1_4"
 WINDOW_LEADS_S = (1.0, 2.0, 3.0, 4.0)
 ARRIVAL_CAP_S = 60.0
+# Pairs whose true gammas are at least this far apart (``truth_decisive``): the synthetic law's two classes are
+# 10x or more apart, gammas of one class at most 3x (``resp_env.gamma_laws.PriorityRoadLaw``).
+DECISIVE_RATIO = 3.0
+TRUTH_DECISIVE = "truth_decisive"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,22 +155,44 @@ def yield_test(model, scene_set, samples_fn, config: YieldConfig = YieldConfig()
                 posterior.append((g_post[sy], g_post[sp]))
         per_lead[lead] = {"keep": pairs.keep, "arrivals": pairs.arrivals, "n_built": pairs.n_built,
                           "gamma": {"prior": prior, "posterior": posterior}}
+    return {"labels": labels.to_json()} | score_with_truth(per_lead, labels, truth, config, ("prior", "posterior"))
+
+
+def score_with_truth(per_lead: dict, labels, truth: np.ndarray | None, config: YieldConfig, names: tuple[str, ...]) -> dict:
+    """``score_pairs`` of ``names``; where ``truth`` ``(K_tracks,)`` holds the true gammas (a synthetic dataset),
+    also ``true`` and ``<name>_vs_true`` in every block, and ``truth_decisive``: the same blocks over the pairs
+    whose true gammas are at least ``DECISIVE_RATIO`` apart (pairs of one class of the law differ by less: their
+    order is the arrival's, not gamma's). Shared by the yield test and the oracle."""
     if truth is None:
-        return {"labels": labels.to_json()} | score_pairs(per_lead, len(labels.conflicts), config)
+        return score_pairs(per_lead, len(labels.conflicts), config, names)
     for entry in per_lead.values():
         keep = np.asarray(entry["keep"], int)
-        true = np.array([[truth[labels.conflicts[i].yielder], truth[labels.conflicts[i].passer]] for i in keep])
-        entry["gamma"] |= {"true": true.reshape(-1, 2)} | _ordered_by_truth(entry["gamma"], true.reshape(-1, 2))
-    names = ("prior", "posterior", "true", "prior_vs_true", "posterior_vs_true")
-    return {"labels": labels.to_json()} | score_pairs(per_lead, len(labels.conflicts), config, names)
+        true = np.array([[truth[labels.conflicts[i].yielder], truth[labels.conflicts[i].passer]] for i in keep]).reshape(-1, 2)
+        entry["gamma"] |= {"true": true} | _ordered_by_truth(entry["gamma"], true, names)
+    scored = names + ("true",) + tuple(f"{name}_vs_true" for name in names)
+    report = score_pairs(per_lead, len(labels.conflicts), config, scored)
+    decisive = {}
+    for lead, entry in per_lead.items():
+        true = entry["gamma"]["true"]
+        far = np.abs(np.log(true[:, 0]) - np.log(true[:, 1])) >= np.log(DECISIVE_RATIO)
+        decisive[lead] = {"keep": np.asarray(entry["keep"], int)[far], "arrivals": np.asarray(entry["arrivals"]).reshape(-1, 2)[far],
+                          "n_built": entry.get("n_built", 0),
+                          "gamma": {k: np.asarray(v, np.float64).reshape(-1, 2)[far] for k, v in entry["gamma"].items()}}
+    report[TRUTH_DECISIVE] = {"ratio_min": DECISIVE_RATIO} | score_pairs(decisive, len(labels.conflicts), config, scored)
+    return report
 
 
-def _ordered_by_truth(gamma: dict, true: np.ndarray) -> dict:
+def lead_keys(report: dict) -> list[float]:
+    """The leads (s) of a yield report's per-lead blocks (not the window, not ``truth_decisive``), sorted."""
+    return sorted(float(k) for k in report if k not in (WINDOW, TRUTH_DECISIVE))
+
+
+def _ordered_by_truth(gamma: dict, true: np.ndarray, names: tuple[str, ...]) -> dict:
     """``{name_vs_true: (K, 2)}``: each pair's model gammas reordered so that column 0 is the agent with the lower
     true gamma (the yield AUC of these is the AUC against the ground truth)."""
     swap = true[:, 0] > true[:, 1]
     out = {}
-    for name in ("prior", "posterior"):
+    for name in names:
         g = np.asarray(gamma[name], np.float64).reshape(-1, 2)
         out[f"{name}_vs_true"] = np.where(swap[:, None], g[:, ::-1], g)
     return out
@@ -229,5 +257,5 @@ def evaluate_yield(runs, cache, out, n_samples: int = 8, max_scenes: int = 0, se
     return reports
 
 
-__all__ = ["WINDOW", "YieldConfig", "auc", "cv_arrival", "evaluate_yield", "find_conflicts", "gamma_spread",
-           "score_pairs", "yield_test"]
+__all__ = ["TRUTH_DECISIVE", "WINDOW", "YieldConfig", "auc", "cv_arrival", "evaluate_yield", "find_conflicts", "gamma_spread",
+           "lead_keys", "score_pairs", "score_with_truth", "yield_test"]

@@ -65,6 +65,11 @@ def register(cli) -> None:
     g.add_argument("--steps", type=int, default=1200, help="steps per episode (0.1 s)")
     g.add_argument("--cbf-kind", default="conflict_point", choices=CBF_KINDS, help="constraint family of the simulation")
     g.add_argument("--arrival-rate", type=float, default=0.2, help="arrivals per second per arm")
+    g.add_argument("--law-basis", choices=("road", "route"), default="route",
+                   help="the gamma law's priority side: the major (x-axis) road, or a straight route (turning traffic "
+                        "gives way; visible in the ego frame)")
+    g.add_argument("--entry-speed-fraction", type=float, default=0.5,
+                   help="agents enter at this fraction of the desired speed (below 1 they accelerate after entering)")
     g.add_argument("--seed", type=int, default=0)
     add_overwrite_flag(g)
     g.set_defaults(func=run_synthetic)
@@ -242,12 +247,15 @@ def run_stats(args: argparse.Namespace) -> int:
 
 
 def run_synthetic(args: argparse.Namespace) -> int:
+    from resp_env.gamma_laws import PriorityRoadLaw
     from training.data.synthetic_intersection import SyntheticIntersectionConfig, write_synthetic_intersection
     from training.progress import progress_bar
 
     out = output_dir(args.out, overwrite=args.overwrite)
     config = SyntheticIntersectionConfig(n_episodes=args.episodes, n_steps=args.steps, seed=args.seed,
-                                         cbf_kind=args.cbf_kind, arrival_rate=args.arrival_rate)
+                                         cbf_kind=args.cbf_kind, arrival_rate=args.arrival_rate,
+                                         entry_speed_fraction=args.entry_speed_fraction,
+                                         law=PriorityRoadLaw(basis=args.law_basis))
     bar = progress_bar(total=config.n_episodes, desc="simulating episodes", unit="episode")
     t0 = time.perf_counter()
     record = write_synthetic_intersection(out, config, progress=lambda done, _total: bar.update(done - bar.n))
@@ -255,8 +263,9 @@ def run_synthetic(args: argparse.Namespace) -> int:
     summary = record["summary"]
     print(f"{summary['episodes']} episodes x {config.n_steps} steps on {config.cbf_kind} in {time.perf_counter() - t0:.1f} s: "
           f"{summary['tracks']} tracks ({summary['assertive_tracks']} assertive, {summary['major_road_tracks']} on the "
-          f"major road), {summary['colliding_episodes']} colliding episodes, {summary['fallback_steps']} fallback steps")
+          f"major road, {summary['priority_tracks']} on the law's priority side), {summary['colliding_episodes']} "
+          f"colliding episodes, {summary['fallback_steps']} fallback steps")
     print(f"wrote {out}/recorded_trackfiles/{config.scenario}/, maps/{config.scenario}.osm, true_gamma/, synthetic.json; "
           f"next: resp data interaction --root {out} --scenario {config.scenario} --desired-speed {config.desired_speed} "
-          f"--out CACHE.npz")
+          f"--out CACHE.npz, then resp train transformer --data CACHE.npz {record['train_flags']} --out RUN")
     return 0

@@ -42,6 +42,9 @@ def register(cli) -> None:
     p.add_argument("--cbf-kind", default=None, choices=CBF_KINDS, help="constraint family (resp_env.cbf)")
     p.add_argument("--cbf-gain", type=float, default=None,
                    help="a1 = a2 of the distance HOCBF, alpha of the cone kinds")
+    p.add_argument("--cbf-margin", type=float, default=None,
+                   help="CBF radius margin (m) added to every pair's summed radii (default: the configuration's; "
+                        "a synthetic dataset states the simulation's in synthetic.json)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run folder to write")
     p.add_argument("--resume", action="store_true",
@@ -102,7 +105,7 @@ def _train(args: argparse.Namespace) -> int:
 def transformer_configs(args: argparse.Namespace, desired: str, recommended: bool):
     """``(TransformerCVAEConfig, TransformerTrainConfig)`` of ``train transformer``'s flags: the paper, quick or
     recommended base, then the flags. ``--cbf-kind`` replaces the filter's CBF kind and ``--cbf-gain`` sets the
-    gain of the kind then active (``CBFParams.with_gain``)."""
+    gain of the kind then active (``CBFParams.with_gain``), ``--cbf-margin`` its radius margin."""
     from agents.transformer_cvae import TransformerCVAEConfig
     from training.train_transformer import RECOMMENDED, TransformerTrainConfig
 
@@ -121,6 +124,10 @@ def transformer_configs(args: argparse.Namespace, desired: str, recommended: boo
         cbf = dataclasses.replace(cbf, kind=args.cbf_kind)
     if args.cbf_gain is not None:
         cbf = cbf.with_gain(args.cbf_gain)
+    if args.cbf_margin is not None:
+        if args.cbf_margin < 0:
+            raise ValueError(f"--cbf-margin must be >= 0 m, got {args.cbf_margin:g}")
+        cbf = dataclasses.replace(cbf, margin=args.cbf_margin)
     config = dataclasses.replace(config, filter=dataclasses.replace(config.filter, cbf=cbf))
     training = (TransformerTrainConfig if args.paper else TransformerTrainConfig.quick)(**train_settings)
     return config, training

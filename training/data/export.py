@@ -11,7 +11,8 @@ like the dataset. Values are rounded before printing, and -0 prints as 0. Files 
 (``resp_env.atomic``).
 
 ``export_trajectory`` writes an env ``resp_env.rollout.Trajectory`` (slots reused by arrivals) this way: one file
-per environment, ``track_id = agent id + 1``, ``length = 2 r`` and ``width = r`` of the agent's disc radius r.
+per environment, ``track_id = agent id + 1``, ``length = width = 2 r`` of the agent's disc radius r (the
+scene caches' default ``half_width`` disc is then the simulated one).
 """
 
 from __future__ import annotations
@@ -123,10 +124,12 @@ def _frame_stride(dt: float) -> int:
     return int(round(stride))
 
 
-def trajectory_tracks(trajectory: Trajectory, env_index: int, dt: float) -> dict[str, np.ndarray]:
+def trajectory_tracks(trajectory: Trajectory, env_index: int, dt: float,
+                      heading: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Environment ``env_index`` of a trajectory simulated at ``dt``, at 10 Hz, one column per agent id (slots are
     reused by arrivals): ``export_rollout``'s ``states (T, A, 4)``, ``present (T, A)``, ``track_ids (A,)``
-    (agent id + 1, increasing), ``lengths = 2 r``, ``widths = r (A,)``."""
+    (agent id + 1, increasing), ``lengths = widths = 2 r (A,)`` (the disc's bounding square, so the scene caches'
+    ``half_width`` radius reads back r) and, given ``heading (T+1, B, N)`` per slot, ``psi (T, A)``."""
     stride = _frame_stride(dt)
     states = np.asarray(trajectory.states[::stride, env_index])
     present = np.asarray(trajectory.present[::stride, env_index])
@@ -141,20 +144,27 @@ def trajectory_tracks(trajectory: Trajectory, env_index: int, dt: float) -> dict
     seen[frame, column] = True
     _, first = np.unique(column, return_index=True)  # np.nonzero is frame-major: each agent's first appearance
     radius = radii[frame[first], slot[first]]
-    return {"states": by_agent, "present": seen, "track_ids": [int(a) + 1 for a in agents],
-            "lengths": 2 * radius, "widths": radius}
+    out = {"states": by_agent, "present": seen, "track_ids": [int(a) + 1 for a in agents],
+           "lengths": 2 * radius, "widths": 2 * radius}
+    if heading is not None:
+        per_slot = np.asarray(heading)[::stride, env_index]
+        psi = np.zeros((states.shape[0], agents.size), np.float64)
+        psi[frame, column] = per_slot[frame, slot]
+        out["psi"] = psi
+    return out
 
 
 def export_trajectory(trajectory: Trajectory, root: str | os.PathLike, scene_name: str, dt: float,
-                      first_file: int = 0) -> list[Path]:
+                      first_file: int = 0, heading: np.ndarray | None = None) -> list[Path]:
     """Write one ``vehicle_tracks_NNN.csv`` per environment of ``trajectory`` (NNN = ``first_file`` + environment
-    index) under ``root/recorded_trackfiles/scene_name`` with 3 decimals; returns the files."""
+    index) under ``root/recorded_trackfiles/scene_name`` with 3 decimals; returns the files. ``heading (T+1, B, N)``
+    is the body heading written as ``psi_rad`` (default: the velocity's)."""
     if not scene_name or os.sep in scene_name:
         raise ValueError(f"scene_name must be a plain directory name, got {scene_name!r}")
     _frame_stride(dt)
     paths = []
     for b in range(trajectory.n_envs):
-        tracks = trajectory_tracks(trajectory, b, dt)
+        tracks = trajectory_tracks(trajectory, b, dt, heading)
         paths += export_rollout(root, scene_name, agent_types=np.zeros(len(tracks["track_ids"]), int), file_number=first_file + b,
                                 decimals=3, **tracks)
     return paths

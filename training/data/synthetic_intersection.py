@@ -2,8 +2,9 @@
 
 The simulated 4-way crossing (``scenarios.intersection``, ``intersection_v0``'s scenario) is run closed loop on a
 CBF kind (default ``conflict_point``, the paper's objective) with every agent's gamma drawn at its arrival from the
-``priority_road`` law (``resp_env.gamma_laws``: an assertive class, gamma 10-30, likelier on the major x-axis road;
-a yielding class, gamma 0.3-1). The rollouts are written in the INTERACTION layout, so the real-data pipeline reads
+``priority_road`` law (``resp_env.gamma_laws``: an assertive class, gamma 10-30, likelier on the law's priority
+side, by default a straight route; a yielding class, gamma 0.3-1). Agents enter at half their desired speed by
+default (``entry_speed_fraction``). The rollouts are written in the INTERACTION layout, so the real-data pipeline reads
 them unchanged (``resp data interaction``), with the crossing's Lanelet2 map:
 
 - ``ROOT/recorded_trackfiles/<scenario>/vehicle_tracks_NNN.csv``: one file per simulated episode
@@ -11,15 +12,20 @@ them unchanged (``resp data interaction``), with the crossing's Lanelet2 map:
 - ``ROOT/maps/<scenario>.osm``: the crossing's lanelets (``training.data.crossing_map``), the map ``resp data
   interaction`` picks up by default, so scenes carry the lane paths the conflict-point rows need;
 - ``ROOT/true_gamma/<scenario>/vehicle_tracks_NNN.csv``: the ground truth, ``track_id, gamma, assertive,
-  major_road`` per track of the same-named track file (``true_gamma_of``);
+  major_road, priority`` per track of the same-named track file (``true_gamma_of``; ``priority``: on the law's
+  priority side, the major road or a straight route by the law's ``basis``);
 - ``ROOT/synthetic.json``: the configuration, the seed and what the simulation did (collisions, fallbacks,
   agents through).
 
-Why the settings match the pipeline's defaults: the recorded tracks are explained through the filter with the
-desired policy the cache reconstructs (linear feedback along the heading at ``--desired-speed``, gain 0.5), so the
-simulation drives every agent with that policy, gain and one desired speed (4 m/s). The one difference left is the
-heading: the env steers to its route's next waypoint, the cache uses the recorded heading (they agree on the arms,
-where yielding happens, and part on the turns).
+Why the settings match the pipeline's: gamma is identifiable from the tracks only through the filter and desired
+policy that made them, so the recordings are written for the pipeline to rebuild both exactly:
+
+- desired policy: the cache's ``linear_feedback`` along the recorded heading at ``--desired-speed``, gain 0.5, is
+  the simulation's (every agent at one desired speed, 4 m/s) once ``psi_rad`` is the heading the env steered to
+  (its route's next waypoint, ``desired_heading``), not the velocity's (they differ on the turns);
+- footprint: ``length = width = 2 r``, so the caches' default ``half_width`` disc is the simulated disc;
+- filter: the CBF kind and radius margin of the simulation, stated in ``synthetic.json`` as the ``resp train
+  transformer`` flags (``train_flags``: ``--cbf-kind conflict_point --cbf-margin 0.2``).
 """
 
 from __future__ import annotations
@@ -32,13 +38,13 @@ from pathlib import Path
 import numpy as np
 
 from resp_env.atomic import atomic_open
-from resp_env.gamma_laws import PriorityRoadLaw, on_major_road
+from resp_env.gamma_laws import PriorityRoadLaw, on_major_road, on_priority_side
 from resp_env.gamma_sampler import GammaSampler
 from training.data.export import export_trajectory, trajectory_tracks
 
 SCENARIO = "sim_intersection"
 TRUE_GAMMA_DIR = "true_gamma"
-TRUE_GAMMA_COLUMNS = ("track_id", "gamma", "assertive", "major_road")
+TRUE_GAMMA_COLUMNS = ("track_id", "gamma", "assertive", "major_road", "priority")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,9 +59,13 @@ class SyntheticIntersectionConfig:
     arrival_rate: float = 0.2
     desired_speed: float = 4.0
     desired_gain: float = 0.5
+    # Below 1 every agent accelerates after it enters: its gamma shows in the paper objective's gain there, where
+    # a cruising agent's shows only in binding rows (docs/results.md, "Ground truth in simulation").
+    entry_speed_fraction: float = 0.5
     chunk: int = 16
     scenario: str = SCENARIO
-    law: PriorityRoadLaw = PriorityRoadLaw()
+    # The route basis: the priority side (straight routes) is visible to an ego-frame model; the road basis is not.
+    law: PriorityRoadLaw = PriorityRoadLaw(basis="route")
 
     def __post_init__(self) -> None:
         if self.n_episodes < 1 or self.n_steps < 2 or self.chunk < 1:
@@ -76,28 +86,52 @@ def simulation_params(config: SyntheticIntersectionConfig):
 
     speed = (config.desired_speed, config.desired_speed)
     scenario = make_scenario("intersection", max_agents=config.max_agents, arrival_rate=config.arrival_rate,
-                             speed=speed)
+                             speed=speed, entry_speed_fraction=config.entry_speed_fraction)
     params = with_cbf_kind(scenario, config.cbf_kind, horizon=config.n_steps, desired_gain=config.desired_gain,
                            gamma=GammaSampler(kind="priority_road", priority_law=config.law))
+    if params.desired_policy != "linear_feedback":  # desired_heading inverts that policy
+        raise ValueError(f"the synthetic intersection needs the linear_feedback desired policy, got {params.desired_policy!r}")
     return scenario, params
 
 
+def desired_heading(trajectory, desired_gain: float) -> np.ndarray:
+    """``(T+1, B, N)`` the heading (rad) each slot's linear-feedback u_des steered to: ``u_des = k (v_d [cos psi,
+    sin psi] - v)`` inverted, ``psi = atan2(u_des / k + v)``; the last state (no u_des) keeps the previous
+    step's heading, an agent first seen there its velocity's."""
+    from resp_env.features import heading_from_velocity
+
+    vel = np.asarray(trajectory.states[:-1, ..., 2:], np.float64)
+    aim = np.asarray(trajectory.u_des, np.float64) / desired_gain + vel  # = v_d [cos psi, sin psi]
+    psi = np.arctan2(aim[..., 1], aim[..., 0])
+    last = np.asarray(heading_from_velocity(np.asarray(trajectory.states[-1:, ..., 2:]), np.asarray(trajectory.present[-1:])))
+    same = np.asarray(trajectory.agent_id[-1]) == np.asarray(trajectory.agent_id[-2])
+    last = np.where(same, psi[-1], last[0])
+    return np.concatenate([psi, last[None]], axis=0)
+
+
 def _true_gamma_rows(trajectory, env_index: int, dt: float, law: PriorityRoadLaw) -> list[str]:
-    """``track_id, gamma, assertive, major_road`` of every agent of one episode (its gamma and velocity at its
-    first step; the law's two gamma ranges are disjoint, so the class follows from gamma)."""
+    """``track_id, gamma, assertive, major_road, priority`` of every agent of one episode (its gamma, velocity and
+    route at its first step; the law's two gamma ranges are disjoint, so the class follows from gamma)."""
     tracks = trajectory_tracks(trajectory, env_index, dt)
     ids = np.asarray(trajectory.agent_id[:-1, env_index])
     present = np.asarray(trajectory.present[:-1, env_index])
     gamma = np.asarray(trajectory.gamma[:, env_index])
     states = np.asarray(trajectory.states[:-1, env_index])
+    routes = np.asarray(trajectory.route[:-1, env_index])
     lines = []
     for track_id in tracks["track_ids"]:
         frame, slot = np.argwhere(present & (ids == track_id - 1))[0]
         g = float(gamma[frame, slot])
         assertive = g >= law.assertive[0] * (1.0 - 1e-6)
         major = bool(on_major_road(states[frame, slot][None])[0])
-        lines.append(f"{track_id},{g:.6g},{int(assertive)},{int(major)}")
+        priority = bool(on_priority_side(states[frame, slot][None], routes[frame, slot][None], law)[0])
+        lines.append(f"{track_id},{g:.6g},{int(assertive)},{int(major)},{int(priority)}")
     return lines
+
+
+def train_flags(params) -> str:
+    """The ``resp train transformer`` flags whose filter is the simulation's (kind and radius margin)."""
+    return f"--cbf-kind {params.filter.cbf.kind} --cbf-margin {params.filter.cbf.margin:g}"
 
 
 def write_synthetic_intersection(root: str | os.PathLike, config: SyntheticIntersectionConfig = SyntheticIntersectionConfig(),
@@ -113,7 +147,7 @@ def write_synthetic_intersection(root: str | os.PathLike, config: SyntheticInter
     scenario, params = simulation_params(config)
     keys = jax.random.split(jax.random.PRNGKey(config.seed), config.n_episodes)
     summary = {"episodes": 0, "tracks": 0, "colliding_episodes": 0, "fallback_steps": 0, "assertive_tracks": 0,
-               "major_road_tracks": 0, "arrived": 0}
+               "major_road_tracks": 0, "priority_tracks": 0, "arrived": 0}
     truth_dir = root / TRUE_GAMMA_DIR / config.scenario
     for start in range(0, config.n_episodes, config.chunk):
         chunk_keys = keys[start:start + config.chunk]
@@ -123,7 +157,8 @@ def write_synthetic_intersection(root: str | os.PathLike, config: SyntheticInter
         _, trajectory = rollout_episodes_jit(chunk_keys, params, scenario, None, config.n_steps)
         n_real = config.chunk - pad
         trajectory = jax.tree_util.tree_map(lambda a: a[:, :n_real], trajectory)
-        export_trajectory(trajectory, root, config.scenario, params.dt, first_file=start)
+        heading = desired_heading(trajectory, params.desired_gain)
+        export_trajectory(trajectory, root, config.scenario, params.dt, first_file=start, heading=heading)
         truth_dir.mkdir(parents=True, exist_ok=True)
         for b in range(n_real):
             rows = _true_gamma_rows(trajectory, b, params.dt, config.law)
@@ -132,6 +167,7 @@ def write_synthetic_intersection(root: str | os.PathLike, config: SyntheticInter
             summary["tracks"] += len(rows)
             summary["assertive_tracks"] += sum(int(r.split(",")[2]) for r in rows)
             summary["major_road_tracks"] += sum(int(r.split(",")[3]) for r in rows)
+            summary["priority_tracks"] += sum(int(r.split(",")[4]) for r in rows)
         summary["episodes"] += n_real
         summary["colliding_episodes"] += int(np.asarray(trajectory.collided).any(axis=(0, 2)).sum())
         summary["fallback_steps"] += int(np.asarray(trajectory.filter_fallback).sum())
@@ -140,7 +176,10 @@ def write_synthetic_intersection(root: str | os.PathLike, config: SyntheticInter
             progress(summary["episodes"], config.n_episodes)
     write_crossing_map(root / "maps" / f"{config.scenario}.osm", box_half=scenario.config.box_half,
                        lane_offset=scenario.config.lane_offset, arm_length=scenario.config.arm_length)
-    record = {"config": config.to_json(), "summary": summary, "dt": params.dt}
+    record = {"config": config.to_json(), "summary": summary, "dt": params.dt,
+              "filter": {"cbf_kind": params.filter.cbf.kind, "cbf_margin": params.filter.cbf.margin,
+                         "objective": params.filter.objective, "beta1": params.filter.beta1},
+              "train_flags": train_flags(params)}
     with atomic_open(root / "synthetic.json", "w") as handle:
         json.dump(record, handle, indent=2)
     return record
