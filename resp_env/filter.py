@@ -55,6 +55,9 @@ GAMMA_MAX = 1e4
 # beta1 at or below this leaves the unconstrained optimum u0 = gamma / (gamma + beta1) udes within 1e-4 / gamma of
 # udes: gamma acts only through binding rows (the "constraint_only" objective); above it, the paper's.
 CONSTRAINT_ONLY_BETA1 = 1e-4
+# The constraint-only objective's numbers (``FilterParams.with_objective``): with gamma_margin as small, u = clip(u_des)
+# within 1e-3 wherever no row binds.
+CONSTRAINT_ONLY_SETTING = 1e-6
 
 
 class FilterParams(eqx.Module):
@@ -118,6 +121,20 @@ class FilterParams(eqx.Module):
             beta1 = values.get("beta1", cls.beta1)
             values["objective"] = "constraint_only" if beta1 <= CONSTRAINT_ONLY_BETA1 else "paper"
         return cls(**values)
+
+    def with_objective(self, objective: str) -> "FilterParams":
+        """This filter under ``objective``: ``"constraint_only"`` sets ``beta1 = gamma_margin =
+        CONSTRAINT_ONLY_SETTING``; ``"paper"`` keeps a paper filter as it is and gives a constraint-only one the
+        defaults' ``beta1`` and ``gamma_margin``. The rows, solver and pruning are kept."""
+        if objective not in OBJECTIVES:
+            raise ValueError(f"unknown filter objective {objective!r}; choose one of {', '.join(OBJECTIVES)}")
+        if objective == self.objective:
+            return self
+        if objective == "constraint_only":
+            return dataclasses.replace(self, beta1=CONSTRAINT_ONLY_SETTING, gamma_margin=CONSTRAINT_ONLY_SETTING,
+                                       objective=objective)
+        default = FilterParams()
+        return dataclasses.replace(self, beta1=default.beta1, gamma_margin=default.gamma_margin, objective=objective)
 
     @property
     def gamma_floor(self) -> float:

@@ -90,7 +90,8 @@ def test_old_flattened_checkpoints_keep_loading(tmp_path):
 
 def _train_args(**flags):
     values = dict(direct_u=False, activation=None, epochs=None, max_steps=None, output_bias=None,
-                  learning_rate=None, free_nats=None, cbf_kind=None, cbf_gain=None, cbf_margin=None, seed=0, paper=False)
+                  learning_rate=None, free_nats=None, cbf_kind=None, cbf_gain=None, cbf_margin=None, objective=None, seed=0,
+                  paper=False)
     values.update(flags)
     return argparse.Namespace(**values)
 
@@ -119,6 +120,21 @@ def test_cbf_margin_sets_the_radius_margin_and_refuses_a_negative_one():
     assert dataclasses.replace(config.filter.cbf, margin=default.filter.cbf.margin) == default.filter.cbf
     with pytest.raises(ValueError, match="--cbf-margin"):
         transformer_configs(_train_args(cbf_margin=-0.1), "linear_feedback", recommended=False)
+
+
+def test_objective_flag_and_with_objective_switch_only_the_objective_numbers():
+    from resp_env.filter import CONSTRAINT_ONLY_SETTING
+    from training.cli.transformer import transformer_configs
+
+    config, _ = transformer_configs(_train_args(cbf_kind="conflict_point", objective="constraint_only"), "x", recommended=True)
+    f = config.filter
+    assert f.objective == "constraint_only" and f.beta1 == f.gamma_margin == CONSTRAINT_ONLY_SETTING
+    assert f.cbf.kind == "conflict_point" and f.solver == TRANSFORMER_FILTER.solver
+    back = f.with_objective("paper")
+    assert back.objective == "paper" and (back.beta1, back.gamma_margin) == (FilterParams().beta1, FilterParams().gamma_margin)
+    assert back.with_objective("paper") is back and back.cbf == f.cbf
+    with pytest.raises(ValueError, match="unknown filter objective"):
+        f.with_objective("selfish")
 
 
 def test_closed_loop_consumers_use_the_checkpoint_filter():

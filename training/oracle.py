@@ -51,14 +51,14 @@ import numpy as np
 import optax
 
 from resp_env.cbf import CBFParams, pair_indices
-from resp_env.filter import FilterParams, batched_filter
+from resp_env.filter import CONSTRAINT_ONLY_SETTING, FilterParams, batched_filter
 from training.conflicts import ConflictRules
 
 from resp_env.names import OBJECTIVES  # the one spelling of the names
 
 
 ORACLE_CBF = CBFParams(kind="collision_cone_horizon", alpha=1.0, margin=0.05, horizon_s=3.0)
-ORACLE_CONSTRAINT_ONLY_BETA1 = 1e-6  # with gamma_margin 1e-6: u = clip(u_des) within 1e-3 wherever no row binds
+ORACLE_CONSTRAINT_ONLY_BETA1 = CONSTRAINT_ONLY_SETTING  # with gamma_margin as small: u = clip(u_des) within 1e-3 unbound
 
 
 def oracle_filter(cbf: CBFParams = ORACLE_CBF, objective: str = "paper") -> FilterParams:
@@ -66,10 +66,7 @@ def oracle_filter(cbf: CBFParams = ORACLE_CBF, objective: str = "paper") -> Filt
     (``beta1 = gamma_margin = 1e-6``, module docstring), with the rows of ``cbf``."""
     if objective not in OBJECTIVES:
         raise ValueError(f"unknown objective {objective!r}; choose one of {', '.join(OBJECTIVES)}")
-    if objective == "paper":
-        return FilterParams(cbf=cbf)
-    return FilterParams(beta1=ORACLE_CONSTRAINT_ONLY_BETA1, gamma_margin=ORACLE_CONSTRAINT_ONLY_BETA1, cbf=cbf,
-                        objective=objective)
+    return FilterParams(cbf=cbf).with_objective(objective)
 
 
 # Flat fields of the OracleConfig saved before it held the filter spec (config.json of earlier versions).

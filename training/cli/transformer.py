@@ -45,6 +45,9 @@ def register(cli) -> None:
     p.add_argument("--cbf-margin", type=float, default=None,
                    help="CBF radius margin (m) added to every pair's summed radii (default: the configuration's; "
                         "a synthetic dataset states the simulation's in synthetic.json)")
+    p.add_argument("--objective", choices=("paper", "constraint_only"), default=None,
+                   help="the filter's objective (default: the configuration's, the paper's): constraint_only lets gamma "
+                        "act only through binding rows (FilterParams.with_objective)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run folder to write")
     p.add_argument("--resume", action="store_true",
@@ -105,7 +108,7 @@ def _train(args: argparse.Namespace) -> int:
 def transformer_configs(args: argparse.Namespace, desired: str, recommended: bool):
     """``(TransformerCVAEConfig, TransformerTrainConfig)`` of ``train transformer``'s flags: the paper, quick or
     recommended base, then the flags. ``--cbf-kind`` replaces the filter's CBF kind and ``--cbf-gain`` sets the
-    gain of the kind then active (``CBFParams.with_gain``), ``--cbf-margin`` its radius margin."""
+    gain of the kind then active (``CBFParams.with_gain``), ``--cbf-margin`` its radius margin, ``--objective`` the filter's objective."""
     from agents.transformer_cvae import TransformerCVAEConfig
     from training.train_transformer import RECOMMENDED, TransformerTrainConfig
 
@@ -128,7 +131,10 @@ def transformer_configs(args: argparse.Namespace, desired: str, recommended: boo
         if args.cbf_margin < 0:
             raise ValueError(f"--cbf-margin must be >= 0 m, got {args.cbf_margin:g}")
         cbf = dataclasses.replace(cbf, margin=args.cbf_margin)
-    config = dataclasses.replace(config, filter=dataclasses.replace(config.filter, cbf=cbf))
+    filter_params = dataclasses.replace(config.filter, cbf=cbf)
+    if args.objective is not None:
+        filter_params = filter_params.with_objective(args.objective)
+    config = dataclasses.replace(config, filter=filter_params)
     training = (TransformerTrainConfig if args.paper else TransformerTrainConfig.quick)(**train_settings)
     return config, training
 
