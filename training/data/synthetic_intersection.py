@@ -118,15 +118,15 @@ def _true_gamma_rows(trajectory, env_index: int, dt: float, law: PriorityRoadLaw
     gamma = np.asarray(trajectory.gamma[:, env_index])
     states = np.asarray(trajectory.states[:-1, env_index])
     routes = np.asarray(trajectory.route[:-1, env_index])
-    lines = []
-    for track_id in tracks["track_ids"]:
-        frame, slot = np.argwhere(present & (ids == track_id - 1))[0]
-        g = float(gamma[frame, slot])
-        assertive = g >= law.assertive[0] * (1.0 - 1e-6)
-        major = bool(on_major_road(states[frame, slot][None])[0])
-        priority = bool(on_priority_side(states[frame, slot][None], routes[frame, slot][None], law)[0])
-        lines.append(f"{track_id},{g:.6g},{int(assertive)},{int(major)},{int(priority)}")
-    return lines
+    # Each track's first (frame, slot), then the law's features of all of them at once (one call, not one per agent).
+    first = np.array([np.argwhere(present & (ids == track_id - 1))[0] for track_id in tracks["track_ids"]]).reshape(-1, 2)
+    frame, slot = first[:, 0], first[:, 1]
+    g = gamma[frame, slot]
+    assertive = g >= law.assertive[0] * (1.0 - 1e-6)
+    major = np.asarray(on_major_road(states[frame, slot]))
+    priority = np.asarray(on_priority_side(states[frame, slot], routes[frame, slot], law))
+    return [f"{track_id},{float(gk):.6g},{int(a)},{int(m)},{int(pr)}"
+            for track_id, gk, a, m, pr in zip(tracks["track_ids"], g, assertive, major, priority)]
 
 
 def train_flags(params) -> str:
