@@ -34,26 +34,10 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-T_95 = {19: 2.093}  # two-sided 95% t quantiles; others from scipy
-
-
-def t_quantile(df: int) -> float:
-    if df in T_95:
-        return T_95[df]
-    from scipy import stats
-
-    return float(stats.t.ppf(0.975, df))
-
-
-def summary(returns: np.ndarray) -> dict:
-    return {"mean": float(np.mean(returns)), "sem": float(np.std(returns, ddof=1) / np.sqrt(len(returns)))}
-
-
-def paired(diff: np.ndarray) -> dict:
-    half = t_quantile(len(diff) - 1) * np.std(diff, ddof=1) / np.sqrt(len(diff))
-    return {"mean": float(np.mean(diff)), "ci_low": float(np.mean(diff) - half), "ci_high": float(np.mean(diff) + half)}
-
+from _report import save_learning_curve, summary  # noqa: E402
+from wrappers.ego_eval import paired_interval  # noqa: E402
 
 def evaluate(env_id: str, seeds: list[int], act, num_envs: int, env_kwargs: dict) -> np.ndarray:
     """Return of each evaluation episode under ``act(obs (B, D)) -> actions (B, 1)``: rounds of ``num_envs``
@@ -78,7 +62,8 @@ def evaluate(env_id: str, seeds: list[int], act, num_envs: int, env_kwargs: dict
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env-id", required=True, choices=["resp/Corridor-v0", "resp/Intersection-v0"])
+    parser.add_argument("--env-id", required=True,
+                        choices=["resp/Corridor-v0", "resp/Intersection-v0", "resp/PriorityIntersection-v0"])
     parser.add_argument("--out", required=True, type=Path)
     parser.add_argument("--total-steps", type=int, default=100_000)
     parser.add_argument("--num-envs", type=int, default=16)
@@ -141,7 +126,7 @@ def main(argv=None) -> int:
         "trained": summary(trained),
         "random": summary(random),
         "best_constant": dict(summary(constants[best]), action=best),
-        "paired_diff": paired(trained - constants[best]),
+        "paired_diff": paired_interval(trained - constants[best]),
         "env_steps_per_s": float(model.num_timesteps / train_s),
         "wall_s": float(time.perf_counter() - started),
     }
@@ -151,39 +136,19 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(args.out / "results.json", (json.dumps(results, indent=1) + "\n").encode())
     atomic_write_bytes(args.out / "details.json", (json.dumps(details, indent=1) + "\n").encode())
-    plot_curve(args.out / "learning_curve.png", curve.points, results, args.env_id)
+    save_learning_curve(args.out / "learning_curve.png", lambda ax: plot_training_points(ax, curve.points), results,
+                        f"SB3 PPO on {args.env_id}")
     print(json.dumps(results))
     return 0
 
 
-def plot_curve(path: Path, points, results: dict, env_id: str) -> None:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    from resp_env.atomic import atomic_write_bytes
-
-    fig = Figure(figsize=(6, 3.5), dpi=100)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(111)
+def plot_training_points(ax, points) -> None:
     if points:
         steps, returns = np.array(points).T
         window = max(1, len(returns) // 20)
         smooth = np.convolve(returns, np.ones(window) / window, mode="valid")
         ax.plot(steps, returns, ".", ms=2, alpha=0.3, color="C0", label="training episodes")
         ax.plot(steps[window - 1:], smooth, color="C0", label=f"mean of {window}")
-    for key, colour in (("trained", "C0"), ("best_constant", "C2"), ("random", "C3")):
-        label = key if key != "best_constant" else f"best constant (a = {results[key]['action']:g})"
-        ax.axhline(results[key]["mean"], color=colour, ls="--", lw=1, label=f"eval: {label}")
-    ax.set_xlabel("env steps")
-    ax.set_ylabel("episode return")
-    ax.set_title(f"SB3 PPO on {env_id}", fontsize=10)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    import io
-
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png")
-    atomic_write_bytes(path, buffer.getvalue())
 
 
 if __name__ == "__main__":

@@ -38,6 +38,7 @@ from resp_env.env_routes import advance_waypoints, target_heading
 from resp_env.env_types import EnvParams, EnvState, StepInfo
 from resp_env.filter import responsibility_filter
 from resp_env.observation import observe
+from resp_env.priority import draw_priorities
 from resp_env.rewards import compute_rewards
 from resp_env.types import Scene
 
@@ -93,6 +94,7 @@ def reset(key: jax.Array, params: EnvParams, scenario: ScenarioLike) -> tuple[En
         desired_speed=jnp.asarray(scene.desired_speed, states.dtype),
         u_des=jnp.asarray(scene.u_des, states.dtype),
         gamma=params.gamma.sample(k_gamma, states, present, jnp.asarray(scene.route, states.dtype)),
+        priority=draw_priorities(params.priority, key, params.max_agents, states.dtype),
         time=jnp.zeros((), jnp.int32),
         time_limit=jnp.asarray(params.horizon, jnp.int32),
         next_id=jnp.max(agent_id, initial=-1) + 1,
@@ -241,6 +243,7 @@ def _admit_arrivals(
         desired_speed=take(cand.desired_speed, state.desired_speed),
         u_des=take(cand.u_des, state.u_des),
         gamma=jnp.where(spawned, fresh_gamma, state.gamma),
+        priority=jnp.where(spawned, draw_priorities(params.priority, k_gamma, n, states.dtype), state.priority),
         time=state.time,
         time_limit=state.time_limit,
         next_id=state.next_id + n_spawned,
@@ -303,7 +306,8 @@ def step(
     target_index, exited = advance_waypoints(moved[:, :2], state.route, state.target_index, params.waypoint_lookahead)
     arrived = present & exited
     collided = present & collided
-    rewards = compute_rewards(moved[:, 2:], heading, u_safe, u_des, collided, arrived, present, params.rewards, params.dt)
+    rewards = compute_rewards(moved[:, 2:], heading, u_safe, u_des, collided, arrived, present, params.rewards, params.dt,
+                              state.priority, state.desired_speed)
 
     done_agent = arrived | (collided & params.terminate_on_collision)
     terminated = present & done_agent

@@ -16,6 +16,7 @@ from jaxtyping import Array, Bool, Float, Int
 from resp_env.cbf import CBFParams
 from resp_env.filter import GAMMA_MAX, FilterParams
 from resp_env.gamma_sampler import GammaSampler
+from resp_env.priority import PriorityLaw
 from resp_env.types import Scene
 
 ACTION_MODES = ("responsibility", "control")
@@ -33,6 +34,9 @@ class RewardWeights(eqx.Module):
 
     ``r_i = progress * (v_i . t_i) dt - deviation * |u_safe_i - u_des_i|^2 dt - collision * collided_i
     + arrival * arrived_i``, with ``t_i`` the unit vector towards the agent's current route waypoint.
+    ``shared``: every present agent gets the team's mean; ``priority_weighted`` (implies shared): progress against
+    the desired speed (the time lost) and the team's sum weighted by the agents' priorities (``EnvState.priority``;
+    formula in ``resp_env.rewards``).
     """
 
     progress: float = eqx.field(static=True, default=1.0)
@@ -40,6 +44,7 @@ class RewardWeights(eqx.Module):
     collision: float = eqx.field(static=True, default=10.0)
     arrival: float = eqx.field(static=True, default=1.0)
     shared: bool = eqx.field(static=True, default=False)
+    priority_weighted: bool = eqx.field(static=True, default=False)
 
 
 class ObservationLimits(eqx.Module):
@@ -64,6 +69,8 @@ class EnvState(eqx.Module):
     - ``desired_speed (N,)``: target speed of the ``linear_feedback`` desired policy (m/s).
     - ``u_des (N, 2)``: the agent's constant desired acceleration (used by ``constant_acceleration``).
     - ``gamma (N,)``: gamma drawn by the sampler (per episode, or refreshed every step).
+    - ``priority (N,)``: the agent's priority (value of time), drawn when it enters (``resp_env.priority``; 1
+      without a law).
     - ``time ()``: steps taken since reset.
     - ``time_limit ()``: the step count at which the episode is truncated; ``reset`` sets ``EnvParams.horizon``.
       A value, not a static field, so a host face can set another horizon (``max_cycles``) without a recompile
@@ -83,6 +90,7 @@ class EnvState(eqx.Module):
     desired_speed: Float[Array, "N"]
     u_des: Float[Array, "N 2"]
     gamma: Float[Array, "N"]
+    priority: Float[Array, "N"]
     time: Int[Array, ""]
     time_limit: Int[Array, ""]
     next_id: Int[Array, ""]
@@ -175,6 +183,7 @@ class EnvParams(eqx.Module):
     - ``gamma_action_range``: bounds of the responsibility action space (default ``GAMMA_RANGE``); ``step`` clips
       gamma actions into it, and ``control`` actions into ``|u_c| <= filter.u_max``.
     - ``rewards``: reward weights; ``n_neighbours``: neighbours in the observation.
+    - ``priority``: the law of the agents' priorities (``resp_env.priority.PriorityLaw``; ``None``: all 1).
     - ``waypoint_lookahead``: distance (m, along the segment) before a route waypoint at which the agent turns to
       the next one; the exit itself must be passed.
     - ``terminate_on_collision``: collided agents terminate (and leave); else they stay and only get the penalty.
@@ -208,6 +217,7 @@ class EnvParams(eqx.Module):
     observation_frame: str = eqx.field(static=True, default="world")
     observation_limits: ObservationLimits = eqx.field(static=True, default=ObservationLimits())
     speed_limit: float | None = eqx.field(static=True, default=DEFAULT_SPEED_LIMIT)
+    priority: PriorityLaw | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         if self.action_mode not in ACTION_MODES:

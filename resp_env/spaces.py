@@ -122,7 +122,7 @@ def observation_space(params: EnvParams, lead: tuple[int, ...] = ()) -> BoundedB
 
 
 def global_state_space(params: EnvParams) -> BoundedBox:
-    """PettingZoo's ``state_space``: ``(N * 12,)`` float32 (``resp_env.observation.global_state``)."""
+    """PettingZoo's ``state_space``: ``(N * 13,)`` float32 (``resp_env.observation.global_state``)."""
     return BoundedBox(*state_bounds(params), dtype=np.float32)
 
 

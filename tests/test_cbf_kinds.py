@@ -166,7 +166,8 @@ def _osqp(qp):
 
 
 # The horizon-limited cone behind the slow marker (issue 33: about 110 s of compile); the plain cone stays here.
-@pytest.mark.parametrize("kind", ["collision_cone", pytest.param("collision_cone_horizon", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("kind", [pytest.param("collision_cone", marks=pytest.mark.slow),
+                                  pytest.param("collision_cone_horizon", marks=pytest.mark.slow)])
 def test_filter_kkt_osqp_and_gradients(kind):
     params = FilterParams(cbf=CBFParams(kind=kind, margin=0.1))
     args = _scenes(7)

@@ -146,6 +146,7 @@ def test_output_paths_are_checked_before_any_work(files, capsys):
              files, "nothing to continue")
 
 
+@pytest.mark.slow  # needs the session's demo run (demo_run), built only in the slow run
 def test_existing_run_is_never_overwritten_and_resume_needs_the_same_data(demo_run, tmp_path, capsys):
     demo = demo_run
     other = tmp_path / "other.npz"

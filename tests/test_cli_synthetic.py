@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from conftest import assert_pngs
 from training.cli import main
 from training.data.corridor import load_corridor
@@ -12,6 +14,7 @@ HEADLINE = ("gamma_w1_mean", "mode_mass", "u_w1", "wall_time_s")
 FIG3 = ("fig3.png", "fig3a_true_gamma.png", "fig3b_estimated_gamma.png", "fig3c_u_x1.png")
 
 
+@pytest.mark.slow  # builds the session's demo run (issue 33: ~130 s of the default suite)
 def test_demo_data_and_eval_commands(demo_run, tmp_path, capsys):
     demo = demo_run
     assert_pngs(demo, FIG3 + ("loss.png",))

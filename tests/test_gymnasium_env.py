@@ -16,6 +16,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import wrappers
+from resp_env.observation import OBS_NEIGHBOUR, OBS_OWN
 from wrappers.host import INFO_KEYS
 from scenarios import make_scenario
 from wrappers.pettingzoo_env import RespParallelEnv
@@ -27,7 +28,10 @@ CONFIGS = {
     # Arrivals and the fast-forward to the first one are what the intersection adds; its filter is the corridor's.
     "resp/Intersection-v0": dict(INTERSECTION, params=make_scenario("intersection", **INTERSECTION).default_params(
         horizon=40, use_filter=False, max_episode_agents=32)),
+    # The priority task with its own settings (conflict-point filter, priorities, the team's whole episode).
+    "resp/PriorityIntersection-v0": dict(INTERSECTION, max_cycles=40),
 }
+SLOW_IDS = {"resp/PriorityIntersection-v0"}  # its conflict-point step compiles for a minute (issue 33)
 CORRIDOR = "resp/Corridor-v0"
 FAST = dict(n_agents=3, params=make_scenario("corridor", n_agents=3).default_params(horizon=60, use_filter=False))
 # Batched and single solves of the same scene agree to float32 rounding, which 60 steps of dynamics amplify.
@@ -56,12 +60,12 @@ def test_ids_are_registered_with_their_spaces():
     assert set(wrappers.ENV_IDS) == set(CONFIGS) <= set(gymnasium.registry)
     env = make()
     assert env.action_space == gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32)
-    assert env.observation_space.shape == (12 + 6 * env.unwrapped.params.n_neighbours,)
+    assert env.observation_space.shape == (OBS_OWN + OBS_NEIGHBOUR * env.unwrapped.params.n_neighbours,)
     raw = make(action_scale="gamma").unwrapped.action_space
     assert (raw.low[0], raw.high[0]) == env.unwrapped.params.gamma_action_range
 
 
-@pytest.mark.parametrize("env_id", sorted(CONFIGS))
+@pytest.mark.parametrize("env_id", [pytest.param(i, marks=pytest.mark.slow) if i in SLOW_IDS else i for i in sorted(CONFIGS)])
 def test_check_env(env_id):
     env = gymnasium.make(env_id, render_mode="rgb_array", **CONFIGS[env_id])
     check_env(env.unwrapped)

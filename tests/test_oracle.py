@@ -25,6 +25,7 @@ def _head_on(n_scenes: int = 3):
     return states, u_des, np.ones((n_scenes, 2), bool), np.full((n_scenes, 2), 0.9, np.float32)
 
 
+@pytest.mark.slow  # issue 33: the default suite's budget
 def test_fit_recovers_a_known_gamma_through_a_binding_row():
     params = OracleConfig(filter=oracle_filter(DISTANCE_4)).filter_params()  # the CLI test's: one compile
     states, u_des, present, radii = _head_on()

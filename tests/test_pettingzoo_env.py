@@ -32,8 +32,11 @@ def intersection_env(render_mode=None, fixed_roster=False):
     return RespParallelEnv(INTERSECTION, INTERSECTION_PARAMS, render_mode=render_mode, fixed_roster=fixed_roster)
 
 
-@pytest.mark.parametrize("make", [corridor_env, intersection_env], ids=["corridor", "intersection"])
-@pytest.mark.parametrize("fixed_roster", [False, True], ids=["dynamic", "fixed"])
+# The intersection with a dynamic roster is the longest (issue 33): it runs in the slow marker.
+@pytest.mark.parametrize(("make", "fixed_roster"), [
+    pytest.param(corridor_env, False, id="dynamic-corridor"), pytest.param(corridor_env, True, id="fixed-corridor"),
+    pytest.param(intersection_env, False, id="dynamic-intersection", marks=pytest.mark.slow),
+    pytest.param(intersection_env, True, id="fixed-intersection")])
 def test_parallel_api(make, fixed_roster):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

@@ -57,6 +57,7 @@ def binding_per_agent(active_pairs: np.ndarray, n: int = N_AGENTS) -> np.ndarray
     return count
 
 
+@pytest.mark.slow  # the module's N = 12 float64 fixture (issue 33)
 def test_pruned_equals_unpruned_float64(solved):
     """Every scene is the unpruned solution (1e-6), except scenes with an agent in more binding pairs than its k
     slots can hold: those are reported unconverged and get the safe fallback, never a silently wrong answer."""
@@ -77,6 +78,7 @@ def test_pruned_equals_unpruned_float64(solved):
     assert not bool(jnp.any(full.diagnostics.pruned_violation))
 
 
+@pytest.mark.slow
 def test_repairs_happened_and_pruning_prunes(solved):
     """Some scenes needed the repair (a pruned pair would have bound), and at most N k rows were solved."""
     args, full, pruned = solved

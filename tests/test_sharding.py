@@ -77,6 +77,7 @@ def _run_on_two_devices(script: str) -> str:
     return proc.stdout
 
 
+@pytest.mark.slow  # issue 33: the default suite's budget
 def test_two_device_gradient_equals_one_device():
     _run_on_two_devices(GRADIENT)
 

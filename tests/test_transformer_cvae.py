@@ -112,6 +112,7 @@ def overfitted(tmp_path_factory):
     return _overfit(tmp_path_factory.mktemp("overfit"), epochs=12)
 
 
+@pytest.mark.slow  # 12 epochs of training (issue 33)
 def test_tiny_dataset_is_overfitted_through_the_filter(overfitted):
     data, result = overfitted
     first, last = result.history[0]["mse"], result.history[-1]["mse"]

@@ -52,6 +52,7 @@ def test_vector_env_replays_the_rollout_and_autoresets_in_the_same_step():
     assert ended.all() and n_reset == N_ENVS  # every env finished its first episode within the horizon
 
 
+@pytest.mark.slow  # issue 33: the default suite's budget
 def test_gymnasium_vector_env_matches_the_functional_env():
     import gymnasium
     from gymnasium.vector import AutoresetMode

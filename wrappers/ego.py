@@ -17,6 +17,12 @@ and its vector env share every line of the episode's logic.
 - The ego's outputs are its slot's: observation row, reward (the shared one with ``RewardWeights.shared``),
   ``terminated`` (it arrived, or collided with ``terminate_on_collision``), ``truncated`` (the time limit, or
   the env's episode ended while the ego was still in it).
+- ``whole_episode=True`` (``None``, the default: on when the reward is priority-weighted, the priority task's team
+  reward): the ego's episode is the env's. It
+  goes on after the ego has left (its observation row is then zeros and its action is ignored), every step's
+  reward is the team's (0 when no agent is present), and it ends only with the env's episode (``truncated`` at the
+  time limit, ``terminated`` when nothing more can happen). So the return is the team's over the same window
+  whatever the ego does: an ego cannot raise it by staying longer or leaving sooner.
 """
 
 from __future__ import annotations
@@ -74,6 +80,7 @@ class EgoCore(eqx.Module):
     population: Any = None
     ego_slot: int | None = eqx.field(static=True, default=None)
     action_scale: str = eqx.field(static=True, default="normalised")
+    whole_episode: bool | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         if self.ego_slot is not None and not 0 <= self.ego_slot < self.params.max_agents:
@@ -86,6 +93,11 @@ class EgoCore(eqx.Module):
         """This configuration as the host faces compile it: every horizon alike (``wrappers.host.compiled_params``;
         pass the horizon to ``start``)."""
         return dataclasses.replace(self, params=compiled_params(self.params))
+
+    @property
+    def follows_episode(self) -> bool:
+        """The ego's episode is the env's (``whole_episode``, module docstring)."""
+        return self.params.rewards.priority_weighted if self.whole_episode is None else self.whole_episode
 
     @property
     def fast_forward(self) -> bool:
@@ -129,9 +141,16 @@ class EgoCore(eqx.Module):
         )
         episode_done = info.episode_done | (nxt.time >= nxt.time_limit)
         rows, scalars = step_fields(obs, rewards, terminated, truncated, info, nxt.present, nxt.time, episode_done)
-        ego_terminated = terminated[slot] & here
-        ego_truncated = (truncated[slot] & here) | (episode_done & ~ego_terminated)
-        rows = _ego_rows(rows, slot)
+        if self.follows_episode:
+            ego_truncated = nxt.time >= nxt.time_limit
+            ego_terminated = episode_done & ~ego_truncated
+            team = jnp.max(jnp.where(info.acted, rewards, -jnp.inf), initial=-jnp.inf)
+            rows = _ego_rows(rows, slot)
+            rows["reward"] = jnp.where(jnp.any(info.acted), team, 0.0)[None]
+        else:
+            ego_terminated = terminated[slot] & here
+            ego_truncated = (truncated[slot] & here) | (episode_done & ~ego_terminated)
+            rows = _ego_rows(rows, slot)
         rows["terminated"], rows["truncated"] = ego_terminated[None], ego_truncated[None]
         scalars["ego_slot"] = slot
         done = ego_terminated | ego_truncated

@@ -158,7 +158,8 @@ class RespGymEnv(gymnasium.Env):
         info = agent_info(rec, 0, slot, self._ego[2], acted, terminated, truncated)
         if self.render_mode == "human":
             self.render()
-        return rec["obs"][0].copy(), float(rec["reward"][0]) if acted else 0.0, terminated, truncated, info
+        rewarded = acted or self.core.follows_episode  # the team's reward goes on after the ego has left
+        return rec["obs"][0].copy(), float(rec["reward"][0]) if rewarded else 0.0, terminated, truncated, info
 
     def render(self):
         def gamma_of(state):

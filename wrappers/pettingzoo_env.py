@@ -26,7 +26,7 @@ slot): observation ``Box(low, high, (12 + 6 k,), float32)`` with the finite boun
 range (``Box(-1, 1, (2,))`` of accelerations / ``u_max`` in ``control`` mode), or ``"gamma"``:
 ``Box(gamma_lo, gamma_hi, (1,))`` (``EnvParams.gamma_action_range``) / ``Box(-u_max, u_max, (2,))``. An active
 agent missing from the actions dict acts with its sampled gamma (or its desired control). ``state()`` is the global state
-(``resp_env.observation.global_state``, ``(N * 12,)``) in ``state_space``; the core's ``EnvState`` is
+(``resp_env.observation.global_state``, ``(N * 13,)``) in ``state_space``; the core's ``EnvState`` is
 ``core_state``.
 
 Each ``step`` is one compiled call and one device -> host copy (``wrappers.host``); ``reset`` likewise.
@@ -167,7 +167,7 @@ class RespParallelEnv(ParallelEnv):
         return jax.tree_util.tree_unflatten(self._state_treedef, self._state_leaves)
 
     def state(self) -> np.ndarray:
-        """The global state ``(N * 12,)`` float32 (``resp_env.observation.global_state``), in ``state_space``."""
+        """The global state ``(N * 13,)`` float32 (``resp_env.observation.global_state``), in ``state_space``."""
         if self.core_state is None:
             raise RuntimeError("call reset() before state()")
         return np.asarray(_global_state_jit(self.core_state, self.params))

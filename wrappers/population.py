@@ -1,6 +1,8 @@
 """Where the other agents' gamma comes from in the single-agent view (``EgoCore.population``), by name.
 
 - ``"law"`` (default): the gamma the scene's law samples (``EnvParams.gamma``): the env's own behaviour;
+- ``"priority_rule"``: the priority task's scripted rule (``agents.priority_rule``: gamma follows the agent's
+  priority relative to its neighbours'), the default others of ``resp/PriorityIntersection-v0``;
 - ``"fixed:VALUE"`` (or a number): every other agent at that gamma (``agents.policies.FixedGammaPolicy``);
 - a trained responsibility policy ``RUN`` (a training run folder or checkpoint stem), loaded through
   ``agents.policies.load_policy`` (``agents`` loads models without the training stack);
@@ -14,12 +16,17 @@ from typing import Any
 from resp_env.env_types import EnvParams
 
 LAW = "law"
+PRIORITY_RULE = "priority_rule"
 
 
 def load_population(source: Any, params: EnvParams):
     """The population policy of ``source`` (module docstring); ``None`` stands for the scene's law."""
     if source is None or source == LAW:
         return None
+    if source == PRIORITY_RULE:
+        from agents.priority_rule import PriorityRulePolicy
+
+        return PriorityRulePolicy()
     from agents.policies import FixedGammaPolicy, load_policy
 
     if isinstance(source, (int, float)) and not isinstance(source, bool):

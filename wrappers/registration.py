@@ -17,6 +17,12 @@ from typing import Any
 ENV_IDS = {
     "resp/Corridor-v0": "corridor_v0",
     "resp/Intersection-v0": "intersection_v0",
+    "resp/PriorityIntersection-v0": "priority_intersection_v0",
+}
+ID_DEFAULTS = {
+    # The priority task's other agents follow the scripted priority rule (wrappers.population): the ego learns
+    # among courteous drivers, and "every agent scripted" is the ego acting with the rule itself.
+    "resp/PriorityIntersection-v0": {"others": "priority_rule"},
 }
 
 
@@ -31,7 +37,7 @@ def register_envs() -> None:
             id=env_id,
             entry_point="wrappers.gymnasium_env:make_env",
             vector_entry_point="wrappers.registration:make_vector_env",
-            kwargs={"version": version},
+            kwargs={"version": version, **ID_DEFAULTS.get(env_id, {})},
         )
 
 

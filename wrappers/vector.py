@@ -272,7 +272,8 @@ class EgoVectorEnv(_HostVectorEnv):
         restarted = self._pending if self.autoreset_mode == AutoresetMode.NEXT_STEP else np.zeros_like(done)
         infos = self._infos(rec, np.where(restarted, rec["spawned_id"][:, 0], rec["acted_id"][:, 0]), done)
         infos["active"] = np.where(restarted, rec.flag("present")[:, 0], acted)
-        reward = np.where(acted, rec["reward"][:, 0], 0.0).astype(np.float32)
+        rewarded = (acted | self.core.follows_episode) & ~restarted  # the team reward goes on after the ego left
+        reward = np.where(rewarded, rec["reward"][:, 0], 0.0).astype(np.float32)
         terminated, truncated = rec.flag("terminated")[:, 0], rec.flag("truncated")[:, 0]
         self._pending = done.copy()
         return rec["obs"][:, 0], reward, terminated, truncated, infos

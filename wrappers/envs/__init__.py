@@ -1,4 +1,5 @@
-"""Versioned PettingZoo environments (PettingZoo naming): ``corridor_v0`` and ``intersection_v0``.
+"""Versioned PettingZoo environments (PettingZoo naming): ``corridor_v0``, ``intersection_v0`` and
+``priority_intersection_v0`` (the intersection as a priority task).
 
 Each module has ``parallel_env(**kwargs)`` (the ``ParallelEnv``), ``env(**kwargs)`` (AEC: ``parallel_to_aec`` plus
 PettingZoo's standard wrappers) and ``raw_env`` (the ``ParallelEnv`` class)::
@@ -9,6 +10,6 @@ PettingZoo's standard wrappers) and ``raw_env`` (the ``ParallelEnv`` class)::
 The Gymnasium ids (``wrappers.registration``) are built on the same modules (``configure``).
 """
 
-from wrappers.envs import corridor_v0, intersection_v0
+from wrappers.envs import corridor_v0, intersection_v0, priority_intersection_v0
 
-__all__ = ["corridor_v0", "intersection_v0"]
+__all__ = ["corridor_v0", "intersection_v0", "priority_intersection_v0"]

@@ -9,17 +9,19 @@ from collections.abc import Callable
 from pettingzoo.utils import wrappers as pz_wrappers
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from resp_env.env_types import EnvParams, RewardWeights
+from resp_env.env_types import EnvParams
 from wrappers.multiprocess import check_fork_safe
 from wrappers.pettingzoo_env import RespParallelEnv
 from scenarios import make_scenario
 
 
-def versioned(scenario_name: str, version: int, env_defaults: Callable[[object], dict] | None = None):
+def versioned(scenario_name: str, version: int, env_defaults: Callable[[object], dict] | None = None,
+              task: str | None = None):
     """``(raw_env, parallel_env, env, configure)`` for ``scenario_name``; ``env_defaults(scenario)`` gives extra
     ``EnvParams`` defaults of this version (applied before the caller's keywords); ``configure(**keywords)`` is
-    ``(scenario, params)`` of this version's keywords (what the Gymnasium face builds on)."""
-    name = f"{scenario_name}_v{version}"
+    ``(scenario, params)`` of this version's keywords (what the Gymnasium face builds on). ``task`` names a task
+    built on the scenario (``priority_intersection``: the env's name is ``<task>_v<version>``)."""
+    name = f"{task or scenario_name}_v{version}"
 
     class raw_env(RespParallelEnv):
         __doc__ = f"""``{name}``: ``RespParallelEnv`` on the registered ``{scenario_name}`` scenario.
@@ -74,11 +76,7 @@ def configured(scenario_name: str, env_defaults, max_cycles: int | None = None, 
     if max_cycles is not None:
         changes["horizon"] = int(max_cycles)
     if shared_reward is not None:
-        weights = base.rewards
-        changes["rewards"] = RewardWeights(
-            progress=weights.progress, deviation=weights.deviation, collision=weights.collision,
-            arrival=weights.arrival, shared=bool(shared_reward),
-        )
+        changes["rewards"] = dataclasses.replace(base.rewards, shared=bool(shared_reward))
     if observation_frame is not None:
         changes["observation_frame"] = observation_frame
     if changes:
