@@ -142,3 +142,16 @@ def test_ego_acting_like_the_others_scores_the_teams_return_over_the_whole_episo
     np.testing.assert_allclose(np.asarray(ego["return"]), team, rtol=1e-4, atol=1e-4)
     np.testing.assert_array_equal(np.asarray(ego["length"]), 60)  # the ego's episode ran to the time limit
     assert (team != 0).all()
+    # Step by step: once the ego has left, its observation row is zeros and its reward is still the team's.
+    state, rows, _ = core.start(keys[0], None, 600)  # the horizon is a value: the same program
+    step = jax.jit(core.step)
+    gone = 0
+    for _ in range(600):
+        here = bool(jnp.any(state.env.present & (state.env.agent_id == state.ego_id)))
+        state, rows, _, done = step(state, PriorityRuleAct(params)(rows["obs"][0]))
+        if not here:
+            gone += 1
+            assert not np.asarray(rows["obs"]).any()
+        if bool(done) or gone >= 3:
+            break
+    assert gone > 0, "the ego should leave the corridor before the time limit"

@@ -147,6 +147,7 @@ class EgoCore(eqx.Module):
             team = jnp.max(jnp.where(info.acted, rewards, -jnp.inf), initial=-jnp.inf)
             rows = _ego_rows(rows, slot)
             rows["reward"] = jnp.where(jnp.any(info.acted), team, 0.0)[None]
+            rows["obs"] = jnp.where(here, rows["obs"], 0.0)  # gone: slot 0 would show another agent's row
         else:
             ego_terminated = terminated[slot] & here
             ego_truncated = (truncated[slot] & here) | (episode_done & ~ego_terminated)
