@@ -126,32 +126,35 @@ def test_priority_ids_are_registered_with_the_task_settings():
 def test_ego_acting_like_the_others_scores_the_teams_return_over_the_whole_episode():
     """With the ego's episode the env's (``whole_episode``, on with a priority-weighted reward) and the ego acting
     with the others' rule, the ego's return is the team's: the single-agent view cannot score differently from the
-    team. The corridor (its step compiles in seconds) with the priority task's law and reward; the property does
-    not depend on the scene."""
+    team. Once the ego has left, its observation row is zeros and its reward is still the team's. The corridor (its
+    step compiles in seconds) with the priority task's law and reward; the property does not depend on the scene.
+    Two programs: the team's rollout and the single-agent step (``ego_returns`` is the same step under a scan;
+    tests/test_ppo_jax.py runs it)."""
     from agents.priority_rule import PriorityRulePolicy
     from wrappers.ego import EgoCore
-    from wrappers.ego_eval import ego_returns, seeded_keys, team_returns
+    from wrappers.ego_eval import seeded_keys, team_returns
 
     scenario = make_scenario("corridor", n_agents=4)
-    params = scenario.default_params(horizon=60, priority=LAW, rewards=RewardWeights(priority_weighted=True))
-    keys = seeded_keys([0, 1, 2])
-    team = team_returns(params, scenario, PriorityRulePolicy(), keys, 60)
+    horizon = 120
+    params = scenario.default_params(horizon=horizon, priority=LAW, rewards=RewardWeights(priority_weighted=True))
+    keys = seeded_keys([0, 1])
+    team = team_returns(params, scenario, PriorityRulePolicy(), keys, horizon)
     core = EgoCore(scenario=scenario, params=params, population=PriorityRulePolicy())
     assert core.follows_episode and not EgoCore(scenario=scenario, params=scenario.default_params()).follows_episode
-    ego = ego_returns(core, PriorityRuleAct(params), keys, 60)
-    np.testing.assert_allclose(np.asarray(ego["return"]), team, rtol=1e-4, atol=1e-4)
-    np.testing.assert_array_equal(np.asarray(ego["length"]), 60)  # the ego's episode ran to the time limit
-    assert (team != 0).all()
-    # Step by step: once the ego has left, its observation row is zeros and its reward is still the team's.
-    state, rows, _ = core.start(keys[0], None, 600)  # the horizon is a value: the same program
+    act = PriorityRuleAct(params)
     step = jax.jit(core.step)
-    gone = 0
-    for _ in range(600):
-        here = bool(jnp.any(state.env.present & (state.env.agent_id == state.ego_id)))
-        state, rows, _, done = step(state, PriorityRuleAct(params)(rows["obs"][0]))
-        if not here:
-            gone += 1
-            assert not np.asarray(rows["obs"]).any()
-        if bool(done) or gone >= 3:
-            break
-    assert gone > 0, "the ego should leave the corridor before the time limit"
+    gone_steps = 0
+    for b, key in enumerate(keys):
+        state, rows, _ = core.start(key, None, horizon)
+        total, length, done = 0.0, 0, False
+        while not done:
+            here = bool(jnp.any(state.env.present & (state.env.agent_id == state.ego_id)))
+            state, rows, _, done = step(state, act(rows["obs"][0]))
+            total, length, done = total + float(rows["reward"][0]), length + 1, bool(done)
+            if not here:
+                gone_steps += 1
+                assert not np.asarray(rows["obs"]).any()
+        assert length == horizon  # the ego's episode ran to the time limit
+        np.testing.assert_allclose(total, team[b], rtol=1e-4, atol=1e-4)
+    assert gone_steps > 0, "an ego should leave the corridor before the time limit"
+    assert (team != 0).all()
