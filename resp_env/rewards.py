@@ -19,6 +19,10 @@ so every second an urgent agent waits costs ``p_i`` times a normal agent's secon
 arrival and collisions count ``p_i`` times too. Letting the urgent agent through first raises R, and a
 responsibility policy can do that only by reading the priorities. Measured against the desired speed, an agent
 that dawdles gains nothing by staying longer in the episode.
+
+Incentive to know about: under the per-agent reward the least responsible action (the largest gamma, which
+makes the agent's own deviation costliest, so the partners yield) maximises the agent's own return when the
+others keep their gamma; the shared reward scores the team instead.
 """
 
 from __future__ import annotations
