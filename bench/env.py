@@ -13,6 +13,10 @@ Records (``what``):
 - ``first_call``: seconds from a fresh process's first ``reset`` to its first ``step`` result (one env, jitted,
   filter on, corridor) at each ``--first-call-agents`` count: ``cold_s`` with an empty persistent compilation
   cache (``resp_env.compilation_cache``), ``cached_s`` in a second process that finds the first one's cache.
+- ``first_call_gym`` (``--first-call-ids``, with ``--first-call-only``): the same two fresh processes for what a
+  Gymnasium user runs, ``import resp`` ... ``gymnasium.make(id)`` + ``reset(seed=0)`` + one ``step``, per id:
+  ``cold_s`` / ``cached_s`` and their parts (``cold`` / ``cached``: ``import_s``, ``make_s``, ``reset_s``,
+  ``step_s``).
 - ``wrapper``: the PettingZoo ``ParallelEnv`` (``wrappers.envs.corridor_v0``, filter on), one env, actions
   sampled from the action spaces, with ``reset_ms`` (median ``reset(seed)``). ``--wrapper-only`` runs only these
   rows (MPE2 measured before and after each, ``ratio_vs_mpe`` to their mean), written to
@@ -32,6 +36,7 @@ simulation frames; ``highway_vehicle_frames_per_s`` gives the per-frame count to
     python bench/env.py            # full: agents 2, 6, 12, 24, 50
     python bench/env.py --quick    # a few minutes: agents 2, 6, 12, short timings
     python bench/env.py --first-call-only --first-call-agents 6 24 64   # only the first-call rows
+    python bench/env.py --first-call-only --first-call-agents --first-call-ids resp/Corridor-v0 resp/Intersection-v0
     python bench/env.py --gym-vector   # only the Gymnasium make_vec rows
     python bench/env.py --wrapper-only --agents 6   # only the wrapper rows and their MPE2 peer (about a minute)
 """
@@ -158,6 +163,37 @@ def time_first_call(n_agents: int) -> dict:
                                  capture_output=True, text=True)
             times.append(float(out.stdout.strip().splitlines()[-1]))
     return {"cold_s": times[0], "cached_s": times[1]}
+
+
+_FIRST_CALL_GYM = """
+import time, json
+start = time.perf_counter()
+import gymnasium
+import wrappers  # noqa: F401  (registers the resp/ ids)
+imported = time.perf_counter()
+env = gymnasium.make({env_id!r})
+made = time.perf_counter()
+env.reset(seed=0)
+was_reset = time.perf_counter()
+env.step(env.action_space.sample())
+stepped = time.perf_counter()
+print(json.dumps({{"import_s": imported - start, "make_s": made - imported, "reset_s": was_reset - made,
+                  "step_s": stepped - was_reset, "total_s": stepped - start}}))
+"""
+
+
+def time_first_call_gym(env_id: str) -> dict:
+    """``cold_s`` / ``cached_s``: import + ``gymnasium.make(env_id)`` + reset + step in a fresh process, empty cache /
+    the cache it left; ``cold`` / ``cached`` hold the parts."""
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "RESP_COMPILATION_CACHE": cache}
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
+        parts = []
+        for _ in range(2):
+            out = subprocess.run([sys.executable, "-c", _FIRST_CALL_GYM.format(env_id=env_id)], env=env, check=True,
+                                 capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
+            parts.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    return {"cold_s": parts[0]["total_s"], "cached_s": parts[1]["total_s"], "cold": parts[0], "cached": parts[1]}
 
 
 def time_wrapper(n_agents: int, seconds: float) -> tuple[float, dict]:
@@ -301,9 +337,11 @@ def main() -> None:
     parser.add_argument("--sweep-envs", type=int, default=None, help="envs per sweep row (full 1024, quick 64)")
     parser.add_argument("--gym-vector", action="store_true",
                         help="only the Gymnasium make_vec rows (vector_entry_point x1024 vs sync x16)")
-    parser.add_argument("--first-call-agents", type=int, nargs="+", default=[6, 24, 64],
+    parser.add_argument("--first-call-agents", type=int, nargs="*", default=[6, 24, 64],
                         help="agent counts of the first_call rows")
     parser.add_argument("--first-call-only", action="store_true", help="only the first_call rows (no peers)")
+    parser.add_argument("--first-call-ids", nargs="*", default=[],
+                        help="Gymnasium ids of first_call_gym rows (make + reset + step in a fresh process)")
     parser.add_argument("--wrapper-only", action="store_true",
                         help="only the wrapper rows and MPE2 at the same agent counts (written to env_wrapper.json)")
     parser.add_argument("--out", type=Path, default=RESULTS)
@@ -317,8 +355,16 @@ def main() -> None:
     if args.first_call_only:
         config = {"jax": jax.__version__, "platform": platform.platform(), "cpu_count": os.cpu_count(),
                   "load_1min": os.getloadavg()[0], "command": "python " + " ".join(sys.argv)}
+        rows = {"first_call"} if args.first_call_agents else set()
+        rows |= {"first_call_gym"} if args.first_call_ids else set()
         records = [r for r in (json.loads(args.out.read_text()) if args.out.exists() else [])
-                   if r.get("what") != "first_call"]
+                   if r.get("what") not in rows]
+        for env_id in args.first_call_ids:
+            row = {"what": "first_call_gym", "env_id": env_id, **time_first_call_gym(env_id), "config": config}
+            print(f"first_call_gym {env_id}: cold {row['cold_s']:.1f} s, cached {row['cached_s']:.1f} s "
+                  f"(cached parts: {row['cached']})", flush=True)
+            records.append(row)
+            atomic_write_bytes(args.out, json.dumps(records, indent=2).encode())
         for n in args.first_call_agents:
             row = {"what": "first_call", "n_agents": n, "n_envs": 1, **time_first_call(n), "config": config}
             print(f"first_call N={n}: cold {row['cold_s']:.1f} s, cached {row['cached_s']:.1f} s", flush=True)

@@ -9,3 +9,26 @@ SOLVERS = ("structured", "qpax")
 DEFAULT_SOLVER = "structured"
 # Filter objectives of the oracle (training.oracle): the paper's, and gamma acting only through binding rows.
 OBJECTIVES = ("paper", "constraint_only")
+# Short spellings a KIND@GAIN option accepts (parse_kind_gain).
+CBF_KIND_ABBREVIATIONS = {"cone": "collision_cone", "horizon": "collision_cone_horizon"}
+
+
+def parse_kind_gain(text: str, option: str = "--cbf", gain_required: bool = False) -> tuple[str, float]:
+    """The one ``KIND@GAIN`` parser: ``"distance@4"`` -> ``("distance", 4.0)``; ``"cone"`` / ``"horizon"``
+    abbreviate the cone kinds; without ``@GAIN`` the gain is 1.0 unless ``gain_required``. ``ValueError`` naming
+    ``option`` for an unknown kind or a gain that is not a positive finite number."""
+    kind, sep, gain = text.strip().partition("@")
+    kind = CBF_KIND_ABBREVIATIONS.get(kind.strip(), kind.strip())
+    if kind not in CBF_KINDS:
+        raise ValueError(f"{option} {text!r}: unknown CBF kind {kind!r}; choose one of {', '.join(CBF_KINDS)}")
+    if not sep:
+        if gain_required:
+            raise ValueError(f"{option} {text!r} is not KIND@GAIN (e.g. {kind}@1)")
+        return kind, 1.0
+    try:
+        value = float(gain)
+    except ValueError:
+        value = float("nan")
+    if not (value > 0 and value != float("inf")):
+        raise ValueError(f"{option} {text!r}: the gain after @ must be a positive number")
+    return kind, value

@@ -613,7 +613,7 @@ def _x64_enabled() -> bool:
 
 
 def _resolve_chunk(sub: _Problem, start, residual_start, valid, n_iterations: int, tol: float):
-    """Best of the first-pass point, its ``z > s`` polish, its gap-guessed polishes (``_gap_polishes``) and a
+    """Best of the first-pass point, its ``z > s`` polish, its gap-guessed polishes (``_polish``) and a
     longer cold solve with its polishes (each stage only for scenes the earlier ones left failing), in float64:
     ``(x, s, z, residual)`` in the input dtype."""
     dtype = sub.hd.dtype
@@ -629,46 +629,61 @@ def _resolve_chunk(sub: _Problem, start, residual_start, valid, n_iterations: in
         x2, s2, z2 = start
         best = residual_start.astype(jnp.float64)
 
-        def keep(x2, s2, z2, best, cands, allowed):
-            for cand in cands:
-                res_c = judged(cand)
-                take = (res_c < best) & allowed
-                x2, s2, z2 = (jnp.where(take, new, old) for new, old in zip(cand, (x2, s2, z2)))
-                best = jnp.minimum(best, res_c)
-            return x2, s2, z2, best
+        def keep(point, best, cands, residuals, allowed):
+            """Take each candidate in turn where it lowers the residual (and ``allowed``); ``residuals (K, B)``."""
+            for k, cand in enumerate(cands):
+                take = (residuals[k] < best) & allowed
+                point = tuple(jnp.where(take, new, old) for new, old in zip(cand, point))
+                best = jnp.minimum(best, residuals[k])
+            return point, best
 
         # Cheapest first, each stage only for the scenes the previous ones left failing, and decided per scene:
         # a scene takes a later stage's candidates only when its own earlier ones failed, so its result never
         # depends on its chunk-mates (the conds only decide whether a stage is computed at all).
-        x2, s2, z2, best = keep(x2, s2, z2, best, [_polish(wide, *start)], True)
-        failing = best > tol
-        n_gaps = len(POLISH_GAPS)
-        gapped = jax.lax.cond(jnp.any(valid & failing), lambda: _gap_polishes(wide, *start),
-                              lambda: [start] * n_gaps)
-        x2, s2, z2, best = keep(x2, s2, z2, best, gapped, failing)
-        failing = best > tol
-
-        # The cold solve runs RESOLVE_FACTOR x max(n_iterations, ITERATIONS_FLOAT64) iterations in all, in two
-        # stages: the first 1 / RESOLVE_FACTOR of them, judged with their polishes, then the rest (continuing the
-        # same iterates, so the second stage ends where one long loop would) only while some scene still fails.
-        # Most cold-solved scenes pass after the first stage, which costs a quarter of the full loop
-        # (docs/filter.md, "Speed at batch 1,024"). A while loop over the stages keeps one traced copy.
+        # Stage 0 polishes the first pass's point: its ``z > s`` polish, then (only while some scene still fails)
+        # its gap-guessed polishes. Stages 1 and 2 are a cold solve of RESOLVE_FACTOR x max(n_iterations,
+        # ITERATIONS_FLOAT64) iterations in all: the first 1 / RESOLVE_FACTOR of them, then the rest (continuing
+        # the same iterates, so stage 2 ends where one long loop would), each only while some scene still fails
+        # and judged with its best point and all its polishes. Most cold-solved scenes pass after stage 1, which
+        # costs a quarter of the full loop (docs/filter.md, "Speed at batch 1,024"). One while loop over the three
+        # stages, and one over the polishes inside it, keep a single traced copy of the iterations and of the
+        # polish (the program's size, hence its compile and load time, was about twice as large with a copy per
+        # stage).
         first = max(n_iterations, ITERATIONS_FLOAT64)
-        stage_iterations = jnp.asarray([first, (RESOLVE_FACTOR - 1) * first], jnp.int32)
+        stage_iterations = jnp.asarray([0, first, (RESOLVE_FACTOR - 1) * first], jnp.int32)
+        n_gaps = len(POLISH_GAPS)
 
         def stage_pending(state):
-            stage, _, (_, _, _, best) = state
-            return (stage < 2) & jnp.any(valid & (best > tol))
+            stage, _, (_, best) = state
+            return (stage == 0) | ((stage < 3) & jnp.any(valid & (best > tol)))
 
-        def cold_stage(state):
-            stage, carry, (x2, s2, z2, best) = state
-            carry = _mehrotra(wide, carry, stage_iterations[stage], RESOLVE_REFINEMENTS)
-            fresh = _best_point(wide, carry)
-            cands = [fresh, _polish(wide, *fresh), *_gap_polishes(wide, *fresh)]
-            return stage + 1, carry, keep(x2, s2, z2, best, cands, best > tol)
+        def stage_step(state):
+            stage, carry, (point, best) = state
+            cold = stage > 0
+            carry = _mehrotra(wide, carry, stage_iterations[stage], RESOLVE_REFINEMENTS)  # stage 0: no iterations
+            fresh = tuple(jnp.where(cold, new, old) for new, old in zip(_best_point(wide, carry), start))
+            allowed = ~cold | (best > tol)
+            point, best = keep(point, best, [fresh], jnp.where(cold, judged(fresh), jnp.inf)[None], allowed)
 
-        _, _, (x2, s2, z2, best) = jax.lax.while_loop(
-            stage_pending, cold_stage, (jnp.zeros((), jnp.int32), _start_carry(wide), (x2, s2, z2, best)))
+            # The polishes of ``fresh`` in turn (``_polish`` guess 0, then the gap guesses): in stage 0 the gap
+            # guesses run only while some scene fails after guess 0, and only a scene that fails may take them.
+            def guess_pending(loop):
+                guess, _, _, gap_allowed = loop
+                return (guess == 0) | ((guess <= n_gaps) & (cold | jnp.any(valid & gap_allowed)))
+
+            def guess_step(loop):
+                guess, point, best, gap_allowed = loop
+                cand = _polish(wide, *fresh, guess)
+                point, best = keep(point, best, [cand], judged(cand)[None], jnp.where(guess == 0, allowed, gap_allowed))
+                gap_allowed = jnp.where(guess == 0, jnp.where(cold, allowed, best > tol), gap_allowed)
+                return guess + 1, point, best, gap_allowed
+
+            _, point, best, _ = jax.lax.while_loop(guess_pending, guess_step,
+                                                   (jnp.zeros((), jnp.int32), point, best, allowed))
+            return stage + 1, carry, (point, best)
+
+        _, _, ((x2, s2, z2), best) = jax.lax.while_loop(
+            stage_pending, stage_step, (jnp.zeros((), jnp.int32), _start_carry(wide), ((x2, s2, z2), best)))
         return x2.astype(dtype), s2.astype(dtype), z2.astype(dtype), best.astype(dtype)
 
 
@@ -780,31 +795,24 @@ def _adjoint(res: _Residuals, x_bar: jax.Array, z_bar: jax.Array):
     return hd_bar, f_bar, coef_i_bar, coef_j_bar, c_bar
 
 
-def _polish(prob: _Problem, x, s, z, gap_threshold=None):
-    """Exact solve on an active set guessed from an interior point: rows with ``z > s`` (``gap_threshold``
-    ``None``) or rows whose gap ``c - A x`` is below ``gap_threshold (1 + |c|)``. Solves
-    ``H x + A_a' z_a = -f``, ``A_a x = c_a`` with ``POLISH_REFINEMENTS`` refinement steps. The caller keeps it only
-    where it lowers the residual (a wrong active set gives negative multipliers or violated rows, hence a larger
-    residual).
+def _polish(prob: _Problem, x, s, z, guess):
+    """Exact solve on an active set guessed from an interior point: guess 0 (``guess ()``, int32, may be traced)
+    takes rows with ``z > s``, guess ``k >= 1`` rows whose gap ``c - A x`` is below ``POLISH_GAPS[k - 1] (1 + |c|)``.
+    Solves ``H x + A_a' z_a = -f``, ``A_a x = c_a`` with ``POLISH_REFINEMENTS`` refinement steps. The caller keeps
+    it only where it lowers the residual (a wrong active set gives negative multipliers or violated rows, hence a
+    larger residual).
 
     The gap guesses are for scenes whose multipliers span many orders of magnitude (tiny gammas beside huge ones:
     the weak agents' rows bind with tiny multipliers beside large ones). The global centring keeps such rows away
     from tight long after the rest has converged, so ``z > s`` misses them (issue 18; docs/filter.md)."""
-    if gap_threshold is None:
-        active = z > s
-    else:
-        active = prob.c - _apply_a(prob, x) <= gap_threshold * (1.0 + jnp.abs(prob.c))
+    gaps = jnp.asarray((0.0, *POLISH_GAPS), x.dtype)
+    near = prob.c - _apply_a(prob, x) <= gaps[guess] * (1.0 + jnp.abs(prob.c))
+    active = jnp.where(guess == 0, z > s, near)
     w = jnp.where(active, jnp.asarray(_W_ADJOINT[np.dtype(s.dtype)], s.dtype), jnp.zeros((), s.dtype))
     factor = _cholesky(prob, _entry_table(prob, w))
     x_p, z_p = _active_set_solve(prob, w, factor, -prob.f, prob.c, POLISH_REFINEMENTS)
     s_p = jnp.maximum(prob.c - _apply_a(prob, x_p), 0.0)
     return x_p, s_p, z_p
-
-
-def _gap_polishes(prob: _Problem, x, s, z) -> list:
-    """The polishes on the gap-guessed active sets of ``POLISH_GAPS`` (one traced copy, ``lax.map``)."""
-    stacked = jax.lax.map(lambda g: _polish(prob, x, s, z, g), jnp.asarray(POLISH_GAPS, x.dtype))
-    return [tuple(a[k] for a in stacked) for k in range(len(POLISH_GAPS))]
 
 
 _adjoint_factor_kernel = _batch_last_vmap(_adjoint_factor)

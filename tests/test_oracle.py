@@ -65,6 +65,17 @@ def test_config_and_cbf_parsing():
     assert parse_cbf("distance@4") == ("distance", 4.0) and parse_cbf("horizon@1") == ("collision_cone_horizon", 1.0)
     with pytest.raises(ValueError, match="unknown CBF kind"):
         parse_cbf("cones@1")
+    assert parse_cbf("distance") == ("distance", 1.0)
+    for bad in ("distance@-1", "distance@0", "distance@nan", "distance@inf", "distance@x"):
+        with pytest.raises(ValueError, match="--cbf .*positive number"):
+            parse_cbf(bad)
+    # One KIND@GAIN parser (resp_env.names.parse_kind_gain) for --cbf and --families: the same spellings.
+    from training.data.constraint_stats import parse_families
+
+    assert parse_families("cone@2, horizon@0.5") == (("collision_cone", 2.0), ("collision_cone_horizon", 0.5))
+    for bad in ("distance", "distance@-4", "cones@1"):
+        with pytest.raises(ValueError, match="--families"):
+            parse_families(bad)
     with pytest.raises(ValueError, match="objective"):
         oracle_filter(objective="gain")
     only = OracleConfig(filter=oracle_filter(DISTANCE_4, "constraint_only"))

@@ -337,3 +337,31 @@ def test_episode_agent_cap_bounds_arrivals():
         obs, *_ = env.step({})
         seen |= set(obs)
     assert seen == {"agent_0"} and int(env.core_state.time) == params.horizon
+
+
+def test_fast_forward_without_the_filter_equals_stepping_with_it():
+    """``advance_to_arrival`` steps the empty stretch with the filter off (it keeps the filter out of the
+    episode-start program): the state and observation it reaches equal those of stepping the full, filtered step
+    one step at a time from the same empty scene, bit for bit."""
+    import dataclasses
+
+    from resp_env.env import reset, step
+    from resp_env.rollout import step_key_stream, step_keys
+    from resp_env.spaces import action_size
+    from wrappers.host import advance_to_arrival
+
+    filtered = dataclasses.replace(GAPS_PARAMS, use_filter=True)
+    key = jax.random.PRNGKey(3)
+    state, obs = reset(key, filtered, GAPS)
+    stream = step_key_stream(key)
+    assert not bool(state.present.any())
+    fast, fast_obs, spawned, _ = jax.jit(advance_to_arrival, static_argnums=5)(
+        stream, state, obs, state.present, state.agent_id, filtered)
+    width = action_size(filtered)
+    idle = np.zeros((filtered.max_agents, width) if width > 1 else filtered.max_agents, np.float32)
+    filtered_step = jax.jit(step, static_argnums=3)
+    while not bool(state.present.any()) and int(state.time) < filtered.horizon:
+        state, obs, *_ = filtered_step(step_keys(stream, state.time)[1], state, idle, filtered)
+    assert int(fast.time) == int(state.time) > 1 and bool(spawned.any())
+    jax.tree.map(np.testing.assert_array_equal, fast, state)
+    np.testing.assert_array_equal(fast_obs, obs)

@@ -135,17 +135,10 @@ class OracleConfig:
 
 
 def parse_cbf(text: str) -> tuple[str, float]:
-    """``"distance@4"`` -> ``("distance", 4.0)``; ``"cone"`` / ``"horizon"`` abbreviate the cone kinds."""
-    from resp_env.cbf import CBF_KINDS
+    """``--cbf``: ``"distance@4"`` -> ``("distance", 4.0)`` (``resp_env.names.parse_kind_gain``; no gain: 1)."""
+    from resp_env.names import parse_kind_gain
 
-    kind, _, gain = text.partition("@")
-    kind = {"cone": "collision_cone", "horizon": "collision_cone_horizon"}.get(kind.strip(), kind.strip())
-    if kind not in CBF_KINDS:
-        raise ValueError(f"unknown CBF kind {kind!r} in --cbf {text!r}; choose one of {', '.join(CBF_KINDS)}")
-    try:
-        return kind, float(gain) if gain else 1.0
-    except ValueError:
-        raise ValueError(f"--cbf {text!r}: the gain after @ must be a number") from None
+    return parse_kind_gain(text, "--cbf")
 
 
 # --- the fit -----------------------------------------------------------------------------------------------------

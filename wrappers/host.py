@@ -212,7 +212,12 @@ def reset_fields(state: EnvState, obs) -> tuple[dict, dict]:
 
 def advance_to_arrival(stream, state, obs, spawned, spawned_id, params: EnvParams):
     """Step an empty scene (no agent present) until an agent arrives or the horizon is reached; returns the state
-    and the observation, ``spawned`` mask and ids of the step that brought the arrivals (inputs if none ran)."""
+    and the observation, ``spawned`` mask and ids of the step that brought the arrivals (inputs if none ran).
+
+    The empty steps run without the filter: with no agent present the step's state and observation do not depend
+    on it (every control is masked to 0), and leaving it out keeps the filter out of the episode-start program,
+    which then compiles in a fraction of the time (the step program holds the filter once)."""
+    params = dataclasses.replace(params, use_filter=False)
     idle = jnp.zeros((params.max_agents, action_size(params)), state.states.dtype)
     idle = idle[:, 0] if idle.shape[1] == 1 else idle
 

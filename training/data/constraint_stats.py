@@ -28,6 +28,7 @@ from tqdm.auto import tqdm
 from resp_env.cbf import CBFParams, pair_indices
 from resp_env.filter import FilterParams, FilterResult, binding_pairs, responsibility_filter
 from resp_env.geometry import disc_offsets, disc_radius
+from resp_env.names import parse_kind_gain
 
 DEFAULT_FAMILIES = (
     ("distance", 1.0), ("distance", 2.0), ("distance", 4.0),
@@ -81,19 +82,9 @@ class ActivityConfig:
 
 
 def parse_families(text: str) -> tuple[tuple[str, float], ...]:
-    """``"distance@4,collision_cone@1"`` -> ``(("distance", 4.0), ("collision_cone", 1.0))`` (kinds checked)."""
-    out = []
-    for item in text.split(","):
-        kind, sep, gain = item.strip().partition("@")
-        try:
-            value = float(gain)
-        except ValueError:
-            value = float("nan")
-        if not sep or not np.isfinite(value) or value <= 0:
-            raise ValueError(f"--families: {item!r} is not KIND@GAIN with a positive gain")
-        CBFParams(kind=kind)  # a clear error for an unknown kind
-        out.append((kind, value))
-    return tuple(out)
+    """``"distance@4,collision_cone@1"`` -> ``(("distance", 4.0), ("collision_cone", 1.0))``: comma-separated
+    ``KIND@GAIN`` (``resp_env.names.parse_kind_gain``, the gain required)."""
+    return tuple(parse_kind_gain(item, "--families", gain_required=True) for item in text.split(","))
 
 
 def scene_arrays(scene_set, indices: np.ndarray, config: ActivityConfig) -> dict[str, np.ndarray]:
