@@ -64,18 +64,14 @@ Rows are returned normalised, ``|c_i|^2 + |c_j|^2 = 2`` (the braking row's ``c_j
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from resp_env.cbf_params import CBFParams
 from resp_env.pair_barriers import (_braking_barrier, _braking_rows, normalise_coefficients, pair_incidence_of,
                                     pair_indices)
-
-if TYPE_CHECKING:
-    from resp_env.cbf import CBFParams
 
 MIN_SEGMENT = 1e-6  # m: shorter segments (padding) are skipped
 MIN_SIN = 0.5  # floor of sin(theta) in the zone half-length c = r / sin(theta) (merges meet at small angles)

@@ -1,19 +1,16 @@
 """Pair bookkeeping, the row normalisation and the braking-distance barrier, shared by ``resp_env.cbf`` (every kind's rows) and
 ``resp_env.conflict_point`` (its backstop), in a module of their own so that neither imports the other's
-dispatcher (``pair_rows`` dispatches to the conflict-point rows). ``params`` is a ``resp_env.cbf.CBFParams``."""
+dispatcher (``pair_rows`` dispatches to the conflict-point rows). ``params`` is a ``resp_env.cbf_params.CBFParams``."""
 
 from __future__ import annotations
 
 from functools import lru_cache
-from typing import TYPE_CHECKING
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-if TYPE_CHECKING:
-    from resp_env.cbf import CBFParams
+from resp_env.cbf_params import CBFParams
 
 
 @lru_cache(maxsize=None)

@@ -27,7 +27,6 @@ from typing import Any
 
 import gymnasium
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from resp_env.env_types import EnvParams
@@ -38,8 +37,7 @@ from wrappers.host import (
     announce_compile,
     cache_key,
     checked_reset_options,
-    fresh_seed,
-    next_episode_key_jit,
+    reset_keys,
     scenario_name,
     time_limit_of,
 )
@@ -124,13 +122,8 @@ class RespGymEnv(gymnasium.Env):
         options = checked_reset_options(options)
         scene = options.get("scene")
         if seed is not None:
-            self._key = jax.random.PRNGKey(seed)
             self.action_space.seed(int(seed))
-        elif self._key is None:
-            self._key = jax.random.PRNGKey(fresh_seed())
-        self._key, episode_key = next_episode_key_jit(self._key)
-        if options.get("key") is not None:
-            episode_key = jnp.asarray(options["key"])
+        self._key, episode_key = reset_keys(self._key, seed, options)
         announce_compile(self._start, f"{scenario_name(self.scenario)} reset")
         self._state, packed = self._start(episode_key, scene, time_limit_of(self.params))
         self._done = False

@@ -361,6 +361,21 @@ def fresh_seed() -> int:
     return int(np.random.SeedSequence().entropy % (2**31))
 
 
+def reset_keys(carried: jax.Array | None, seed: int | None, options: dict) -> tuple[jax.Array, jax.Array]:
+    """``(carried key, episode key)`` of a host face's ``reset``: the one seed -> key -> episode rule. ``seed``
+    restarts the face's key at ``PRNGKey(seed)``; without one the carried key goes on (the first reset draws a
+    seed from the OS); every reset splits the episode's key off it (``next_episode_key``), and ``options["key"]``
+    replaces that episode key (the carried key still advances)."""
+    if seed is not None:
+        carried = jax.random.PRNGKey(seed)
+    elif carried is None:
+        carried = jax.random.PRNGKey(fresh_seed())
+    carried, episode_key = next_episode_key_jit(carried)
+    if options.get("key") is not None:
+        episode_key = jnp.asarray(options["key"])
+    return carried, episode_key
+
+
 def cache_key(population: Any):
     """A hashable stand-in for ``population`` (a policy holding arrays is keyed by identity)."""
     try:

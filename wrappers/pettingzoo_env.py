@@ -54,7 +54,6 @@ from typing import Any
 
 import gymnasium
 import jax
-import jax.numpy as jnp
 import numpy as np
 from pettingzoo import ParallelEnv
 
@@ -70,9 +69,8 @@ from wrappers.host import (
     checked_reset_options,
     compiled_reset,
     compiled_step,
-    fresh_seed,
-    next_episode_key_jit,
     pettingzoo_layout,
+    reset_keys,
     scenario_name,
     time_limit_of,
 )
@@ -178,15 +176,10 @@ class RespParallelEnv(ParallelEnv):
         options = checked_reset_options(options, ignored=(PETTINGZOO_PROBE_OPTION,))
         scene = options.get("scene")
         if seed is not None:
-            self._key = jax.random.PRNGKey(seed)
             self._space_seed = int(seed)
             for name, space in list(self._obs_spaces.items()) + list(self._action_spaces.items()):
                 self._seed_space(space, name)
-        elif self._key is None:
-            self._key = jax.random.PRNGKey(fresh_seed())
-        self._key, episode_key = next_episode_key_jit(self._key)
-        if options.get("key") is not None:
-            episode_key = jnp.asarray(options["key"])
+        self._key, episode_key = reset_keys(self._key, seed, options)
         announce_compile(self._reset_fn, f"{scenario_name(self.scenario)} reset")
         state, self._stream, packed = self._reset_fn(episode_key, scene=scene, time_limit=time_limit_of(self.params))
         leaves, treedef = jax.tree_util.tree_flatten(state)

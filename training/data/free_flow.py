@@ -21,7 +21,7 @@ variant is future work, see docs/results.md).
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
@@ -31,8 +31,16 @@ from resp_env.free_flow import MIN_LAT_ACCEL, FreeFlowProfile, heading_bin
 from resp_env.sample import SceneSample
 from training.data.track_schema import FRAME_S as DT
 
-if TYPE_CHECKING:  # the scene set is only passed through here; scenes imports this module (no cycle at run time)
-    from training.data.scenes import SceneSet
+
+
+class SceneSet(Protocol):
+    """What the fit reads of a ``training.data.scenes.SceneSet`` (a protocol: scenes imports this module, so this
+    module does not import scenes back, not even for its type)."""
+
+    table: dict
+    scene_rows: np.ndarray
+
+    def indices(self, split: str | None = None) -> np.ndarray: ...
 
 LOOKAHEADS_S = (0.0, 0.5, 1.0, 2.0)
 GAIN_RANGE = (0.05, 3.0)
