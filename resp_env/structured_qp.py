@@ -612,6 +612,18 @@ def _x64_enabled() -> bool:
     return jax.dtypes.canonicalize_dtype(jnp.float64) == jnp.float64
 
 
+def _with_runtime_pairs(prob: _Problem) -> _Problem:
+    """``prob`` with its static pair list given as run-time pair indices (``(P, B)`` int32), so its kernels are the
+    gather / segment-sum / LAPACK ones whose program does not grow with N, not the unrolled ones. The re-solve
+    runs on it: it is rare, and its unrolled copy made up most of the filter's program (compile and load time)."""
+    if prob.runtime_pairs:
+        return prob
+    n_agents, n_pairs = _sizes(prob)
+    batch = prob.hd.shape[-1]
+    ii, jj = (jnp.broadcast_to(jnp.asarray(a, jnp.int32)[:, None], (n_pairs, batch)) for a in pair_indices(n_agents))
+    return prob._replace(pair_i=ii, pair_j=jj)
+
+
 def _resolve_chunk(sub: _Problem, start, residual_start, valid, n_iterations: int, tol: float):
     """Best of the first-pass point, its ``z > s`` polish, its gap-guessed polishes (``_polish``) and a
     longer cold solve with its polishes (each stage only for scenes the earlier ones left failing), in float64:
@@ -620,7 +632,7 @@ def _resolve_chunk(sub: _Problem, start, residual_start, valid, n_iterations: in
     with jax.enable_x64(True):
         # float64 even when JAX runs in float32 (the switch only affects the types traced here; every value is
         # cast back before it leaves): float32's round-off floor, not the iteration count, is what fails there.
-        wide = sub.map_arrays(lambda a: a.astype(jnp.float64), floats_only=True)
+        wide = _with_runtime_pairs(sub.map_arrays(lambda a: a.astype(jnp.float64), floats_only=True))
         start = tuple(a.astype(jnp.float64) for a in start)
 
         def judged(cand):  # in the problem's own dtype: that is the point the caller receives
@@ -645,10 +657,10 @@ def _resolve_chunk(sub: _Problem, start, residual_start, valid, n_iterations: in
         # ITERATIONS_FLOAT64) iterations in all: the first 1 / RESOLVE_FACTOR of them, then the rest (continuing
         # the same iterates, so stage 2 ends where one long loop would), each only while some scene still fails
         # and judged with its best point and all its polishes. Most cold-solved scenes pass after stage 1, which
-        # costs a quarter of the full loop (docs/filter.md, "Speed at batch 1,024"). One while loop over the three
-        # stages, and one over the polishes inside it, keep a single traced copy of the iterations and of the
-        # polish (the program's size, hence its compile and load time, was about twice as large with a copy per
-        # stage).
+        # costs a quarter of the full loop (bench/results/filter_history.md, "Speed at batch 1,024"). One while
+        # loop over the three stages, and one over the polishes inside it, keep a single traced copy of the
+        # iterations and of the polish (the program's size, hence its compile and load time, was about twice as
+        # large with a copy per stage).
         first = max(n_iterations, ITERATIONS_FLOAT64)
         stage_iterations = jnp.asarray([0, first, (RESOLVE_FACTOR - 1) * first], jnp.int32)
         n_gaps = len(POLISH_GAPS)
@@ -911,5 +923,6 @@ def _kkt_report(prob: _Problem, x: jax.Array, z: jax.Array) -> tuple[jax.Array, 
 
 
 # Under vmap (``batched_filter``'s diagnostics) the report runs as one batch-last kernel, like the solve: the
-# per-scene form vmapped over a leading axis cost about 3x as much (docs/filter.md, "Speed at batch 1,024").
+# per-scene form vmapped over a leading axis cost about 3x as much (bench/results/filter_history.md, "Speed at
+# batch 1,024").
 _kkt_report_kernel = _batch_last_vmap(_kkt_report)
