@@ -43,7 +43,9 @@ from resp_env.rewards import compute_rewards
 from resp_env.types import Scene
 
 NO_PAIR_DISTANCE = 1e6
-ScenarioLike = Union[Callable[[jax.Array], Scene], Scene]
+# What an episode starts from, all the core needs of a scenario: a seeded generator ``key -> Scene`` or a given
+# ``Scene``. The whole scenario contract (params, slots, arrivals, extent) is ``scenarios.base.Scenario``.
+SceneSource = Union[Callable[[jax.Array], Scene], Scene]
 
 
 def pad_scene(scene: Scene, n_slots: int) -> Scene:
@@ -70,7 +72,7 @@ def pad_scene(scene: Scene, n_slots: int) -> Scene:
     )
 
 
-def reset(key: jax.Array, params: EnvParams, scenario: ScenarioLike) -> tuple[EnvState, Float[Array, "N D"]]:
+def reset(key: jax.Array, params: EnvParams, scenario: SceneSource) -> tuple[EnvState, Float[Array, "N D"]]:
     """Start an episode: ``scenario(key)`` (or a given ``Scene``) padded to ``params.max_agents`` slots.
 
     Returns ``(state, obs (N, D))``. Empty slots get ``agent_id = -1``; ``next_id`` is one past the largest id.

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from resp_env.env import ScenarioLike, desired_controls, reset, step
+from resp_env.env import SceneSource, desired_controls, reset, step
 from resp_env.env_types import EnvParams, EnvState
 
 Policy = Callable[[jax.Array, Array, EnvState, EnvParams], Array]
@@ -167,7 +167,7 @@ def _act_and_init(policy: Policy | StatefulPolicy, params: EnvParams):
         (lambda k, obs, state, carry: policy(k, state, carry, params))
 
 
-def _start(env_key: jax.Array, params: EnvParams, scenario: ScenarioLike, init, recorded: Any):
+def _start(env_key: jax.Array, params: EnvParams, scenario: SceneSource, init, recorded: Any):
     """The loop's initial ``(state, obs, carry)`` of one episode and its step-key stream."""
     state, obs = reset(env_key, params, scenario)
     return (state, obs, init(state, recorded)), step_key_stream(env_key)
@@ -208,7 +208,7 @@ def _scan(advance, loop, streams, n_steps: int) -> tuple[EnvState, Trajectory]:
 def episode(
     env_key: jax.Array,
     params: EnvParams,
-    scenario: ScenarioLike,
+    scenario: SceneSource,
     policy: Policy | StatefulPolicy | None,
     n_steps: int,
     recorded: Any = None,
@@ -227,7 +227,7 @@ def episode(
 def rollout_episodes(
     env_keys: jax.Array,
     params: EnvParams,
-    scenario: ScenarioLike,
+    scenario: SceneSource,
     policy: Policy | StatefulPolicy | None,
     n_steps: int,
 ) -> tuple[EnvState, Trajectory]:
@@ -244,7 +244,7 @@ def rollout_episodes(
 def rollout(
     key: jax.Array,
     params: EnvParams,
-    scenario: ScenarioLike,
+    scenario: SceneSource,
     policy: Policy | StatefulPolicy | None,
     n_envs: int,
     n_steps: int,
@@ -271,7 +271,7 @@ arrays (an Equinox module): they are traced, so new weights or gammas compile no
 def rollout_in_chunks(
     key: jax.Array,
     params: EnvParams,
-    scenario: ScenarioLike,
+    scenario: SceneSource,
     policy: Policy | StatefulPolicy | None,
     n_envs: int,
     n_steps: int,

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from resp_env.env_types import EnvParams
 from resp_env.gamma_sampler import GammaSampler
 from resp_env.types import Scene
-from scenarios.params import scenario_params
+from scenarios.base import Scenario
 
 
 class CorridorConfig(eqx.Module):
@@ -77,7 +77,7 @@ def corridor_scene(key: jax.Array, config: CorridorConfig = CorridorConfig()) ->
     )
 
 
-class CorridorScenario(eqx.Module):
+class CorridorScenario(Scenario):
     """Registered scenario ``corridor``: ``scenario(key) -> Scene`` plus its default env parameters."""
 
     config: CorridorConfig = eqx.field(static=True, default=CorridorConfig())
@@ -86,10 +86,6 @@ class CorridorScenario(eqx.Module):
     @property
     def max_agents(self) -> int:
         return self.config.n_agents
-
-    @property
-    def arrivals(self) -> None:
-        return None
 
     @property
     def extent(self) -> tuple[float, float, float, float]:
@@ -104,4 +100,4 @@ class CorridorScenario(eqx.Module):
         """Env parameters for this scene: the paper's constant-acceleration desired policy, one slot per agent,
         time for the slowest agent to cross (``overrides`` replace any field)."""
         gamma = GammaSampler(kind="corridor_bimodal") if self.config.n_agents >= 2 else GammaSampler()
-        return scenario_params(self, overrides, desired_policy="constant_acceleration", horizon=150, gamma=gamma)
+        return self.params_with(overrides, desired_policy="constant_acceleration", horizon=150, gamma=gamma)

@@ -27,7 +27,7 @@ import numpy as np
 from resp_env.env_types import ArrivalProcess, EnvParams, EnvState
 from resp_env.gamma_sampler import GammaSampler
 from resp_env.types import Scene
-from scenarios.params import scenario_params
+from scenarios.base import Scenario
 
 ROUTES = ("straight", "left", "right")
 ARRIVAL_PROCESSES = ("poisson", "periodic", "none")
@@ -184,7 +184,7 @@ class IntersectionArrivals(ArrivalProcess):
         )
 
 
-class IntersectionScenario(eqx.Module):
+class IntersectionScenario(Scenario):
     """Registered scenario ``intersection``: ``scenario(key) -> Scene``, its arrival process and default params."""
 
     config: IntersectionConfig = eqx.field(static=True, default=IntersectionConfig())
@@ -213,6 +213,6 @@ class IntersectionScenario(eqx.Module):
         filter keeps rows with each agent's ``NEIGHBOURS`` nearest agents (``FilterParams.neighbours``: pruning
         starts above 2 NEIGHBOURS + 1 slots, so the default 8 slots keep every pair)."""
         base = EnvParams().filter
-        return scenario_params(self, overrides, desired_policy="linear_feedback", desired_gain=1.0, horizon=300,
+        return self.params_with(overrides, desired_policy="linear_feedback", desired_gain=1.0, horizon=300,
                                gamma=GammaSampler(kind="uniform", low=0.1, high=1.0),
                                filter=dataclasses.replace(base, neighbours=NEIGHBOURS))

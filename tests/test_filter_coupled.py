@@ -358,7 +358,7 @@ def test_dense_matrix_condition_and_fallback_on_coupled_rows():
     np.testing.assert_array_equal(u_safe[2:], 0.0)
 
 
-# The documented accuracy of converged solves (README "Precision", docs/filter.md): 1e-5 float64, 2e-2 float32.
+# The documented accuracy of converged solves (docs/modelling.md "Precision", docs/filter.md): 1e-5 float64, 2e-2 float32.
 SWEEP_ACCURACY = {np.dtype(np.float64): 1e-5, np.dtype(np.float32): 2e-2}
 
 

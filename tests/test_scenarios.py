@@ -7,6 +7,7 @@ import pytest
 
 from resp_env.env_routes import advance_waypoints
 from scenarios import SCENARIOS, CorridorConfig, corridor_scene, make_scenario
+from scenarios.base import Scenario
 from scenarios.intersection import ROUTES, IntersectionConfig, intersection_scene, route_table
 
 
@@ -20,6 +21,35 @@ def test_registry():
         make_scenario("roundabout")
     with pytest.raises(TypeError):
         make_scenario("corridor", wheels=3)
+
+
+def test_every_registered_scenario_keeps_the_scenario_contract():
+    for name, (cls, _config) in SCENARIOS.items():
+        scenario = make_scenario(name)
+        assert issubclass(cls, Scenario) and isinstance(scenario, Scenario), name
+        params = scenario.default_params(horizon=7)
+        assert params.max_agents == scenario.max_agents and params.arrivals == scenario.arrivals
+        assert params.horizon == 7 and len(scenario.extent) == 4
+    assert make_scenario("corridor").arrivals is None and make_scenario("intersection").arrivals is not None
+
+
+def test_a_scenario_missing_part_of_the_contract_cannot_be_built():
+    class NoParams(Scenario):  # no default_params, extent, max_agents or __call__
+        name: str = "incomplete"
+
+    with pytest.raises(TypeError, match="abstract"):
+        NoParams()
+
+
+def test_the_host_faces_refuse_what_is_not_a_scenario():
+    from wrappers.gymnasium_env import RespGymEnv
+    from wrappers.pettingzoo_env import RespParallelEnv
+    from wrappers.vector import EgoVectorEnv, RespVectorEnv
+
+    not_a_scenario = make_scenario("corridor")(jax.random.PRNGKey(0))  # a Scene: the core takes it, a face cannot
+    for face in (RespParallelEnv, RespGymEnv, RespVectorEnv, EgoVectorEnv):
+        with pytest.raises(TypeError, match="needs a scenarios.Scenario"):
+            face(not_a_scenario)
 
 
 def test_two_agent_corridor_matches_the_original_sampler():

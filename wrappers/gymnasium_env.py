@@ -31,6 +31,7 @@ import numpy as np
 
 from resp_env.env_types import EnvParams
 from resp_env.spaces import action_space, check_action_scale, observation_space
+from scenarios.base import require_scenario
 from wrappers.ego import EgoCore, ego_layout
 from wrappers.host import (
     agent_info,
@@ -38,7 +39,6 @@ from wrappers.host import (
     cache_key,
     checked_reset_options,
     reset_keys,
-    scenario_name,
     time_limit_of,
 )
 from wrappers.population import LAW, load_population
@@ -84,8 +84,9 @@ class RespGymEnv(gymnasium.Env):
     def __init__(self, scenario, params: EnvParams | None = None, ego_slot: int | None = None, others: Any = LAW,
                  render_mode: str | None = None, action_scale: str = "normalised"):
         check_fork_safe("RespGymEnv")
+        scenario = require_scenario(scenario, "RespGymEnv")
         if params is None:
-            params = scenario.default_params() if hasattr(scenario, "default_params") else EnvParams()
+            params = scenario.default_params()
         self.scenario = scenario
         self.params = params
         self.render_mode = check_render_mode(render_mode)
@@ -124,7 +125,7 @@ class RespGymEnv(gymnasium.Env):
         if seed is not None:
             self.action_space.seed(int(seed))
         self._key, episode_key = reset_keys(self._key, seed, options)
-        announce_compile(self._start, f"{scenario_name(self.scenario)} reset")
+        announce_compile(self._start, f"{self.scenario.name} reset")
         self._state, packed = self._start(episode_key, scene, time_limit_of(self.params))
         self._done = False
         rec, slot = self._observe(packed, reset=True)
@@ -142,7 +143,7 @@ class RespGymEnv(gymnasium.Env):
         action = np.asarray(action, np.float32).reshape(self.action_space.shape)
         if not np.isfinite(action).all():
             raise ValueError(f"non-finite action {action!r}")
-        announce_compile(self._step, f"{scenario_name(self.scenario)} step")
+        announce_compile(self._step, f"{self.scenario.name} step")
         self._state, packed = self._step(self._state, action)
         rec, slot = self._observe(packed)
         terminated, truncated = bool(rec.flag("terminated")[0]), bool(rec.flag("truncated")[0])

@@ -301,10 +301,6 @@ def announce_compile(compiled, what: str) -> None:
         print(f"resp: compiling {what} (first call only, cached afterwards)...", file=sys.stderr, flush=True)
 
 
-def scenario_name(scenario) -> str:
-    return str(getattr(scenario, "name", type(scenario).__name__))
-
-
 # ----- the PettingZoo env's compiled calls ---------------------------------------------------------------------
 def pettingzoo_layout(params: EnvParams, fast_forward: bool) -> HostLayout:
     return HostLayout(observation_size(params), ("obs_arrived",) if fast_forward else ())

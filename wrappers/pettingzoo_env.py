@@ -62,6 +62,7 @@ from resp_env.observation import global_state
 from resp_env.spaces import action_size, check_action_scale, global_state_space
 from resp_env.spaces import action_space as make_action_space
 from resp_env.spaces import observation_space as make_observation_space
+from scenarios.base import require_scenario
 from wrappers.host import (
     HostRecord,
     agent_info,
@@ -71,7 +72,6 @@ from wrappers.host import (
     compiled_step,
     pettingzoo_layout,
     reset_keys,
-    scenario_name,
     time_limit_of,
 )
 from wrappers.multiprocess import check_fork_safe
@@ -101,8 +101,9 @@ class RespParallelEnv(ParallelEnv):
                  fixed_roster: bool = False, action_scale: str = "normalised"):
         check_fork_safe("RespParallelEnv")
         check_render_mode(render_mode)
+        scenario = require_scenario(scenario, "RespParallelEnv")
         if params is None:
-            params = scenario.default_params() if hasattr(scenario, "default_params") else EnvParams()
+            params = scenario.default_params()
         self.scenario = scenario
         self.params = params
         self.render_mode = render_mode
@@ -180,7 +181,7 @@ class RespParallelEnv(ParallelEnv):
             for name, space in list(self._obs_spaces.items()) + list(self._action_spaces.items()):
                 self._seed_space(space, name)
         self._key, episode_key = reset_keys(self._key, seed, options)
-        announce_compile(self._reset_fn, f"{scenario_name(self.scenario)} reset")
+        announce_compile(self._reset_fn, f"{self.scenario.name} reset")
         state, self._stream, packed = self._reset_fn(episode_key, scene=scene, time_limit=time_limit_of(self.params))
         leaves, treedef = jax.tree_util.tree_flatten(state)
         if self._state_treedef is None or treedef != self._state_treedef:
@@ -229,7 +230,7 @@ class RespParallelEnv(ParallelEnv):
         if not self.agents:
             return {}, {}, {}, {}, {}
         self._fill_actions(actions)
-        announce_compile(self._step_fn, f"{scenario_name(self.scenario)} step")
+        announce_compile(self._step_fn, f"{self.scenario.name} step")
         self._state_leaves, packed = self._step_fn(self._stream, self._state_leaves, self._values, self._given)
         rec = self._unpack(packed)
         acted, spawned = rec.flag("acted"), rec.flag("spawned")

@@ -50,6 +50,7 @@ from resp_env.spaces import batched, check_action_scale
 from resp_env.spaces import action_space as make_action_space
 from resp_env.spaces import observation_space as make_observation_space
 from resp_env.vector import VectorEnv, autoreset, first_carry
+from scenarios.base import require_scenario
 from wrappers.ego import EgoCore, ego_layout
 from wrappers.host import (
     HostLayout,
@@ -58,7 +59,6 @@ from wrappers.host import (
     checked_reset_options,
     episode_keys_of_seeds,
     fresh_seed,
-    scenario_name,
     time_limit_of,
     reset_fields,
     step_fields,
@@ -118,8 +118,9 @@ class RespVectorEnv(_HostVectorEnv):
 
     def __init__(self, scenario, params: EnvParams | None = None, n_envs: int = 16, action_scale: str = "normalised"):
         check_fork_safe("RespVectorEnv")
+        scenario = require_scenario(scenario, "RespVectorEnv")
         if params is None:
-            params = scenario.default_params() if hasattr(scenario, "default_params") else EnvParams()
+            params = scenario.default_params()
         self.venv = VectorEnv(scenario=scenario, params=params, n_envs=n_envs, action_scale=action_scale)
         self.params = params
         self.num_envs = n_envs
@@ -214,8 +215,9 @@ class EgoVectorEnv(_HostVectorEnv):
     def __init__(self, scenario, params: EnvParams | None = None, n_envs: int = 16, ego_slot: int | None = None,
                  others: Any = LAW, action_scale: str = "normalised", autoreset_mode=AutoresetMode.SAME_STEP):
         check_fork_safe("EgoVectorEnv")
+        scenario = require_scenario(scenario, "EgoVectorEnv")
         if params is None:
-            params = scenario.default_params() if hasattr(scenario, "default_params") else EnvParams()
+            params = scenario.default_params()
         check_action_scale(action_scale)
         self.autoreset_mode = checked_autoreset_mode(autoreset_mode)
         self.metadata = dict(self.metadata, autoreset_mode=self.autoreset_mode)
@@ -230,7 +232,7 @@ class EgoVectorEnv(_HostVectorEnv):
         same_step = self.autoreset_mode == AutoresetMode.SAME_STEP
         self._layout = ego_layout(params, ("final_obs",) if same_step else (), VECTOR_SCALARS)
         self._reset, self._step = _compiled_ego_vector(self.core.compiled(), self._layout, self.autoreset_mode)
-        self._name = scenario_name(scenario)
+        self._name = scenario.name
         self._state = None
         self._pending = np.zeros(n_envs, bool)  # NEXT_STEP: environments whose episode ended on the last step
 
