@@ -3,11 +3,13 @@
 from scenarios.base import Scenario
 from scenarios.corridor import CorridorConfig, CorridorScenario, corridor_scene
 from scenarios.intersection import IntersectionArrivals, IntersectionConfig, IntersectionScenario, intersection_scene
+from scenarios.merge import MergeArrivals, MergeConfig, MergeScenario, merge_scene
 from scenarios.registry import SCENARIOS, make_scenario
 
 __all__ = [
     "Scenario",
     "CorridorConfig", "CorridorScenario", "corridor_scene",
     "IntersectionArrivals", "IntersectionConfig", "IntersectionScenario", "intersection_scene",
+    "MergeArrivals", "MergeConfig", "MergeScenario", "merge_scene",
     "SCENARIOS", "make_scenario",
 ]

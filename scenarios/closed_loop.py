@@ -1,4 +1,4 @@
-"""Closed-loop checks of the intersection by CBF kind: collisions, deadlocks and throughput of batched rollouts
+"""Closed-loop checks of the intersection (and the merge) by CBF kind: collisions, deadlocks and throughput of batched rollouts
 (the ``conflict_point`` check of docs/filter.md; ``bench/intersection_throughput.py`` and
 tests/test_conflict_point_env.py use it)."""
 
@@ -44,14 +44,14 @@ def mixed_gamma_policy(key, obs, state, params):
     return jnp.where(g < 1 / 3, LOW_GAMMA, jnp.where(g > 2 / 3, GAMMA_RANGE[1], between))
 
 def intersection_closed_loop(kind: str, n_envs: int, n_steps: int, policy=mixed_gamma_policy, seed: int = 7,
-                             max_episode_agents: int | None = 10, **config) -> dict:
+                             max_episode_agents: int | None = 10, scenario: str = "intersection", **config) -> dict:
     """``n_envs`` episodes of ``n_steps`` (one batched rollout) of the intersection (``intersection_v0``'s
-    scenario and defaults, ``config`` overriding its ``IntersectionConfig``; arrivals capped at
+    scenario and defaults; ``scenario="merge"``: the merge's; ``config`` overriding its config; arrivals capped at
     ``max_episode_agents``) on ``kind``, gammas from ``policy``. Returns colliding episodes, the min clearance (m),
     the agents that entered at least ``LEAVE_S`` before the end and neither left nor collided (deadlocked), the
     agents present at the end that stood still for the last ``GRIDLOCK_S`` (gridlocked), agents through per
     simulated minute, fallback steps and the max slack."""
-    scenario = make_scenario("intersection", **config)
+    scenario = make_scenario(scenario, **config)
     params = with_cbf_kind(scenario, kind, horizon=n_steps, max_episode_agents=max_episode_agents,
                            gamma=GammaSampler(kind="uniform", low=0.0, high=1.0))
     _, traj = rollout_jit(jax.random.PRNGKey(seed), params, scenario, policy, n_envs, n_steps)

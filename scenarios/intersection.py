@@ -9,10 +9,10 @@ arcs for turns) to the exit ``arm_length`` out on its destination arm.
 Routes have ``W = n_arc + 2`` waypoints (entry, stop line .. arc .. box edge, exit); straight routes are padded
 by repeating the exit.
 
-Arrival processes (``IntersectionConfig.arrival_process``): ``"poisson"`` (each arm independently, rate
-``arrival_rate`` per second: probability ``1 - exp(-rate dt)`` per step), ``"periodic"`` (one agent per arm
-every ``arrival_period`` seconds, arms phase-shifted by a quarter period) and ``"none"``. An arrival enters only
-if no agent is within ``spawn_clearance`` of its entry point and a slot is free.
+Arrival processes (``IntersectionConfig.arrival_process``, ``scenarios.entries``): ``"poisson"`` (each arm
+independently, rate ``arrival_rate`` per second), ``"periodic"`` (one agent per arm every ``arrival_period``
+seconds, arms phase-shifted by a quarter period) and ``"none"``. An arrival enters only if no agent is within
+``spawn_clearance`` of its entry point and a slot is free.
 """
 
 from __future__ import annotations
@@ -28,9 +28,9 @@ from resp_env.env_types import ArrivalProcess, EnvParams, EnvState
 from resp_env.gamma_sampler import GammaSampler
 from resp_env.types import Scene
 from scenarios.base import Scenario
+from scenarios.entries import agents_on_routes, arriving, check_arrival_process, with_empty_slots
 
 ROUTES = ("straight", "left", "right")
-ARRIVAL_PROCESSES = ("poisson", "periodic", "none")
 N_ARMS = 4
 # Rows per agent of the pair-pruned filter: an agent at a 4-way crossing meets its leader, its follower and the
 # crossing streams' first cars (docs/filter.md, "Pair pruning").
@@ -59,10 +59,7 @@ class IntersectionConfig(eqx.Module):
     n_arc: int = eqx.field(static=True, default=6)
 
     def __check_init__(self):
-        if self.arrival_process not in ARRIVAL_PROCESSES:
-            raise ValueError(
-                f"unknown arrival_process {self.arrival_process!r}; choose one of {', '.join(ARRIVAL_PROCESSES)}"
-            )
+        check_arrival_process(self.arrival_process)
         if self.n_initial > self.max_agents:
             raise ValueError(f"n_initial={self.n_initial} exceeds max_agents={self.max_agents}")
         if len(self.route_probs) != 3 or min(self.route_probs) < 0 or sum(self.route_probs) <= 0:
@@ -106,25 +103,11 @@ def _route_probs(config: IntersectionConfig) -> jnp.ndarray:
 def _agents_on_arms(key: jax.Array, config: IntersectionConfig, arms: jnp.ndarray, distance: jnp.ndarray) -> Scene:
     """Agents on ``arms (M,)`` at ``distance (M,)`` from the centre, heading in, with sampled routes and speeds."""
     k_route, k_speed = jax.random.split(key)
-    m = arms.shape[0]
     table = jnp.asarray(route_table(config))
-    route_kind = jax.random.categorical(k_route, _route_probs(config), shape=(m,))
-    route = table[arms, route_kind]  # (M, W, 2)
-    speed = jax.random.uniform(k_speed, (m,), minval=config.speed[0], maxval=config.speed[1])
-    inward = (route[:, 1] - route[:, 0]) / jnp.linalg.norm(route[:, 1] - route[:, 0], axis=-1, keepdims=True)
-    # Entry point moved to the requested distance along the arm; the route starts there.
-    position = route[:, 1] - inward * (distance - config.box_half)[:, None]
-    route = route.at[:, 0].set(position)
-    states = jnp.concatenate([position, inward * (config.entry_speed_fraction * speed)[:, None]], axis=-1)
-    return Scene(
-        states=states,
-        present=jnp.ones(m, bool),
-        radii=jnp.full((m,), config.radius),
-        route=route,
-        desired_speed=speed,
-        u_des=jnp.zeros((m, 2)),
-        agent_id=jnp.arange(m, dtype=jnp.int32),
-    )
+    route_kind = jax.random.categorical(k_route, _route_probs(config), shape=(arms.shape[0],))
+    # Waypoint 1 is the stop line, box_half from the centre.
+    return agents_on_routes(k_speed, table[arms, route_kind], distance - config.box_half, config.radius,
+                            config.speed, config.entry_speed_fraction)
 
 
 def intersection_scene(key: jax.Array, config: IntersectionConfig = IntersectionConfig()) -> Scene:
@@ -137,18 +120,7 @@ def intersection_scene(key: jax.Array, config: IntersectionConfig = Intersection
     lo, hi = config.initial_distance
     # Queued agents sit exactly spawn_clearance behind the first agent of their arm (slot = arm for the first four).
     distance = jax.random.uniform(k_d, (n0,), minval=lo, maxval=hi)[arms] + queue * config.spawn_clearance
-    initial = _agents_on_arms(k_agents, config, arms, distance)
-    extra = config.max_agents - n0
-    w = initial.route.shape[1]
-    return Scene(
-        states=jnp.concatenate([initial.states, jnp.zeros((extra, 4))]),
-        present=jnp.concatenate([initial.present, jnp.zeros(extra, bool)]),
-        radii=jnp.concatenate([initial.radii, jnp.zeros(extra)]),
-        route=jnp.concatenate([initial.route, jnp.zeros((extra, w, 2))]),
-        desired_speed=jnp.concatenate([initial.desired_speed, jnp.zeros(extra)]),
-        u_des=jnp.zeros((config.max_agents, 2)),
-        agent_id=jnp.concatenate([jnp.arange(n0, dtype=jnp.int32), jnp.full((extra,), -1, jnp.int32)]),
-    )
+    return with_empty_slots(_agents_on_arms(k_agents, config, arms, distance), config.max_agents)
 
 
 class IntersectionArrivals(ArrivalProcess):
@@ -160,28 +132,9 @@ class IntersectionArrivals(ArrivalProcess):
     def __call__(self, key: jax.Array, state: EnvState, params: EnvParams) -> Scene:
         config = self.config
         k_when, k_agents = jax.random.split(key)
-        arms = jnp.arange(N_ARMS)
-        cand = _agents_on_arms(k_agents, config, arms, jnp.full((N_ARMS,), config.arm_length))
-        if config.arrival_process == "poisson":
-            p = 1.0 - np.exp(-config.arrival_rate * params.dt)
-            wants = jax.random.bernoulli(k_when, p, (N_ARMS,))
-        elif config.arrival_process == "periodic":
-            period = max(int(round(config.arrival_period / params.dt)), 1)
-            phase = (arms * period) // N_ARMS
-            wants = (state.time % period) == phase
-        else:
-            wants = jnp.zeros(N_ARMS, bool)
-        gap = jnp.linalg.norm(cand.states[:, None, :2] - state.states[None, :, :2], axis=-1)  # (4, N)
-        clear = jnp.all(~state.present[None, :] | (gap >= config.spawn_clearance), axis=1)
-        return Scene(
-            states=cand.states,
-            present=wants & clear,
-            radii=cand.radii,
-            route=cand.route,
-            desired_speed=cand.desired_speed,
-            u_des=cand.u_des,
-            agent_id=cand.agent_id,
-        )
+        cand = _agents_on_arms(k_agents, config, jnp.arange(N_ARMS), jnp.full((N_ARMS,), config.arm_length))
+        return arriving(k_when, cand, state, params, config.arrival_process, config.arrival_rate,
+                        config.arrival_period, config.spawn_clearance)
 
 
 class IntersectionScenario(Scenario):

@@ -9,10 +9,12 @@ from __future__ import annotations
 from scenarios.base import Scenario
 from scenarios.corridor import CorridorConfig, CorridorScenario
 from scenarios.intersection import IntersectionConfig, IntersectionScenario
+from scenarios.merge import MergeConfig, MergeScenario
 
 SCENARIOS: dict[str, tuple[type[Scenario], type]] = {
     "corridor": (CorridorScenario, CorridorConfig),
     "intersection": (IntersectionScenario, IntersectionConfig),
+    "merge": (MergeScenario, MergeConfig),
 }
 
 

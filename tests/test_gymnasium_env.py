@@ -30,6 +30,9 @@ CONFIGS = {
         horizon=40, use_filter=False, max_episode_agents=32)),
     # The priority task with its own settings (conflict-point filter, priorities, the team's whole episode).
     "resp/PriorityIntersection-v0": dict(INTERSECTION, max_cycles=40),
+    # The merge adds geometry and its arrivals; its filter is checked in tests/test_merge.py.
+    "resp/Merge-v0": dict(max_agents=4, params=make_scenario("merge", max_agents=4).default_params(
+        horizon=40, use_filter=False, max_episode_agents=32)),
 }
 SLOW_IDS = {"resp/PriorityIntersection-v0"}  # its conflict-point step compiles for a minute (issue 33)
 CORRIDOR = "resp/Corridor-v0"

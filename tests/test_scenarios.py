@@ -12,7 +12,7 @@ from scenarios.intersection import ROUTES, IntersectionConfig, intersection_scen
 
 
 def test_registry():
-    assert set(SCENARIOS) == {"corridor", "intersection"}
+    assert set(SCENARIOS) == {"corridor", "intersection", "merge"}
     scenario = make_scenario("corridor", n_agents=4)
     assert scenario.name == "corridor" and scenario.max_agents == 4
     scene = scenario(jax.random.PRNGKey(0))

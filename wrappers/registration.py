@@ -12,13 +12,28 @@ compiled step for all n environments.
 
 from __future__ import annotations
 
+import pkgutil
+import re
+from pathlib import Path
 from typing import Any
 
-ENV_IDS = {
-    "resp/Corridor-v0": "corridor_v0",
-    "resp/Intersection-v0": "intersection_v0",
-    "resp/PriorityIntersection-v0": "priority_intersection_v0",
-}
+VERSIONED_NAME = re.compile(r"([a-z][a-z0-9_]*)_v(\d+)")
+
+
+def versioned_modules() -> tuple[str, ...]:
+    """The versioned env modules of ``wrappers.envs`` (``<name>_v<version>.py``), found by name without
+    importing them (this runs on ``import wrappers``)."""
+    folder = Path(__file__).resolve().parent / "envs"
+    return tuple(sorted(m.name for m in pkgutil.iter_modules([str(folder)]) if VERSIONED_NAME.fullmatch(m.name)))
+
+
+def gymnasium_id(module: str) -> str:
+    """The Gymnasium id of a versioned module: ``priority_intersection_v0`` -> ``resp/PriorityIntersection-v0``."""
+    name, version = VERSIONED_NAME.fullmatch(module).groups()
+    return f"resp/{''.join(part.capitalize() for part in name.split('_'))}-v{version}"
+
+
+ENV_IDS = {gymnasium_id(module): module for module in versioned_modules()}
 ID_DEFAULTS = {
     # The priority task's other agents follow the scripted priority rule (wrappers.population): the ego learns
     # among courteous drivers, and "every agent scripted" is the ego acting with the rule itself.

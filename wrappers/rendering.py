@@ -6,7 +6,8 @@ import gymnasium
 import numpy as np
 
 from resp_env.env_types import EnvState
-from resp_env.render import SceneRenderer, extent_of
+from resp_env.render import SceneRenderer
+from scenarios.base import Scenario
 
 RENDER_MODES = ["rgb_array", "human"]
 _NON_INTERACTIVE_BACKENDS = ("agg", "pdf", "ps", "svg", "cairo", "template")
@@ -22,7 +23,7 @@ class HostRenderer:
     """Draws the core state of one environment (discs coloured by gamma on a log scale, ``resp_env.render``) and,
     in ``human`` mode, shows the frame in a matplotlib window (or warns once where no window can open)."""
 
-    def __init__(self, scenario, gamma_range: tuple[float, float], render_fps: int, offset: float, dt: float):
+    def __init__(self, scenario: Scenario, gamma_range: tuple[float, float], render_fps: int, offset: float, dt: float):
         self.scenario = scenario
         self.dt = dt
         self.gamma_range = gamma_range
@@ -37,10 +38,7 @@ class HostRenderer:
         """``(H, W, 3)`` uint8 frame of ``state`` with each slot's disc coloured by ``gamma (N,)``, slot ``ego``
         marked."""
         if self._renderer is None:
-            extent = getattr(self.scenario, "extent", None)
-            if extent is None:
-                extent = extent_of(np.asarray(state.route), np.asarray(state.present))
-            self._renderer = SceneRenderer(extent, gamma_range=self.gamma_range, offset=self.offset)
+            self._renderer = SceneRenderer(self.scenario.extent, gamma_range=self.gamma_range, offset=self.offset)
         self._renderer.draw(state.states, state.present, state.radii, gamma, np.asarray(state.route), title=title,
                             ego=ego)
         return self._renderer.rgb()
