@@ -78,8 +78,8 @@ from jaxtyping import Array, Bool, Float, Int
 
 from resp_env.cbf_params import RETIRED_FIELDS, CBFParams, known_fields  # noqa: F401 (re-exported)
 from resp_env.names import CBF_KINDS  # noqa: F401 (the one spelling of the names; re-exported)
-from resp_env.pair_barriers import (  # noqa: F401 (re-exported)
-    _braking_barrier, _braking_rows, normalise_coefficients, pair_incidence, pair_indices)
+from resp_env.cbf_kinds import KINDS, cbf_kind  # noqa: F401 (re-exported)
+from resp_env.pair_barriers import normalise_coefficients, pair_incidence, pair_indices  # noqa: F401 (re-exported)
 
 
 class PairRows(eqx.Module):
@@ -145,12 +145,6 @@ def inert_absent(rows: PairRows, inert_h: float) -> PairRows:
     )
 
 
-def _safe_norm(x: Array, floor: float) -> Array:
-    """``max(|x|, floor)`` over the last axis with a finite gradient at ``x = 0``."""
-    sq = jnp.sum(x**2, axis=-1)
-    return jnp.sqrt(jnp.maximum(sq, floor**2))
-
-
 def _closest_disc_offsets(
     dp: Array, offsets: Float[Array, "... N K 2"], ii: np.ndarray, jj: np.ndarray
 ) -> Array:
@@ -161,37 +155,6 @@ def _closest_disc_offsets(
     best = jnp.argmin(jax.lax.stop_gradient(gap).reshape(*gap.shape[:-2], k * k), axis=-1)
     flat = rel.reshape(*rel.shape[:-3], k * k, 2)
     return jnp.take_along_axis(flat, best[..., None, None], axis=-2)[..., 0, :]
-
-
-def _distance_rows(dp, dv, r, dist, params: CBFParams):
-    b = jnp.sum(dp**2, axis=-1) - r**2
-    bd = 2.0 * jnp.sum(dp * dv, axis=-1)
-    drift = 2.0 * jnp.sum(dv**2, axis=-1) + (params.a1 + params.a2) * bd + params.a1 * params.a2 * b
-    return dp / dist[..., None], drift / (2.0 * dist)
-
-
-def _cone_rows(dp, dv, r, dist, params: CBFParams):
-    v0 = params.cone_speed_floor
-    dist_sq = jnp.sum(dp**2, axis=-1)
-    outside = dist_sq > r**2
-    s = jnp.sqrt(jnp.maximum(dist_sq - r**2, 0.0) + params.cone_distance_floor**2)
-    speed_reg = jnp.sqrt(jnp.sum(dv**2, axis=-1) + v0**2)  # sqrt(V^2 + v0^2)
-    speed_q = speed_reg - v0  # V_q
-    closing = jnp.sum(dp * dv, axis=-1)
-    h = closing + speed_q * s
-    coefficient = dp + (s / speed_reg)[..., None] * dv
-    ds_dt = jnp.where(outside, closing / s, 0.0)
-    drift = jnp.sum(dv**2, axis=-1) + speed_q * ds_dt + params.alpha * h
-    if params.kind == "collision_cone_horizon":
-        floor = v0 * params.cone_distance_floor
-        root = jnp.sqrt(jnp.maximum(closing**2 - jnp.sum(dv**2, axis=-1) * s**2, 0.0) + floor**2)
-        t_contact = s**2 / (jnp.maximum(-closing, 0.0) + root)
-        excess = jnp.maximum(t_contact - params.horizon_s, 0.0) / params.horizon_width_s
-        relax = params.horizon_relax * excess**2 / (1.0 + excess**2)
-    else:
-        relax = 0.0
-    scale = _safe_norm(coefficient, params.min_distance)
-    return coefficient / scale[..., None], drift / scale + relax
 
 
 def pair_rows(
@@ -227,12 +190,7 @@ def pair_rows(
     r = radii[..., ii] + radii[..., jj] + params.margin
     dist_sq = jnp.sum(dp**2, axis=-1)
     dist = jnp.sqrt(jnp.maximum(dist_sq, params.min_distance**2))
-    if params.kind == "distance":
-        normal, h = _distance_rows(dp, dv, r, dist, params)
-    elif params.kind in ("braking", "conflict_point"):  # conflict_point without paths: its braking backstop
-        normal, h = _braking_rows(dp, dv, r, dist, params)
-    else:
-        normal, h = _cone_rows(dp, dv, r, dist, params)
+    normal, h = cbf_kind(params.kind).rows(dp, dv, r, dist, params)
     pair_present = present[..., ii] & present[..., jj]
     # sqrt only of positive values: coincident (e.g. padded) agents would otherwise give an infinite derivative
     # and NaN gradients through min_distance.
@@ -240,7 +198,7 @@ def pair_rows(
     rows = difference_rows(normal, h, dist_sq - r**2, distance, pair_present)
     if pairs is not None:
         rows = dataclasses.replace(rows, pair_i=jnp.asarray(ii, jnp.int32), pair_j=jnp.asarray(jj, jnp.int32))
-    if params.kind == "conflict_point" and paths is not None:
+    if cbf_kind(params.kind).uses_paths and paths is not None:
         rows = _with_conflict_rows(rows, states, radii, params, dp, paths, path_mask, weights, pairs)
     return inert_absent(rows, params.inert_h)
 
@@ -316,14 +274,7 @@ def start_conditions(
     dist = jnp.sqrt(jnp.maximum(dist_sq, params.min_distance**2))
     gap = dist - r
     closing = jnp.sum(dp * dv, axis=-1)
-    if params.kind == "distance":
-        barrier = 2.0 * closing + params.a1 * (dist_sq - r**2)
-    elif params.kind in ("braking", "conflict_point"):  # conflict_point: its braking backstop
-        barrier = _braking_barrier(closing / dist, gap, params)
-    else:
-        speed_reg = jnp.sqrt(jnp.sum(dv**2, axis=-1) + params.cone_speed_floor**2)
-        s = jnp.sqrt(jnp.maximum(dist_sq - r**2, 0.0) + params.cone_distance_floor**2)
-        barrier = closing + (speed_reg - params.cone_speed_floor) * s
+    barrier = cbf_kind(params.kind).start_barrier(dp, dv, r, dist, params)
     approach = jnp.maximum(-closing / dist, 0.0)
     can_stop = approach**2 <= 2.0 * u_max * jnp.maximum(gap, 0.0)
     return (gap > 0.0) & (barrier >= 0.0) & can_stop

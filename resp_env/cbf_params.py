@@ -85,21 +85,6 @@ class CBFParams(eqx.Module):
             values = {k: v for k, v in values.items() if k not in RETIRED_FIELDS}
         return cls(**known_fields(cls, values))
 
-    def with_gain(self, gain: float) -> "CBFParams":
-        """The same CBF with its class-K gain set to ``gain`` (1/s): ``a1 = a2`` of the distance HOCBF, ``alpha``
-        of the other kinds (``conflict_point``: ``conflict_alpha`` and its backstop's ``alpha``). The one place that
-        maps a gain onto a kind."""
-        if self.kind == "distance":
-            return dataclasses.replace(self, a1=gain, a2=gain)
-        if self.kind == "conflict_point":  # the crossing row's and its braking backstop's
-            return dataclasses.replace(self, conflict_alpha=gain, alpha=gain)
-        return dataclasses.replace(self, alpha=gain)
-
-    @property
-    def gain(self) -> float:
-        """The class-K gain ``with_gain`` sets (``a1`` of the distance HOCBF, ``alpha`` of the other kinds)."""
-        return self.a1 if self.kind == "distance" else self.alpha
-
 
 def known_fields(cls: type, values: dict) -> dict:
     """``values`` checked against the fields of dataclass ``cls`` (``ValueError`` naming unknown ones)."""

@@ -114,6 +114,22 @@ def test_unknown_kind_is_refused():
         CBFParams(kind="nope")
 
 
+def test_the_kinds_table_names_every_kind_and_sets_each_gain():
+    from resp_env.cbf_kinds import KINDS, cbf_kind, gain_of, with_gain
+
+    assert tuple(KINDS) == CBF_KINDS
+    for kind in CBF_KINDS:
+        base = CBFParams(kind=kind)
+        tuned = with_gain(base, 2.5)
+        assert gain_of(tuned) == 2.5
+        changed = {f for f in dataclasses.fields(CBFParams) if getattr(tuned, f.name) != getattr(base, f.name)}
+        assert {f.name for f in changed} <= set(KINDS[kind].gain_fields), kind
+        assert all(getattr(tuned, name) == 2.5 for name in KINDS[kind].gain_fields)
+    assert [k for k in CBF_KINDS if cbf_kind(k).uses_paths] == ["conflict_point"]
+    with pytest.raises(ValueError, match="unknown CBF kind"):
+        cbf_kind("potential_field")
+
+
 def test_geometry_radii_offsets_and_closest_discs():
     length, width = np.array([4.5, 4.5, np.nan]), np.array([1.8, 1.8, np.nan])
     np.testing.assert_allclose(disc_radius(length, width, "half_width")[:2], 0.9)

@@ -18,6 +18,7 @@ from agents.mlp_cvae import MLPCVAE, MLPCVAEConfig
 from agents.policies import FixedGammaPolicy, GammaOverride, ResponsibilityCVAEPolicy
 from agents.transformer_cvae import TRANSFORMER_FILTER, TransformerCVAEConfig
 from resp_env.cbf import CBF_KINDS, CBFParams
+from resp_env.cbf_kinds import with_gain
 from resp_env.filter import FilterParams
 
 
@@ -107,7 +108,7 @@ def test_cbf_gain_sets_the_gain_of_the_active_kind():
     braking, _ = transformer_configs(_train_args(cbf_kind="braking", cbf_gain=0.5), "x", recommended=False)
     assert braking.filter.cbf.kind == "braking" and braking.filter.cbf.alpha == 0.5
     for kind in CBF_KINDS:
-        cbf = CBFParams(kind=kind).with_gain(2.5)
+        cbf = with_gain(CBFParams(kind=kind), 2.5)
         assert (cbf.a1 == cbf.a2 == 2.5) if kind == "distance" else cbf.alpha == 2.5
 
 

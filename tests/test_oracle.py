@@ -8,10 +8,11 @@ import pytest
 
 from resp_env.filter import FilterParams, batched_filter
 from resp_env.cbf import CBFParams
+from resp_env.cbf_kinds import gain_of, with_gain
 from training.oracle import ORACLE_CBF, OracleConfig, fit_gamma, gain_only_closed_form, oracle_filter, parse_cbf
 
 LOG_RANGE = (np.log(1e-4), np.log(1e4))
-DISTANCE_4 = CBFParams(kind="distance", margin=ORACLE_CBF.margin).with_gain(4.0)  # the CLI test's --cbf distance@4
+DISTANCE_4 = with_gain(CBFParams(kind="distance", margin=ORACLE_CBF.margin), 4.0)  # the CLI test's --cbf distance@4
 
 
 def _head_on(n_scenes: int = 3):
@@ -149,7 +150,7 @@ def test_row_calibration_keeps_rows_the_recorded_controls_satisfy():
     grid = (("distance", 1.0, 10.0, 3.0, 1.0), ("distance", 1.0, 0.5, 3.0, 1.0))
     best, table = calibrate(samples, grid=grid)
     assert table[0]["violated"] == 1.0 and table[1]["violated"] == 0.0
-    assert (best.cbf.kind, best.cbf.margin, best.cbf.gain) == ("distance", 0.5, 1.0)
+    assert (best.cbf.kind, best.cbf.margin, gain_of(best.cbf)) == ("distance", 0.5, 1.0)
     assert Calibration.from_json(best.to_json()) == best
     flat = {"kind": "distance", "gain": 1.0, "margin": 0.5, "horizon_s": 3.0, "radius_scale": 1.0,
             "violated": best.violated, "near": best.near}  # calibration.json's "chosen" of the previous version

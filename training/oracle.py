@@ -51,6 +51,7 @@ import numpy as np
 import optax
 
 from resp_env.cbf import CBFParams, pair_indices
+from resp_env.cbf_kinds import gain_of, with_gain
 from resp_env.filter import CONSTRAINT_ONLY_SETTING, FilterParams, batched_filter
 from training.conflicts import ConflictRules
 
@@ -124,7 +125,7 @@ class OracleConfig:
             cbf = dataclasses.replace(ORACLE_CBF, kind=legacy.get("cbf_kind", ORACLE_CBF.kind),
                                       margin=legacy.get("cbf_margin", ORACLE_CBF.margin),
                                       horizon_s=legacy.get("horizon_s", ORACLE_CBF.horizon_s))
-            values["filter"] = oracle_filter(cbf.with_gain(legacy.get("cbf_gain", 1.0)),
+            values["filter"] = oracle_filter(with_gain(cbf, legacy.get("cbf_gain", 1.0)),
                                              legacy.get("objective", "paper"))
         elif isinstance(values.get("filter"), dict):
             values["filter"] = FilterParams.from_dict(values["filter"])
@@ -400,7 +401,7 @@ def oracle(scene_set, config: OracleConfig = OracleConfig(), progress: bool = Fa
         "labels": labels.to_json(),
         # cbf_kind, cbf_gain, objective: the formulation at a glance (the tables and titles), beside the spec.
         "settings": config.to_json() | {"desired": desired, "log_gamma_range": list(log_range),
-                                        "cbf_kind": params.cbf.kind, "cbf_gain": params.cbf.gain,
+                                        "cbf_kind": params.cbf.kind, "cbf_gain": gain_of(params.cbf),
                                         "objective": params.objective, "beta1": params.beta1,
                                         "x64": bool(jax.config.jax_enable_x64)},
         "seconds": time.perf_counter() - started,

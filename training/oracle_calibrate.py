@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from resp_env.cbf import CBFParams, pair_condition, pair_rows
+from resp_env.cbf_kinds import with_gain
 
 GRID = tuple(
     [("distance", g, m, 3.0, s) for g, m, s in itertools.product((0.5, 1.0, 2.0, 4.0, 8.0), (0.0, 0.5, 1.0), (1.0, 1.5))]
@@ -61,7 +62,7 @@ class Calibration:
 
 def cbf_params(kind: str, gain: float, margin: float, horizon_s: float) -> CBFParams:
     """The rows of one grid candidate (the CBF defaults otherwise)."""
-    return CBFParams(kind=kind, margin=margin, horizon_s=horizon_s).with_gain(gain)
+    return with_gain(CBFParams(kind=kind, margin=margin, horizon_s=horizon_s), gain)
 
 
 def row_shares(samples, kind, gain, margin, horizon_s, radius_scale, tolerance=1e-3, near_band=0.5) -> tuple[float, float]:

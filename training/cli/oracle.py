@@ -80,11 +80,12 @@ def register_oracle(cli) -> None:
 def _oracle(args: argparse.Namespace) -> int:
     import dataclasses
 
+    from resp_env.cbf_kinds import with_gain
     from training.oracle import ORACLE_CBF, OracleConfig, oracle_filter, parse_cbf, run_oracle
 
     calibrated = args.cbf == "calibrated"
     kind, gain = parse_cbf("collision_cone_horizon@1" if calibrated else args.cbf)
-    cbf = dataclasses.replace(ORACLE_CBF, kind=kind, margin=args.cbf_margin, horizon_s=args.horizon_s).with_gain(gain)
+    cbf = with_gain(dataclasses.replace(ORACLE_CBF, kind=kind, margin=args.cbf_margin, horizon_s=args.horizon_s), gain)
     config = OracleConfig(desired=args.desired, filter=oracle_filter(cbf, args.objective), max_scenes=args.max_scenes,
                           split=args.split, steps=args.steps, seed=args.seed, float64_resolve=not args.no_float64,
                           rules=_rules(args))

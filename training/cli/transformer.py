@@ -108,8 +108,10 @@ def _train(args: argparse.Namespace) -> int:
 def transformer_configs(args: argparse.Namespace, desired: str, recommended: bool):
     """``(TransformerCVAEConfig, TransformerTrainConfig)`` of ``train transformer``'s flags: the paper, quick or
     recommended base, then the flags. ``--cbf-kind`` replaces the filter's CBF kind and ``--cbf-gain`` sets the
-    gain of the kind then active (``CBFParams.with_gain``), ``--cbf-margin`` its radius margin, ``--objective`` the filter's objective."""
+    gain of the kind then active (``resp_env.cbf_kinds.with_gain``), ``--cbf-margin`` its radius margin,
+    ``--objective`` the filter's objective."""
     from agents.transformer_cvae import TransformerCVAEConfig
+    from resp_env.cbf_kinds import with_gain
     from training.train_transformer import RECOMMENDED, TransformerTrainConfig
 
     base = RECOMMENDED if recommended else {"model": {}, "cbf": {}, "train": {}}
@@ -126,7 +128,7 @@ def transformer_configs(args: argparse.Namespace, desired: str, recommended: boo
     if args.cbf_kind is not None:
         cbf = dataclasses.replace(cbf, kind=args.cbf_kind)
     if args.cbf_gain is not None:
-        cbf = cbf.with_gain(args.cbf_gain)
+        cbf = with_gain(cbf, args.cbf_gain)
     if args.cbf_margin is not None:
         if args.cbf_margin < 0:
             raise ValueError(f"--cbf-margin must be >= 0 m, got {args.cbf_margin:g}")

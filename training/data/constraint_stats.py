@@ -26,6 +26,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from resp_env.cbf import CBFParams, pair_indices
+from resp_env.cbf_kinds import with_gain
 from resp_env.filter import FilterParams, FilterResult, binding_pairs, responsibility_filter
 from resp_env.geometry import disc_offsets, disc_radius
 from resp_env.names import parse_kind_gain
@@ -44,7 +45,7 @@ _LEGACY_CBF_FIELDS = ("margin", "horizon_s")
 @dataclasses.dataclass(frozen=True)
 class ActivityConfig:
     """What is measured (recorded in stats.json). ``families``: ``(kind, gain)`` with gain = ``a1 = a2`` for
-    ``distance`` and ``alpha`` for the cone kinds (``CBFParams.with_gain``); ``filter``: the filter spec every
+    ``distance`` and ``alpha`` for the cone kinds (``resp_env.cbf_kinds.with_gain``); ``filter``: the filter spec every
     family starts from (its CBF's kind and gain are the family's; margin 0: the recorded discs as they are)."""
 
     families: tuple[tuple[str, float], ...] = DEFAULT_FAMILIES
@@ -59,7 +60,7 @@ class ActivityConfig:
 
     def family_filter(self, kind: str, gain: float) -> FilterParams:
         """``filter`` with the rows of family ``kind@gain``."""
-        cbf = dataclasses.replace(self.filter.cbf, kind=kind).with_gain(gain)
+        cbf = with_gain(dataclasses.replace(self.filter.cbf, kind=kind), gain)
         return dataclasses.replace(self.filter, cbf=cbf)
 
     def to_json(self) -> dict:
