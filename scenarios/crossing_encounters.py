@@ -1,4 +1,4 @@
-"""Two-agent crossing encounters of the intersection, and who passes first (issue 34's protocol).
+"""Two-agent crossing encounters of the intersection (and merges), and who passes first (issue 34's protocol).
 
 Each encounter puts two agents of ``intersection_v0``'s geometry on crossing routes: straight against straight on
 perpendicular arms (``PERPENDICULAR``), or a left turn against the oncoming straight (``LEFT_VS_ONCOMING``). Agent
@@ -8,6 +8,9 @@ constant-speed arrival time ``t_k``: ``t_0, t_1 = T -/+ gap / 2`` with ``T ~ U(m
 arms are ``ARM_LENGTH`` long (longer than ``intersection_v0``'s 30 m, so that gaps of 3 s fit). Gammas: the lower one
 log-uniform in ``low_gamma``, the higher one ``ratio`` times it with ``log ratio ~ U(log ratio_range)``, on a
 random agent. Every encounter is run twice, as drawn and with the two gammas swapped.
+
+``merge_encounters`` draws the same protocol on ``merge_v0``'s geometry: a main-road agent and a ramp agent
+reaching the merge point (where their paths meet and then share the road).
 
 ``passing_order`` rolls the encounters out (one batched, vmapped rollout) and reports who passes the crossing
 first in each world: an agent has passed once its arc length along its route has gone past the crossing, or once
@@ -29,8 +32,10 @@ from resp_env.env_types import GAMMA_RANGE, EnvParams
 from resp_env.rollout import episode
 from resp_env.types import Scene
 from scenarios.intersection import IntersectionConfig, IntersectionScenario, route_table
+from scenarios.merge import MergeConfig, MergeScenario
+from scenarios.merge import route_table as merge_route_table
 
-PERPENDICULAR, LEFT_VS_ONCOMING = 0, 1
+PERPENDICULAR, LEFT_VS_ONCOMING, MERGE = 0, 1, 2
 STRAIGHT, LEFT = 0, 1  # route indices of ``scenarios.intersection.ROUTES``
 STOPPED_SPEED = 0.1  # m/s: slower than this counts as standing still
 ARM_LENGTH = 50.0  # m
@@ -107,10 +112,7 @@ def crossing_encounters(config: EncounterConfig = EncounterConfig(),
                 routes[b, agent], position[b, agent] = route, route[0]
     inward = (routes[:, :, 1] - routes[:, :, 0])
     inward /= np.maximum(np.linalg.norm(inward, axis=-1, keepdims=True), 1e-9)
-    low = np.exp(rng.uniform(*np.log(config.low_gamma), n))
-    ratio = np.exp(rng.uniform(*np.log(config.ratio_range), n))
-    high_on = rng.integers(0, 2, n)
-    gamma = np.where(high_on[:, None] == np.arange(2), (low * ratio)[:, None], low[:, None])
+    gamma = _pair_gammas(rng, config, n)
     states = np.concatenate([position, inward * speed[..., None]], -1)
     scene = Scene(states=jnp.asarray(states, jnp.float32), present=jnp.ones((n, 2), bool),
                   radii=jnp.full((n, 2), geometry.radius), route=jnp.asarray(routes),
@@ -118,6 +120,42 @@ def crossing_encounters(config: EncounterConfig = EncounterConfig(),
                   agent_id=jnp.tile(jnp.arange(2, dtype=jnp.int32), (n, 1)))
     return Encounters(scene=scene, gamma=jnp.asarray(gamma, jnp.float32), gap_s=jnp.asarray(gap, jnp.float32),
                       to_crossing=jnp.asarray(to_crossing, jnp.float32), kind=jnp.asarray(kind))
+
+
+def _pair_gammas(rng: np.random.Generator, config: EncounterConfig, n: int) -> np.ndarray:
+    """``(n, 2)`` gammas: the lower log-uniform in ``low_gamma``, the higher ``ratio`` times it, on a random agent."""
+    low = np.exp(rng.uniform(*np.log(config.low_gamma), n))
+    ratio = np.exp(rng.uniform(*np.log(config.ratio_range), n))
+    high_on = rng.integers(0, 2, n)
+    return np.where(high_on[:, None] == np.arange(2), (low * ratio)[:, None], low[:, None])
+
+
+def merge_encounters(config: EncounterConfig = EncounterConfig(), geometry: MergeConfig | None = None) -> Encounters:
+    """Two-agent merges (``scenarios.merge``'s geometry, ``merge_geometry``): agent 0 on the main road, agent 1 on
+    the ramp, reaching the merge point at the constant-speed arrival times of the module docstring (the same draw
+    of speeds, arrival gaps and gammas as ``crossing_encounters``; ``kind`` is ``MERGE``)."""
+    geometry = merge_geometry() if geometry is None else geometry
+    rng = np.random.default_rng(config.seed)
+    n = config.n
+    speed = rng.uniform(*config.speed, (n, 2))
+    mean = rng.uniform(*config.mean_arrival_s, n)
+    gap = rng.uniform(config.min_gap_s, config.max_gap_s, n) * rng.choice([-1.0, 1.0], n)
+    to_crossing = speed * np.stack([mean - gap / 2, mean + gap / 2], -1)
+    if to_crossing.max() > geometry.arm_length:
+        raise ValueError(f"an agent would start {to_crossing.max():.1f} m before the merge, beyond its "
+                         f"{geometry.arm_length:g} m road; narrow speed or mean_arrival_s")
+    routes = np.broadcast_to(merge_route_table(geometry), (n, 2, 3, 2)).copy()
+    inward = routes[:, :, 1] - routes[:, :, 0]
+    inward /= np.linalg.norm(inward, axis=-1, keepdims=True)
+    routes[:, :, 0] = routes[:, :, 1] - inward * to_crossing[..., None]
+    gamma = _pair_gammas(rng, config, n)
+    states = np.concatenate([routes[:, :, 0], inward * speed[..., None]], -1)
+    scene = Scene(states=jnp.asarray(states, jnp.float32), present=jnp.ones((n, 2), bool),
+                  radii=jnp.full((n, 2), geometry.radius), route=jnp.asarray(routes, jnp.float32),
+                  desired_speed=jnp.asarray(speed, jnp.float32), u_des=jnp.zeros((n, 2, 2)),
+                  agent_id=jnp.tile(jnp.arange(2, dtype=jnp.int32), (n, 1)))
+    return Encounters(scene=scene, gamma=jnp.asarray(gamma, jnp.float32), gap_s=jnp.asarray(gap, jnp.float32),
+                      to_crossing=jnp.asarray(to_crossing, jnp.float32), kind=jnp.full(n, MERGE, jnp.int32))
 
 
 class Passing(eqx.Module):
@@ -210,11 +248,17 @@ def encounter_geometry() -> IntersectionConfig:
     return IntersectionConfig(max_agents=2, n_initial=2, arrival_process="none", arm_length=ARM_LENGTH)
 
 
-def encounter_params(kind: str, n_steps: int = 400, cbf_overrides: dict | None = None,
+def merge_geometry() -> MergeConfig:
+    """``merge_v0``'s geometry with ``ARM_LENGTH`` roads, two slots, no arrivals."""
+    return MergeConfig(max_agents=2, n_initial=2, arrival_process="none", arm_length=ARM_LENGTH)
+
+
+def encounter_params(kind: str, n_steps: int = 400, cbf_overrides: dict | None = None, merge: bool = False,
                      **filter_overrides) -> EnvParams:
-    """The intersection scenario's default params (``encounter_geometry``) on CBF ``kind``; ``cbf_overrides``
-    and ``filter_overrides`` replace fields of its ``CBFParams`` and ``FilterParams``."""
-    scenario = IntersectionScenario(config=encounter_geometry())
+    """The intersection scenario's default params (``encounter_geometry``; ``merge``: the merge's,
+    ``merge_geometry``) on CBF ``kind``; ``cbf_overrides`` and ``filter_overrides`` replace fields of its
+    ``CBFParams`` and ``FilterParams``."""
+    scenario = MergeScenario(config=merge_geometry()) if merge else IntersectionScenario(config=encounter_geometry())
     default = scenario.default_params().filter
     cbf = dataclasses.replace(default.cbf, kind=kind, **(cbf_overrides or {}))
     filter_params = dataclasses.replace(default, cbf=cbf, **filter_overrides)

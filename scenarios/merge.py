@@ -11,6 +11,8 @@ agents within ``spawn_clearance``.
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -23,6 +25,7 @@ from scenarios.base import Scenario
 from scenarios.entries import agents_on_routes, arriving, check_arrival_process, with_empty_slots
 
 N_ENTRIES = 2  # 0 = main road, 1 = ramp
+CBF_KIND = "conflict_point"  # default_params: who merges first follows gamma
 
 
 class MergeConfig(eqx.Module):
@@ -120,9 +123,12 @@ class MergeScenario(Scenario):
 
     def default_params(self, **overrides) -> EnvParams:
         """Linear feedback to the desired speed along the route (as the intersection), uniform gamma, this
-        scenario's arrivals and the default (``distance``) filter. The ``conflict_point`` kind is safe here too
-        (``scenarios.closed_loop``: 0 colliding episodes) but leans on the slack where a ramp agent and a main-road
-        agent reach the merge together (max slack ~10 and a few fallback steps in 256 x 50 s episodes, against
-        ~0.005 and none for ``distance``; docs/results.md, "The merge")."""
+        scenario's arrivals, and the ``conflict_point`` kind: its order rule makes the higher gamma merge first
+        (two-agent merges with arrival gaps under 1 s and gamma ratios 10-100: the higher gamma first in every
+        world, the ``distance`` kind in about half; ``python bench/crossing_order.py --scenario merge``). At N
+        agents it leans on the slack where a ramp agent and a main-road agent reach the merge together (a few
+        fallback steps in 256 x 50 s episodes, 0 collisions; docs/results.md, "The merge")."""
+        base = EnvParams().filter
         return self.params_with(overrides, desired_policy="linear_feedback", desired_gain=1.0, horizon=300,
-                                gamma=GammaSampler(kind="uniform", low=0.1, high=1.0))
+                                gamma=GammaSampler(kind="uniform", low=0.1, high=1.0),
+                                filter=dataclasses.replace(base, cbf=dataclasses.replace(base.cbf, kind=CBF_KIND)))

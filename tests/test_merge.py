@@ -1,6 +1,7 @@
 """The merge scenario (``scenarios.merge``, the third scenario on the ``Scenario`` base): its geometry, start
 scenes and arrivals (eager, no env compiled), the PettingZoo module ``merge_v0`` through PettingZoo's API test
-with the filter on (4 slots), and, in the slow run, closed-loop safety over 256 episodes."""
+with the filter on (4 slots), gamma deciding who merges first, and, in the slow run, closed-loop safety over 256
+episodes."""
 
 import dataclasses
 
@@ -95,13 +96,26 @@ def test_merge_v0_passes_the_pettingzoo_api_with_the_filter_and_keeps_agents_apa
     assert closest > 0.0
 
 
+def test_gamma_decides_who_merges_first():
+    from scenarios.crossing_encounters import EncounterConfig, encounter_params, merge_encounters, passing_order
+
+    # Issue 34's protocol on merges (arrival gaps under 1 s, gamma ratios 10-100, each run as drawn and swapped) on
+    # the merge's default (conflict_point) filter. Measured on 256 encounters (bench/crossing_order.py --scenario
+    # merge): the higher gamma first in 100% of worlds, the swap flips 100%; the distance kind 53% and 5.5%.
+    params = encounter_params("conflict_point", 300, merge=True)
+    assert params.filter.cbf.kind == make_scenario("merge").default_params().filter.cbf.kind
+    result = passing_order(params, merge_encounters(EncounterConfig(n=24, seed=3)), 300)
+    assert result["higher_gamma_first"] >= 0.9 and result["swap_flips"] >= 0.8, result
+    assert result["collisions"] == 0 and result["never_passed"] == 0
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["distance", "conflict_point"])
 def test_merge_episodes_no_collision_no_deadlock(kind):
     from scenarios.closed_loop import intersection_closed_loop
 
-    # Measured (seeds 7 and 11, 256 x 50 s): 0 colliding episodes for both kinds; distance min clearance 0.197 m,
-    # no fallback; conflict_point 0.14 m with 3-7 fallback steps (docs/results.md, "The merge").
+    # Measured (seeds 7 and 11, 256 x 50 s): 0 colliding episodes for both kinds; conflict_point (the default)
+    # min clearance 0.14 m with 3-7 fallback steps, distance 0.197 m and none (docs/results.md, "The merge").
     result = intersection_closed_loop(kind, 256, 500, scenario="merge")
     assert result["colliding_episodes"] == 0 and result["min_clearance_m"] > 0.0
     assert result["deadlocked_agents"] == 0 and result["gridlocked_agents"] == 0
