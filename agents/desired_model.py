@@ -20,12 +20,15 @@ from typing import Any, ClassVar
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
+from agents.checkpoint import load_run_model
 from agents.config import DictConfig
 from resp_env.dynamics import DEFAULT_DT
 from resp_env.dynamics import step as dynamics_step
 from resp_env.features import HEADING_MIN_SPEED, recent_acceleration, rotate, wrap_angle
+from resp_env.sample import SceneSample
 
 STEP_FEATURES = 7
 
@@ -106,7 +109,7 @@ class DesiredModel(eqx.Module):
         self, history: Float[Array, "T N 6"], mask: Bool[Array, "T N"], horizon: int, dt: float = DEFAULT_DT
     ) -> Float[Array, "H N 2"]:
         """Every agent alone, following this policy for ``horizon`` steps (double integrator, heading along the
-        velocity as in ``training.rollout``): positions ``(H, N, 2)`` in the frame of ``history``. Agents not
+        velocity as in ``training.transformer.rollout``): positions ``(H, N, 2)`` in the frame of ``history``. Agents not
         observed at the last step stay where they are. Differentiable (the training loss)."""
         present = mask[-1]
         window = self.config.recent_window
@@ -130,3 +133,31 @@ class DesiredModel(eqx.Module):
         _, positions = jax.lax.scan(body, (hist, mask[-hist.shape[0]:]), None, length=horizon)
         return positions
 
+
+# ----- the learned desired policy, ``learned:RUN`` (the model of a `resp train desired` run) -------------------
+LEARNED_PREFIX = "learned:"
+
+
+def is_learned(desired: str) -> bool:
+    """Whether a desired-policy name is ``learned:RUN``."""
+    return desired.startswith(LEARNED_PREFIX)
+
+
+_LOADED: dict[str, DesiredModel] = {}
+
+
+def load_desired(desired: str) -> DesiredModel:
+    """The model of ``learned:RUN`` (cached per run folder)."""
+    run = desired[len(LEARNED_PREFIX):]
+    if run not in _LOADED:
+        _LOADED[run] = load_run_model(run, DesiredModel, "`resp train desired`")
+    return _LOADED[run]
+
+
+def learned_u_des(model: DesiredModel, samples: SceneSample, chunk: int = 4096) -> jax.Array:
+    """``u_des (S, N, 2)`` of a batched host ``SceneSample`` (each scene's frame) from the learned model."""
+    run = jax.jit(jax.vmap(lambda h, m, a: model(h, m, a)))
+    n = int(samples.present.shape[0])
+    parts = [np.asarray(run(jnp.asarray(samples.history[i:i + chunk]), jnp.asarray(samples.history_mask[i:i + chunk]),
+                            jnp.asarray(samples.desired.recent_accel[i:i + chunk]))) for i in range(0, n, chunk)]
+    return np.concatenate(parts, 0)

@@ -50,7 +50,7 @@ AGENT_FEATURES = 8  # px, py, vx, vy, u_des x, u_des y, radius, type
 @dataclasses.dataclass(frozen=True)
 class TransformerCVAEConfig(DictConfig):
     """Architecture, inputs and filter of the model (JSON round-trippable; stored with every checkpoint). How it is
-    trained (epochs, batch, learning rate, KL schedule, ...) is ``training.train_transformer.TransformerTrainConfig``.
+    trained (epochs, batch, learning rate, KL schedule, ...) is ``training.transformer.train.TransformerTrainConfig``.
 
     Paper defaults (Sec. V-B): 4 layers, 8 heads, embedding 64, hidden 256, latent 32, history 30 steps (3 s).
     ``quick()`` is a CPU-sized variant. ``sigma`` is the decoder's std of ``p(u | s, z)`` (m/s^2): fixed, or the

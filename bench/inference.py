@@ -4,7 +4,7 @@ Jit-warm timings (median and p90 over repeats) of ``TransformerCVAE.sample`` for
 when ``--batch`` scenes are vmapped. The paper reports 0.463 s for 32 samples; the target here is <= 20 ms on 2
 CPU cores. Writes ``bench/results/inference.json`` with keys ``samples, latency_s, latency_p90_s, scenes_per_s,
 batch, device`` (plus the configuration). Scenes come from ``--data CACHE`` (test split) or, without it, from
-``training.train_transformer.synthetic_scene_samples``.
+``training.transformer.train.synthetic_scene_samples``.
 
     python bench/inference.py [--run RUN | --quick] [--data CACHE] [--solver structured] [--repeats 30]
 """
@@ -37,7 +37,7 @@ def main() -> None:
     args = ap.parse_args()
 
     if args.run:
-        from training.train_transformer import load_transformer
+        from training.transformer.train import load_transformer
 
         config = load_transformer(args.run).config
     else:
@@ -48,11 +48,11 @@ def main() -> None:
         trained = load_transformer(args.run)
         model = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(model), jax.tree_util.tree_leaves(trained))
     if args.data:
-        from training.eval_transformer import load_split
+        from training.data.loading import load_split
 
         scenes, _ = load_split(args.data, "test", config.desired, args.batch, 0)
     else:
-        from training.train_transformer import synthetic_scene_samples
+        from training.transformer.train import synthetic_scene_samples
 
         scenes = synthetic_scene_samples(0, args.batch, n_agents=6, history=config.history_steps, horizon=1)
     scenes = jax.tree_util.tree_map(jnp.asarray, scenes)

@@ -1,4 +1,4 @@
-"""Does the simulated order follow the true gamma, by free-flow arrival gap (``training.synthetic_order``), on
+"""Does the simulated order follow the true gamma, by free-flow arrival gap (``training.synthetic.order``), on
 synthetic-intersection caches (``resp data synthetic`` then ``resp data interaction``): every crossing pair of the
 whole recordings (candidates, any time gap) and the labelled conflicts of the test split (the yield test's).
 Writes ``bench/results/synthetic_order.json`` (one record per cache) atomically.
@@ -21,11 +21,11 @@ OUT = Path(__file__).resolve().parent / "results" / "synthetic_order.json"
 
 
 def main(argv=None) -> int:
-    from training.conflicts import ConflictRules, find_candidates, yield_conflicts
+    from training.oracle.conflicts import ConflictRules, find_candidates, yield_conflicts
     from training.data.cache import load_scene_set
     from training.data.synthetic_intersection import true_gamma_table
-    from training.eval_transformer import cache_settings
-    from training.synthetic_order import order_by_gap
+    from training.data.loading import cache_settings
+    from training.synthetic.order import order_by_gap
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", nargs="+", required=True, help="synthetic scene caches (.npz)")

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from training.baselines import kinematic_prediction
-from training.train_transformer import synthetic_scene_samples
+from training.transformer.baselines import kinematic_prediction
+from training.transformer.train import synthetic_scene_samples
 
 
 def test_constant_acceleration_reproduces_constant_acceleration_agents():

@@ -17,9 +17,9 @@ import pytest
 from agents.policies import FixedGammaPolicy
 from conftest import assert_pngs
 from training.cli import main
-from training.counterfactual import _run_batch, run_counterfactual
-from training.counterfactual_modes import ABOVE, ABSOLUTE, BELOW, GammaChange, mode_holds
-from training.replay_scene import load_replay_scene, load_scene_file, save_scene_file
+from training.counterfactual.replay import _run_batch, run_counterfactual
+from training.counterfactual.modes import ABOVE, ABSOLUTE, BELOW, GammaChange, mode_holds
+from training.counterfactual.replay_scene import load_replay_scene, load_scene_file, save_scene_file
 from training.data.cache import load_scene_set
 from training.data.export import export_rollout
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from resp_env.filter import FilterParams
-from training.counterfactual_modes import (
+from training.counterfactual.modes import (
     ABOVE,
     BELOW,
     GammaChange,
@@ -15,7 +15,7 @@ from training.counterfactual_modes import (
     objective_of,
     parse_gamma,
 )
-from training.counterfactual_outcomes import arrival_time, delay, project_on_route
+from training.counterfactual.outcomes import arrival_time, delay, project_on_route
 
 PAPER = objective_of(FilterParams())  # beta1 = 0.1
 CONSTRAINT_ONLY = objective_of(FilterParams(beta1=0.0, objective="constraint_only"))

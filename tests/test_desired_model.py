@@ -6,10 +6,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from agents.desired_model import DesiredModel, DesiredModelConfig
-from training.eval_transformer import with_desired
-from training.rollout import RolloutConfig, follow_desired
-from training.train_desired import free_motion_ade, learned_u_des, train_desired
-from training.train_transformer import synthetic_scene_samples
+from training.data.loading import with_desired
+from training.transformer.rollout import RolloutConfig, follow_desired
+from agents.desired_model import learned_u_des
+from training.train_desired import free_motion_ade, train_desired
+from training.transformer.train import synthetic_scene_samples
 
 CONFIG = DesiredModelConfig(history_steps=6, hidden=16, depth=1, rollout_horizon=5, batch_size=8, max_steps=6)
 

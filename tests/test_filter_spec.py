@@ -139,7 +139,7 @@ def test_objective_flag_and_with_objective_switch_only_the_objective_numbers():
 
 
 def test_closed_loop_consumers_use_the_checkpoint_filter():
-    from training.counterfactual import replay_params
+    from training.counterfactual.replay import replay_params
 
     spec = FilterParams(beta1=0.2, tol=1e-5, cbf=CBFParams(kind="collision_cone_horizon", margin=0.15, alpha=2.0))
     model = MLPCVAE(MLPCVAEConfig(n_agents=2, hidden_width=8, filter=spec), jax.random.PRNGKey(0))

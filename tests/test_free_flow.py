@@ -10,15 +10,16 @@ import pytest
 
 from resp_env.desired import desired_control
 from resp_env.free_flow import FreeFlowProfile
-from training.baselines import constant_velocity
+from training.transformer.baselines import constant_velocity
 from training.data.cache import save_scene_set
 from training.data.export import export_rollout
 from training.data.free_flow import FreeFlowConfig, fit_free_flow, free_flow_rows, free_flow_speeds, with_free_flow
 from training.data.interaction import read_scenario
 from training.data.scenes import SceneConfig, build_scene_set
 from training.data.split import SplitConfig
-from training.eval_transformer import load_split, rollout_config
-from training.rollout import follow_desired
+from training.data.loading import load_split
+from training.transformer.evaluate import rollout_config
+from training.transformer.rollout import follow_desired
 
 DT = 0.1
 GAIN, LOOKAHEAD = 1.0, 1.0  # the drivers' own law: a = GAIN (v_road(x + v LOOKAHEAD) - v)
@@ -143,7 +144,7 @@ def test_free_flow_is_causal_and_ego_only(recording):
 
 def test_default_transformer_recipe_uses_free_flow():
     from agents.transformer_cvae import TransformerCVAEConfig
-    from training.train_transformer import RECOMMENDED
+    from training.transformer.train import RECOMMENDED
 
     assert TransformerCVAEConfig.quick(**RECOMMENDED["model"]).desired == "free_flow"
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from training.metrics import mean_and_se, trajectory_metrics
+from training.transformer.metrics import mean_and_se, trajectory_metrics
 
 
 def _case():
@@ -76,7 +76,7 @@ def test_bad_inputs_and_se_edge_cases():
 
 
 def test_results_csv_columns_and_markdown(tmp_path):
-    from training.eval_transformer import CSV_COLUMNS, read_results, write_results
+    from training.transformer.evaluate import CSV_COLUMNS, read_results, write_results
 
     row = dict(method="responsibility", activation="none", desired="constant_acceleration", horizon_s=1.0, ade=0.1,
                ade_se=0.01, miss_rate=0.02, miss_rate_se=0.005, collision_rate=0.0, k=4)
@@ -93,8 +93,8 @@ def test_results_csv_columns_and_markdown(tmp_path):
 def test_gamma_density_plot_picks_interacting_agents(tmp_path):
     import jax
 
-    from training.plots_transformer import interacting_agents, plot_gamma_density
-    from training.train_transformer import synthetic_scene_samples
+    from training.transformer.plots import interacting_agents, plot_gamma_density
+    from training.transformer.train import synthetic_scene_samples
 
     # 4 agents on a line at x = 0, 30, 60, 62.5 (radius 1): only agents 2 and 3 come close.
     positions = np.zeros((5, 6, 4, 2))

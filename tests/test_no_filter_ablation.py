@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from agents.transformer_cvae import TRANSFORMER_FILTER, TransformerCVAE, TransformerCVAEConfig
-from training.rollout import model_no_filter_policy, model_policy
-from training.train_transformer import synthetic_scene_samples
+from training.transformer.rollout import model_no_filter_policy, model_policy
+from training.transformer.train import synthetic_scene_samples
 
 
 def test_no_filter_policy_is_the_unconstrained_optimum():

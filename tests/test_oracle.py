@@ -1,4 +1,4 @@
-"""The oracle (``training.oracle``): it recovers a known gamma through a binding row, the gain-only fit is the
+"""The oracle (``training.oracle.fit``): it recovers a known gamma through a binding row, the gain-only fit is the
 closed form, and ``resp eval oracle`` writes the contracted ``oracle.json`` on a fixture cache."""
 
 import json
@@ -9,7 +9,7 @@ import pytest
 from resp_env.filter import FilterParams, batched_filter
 from resp_env.cbf import CBFParams
 from resp_env.cbf_kinds import gain_of, with_gain
-from training.oracle import ORACLE_CBF, OracleConfig, fit_gamma, gain_only_closed_form, oracle_filter, parse_cbf
+from training.oracle.fit import ORACLE_CBF, OracleConfig, fit_gamma, gain_only_closed_form, oracle_filter, parse_cbf
 
 LOG_RANGE = (np.log(1e-4), np.log(1e4))
 DISTANCE_4 = with_gain(CBFParams(kind="distance", margin=ORACLE_CBF.margin), 4.0)  # the CLI test's --cbf distance@4
@@ -140,7 +140,7 @@ def test_cli_oracle_end_to_end_on_a_fixture_cache(tmp_path, capsys):
 def test_row_calibration_keeps_rows_the_recorded_controls_satisfy():
     from types import SimpleNamespace
 
-    from training.oracle_calibrate import Calibration, calibrate
+    from training.oracle.calibrate import Calibration, calibrate
 
     # Two agents 4 m apart at rest: a 0.5 m margin is satisfied, a 10 m margin (discs overlapping) is violated.
     states = np.zeros((4, 2, 4), np.float32)

@@ -34,7 +34,7 @@ def test_imports_are_cheap_and_leave_matplotlib_alone():
         import sys
         import resp_env, agents, training.cli, wrappers
         assert "jax" not in sys.modules, "import resp_env/agents/training.cli/wrappers loaded jax"
-        import training.train, training.run_folder, training.simulate, training.counterfactual
+        import training.train, training.run_folder, training.simulate, training.counterfactual.replay
         assert "matplotlib.pyplot" not in sys.modules, "pyplot imported at import time"
         import matplotlib
         assert matplotlib.rcParams._get_backend_or_none() is None, "a backend was chosen at import time"

@@ -4,8 +4,8 @@ import jax
 import numpy as np
 
 from agents.transformer_cvae import TransformerCVAE, TransformerCVAEConfig
-from training.rollout import RolloutConfig, follow_desired, model_policy, rollout_batch
-from training.train_transformer import synthetic_scene_samples
+from training.transformer.rollout import RolloutConfig, follow_desired, model_policy, rollout_batch
+from training.transformer.train import synthetic_scene_samples
 
 
 def test_following_constant_acceleration_reproduces_the_future():

@@ -10,8 +10,8 @@ import pytest
 
 from agents.transformer_cvae import TransformerCVAE, TransformerCVAEConfig
 from training.losses import masked_displacement
-from training.rollout import RolloutConfig
-from training.train_transformer import RolloutLoss, TransformerTrainConfig, make_transformer_loss, synthetic_scene_samples
+from training.transformer.rollout import RolloutConfig
+from training.transformer.train import RolloutLoss, TransformerTrainConfig, make_transformer_loss, synthetic_scene_samples
 
 TINY = TransformerCVAEConfig(
     n_layers=1, n_heads=2, embed=8, hidden=16, latent=4, history_steps=4, activation="none",

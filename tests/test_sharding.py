@@ -15,7 +15,7 @@ PREAMBLE = textwrap.dedent(
     """
     import tempfile, jax, numpy as np, equinox as eqx
     from agents.transformer_cvae import TransformerCVAE, TransformerCVAEConfig
-    from training.train_transformer import TransformerTrainConfig, synthetic_scene_samples, train_transformer, kl_schedule
+    from training.transformer.train import TransformerTrainConfig, synthetic_scene_samples, train_transformer, kl_schedule
     from training.losses import make_elbo_loss
     from training.sharding import data_mesh, replicate, shard_batch
     assert len(jax.devices()) == 2, jax.devices()

@@ -17,7 +17,7 @@ from resp_env.gamma_laws import (PriorityRoadLaw, on_major_road, on_straight_rou
                                  sample_priority_road)
 from resp_env.gamma_sampler import GammaSampler
 from training.data.synthetic_intersection import TRUE_GAMMA_COLUMNS, desired_heading, true_gamma_of
-from training.yield_eval import YieldConfig, auc, score_with_truth
+from training.oracle.yield_eval import YieldConfig, auc, score_with_truth
 
 
 def _entries(n: int) -> jnp.ndarray:
@@ -189,7 +189,7 @@ def test_a_synthetic_intersection_reads_back_with_its_truth_map_and_entry_classe
 def test_order_by_gap_bins_decisive_pairs_by_their_free_flow_arrival_gap():
     import types
 
-    from training.synthetic_order import free_flow_arrival, order_by_gap
+    from training.synthetic.order import free_flow_arrival, order_by_gap
 
     # three tracks along x through the origin, entering at frames 1, 3 and 51 (0.1, 0.3, 5.1 s) 20 m before it at
     # 4 m/s: free-flow arrivals 5.1, 5.3 and 10.1 s

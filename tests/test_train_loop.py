@@ -12,7 +12,7 @@ from agents.mlp_cvae import MLPCVAE, MLPCVAEConfig
 from resp_env.desired import DesiredContext
 from resp_env.sample import SceneSample
 from training.data.corridor import generate_corridor, to_scene_samples
-from training.eval_synthetic import EvalConfig, evaluate_synthetic, w1_empirical, w1_to_cdf
+from training.synthetic.evaluate import EvalConfig, evaluate_synthetic, w1_empirical, w1_to_cdf
 from training.losses import KLSchedule, gaussian_nll, make_elbo_loss
 from training.train import TrainConfig, TrainingDiverged, train
 
@@ -138,7 +138,7 @@ def test_short_cvae_training_lowers_the_loss_and_keeps_both_modes(tmp_path):
 
 @pytest.mark.slow
 def test_default_demo_meets_the_synthetic_targets(tmp_path):
-    from training.synthetic_experiment import DemoConfig, run_demo
+    from training.synthetic.experiment import DemoConfig, run_demo
 
     metrics = run_demo(tmp_path, DemoConfig(progress=False))
     assert metrics["gamma_w1_mean"] <= 0.05, metrics["per_bin"]

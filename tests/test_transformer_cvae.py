@@ -10,7 +10,7 @@ import pytest
 
 from agents.checkpoint import load_model, save_model
 from agents.transformer_cvae import TransformerCVAE, TransformerCVAEConfig
-from training.train_transformer import TransformerTrainConfig, synthetic_scene_samples, train_transformer
+from training.transformer.train import TransformerTrainConfig, synthetic_scene_samples, train_transformer
 
 TINY = TransformerCVAEConfig(
     n_layers=1, n_heads=2, embed=8, hidden=16, latent=4, history_steps=4, activation="none",

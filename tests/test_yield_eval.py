@@ -1,15 +1,15 @@
-"""The yield test and its conflict labels (``training.conflicts``): conflict detection on written tracks
+"""The yield test and its conflict labels (``training.oracle.conflicts``): conflict detection on written tracks
 (crossing, following, side by side), each label rule on hand-made tracks, pair scenes, AUCs and the gamma spread
 decomposition."""
 
 import numpy as np
 
-from training.conflicts import ConflictRules, conflict_report, find_candidates, label_conflicts, pair_samples
+from training.oracle.conflicts import ConflictRules, conflict_report, find_candidates, label_conflicts, pair_samples
 from training.data.export import export_rollout
 from training.data.interaction import read_scenario
 from training.data.scenes import SceneConfig, build_scene_set
 from training.data.split import SplitConfig
-from training.yield_eval import WINDOW, auc, cv_arrival, find_conflicts, gamma_spread, score_pairs
+from training.oracle.yield_eval import WINDOW, auc, cv_arrival, find_conflicts, gamma_spread, score_pairs
 
 
 def _tracks(tmp_path):
@@ -162,7 +162,7 @@ class _SpeedModel:
 
 
 def test_yield_test_reports_labels_leads_and_window(tmp_path):
-    from training.yield_eval import YieldConfig, yield_test
+    from training.oracle.yield_eval import YieldConfig, yield_test
 
     scene_set = _rule_tracks(tmp_path)
     report = yield_test(_SpeedModel(), scene_set, lambda s: s, YieldConfig(bootstrap=20), split=None)

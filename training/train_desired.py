@@ -14,12 +14,10 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from agents.checkpoint import load_run_model
 from agents.desired_model import DesiredModel, DesiredModelConfig
 from resp_env.sample import SceneSample
 from training.train import TrainConfig, TrainResult, epoch_batches, train
 
-LEARNED_PREFIX = "learned:"
 
 
 def free_motion_ade(model: DesiredModel, sample: SceneSample, horizon: int) -> tuple[jax.Array, jax.Array]:
@@ -61,30 +59,3 @@ def train_desired(config: DesiredModelConfig, data: SceneSample, run_dir: str | 
     model = DesiredModel(config, jax.random.PRNGKey(config.seed))
     return train(model, make_desired_loss(config), data, train_cfg, run_dir, batches=batches,
                  run_info={"model": "desired_mlp", **(run_info or {})})
-
-
-def is_learned(desired: str) -> bool:
-    """Whether a desired-policy name is ``learned:RUN``."""
-    return desired.startswith(LEARNED_PREFIX)
-
-
-_LOADED: dict[str, DesiredModel] = {}
-
-
-def load_desired(desired: str) -> DesiredModel:
-    """The model of ``learned:RUN`` (cached per run folder)."""
-    run = desired[len(LEARNED_PREFIX):]
-    if run not in _LOADED:
-        _LOADED[run] = load_run_model(run, DesiredModel, "`resp train desired`")
-    return _LOADED[run]
-
-
-def learned_u_des(model: DesiredModel, samples: SceneSample, chunk: int = 4096) -> jax.Array:
-    """``u_des (S, N, 2)`` of a batched host ``SceneSample`` (each scene's frame) from the learned model."""
-    import numpy as np
-
-    run = jax.jit(jax.vmap(lambda h, m, a: model(h, m, a)))
-    n = int(samples.present.shape[0])
-    parts = [np.asarray(run(jnp.asarray(samples.history[i:i + chunk]), jnp.asarray(samples.history_mask[i:i + chunk]),
-                            jnp.asarray(samples.desired.recent_accel[i:i + chunk]))) for i in range(0, n, chunk)]
-    return np.concatenate(parts, 0)

@@ -8,8 +8,8 @@ import argparse
 
 from training.cli.outputs import add_overwrite_flag, output_dir, output_file
 
-MODES = ("selfish", "yielding", "posterior")  # training.counterfactual_modes.MODES (not imported: no JAX here)
-DEFAULT_STEPS = 60  # training.counterfactual.DEFAULT_STEPS
+MODES = ("selfish", "yielding", "posterior")  # training.counterfactual.modes.MODES (not imported: no JAX here)
+DEFAULT_STEPS = 60  # training.counterfactual.replay.DEFAULT_STEPS
 
 POLICY_HELP = "a training run folder or model checkpoint stem (responsibility CVAE or direct-u transformer), " \
               "'desired' or 'fixed:VALUE'"
@@ -93,7 +93,7 @@ def _simulate(args: argparse.Namespace) -> int:
 
 def _counterfactual(args: argparse.Namespace) -> int:
     output_dir(args.out, overwrite=args.overwrite)
-    from training.counterfactual import counterfactual_command
+    from training.counterfactual.replay import counterfactual_command
 
     summary = counterfactual_command(args.scene, args.agent, args.gamma, args.mode, args.policy, args.steps, args.seed,
                                      args.out, n_slots=args.slots, time_warm=args.time, swap=args.swap)
@@ -120,7 +120,7 @@ def _metres(value) -> str:
 
 def _eval_counterfactual(args: argparse.Namespace) -> int:
     output_dir(args.out, overwrite=args.overwrite)
-    from training.eval_counterfactual import evaluate_counterfactuals, format_report
+    from training.counterfactual.evaluate import evaluate_counterfactuals, format_report
 
     report = evaluate_counterfactuals(args.run, args.data, args.out, lead_s=args.lead, n_steps=args.steps,
                                       factor=args.factor, max_conflicts=args.max_conflicts, batch=args.batch,
@@ -132,7 +132,7 @@ def _eval_counterfactual(args: argparse.Namespace) -> int:
 
 def _data_scene(args: argparse.Namespace) -> int:
     output_file(args.out, overwrite=args.overwrite, suffix=".npz")
-    from training.replay_scene import load_cache_scene, load_scene_file, save_scene_file
+    from training.counterfactual.replay_scene import load_cache_scene, load_scene_file, save_scene_file
 
     head, sep, tail = args.scene.rpartition(":")
     if not (sep and tail.isdigit()):

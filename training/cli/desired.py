@@ -36,7 +36,7 @@ def register(cli) -> None:
 
 def _train(args: argparse.Namespace) -> int:
     from agents.desired_model import DesiredModelConfig
-    from training.eval_transformer import load_split
+    from training.data.loading import load_split
     from training.train import describe
     from training.train_desired import train_desired
 

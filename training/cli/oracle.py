@@ -13,7 +13,7 @@ from training.cli.outputs import add_overwrite_flag, output_dir
 def _rules(args: argparse.Namespace):
     import dataclasses
 
-    from training.conflicts import ConflictRules
+    from training.oracle.conflicts import ConflictRules
 
     changes = {name: getattr(args, name) for name in ("max_pet_s", "max_yielder_distance", "queue_distance")
                if getattr(args, name, None) is not None}
@@ -43,7 +43,7 @@ def register(cli) -> None:
 
 
 def _conflicts(args: argparse.Namespace) -> int:
-    from training.conflicts import conflict_report
+    from training.oracle.conflicts import conflict_report
     from training.data.cache import load_scene_set
 
     split = None if args.split == "all" else args.split
@@ -62,7 +62,7 @@ def register_oracle(cli) -> None:
     p.add_argument("--cbf", default="collision_cone_horizon@1",
                    help="KIND@GAIN: distance@4, collision_cone@1, collision_cone_horizon@1 (default), braking@1, "
                         "conflict_point@1 (its rows need the scenes' paths; without, its braking backstop); 'calibrated': "
-                        "rows calibrated on the train split (training.oracle_calibrate, calibration.json)")
+                        "rows calibrated on the train split (training.oracle.calibrate, calibration.json)")
     p.add_argument("--cbf-margin", type=float, default=0.05, help="CBF radius margin (m)")
     p.add_argument("--horizon-s", type=float, default=3.0, help="horizon of collision_cone_horizon (s)")
     p.add_argument("--objective", default="paper", choices=OBJECTIVES,
@@ -81,7 +81,7 @@ def _oracle(args: argparse.Namespace) -> int:
     import dataclasses
 
     from resp_env.cbf_kinds import with_gain
-    from training.oracle import ORACLE_CBF, OracleConfig, oracle_filter, parse_cbf, run_oracle
+    from training.oracle.fit import ORACLE_CBF, OracleConfig, oracle_filter, parse_cbf, run_oracle
 
     calibrated = args.cbf == "calibrated"
     kind, gain = parse_cbf("collision_cone_horizon@1" if calibrated else args.cbf)

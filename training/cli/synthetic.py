@@ -25,10 +25,10 @@ def _data_corridor(args: argparse.Namespace) -> int:
 
 def _train_mlp(args: argparse.Namespace) -> int:
     from training.data.corridor import load_corridor
-    from training.synthetic_experiment import (
+    from training.synthetic.experiment import (
         DEFAULT_EPOCHS, evaluate_to_folder, kl_schedule_for, model_config_for, train_mlp,
     )
-    from training.eval_synthetic import EvalConfig
+    from training.synthetic.evaluate import EvalConfig
     from training.run_folder import file_sha256
     from training.train import TrainConfig, describe
 
@@ -56,8 +56,8 @@ def _train_mlp(args: argparse.Namespace) -> int:
 def _eval_mlp(args: argparse.Namespace) -> int:
     from agents.checkpoint import load_model
     from training.data.corridor import load_corridor
-    from training.eval_synthetic import EvalConfig
-    from training.synthetic_experiment import evaluate_to_folder, write_report
+    from training.synthetic.evaluate import EvalConfig
+    from training.synthetic.experiment import evaluate_to_folder, write_report
 
     model_path = Path(args.model)
     if model_path.is_dir():
@@ -76,8 +76,8 @@ def _eval_mlp(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from training.synthetic_experiment import run_demo
-    from training.synthetic_defaults import DemoConfig
+    from training.synthetic.experiment import run_demo
+    from training.synthetic.defaults import DemoConfig
 
     output_dir(args.out, overwrite=args.overwrite)
     config = DemoConfig(n_train=args.n_train, n_test=args.n_test, epochs=args.epochs, seed=args.seed)
@@ -99,7 +99,7 @@ EVAL_OUTPUTS = ("metrics.json", "report.md", "fig3.png", "fig3a_true_gamma.png",
 
 
 def register(cli) -> None:
-    from training.synthetic_defaults import DEFAULT_BATCH_SIZE, DEFAULT_BETA_MAX, DEFAULT_KL_WARMUP, DemoConfig
+    from training.synthetic.defaults import DEFAULT_BATCH_SIZE, DEFAULT_BETA_MAX, DEFAULT_KL_WARMUP, DemoConfig
 
     p = cli.command("data", "corridor")
     p.add_argument("--n", type=_positive_int, required=True, help="number of scenes")

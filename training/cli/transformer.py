@@ -17,7 +17,7 @@ def register(cli) -> None:
     p.add_argument("--data", required=True, help="scene cache (.npz from `resp data interaction`)")
     p.add_argument("--paper", action="store_true",
                    help="the paper's configuration (4 layers, tanh, the cache's desired policy) instead of the "
-                        "recommended one (training.train_transformer.RECOMMENDED)")
+                        "recommended one (training.transformer.train.RECOMMENDED)")
     p.add_argument("--activation", default=None, choices=ACTIVATIONS,
                    help="gamma output activation (default: exp; tanh with --paper / --quick)")
     p.add_argument("--desired", default=None, type=desired_choice,
@@ -74,10 +74,11 @@ def register(cli) -> None:
 
 def _train(args: argparse.Namespace) -> int:
     from training.data.cache import read_metadata
-    from training.eval_transformer import load_split, rollout_config
+    from training.data.loading import load_split
+    from training.transformer.evaluate import rollout_config
     from training.train import describe
     from training.run_folder import file_sha256
-    from training.train_transformer import RECOMMENDED, RolloutLoss, train_transformer
+    from training.transformer.train import RECOMMENDED, RolloutLoss, train_transformer
 
     output_dir(args.out, overwrite=args.overwrite, resume=args.resume)
     metadata = read_metadata(args.data)
@@ -89,7 +90,7 @@ def _train(args: argparse.Namespace) -> int:
         raise ValueError("--rollout-loss-weight must be >= 0 and --rollout-horizon >= 1")
     samples, settings = load_split(args.data, "train", desired, args.max_scenes, args.seed)
     if desired == "free_flow":  # the road knowledge the run's desired policy used, for the record
-        from training.eval_transformer import free_flow_profile
+        from training.data.loading import free_flow_profile
 
         free_flow_profile(args.data).save(Path(args.out) / "free_flow.json")
     rollout_loss = None
@@ -112,7 +113,7 @@ def transformer_configs(args: argparse.Namespace, desired: str, recommended: boo
     ``--objective`` the filter's objective."""
     from agents.transformer_cvae import TransformerCVAEConfig
     from resp_env.cbf_kinds import with_gain
-    from training.train_transformer import RECOMMENDED, TransformerTrainConfig
+    from training.transformer.train import RECOMMENDED, TransformerTrainConfig
 
     base = RECOMMENDED if recommended else {"model": {}, "cbf": {}, "train": {}}
     model_settings = {"activation": "tanh", **base["model"], "desired": desired, "direct_u": args.direct_u}
@@ -142,7 +143,7 @@ def transformer_configs(args: argparse.Namespace, desired: str, recommended: boo
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from training.eval_transformer import evaluate, find_runs, markdown_table
+    from training.transformer.evaluate import evaluate, find_runs, markdown_table
 
     if not args.table and not args.yield_test and not args.plot:  # none asked for: the table and the yield test
         args.table = args.yield_test = True
@@ -152,11 +153,11 @@ def _eval(args: argparse.Namespace) -> int:
         rows = evaluate(runs, args.data, args.out, args.samples, args.max_scenes, args.seed, not args.no_baselines)
         print(markdown_table(rows))
     if args.yield_test:
-        from training.yield_eval import evaluate_yield
+        from training.oracle.yield_eval import evaluate_yield
 
         print(json.dumps(evaluate_yield(runs, args.data, args.out, args.samples, args.max_scenes, args.seed), indent=1))
     if args.plot:
-        from training.plots_transformer import plot_first_run
+        from training.transformer.plots import plot_first_run
 
         print(json.dumps({"figure": str(plot_first_run(runs[0], args.data, args.out, args.seed))}))
     return 0

@@ -1,9 +1,9 @@
 """Counterfactual responsibility: replay a recorded scene with some agents' gamma changed, and compare.
 
-Scenes come from ``training.replay_scene`` (``CACHE:INDEX`` or a scene file); what changes from
-``training.counterfactual_modes`` (modes relative to the scene, ``--gamma``, ``--swap``); the outcomes from
-``training.counterfactual_outcomes``; figures from ``training.plots_counterfactual``. ``resp eval
-counterfactual`` (``training.eval_counterfactual``) runs the same replays over the conflicts of a test split.
+Scenes come from ``training.counterfactual.replay_scene`` (``CACHE:INDEX`` or a scene file); what changes from
+``training.counterfactual.modes`` (modes relative to the scene, ``--gamma``, ``--swap``); the outcomes from
+``training.counterfactual.outcomes``; figures from ``training.counterfactual.plots``. ``resp eval
+counterfactual`` (``training.counterfactual.evaluate``) runs the same replays over the conflicts of a test split.
 
 Factual and counterfactual: both start from ``reset`` of the same scene with the same key and run the same
 policy (a checkpoint: gamma drawn from its prior every step for all agents jointly, from the scene seen by its
@@ -37,7 +37,7 @@ from resp_env.env import reset
 from resp_env.env_types import EnvParams
 from resp_env.gamma_sampler import GammaSampler
 from resp_env.rollout import Trajectory
-from training.counterfactual_modes import (
+from training.counterfactual.modes import (
     ABSOLUTE,
     MAX_FACTOR,
     MODES,
@@ -51,9 +51,9 @@ from training.counterfactual_modes import (
     parse_gamma,
     stack_changes,
 )
-from training.counterfactual_outcomes import agent_outcomes, delay
+from training.counterfactual.outcomes import agent_outcomes, delay
 from training.progress import phase
-from training.replay_scene import ReplayScene, load_replay_scene
+from training.counterfactual.replay_scene import ReplayScene, load_replay_scene
 from training.run_folder import write_json
 
 WORLD_MULTIPLE = 6  # replays run in batches of a multiple of this: 1 + the eval's 5 changes
@@ -171,7 +171,7 @@ def _finite(x: float) -> float | None:
 
 
 def compare(replay: ReplayScene, factual: Trajectory, counterfactual: Trajectory, altered: np.ndarray) -> dict:
-    """JSON-able comparison: per agent (by label) and for the scene (``training.counterfactual_outcomes``)."""
+    """JSON-able comparison: per agent (by label) and for the scene (``training.counterfactual.outcomes``)."""
     dt = replay.dt
     f = agent_outcomes(factual, dt, replay.reference)
     c = agent_outcomes(counterfactual, dt, replay.reference)
@@ -255,7 +255,7 @@ def counterfactual_command(scene: str, agents: list[str], gamma: str | None, mod
     """Everything ``resp counterfactual`` does; returns the summary written to ``OUT/summary.json``."""
     from agents.policies import load_policy
     from resp_env.compilation_cache import configure as configure_compilation_cache
-    from training.plots_counterfactual import animate_side_by_side, plot_side_by_side
+    from training.counterfactual.plots import animate_side_by_side, plot_side_by_side
 
     configure_compilation_cache()  # on already since `import resp_env`; idempotent
     if n_steps < 1:

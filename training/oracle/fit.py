@@ -9,7 +9,7 @@ everywhere, and log gamma drawn uniformly in the range); each scene keeps the be
 fitted at once (one batch, one compile).
 
 Scenes: ``max_scenes`` random scenes of the split plus the pair scenes of every labelled conflict of the split
-(``training.conflicts``) at each lead 1-4 s.
+(``training.oracle.conflicts``) at each lead 1-4 s.
 
 References (MSE pooled over present agents' control components):
 
@@ -24,7 +24,7 @@ Each at ``all`` (every fitted scene) and ``binding`` (scenes where a present pai
 ``FilterDiagnostics.active_pairs``). ``binding_fraction``: share of fitted scenes with a binding row, and of
 conflict pair scenes (all leads) whose yielder-passer row binds. ``yield``: per lead and over the 1-4 s window,
 ``P(gamma_yielder < gamma_passer)`` of the oracle gamma (``auc_oracle``) next to the constant-velocity-arrival
-heuristic on the same pairs (``training.yield_eval.score_with_truth``: on a synthetic dataset also against the
+heuristic on the same pairs (``training.oracle.yield_eval.score_with_truth``: on a synthetic dataset also against the
 true gammas, ``auc_oracle_vs_true`` and the ``truth_decisive`` pairs); ``yield_binding_pairs``: the same AUC over the
 pair scenes whose yielder-passer row binds (all leads pooled), where the row itself identifies gamma.
 ``convergence``: the loss change over the last ``tail`` steps, the disagreement between the two starts, and the
@@ -53,7 +53,7 @@ import optax
 from resp_env.cbf import CBFParams, pair_indices
 from resp_env.cbf_kinds import gain_of, with_gain
 from resp_env.filter import CONSTRAINT_ONLY_SETTING, FilterParams, batched_filter
-from training.conflicts import ConflictRules
+from training.oracle.conflicts import ConflictRules
 
 from resp_env.names import OBJECTIVES  # the one spelling of the names
 
@@ -79,7 +79,7 @@ class OracleConfig:
     """Settings of one oracle measurement (recorded in ``config.json`` and ``oracle.json``).
 
     ``filter``: the whole filter spec (``oracle_filter``: its objective and CBF rows); ``radius_scale`` scales
-    every disc radius before the rows are built (``training.oracle_calibrate``)."""
+    every disc radius before the rows are built (``training.oracle.calibrate``)."""
 
     desired: str | None = None  # None: the cache's policy
     filter: FilterParams = oracle_filter()
@@ -281,11 +281,11 @@ def _null(value):
 
 def oracle(scene_set, config: OracleConfig = OracleConfig(), progress: bool = False) -> dict:
     """``oracle.json``'s content for one formulation on ``scene_set`` (module docstring)."""
-    from training.conflicts import pair_samples, yield_conflicts
+    from training.oracle.conflicts import pair_samples, yield_conflicts
     from training.data.scenes import concatenate_samples
-    from training.eval_transformer import cache_settings, with_desired
+    from training.data.loading import cache_settings, with_desired
     from training.data.synthetic_intersection import true_gamma_table
-    from training.yield_eval import YieldConfig, auc, score_with_truth
+    from training.oracle.yield_eval import YieldConfig, auc, score_with_truth
 
     started = time.perf_counter()
     split = None if config.split == "all" else config.split
@@ -444,7 +444,7 @@ def markdown_table(reports: list[dict]) -> str:
 def plot_oracle(report: dict, path) -> None:
     """Explained shares (left) and the yield AUC per lead and in the window, oracle against the heuristic (right)."""
     from training.run_folder import new_figure, save_figure
-    from training.yield_eval import lead_keys
+    from training.oracle.yield_eval import lead_keys
 
     fig, (left, right) = new_figure(1, 2, figsize=(10, 3.8))
     names = ["vs u_des", "vs gain only"]
@@ -475,10 +475,10 @@ def plot_oracle(report: dict, path) -> None:
 
 
 def _calibrated(cache, config: OracleConfig, out, progress: bool, max_scenes: int = 3000) -> OracleConfig:
-    """``config`` with the rows calibrated on the cache's train split (``training.oracle_calibrate``);
+    """``config`` with the rows calibrated on the cache's train split (``training.oracle.calibrate``);
     ``calibration.json`` records the grid."""
-    from training.eval_transformer import load_split
-    from training.oracle_calibrate import calibrate
+    from training.data.loading import load_split
+    from training.oracle.calibrate import calibrate
     from training.run_folder import write_json
 
     samples, _ = load_split(cache, "train", None, max_scenes, config.seed)

@@ -31,7 +31,7 @@ from resp_env.desired import FREE_FLOW_MAX_YAW_RATE
 from resp_env.features import HEADING_MIN_SPEED, observe_scene, recent_yaw_rate, rotate
 from resp_env.free_flow import FreeFlowProfile
 from resp_env.sample import SceneSample
-from training.train_desired import is_learned, load_desired
+from agents.desired_model import is_learned, load_desired
 
 Policy = Callable[[SceneSample, jax.Array], tuple[jax.Array, jax.Array]]
 

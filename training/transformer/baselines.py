@@ -7,10 +7,10 @@
   the velocity: an arc of radius ``speed / omega`` (the straight line where ``|omega| < 1e-4`` rad/s).
 
 The "following u_des" baselines (each desired policy, u_des recomputed every step) are rollouts, see
-``training.rollout.follow_desired``.
+``training.transformer.rollout.follow_desired``.
 
 All functions take a batched ``SceneSample`` (leading axis S, NumPy arrays) and return predicted positions
-``(S, 1, H, N, 2)`` in the sample's ego frame (one deterministic "sample"), for ``training.metrics``.
+``(S, 1, H, N, 2)`` in the sample's ego frame (one deterministic "sample"), for ``training.transformer.metrics``.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from resp_env.rollout import Trajectory
-from training.replay_scene import ReplayScene
+from training.counterfactual.replay_scene import ReplayScene
 from training.run_folder import save_figure
 
 OTHER_COLOURS = ("C0", "C1", "C2", "C4", "C5", "C6", "C7", "C8", "C9")  # no red: red marks altered agents

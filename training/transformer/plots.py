@@ -1,6 +1,6 @@
 """Fig. 4-style figure: density of predicted gamma over time for chosen agents, with the scene drawn beside it.
 
-For one test scene, K autoregressive rollouts (``training.rollout``) give K gammas per agent per step; each
+For one test scene, K autoregressive rollouts (``training.transformer.rollout``) give K gammas per agent per step; each
 agent's panel is a 2-D histogram (time on x, gamma on y, colour = density over the K samples). The scene panel
 shows the history, the ground-truth future (dashed) and the K predicted trajectories (thin), in the ego frame,
 one colour per agent.
@@ -96,9 +96,10 @@ def plot_gamma_density(
 def plot_first_run(run: str | Path, cache: str | Path, out: str | Path, seed: int = 0, n_samples: int = 64,
                    scene: int = 0, horizon: int = 30) -> Path:
     """Roll out the model of ``run`` on test scene ``scene`` of ``cache`` and draw ``out/gamma_density.png``."""
-    from training.eval_transformer import load_split, rollout_config
-    from training.rollout import model_policy, rollout_batch
-    from training.train_transformer import load_transformer
+    from training.data.loading import load_split
+    from training.transformer.evaluate import rollout_config
+    from training.transformer.rollout import model_policy, rollout_batch
+    from training.transformer.train import load_transformer
 
     model = load_transformer(run)
     samples, settings = load_split(cache, "test", model.config.desired, 0, seed)

@@ -1,6 +1,6 @@
 """Does gamma mean responsibility? The yield test of ``resp eval transformer --yield`` (``yield.json``).
 
-Conflicts and their labels are ``training.conflicts`` (one definition, shared with ``resp eval oracle``): the
+Conflicts and their labels are ``training.oracle.conflicts`` (one definition, shared with ``resp eval oracle``): the
 crossing pairs of the test split that pass the label rules, and their pair scenes at each lead ``t_pass - L``
 (a cached scene holding both agents, else one built for the pair). ``yield.json`` records the label rules and
 the count each removes (``labels``), then per lead L (1, 2, 3, 4 s) and for the window ``window_1_4`` (gamma
@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from training.conflicts import ConflictRules, cv_arrival, find_candidates, pair_samples, yield_conflicts
+from training.oracle.conflicts import ConflictRules, cv_arrival, find_candidates, pair_samples, yield_conflicts
 
 FRAMES_PER_S = 10
 WINDOW = "window_1_4"
@@ -62,7 +62,7 @@ class YieldConfig:
 
 
 def find_conflicts(scene_set, config: YieldConfig = YieldConfig(), split: str | None = "test"):
-    """The crossing candidates of ``split`` before the label rules (``training.conflicts.find_candidates``)."""
+    """The crossing candidates of ``split`` before the label rules (``training.oracle.conflicts.find_candidates``)."""
     return find_candidates(scene_set, config.rules, split)
 
 
@@ -225,9 +225,9 @@ def evaluate_yield(runs, cache, out, n_samples: int = 8, max_scenes: int = 0, se
     from pathlib import Path
 
     from training.data.cache import load_scene_set
-    from training.eval_transformer import cache_settings, load_split, with_desired
+    from training.data.loading import cache_settings, load_split, with_desired
     from training.run_folder import write_json
-    from training.train_transformer import load_transformer
+    from training.transformer.train import load_transformer
 
     out = Path(out)
     scene_set = load_scene_set(cache)

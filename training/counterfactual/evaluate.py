@@ -1,16 +1,16 @@
 """Is gamma causal in the simulator? ``resp eval counterfactual`` (``counterfactual.json``, ``counterfactual.png``).
 
 Conflicts: the labelled crossing conflicts of the cache's test split, by the definition ``resp eval transformer
---yield`` and ``resp eval oracle`` use (``training.conflicts``; the rule counts go to ``labels``). Each is
+--yield`` and ``resp eval oracle`` use (``training.oracle.conflicts``; the rule counts go to ``labels``). Each is
 replayed from ``--lead`` seconds before the passer reached the conflict point in the recording, in a scene that
 holds both agents (at the longest lead from ``--lead`` down to 1 s, in 0.5 s steps, at which both are observed;
-``training.replay_scene``: routes along the recorded tracks for the whole replay), under the factual gammas of
+``training.counterfactual.replay_scene``: routes along the recorded tracks for the whole replay), under the factual gammas of
 the policy and under each change of ``CHANGES``:
 
 - ``swap``: the yielder and the passer exchange their gammas at every step (``--swap``);
 - ``yielder_selfish`` / ``passer_selfish``: that agent's weight ``F`` times the largest other agent's, every
   step; ``yielder_yielding`` / ``passer_yielding``: ``1 / F`` of the smallest other's, never below the
-  objective's desired floor (``training.counterfactual_modes``; ``--factor F``, default 10).
+  objective's desired floor (``training.counterfactual.modes``; ``--factor F``, default 10).
 
 Per change (over the conflicts whose order is determined in both worlds; 95% bootstrap intervals over
 conflicts, ``--bootstrap`` resamples):
@@ -20,14 +20,14 @@ conflicts, ``--bootstrap`` resamples):
   (``order_flip_binding`` / ``order_flip_not_binding``): where the row never binds, no gamma can change the order;
 - ``collision``: share of replays with any collision (``n_new``: not in the factual replay);
 - ``delay_s``: per agent (yielder, passer) the change of its arrival time at the conflict point (s, positive:
-  later; ``training.counterfactual_outcomes.delay``; censored values are lower bounds, counted);
+  later; ``training.counterfactual.outcomes.delay``; censored values are lower bounds, counted);
 - ``min_distance``: the pair's smallest clearance, factual and counterfactual, and the changed agent's change of
   its smallest clearance to anyone (``changed_agent_change``: the yielding target is that it never drops by more
   than 0.1 m);
 - ``mode_holds``: share of replays in which the changed agent's gamma was above (selfish) / below (yielding)
   every other present agent's at every step;
 - ``above_speed_limit``, ``against_route``, ``off_route``: replays with an agent above the env's speed limit,
-  driving backwards along its route, or more than 2.5 m from it (``training.counterfactual_outcomes``);
+  driving backwards along its route, or more than 2.5 m from it (``training.counterfactual.outcomes``);
   ``off_route_beyond_factual``: replays whose largest distance from a route exceeds the factual one's by 1 m.
 
 ``factual``: share of conflicts whose factual replay keeps the recorded order (``order_matches_recording``) and
@@ -43,16 +43,16 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from training.counterfactual import (
+from training.counterfactual.replay import (
     policy_gamma_range,
     replay_params,
     run_worlds,
     speed_limit,
 )
-from training.counterfactual_modes import ABOVE, BELOW, GammaChange, mode_holds, objective_of, parse_gamma
-from training.counterfactual_outcomes import agent_outcomes, delay, pair_gap, pair_row_binds
+from training.counterfactual.modes import ABOVE, BELOW, GammaChange, mode_holds, objective_of, parse_gamma
+from training.counterfactual.outcomes import agent_outcomes, delay, pair_gap, pair_row_binds
 from training.progress import phase, progress_bar
-from training.replay_scene import ReplayScene, materialize_rows, replay_from_sample, route_waypoints, row_labels
+from training.counterfactual.replay_scene import ReplayScene, materialize_rows, replay_from_sample, route_waypoints, row_labels
 
 CHANGES = ("swap", "yielder_selfish", "yielder_yielding", "passer_selfish", "passer_yielding")
 MIN_DISTANCE_DROP = 0.1  # m: the yielding target
@@ -70,11 +70,11 @@ class ConflictScene:
 
 
 def crossing_conflicts(scene_set, lead_s: float, split: str | None = "test") -> tuple[dict, list[ConflictScene]]:
-    """The labelled crossing conflicts of ``split`` (``training.conflicts.yield_conflicts``: the definition of
+    """The labelled crossing conflicts of ``split`` (``training.oracle.conflicts.yield_conflicts``: the definition of
     ``--yield`` and ``resp eval oracle``) and, for each, a scene holding both agents (the cached one, else one
     built for the pair) at the longest lead in ``lead_s, lead_s - 0.5, .., 1 s`` at which both are observed:
     ``(labels.to_json(), scenes)``."""
-    from training.conflicts import pair_scene_rows, yield_conflicts
+    from training.oracle.conflicts import pair_scene_rows, yield_conflicts
 
     labels = yield_conflicts(scene_set, split=split)
     found: list = [None] * len(labels.conflicts)
@@ -244,7 +244,7 @@ def evaluate_counterfactuals(run: str, cache: str, out: str | Path, lead_s: floa
     from agents.policies import load_policy
     from resp_env.compilation_cache import configure as configure_compilation_cache
     from training.data.cache import load_scene_set
-    from training.plots_counterfactual import plot_counterfactual_eval
+    from training.counterfactual.plots import plot_counterfactual_eval
     from training.run_folder import write_json
 
     configure_compilation_cache()  # on already since `import resp_env`; idempotent
@@ -293,7 +293,7 @@ def evaluate_counterfactuals(run: str, cache: str, out: str | Path, lead_s: floa
                    "steps": n_steps, "dt": replays[0].dt, "factor": setting.value,
                    "seed": seed, "bootstrap": n_bootstrap, "n_slots": n_slots, "objective": objective.to_json(),
                    "speed_limit": limit, "policy_gamma_range": list(policy_gamma_range(params)),
-                   "conflicts": "labelled crossing conflicts (training.conflicts, the definition "
+                   "conflicts": "labelled crossing conflicts (training.oracle.conflicts, the definition "
                                 "of `resp eval transformer --yield` and `resp eval oracle`)",
                    "reference": "the conflict point (arrival: first time the agent's progress along its route reaches "
                                 "the point's)",

@@ -1,7 +1,7 @@
 """Who passed first in a synthetic dataset, by true gamma and free-flow arrival gap: does the simulation's order
 follow gamma where it should, and how many conflicts are within gamma's reach?
 
-For a crossing pair (``training.conflicts``: the passer reached the conflict point first) each agent's
+For a crossing pair (``training.oracle.conflicts``: the passer reached the conflict point first) each agent's
 *free-flow arrival* is the time it entered the recording plus its driven arc length from there to the conflict
 point over the desired speed: when it would have got there undisturbed at that speed (an agent that entered
 below the desired speed, ``--entry-speed-fraction``, arrives later than this, by the same amount for both agents
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from training.yield_eval import DECISIVE_RATIO, auc
+from training.oracle.yield_eval import DECISIVE_RATIO, auc
 
 GAP_BINS_S = (0.0, 0.5, 1.0, 1.5, 2.5, 4.0, np.inf)
 
@@ -33,7 +33,7 @@ def free_flow_arrival(table, track: int, point: np.ndarray, desired_speed: float
 
 def order_by_gap(table, truth: np.ndarray, conflicts, desired_speed: float, order_time_per_decade: float = 1.25,
                  gap_bins=GAP_BINS_S) -> dict:
-    """The module docstring's table for ``conflicts`` (``training.conflicts.Conflict``) of a track ``table`` with
+    """The module docstring's table for ``conflicts`` (``training.oracle.conflicts.Conflict``) of a track ``table`` with
     ``truth (K_tracks,)`` true gammas."""
     if not conflicts:
         return {"n_pairs": 0, "bins": []}

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from resp_env.gamma_laws import CorridorBimodalLaw, corridor_bimodal_density
-from training.eval_synthetic import EvalResult
+from training.synthetic.evaluate import EvalResult
 from training.run_folder import new_figure, save_figure
 
 GAMMA_RANGE = (0.0, 1.0)

@@ -13,14 +13,14 @@ import jax
 
 from agents.mlp_cvae import MLPCVAE, MLPCVAEConfig
 from training.data.corridor import CorridorDataset, generate_corridor, save_corridor, to_scene_samples
-from training.eval_synthetic import EvalConfig, evaluate_synthetic
+from training.synthetic.evaluate import EvalConfig, evaluate_synthetic
 from training.losses import KLSchedule, make_elbo_loss
-from training.plots_synthetic import write_figures
+from training.synthetic.plots import write_figures
 from training.run_folder import atomic_write_bytes, write_json
 from training.progress import phase
 from training.train import TrainConfig, TrainResult, train
 
-from training.synthetic_defaults import (  # noqa: F401  (re-exported: the experiment's defaults, without JAX)
+from training.synthetic.defaults import (  # noqa: F401  (re-exported: the experiment's defaults, without JAX)
     DEFAULT_BATCH_SIZE,
     DEFAULT_BETA_MAX,
     DEFAULT_EPOCHS,

@@ -25,7 +25,7 @@ from resp_env.desired import DesiredContext
 from resp_env.dynamics import DEFAULT_DT
 from resp_env.sample import SceneSample
 from training.losses import KLSchedule, RolloutFn, make_elbo_loss, with_rollout_loss
-from training.rollout import RolloutConfig, model_policy, rollout_scene
+from training.transformer.rollout import RolloutConfig, model_policy, rollout_scene
 from training.sharding import data_mesh, replicate, shard_batch
 from training.train import TrainConfig, TrainResult, epoch_batches, train
 

@@ -1,5 +1,5 @@
 """The synthetic experiment's defaults (``resp data corridor``, ``train mlp``, ``eval mlp``, ``demo``), without
-JAX: the CLI's parsers take them from here, ``training.synthetic_experiment`` runs with them."""
+JAX: the CLI's parsers take them from here, ``training.synthetic.experiment`` runs with them."""
 
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ Scenes (``load_replay_scene``):
   recorded ``track_id``. Routes follow the recorded track for ``route_frames`` steps (default: the cache's
   horizon; longer replays read further along the recorded tracks than the cache's scenes hold), with
   ``route_waypoints(route_frames)`` waypoints. Each agent's *reference* point (``delay_s`` of
-  ``training.counterfactual_outcomes``) is the end of its recorded path over the cache's horizon (3 s by
+  ``training.counterfactual.outcomes``) is the end of its recorded path over the cache's horizon (3 s by
   default): its recorded position at T + horizon, or its last observed one if the track ends sooner.
 - ``FILE.npz``: a saved scene (``save_scene_file``), the format below. Agents are named by ``str(agent_id)``.
 

@@ -23,7 +23,7 @@ model's scale, and whatever the other agents' gammas do during the replay):
 - ``--swap A B``: agents A and B exchange the gammas the policy gives them, at every step of the replay.
 
 Everything is arrays (``GammaChange``: per slot a source slot, a mode code and a value), so every change of a
-scene runs through ONE compiled replay (``training.counterfactual``): a new mode, agent or factor does not
+scene runs through ONE compiled replay (``training.counterfactual.replay``): a new mode, agent or factor does not
 recompile.
 """
 
