@@ -329,7 +329,7 @@ def binding_pairs(
     gets its crossing rows and its order), violated by more than ``tolerance`` at the unconstrained optimum
     ``clip(gamma / (gamma + beta1) u_des)`` (the solution where no row binds), or at the controls ``at (N, 2)``
     (e.g. recorded ones). The one place outside the filter
-    that tells whether gamma can change what a pair does (``training.counterfactual_outcomes.pair_row_binds``,
+    that tells whether gamma can change what a pair does (``training.counterfactual.outcomes.pair_row_binds``,
     the data statistics). Where a single row binds it is exactly the filter's active row
     (``FilterDiagnostics.active_pairs``; tests/test_filter_basics.py)."""
     qp, _ = build_qp(u_des, states, gamma, present, radii, params, lower, upper, offsets, paths, path_mask)

@@ -7,7 +7,7 @@ ACTIVATIONS = ("none", "softmax", "clip0", "clip_neg_beta", "tanh", "exp")
 CBF_KINDS = ("distance", "collision_cone", "collision_cone_horizon", "braking", "conflict_point")
 SOLVERS = ("structured", "qpax")
 DEFAULT_SOLVER = "structured"
-# Filter objectives of the oracle (training.oracle): the paper's, and gamma acting only through binding rows.
+# Filter objectives of the oracle (training.oracle.fit): the paper's, and gamma acting only through binding rows.
 OBJECTIVES = ("paper", "constraint_only")
 # Short spellings a KIND@GAIN option accepts (parse_kind_gain).
 CBF_KIND_ABBREVIATIONS = {"cone": "collision_cone", "horizon": "collision_cone_horizon"}

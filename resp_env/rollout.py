@@ -1,7 +1,7 @@
 """Batched rollouts of the simulator: one ``jax.lax.scan`` over time per episode, ``jax.vmap`` over environments.
 
 Used to make synthetic datasets with ground-truth gamma (sampled gammas are recorded) and by closed-loop
-simulation (``agents.policies``, ``training.simulate``, ``training.counterfactual``): this is the only rollout
+simulation (``agents.policies``, ``training.simulate``, ``training.counterfactual.replay``): this is the only rollout
 loop of the env. Rollouts do not auto-reset: run ``n_steps <= params.horizon`` for one episode per environment
 (after the time limit every remaining agent reports ``truncated`` and no new agent arrives).
 
