@@ -61,7 +61,13 @@ def test_cli_builds_a_cache_and_plots_its_stats(tmp_path, capsys):
     assert config.families == (("distance", 4.0), ("collision_cone", 1.0))
     assert ActivityConfig.from_json({"margin": 0.0, "horizon_s": 2.0}).filter.cbf.horizon_s == 2.0  # earlier versions
     assert "| collision_cone | 1 |" in printed
-    assert main(["data", "stats", str(out), "--families", "cone@1"]) == 2
+    # One KIND@GAIN parser (resp_env.names.parse_kind_gain) for --families and --cbf: the cone abbreviations are
+    # accepted by both; an unknown kind or a family without its gain is refused with exit code 2.
+    from training.data.constraint_stats import parse_families
+
+    assert parse_families("cone@1,horizon@2") == (("collision_cone", 1.0), ("collision_cone_horizon", 2.0))
+    assert main(["data", "stats", str(out), "--families", "potential@1"]) == 2
+    assert main(["data", "stats", str(out), "--families", "distance"]) == 2
 
 
 def test_cli_reports_bad_input_without_traceback(tmp_path, capsys):
