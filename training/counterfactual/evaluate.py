@@ -53,6 +53,14 @@ from training.counterfactual.modes import ABOVE, BELOW, GammaChange, mode_holds,
 from training.counterfactual.outcomes import agent_outcomes, delay, pair_gap, pair_row_binds
 from training.progress import phase, progress_bar
 from training.counterfactual.replay_scene import ReplayScene, materialize_rows, replay_from_sample, route_waypoints, row_labels
+from training.oracle.conflicts import pair_scene_rows, yield_conflicts
+from resp_env.features import world_to_ego
+from training.data.scenes import DT
+from agents.policies import load_policy
+from resp_env.compilation_cache import configure as configure_compilation_cache
+from training.data.cache import load_scene_set
+from training.counterfactual.plots import plot_counterfactual_eval
+from training.run_folder import write_json
 
 CHANGES = ("swap", "yielder_selfish", "yielder_yielding", "passer_selfish", "passer_yielding")
 MIN_DISTANCE_DROP = 0.1  # m: the yielding target
@@ -74,7 +82,6 @@ def crossing_conflicts(scene_set, lead_s: float, split: str | None = "test") -> 
     ``--yield`` and ``resp eval oracle``) and, for each, a scene holding both agents (the cached one, else one
     built for the pair) at the longest lead in ``lead_s, lead_s - 0.5, .., 1 s`` at which both are observed:
     ``(labels.to_json(), scenes)``."""
-    from training.oracle.conflicts import pair_scene_rows, yield_conflicts
 
     labels = yield_conflicts(scene_set, split=split)
     found: list = [None] * len(labels.conflicts)
@@ -89,8 +96,6 @@ def crossing_conflicts(scene_set, lead_s: float, split: str | None = "test") -> 
 def conflict_replays(scene_set, scenes: list[ConflictScene], n_steps: int, source: str) -> list[ReplayScene]:
     """Replay scenes of the conflicts (routes over ``n_steps`` recorded steps); the yielder's and the passer's
     reference is the conflict point."""
-    from resp_env.features import world_to_ego
-    from training.data.scenes import DT
 
     if not scenes:
         return []
@@ -241,11 +246,6 @@ def evaluate_counterfactuals(run: str, cache: str, out: str | Path, lead_s: floa
                              factor: str | float = "10", max_conflicts: int = 0, batch: int = 16,
                              n_bootstrap: int = 1000, n_slots: int = 6, seed: int = 0, split: str = "test") -> dict:
     """Everything ``resp eval counterfactual`` does; returns what it writes to ``OUT/counterfactual.json``."""
-    from agents.policies import load_policy
-    from resp_env.compilation_cache import configure as configure_compilation_cache
-    from training.data.cache import load_scene_set
-    from training.counterfactual.plots import plot_counterfactual_eval
-    from training.run_folder import write_json
 
     configure_compilation_cache()  # on already since `import resp_env`; idempotent
     setting = parse_gamma(f"x{factor}" if str(factor)[:1] not in "x/" else str(factor))

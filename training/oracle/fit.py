@@ -56,6 +56,20 @@ from resp_env.filter import CONSTRAINT_ONLY_SETTING, FilterParams, batched_filte
 from training.oracle.conflicts import ConflictRules
 
 from resp_env.names import OBJECTIVES  # the one spelling of the names
+from resp_env.names import parse_kind_gain
+from training.progress import progress_bar
+from training.oracle.conflicts import pair_samples, yield_conflicts
+from training.data.scenes import concatenate_samples
+from training.data.loading import cache_settings, with_desired
+from training.data.synthetic_intersection import true_gamma_table
+from training.oracle.yield_eval import YieldConfig, auc, score_with_truth
+from training.run_folder import new_figure, save_figure
+from training.oracle.yield_eval import lead_keys
+from training.data.loading import load_split
+from training.oracle.calibrate import calibrate
+from training.run_folder import write_json
+from training.data.cache import load_scene_set
+from training.run_folder import atomic_write_bytes
 
 
 ORACLE_CBF = CBFParams(kind="collision_cone_horizon", alpha=1.0, margin=0.05, horizon_s=3.0)
@@ -137,7 +151,6 @@ class OracleConfig:
 
 def parse_cbf(text: str) -> tuple[str, float]:
     """``--cbf``: ``"distance@4"`` -> ``("distance", 4.0)`` (``resp_env.names.parse_kind_gain``; no gain: 1)."""
-    from resp_env.names import parse_kind_gain
 
     return parse_kind_gain(text, "--cbf")
 
@@ -200,7 +213,6 @@ def fit_gamma(u_des, states, u_rec, present, radii, params: FilterParams, log_ra
     optional ``paths (B, N, W, 2)`` with ``path_mask (B, N, W)``, the paths ahead the filter gets (the
     ``conflict_point`` kind's crossing rows; without them that kind is its braking backstop).
     """
-    from training.progress import progress_bar
 
     lo, hi = (float(v) for v in log_range)
     n_starts, n_scenes = starts.shape[:2]
@@ -281,11 +293,6 @@ def _null(value):
 
 def oracle(scene_set, config: OracleConfig = OracleConfig(), progress: bool = False) -> dict:
     """``oracle.json``'s content for one formulation on ``scene_set`` (module docstring)."""
-    from training.oracle.conflicts import pair_samples, yield_conflicts
-    from training.data.scenes import concatenate_samples
-    from training.data.loading import cache_settings, with_desired
-    from training.data.synthetic_intersection import true_gamma_table
-    from training.oracle.yield_eval import YieldConfig, auc, score_with_truth
 
     started = time.perf_counter()
     split = None if config.split == "all" else config.split
@@ -443,8 +450,6 @@ def markdown_table(reports: list[dict]) -> str:
 
 def plot_oracle(report: dict, path) -> None:
     """Explained shares (left) and the yield AUC per lead and in the window, oracle against the heuristic (right)."""
-    from training.run_folder import new_figure, save_figure
-    from training.oracle.yield_eval import lead_keys
 
     fig, (left, right) = new_figure(1, 2, figsize=(10, 3.8))
     names = ["vs u_des", "vs gain only"]
@@ -477,9 +482,6 @@ def plot_oracle(report: dict, path) -> None:
 def _calibrated(cache, config: OracleConfig, out, progress: bool, max_scenes: int = 3000) -> OracleConfig:
     """``config`` with the rows calibrated on the cache's train split (``training.oracle.calibrate``);
     ``calibration.json`` records the grid."""
-    from training.data.loading import load_split
-    from training.oracle.calibrate import calibrate
-    from training.run_folder import write_json
 
     samples, _ = load_split(cache, "train", None, max_scenes, config.seed)
     best, table = calibrate(samples, progress=progress)
@@ -494,9 +496,6 @@ def run_oracle(cache, out, config: OracleConfig = OracleConfig(), progress: bool
     """``resp eval oracle``: fit, then write ``config.json`` (settings and seed, first), ``oracle.json``,
     ``oracle.md`` and ``oracle.png`` into ``out`` (``calibrate_on_train``: rows from ``_calibrated`` first)."""
     from pathlib import Path
-
-    from training.data.cache import load_scene_set
-    from training.run_folder import atomic_write_bytes, write_json
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

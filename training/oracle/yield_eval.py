@@ -38,6 +38,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from training.oracle.conflicts import ConflictRules, cv_arrival, find_candidates, pair_samples, yield_conflicts
+from training.data.synthetic_intersection import true_gamma_table
+from training.data.cache import load_scene_set
+from training.data.loading import cache_settings, load_split, with_desired
+from training.run_folder import write_json
+from training.transformer.train import load_transformer
 
 FRAMES_PER_S = 10
 WINDOW = "window_1_4"
@@ -130,7 +135,6 @@ def score_pairs(per_lead: dict, n_conflicts: int, config: YieldConfig = YieldCon
 def yield_test(model, scene_set, samples_fn, config: YieldConfig = YieldConfig(), split: str | None = "test") -> dict:
     """``yield.json``'s content for ``model`` (module docstring). ``samples_fn(samples) -> SceneSample`` gives
     the pair scenes with the model's ``u_des``."""
-    from training.data.synthetic_intersection import true_gamma_table
 
     labels = yield_conflicts(scene_set, config.rules, split)
     truth = true_gamma_table(scene_set.table)
@@ -223,11 +227,6 @@ def evaluate_yield(runs, cache, out, n_samples: int = 8, max_scenes: int = 0, se
                    config: YieldConfig = YieldConfig()) -> dict:
     """``yield.json`` and ``gamma_spread.json`` for each run (in ``out``, or ``out/<run name>/`` for several)."""
     from pathlib import Path
-
-    from training.data.cache import load_scene_set
-    from training.data.loading import cache_settings, load_split, with_desired
-    from training.run_folder import write_json
-    from training.transformer.train import load_transformer
 
     out = Path(out)
     scene_set = load_scene_set(cache)
