@@ -152,17 +152,24 @@ print(time.perf_counter() - start)
 """
 
 
-def time_first_call(n_agents: int) -> dict:
-    """``cold_s`` / ``cached_s``: reset + step of one env in a fresh process, empty cache / the cache it left."""
+def _cold_then_cached(script: str) -> tuple[str, str]:
+    """The last stdout line of ``script`` run in two fresh processes sharing one persistent compilation cache,
+    empty for the first (cold) and holding what it left for the second (cached)."""
     with tempfile.TemporaryDirectory() as cache:
         env = {**os.environ, "RESP_COMPILATION_CACHE": cache}
         env.pop("JAX_COMPILATION_CACHE_DIR", None)
-        times = []
+        lines = []
         for _ in range(2):
-            out = subprocess.run([sys.executable, "-c", _FIRST_CALL.format(n=n_agents)], env=env, check=True,
-                                 capture_output=True, text=True)
-            times.append(float(out.stdout.strip().splitlines()[-1]))
-    return {"cold_s": times[0], "cached_s": times[1]}
+            out = subprocess.run([sys.executable, "-c", script], env=env, check=True, capture_output=True, text=True,
+                                 cwd=Path(__file__).resolve().parents[1])
+            lines.append(out.stdout.strip().splitlines()[-1])
+    return lines[0], lines[1]
+
+
+def time_first_call(n_agents: int) -> dict:
+    """``cold_s`` / ``cached_s``: reset + step of one env in a fresh process, empty cache / the cache it left."""
+    cold, cached = _cold_then_cached(_FIRST_CALL.format(n=n_agents))
+    return {"cold_s": float(cold), "cached_s": float(cached)}
 
 
 _FIRST_CALL_GYM = """
@@ -185,15 +192,8 @@ print(json.dumps({{"import_s": imported - start, "make_s": made - imported, "res
 def time_first_call_gym(env_id: str) -> dict:
     """``cold_s`` / ``cached_s``: import + ``gymnasium.make(env_id)`` + reset + step in a fresh process, empty cache /
     the cache it left; ``cold`` / ``cached`` hold the parts."""
-    with tempfile.TemporaryDirectory() as cache:
-        env = {**os.environ, "RESP_COMPILATION_CACHE": cache}
-        env.pop("JAX_COMPILATION_CACHE_DIR", None)
-        parts = []
-        for _ in range(2):
-            out = subprocess.run([sys.executable, "-c", _FIRST_CALL_GYM.format(env_id=env_id)], env=env, check=True,
-                                 capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
-            parts.append(json.loads(out.stdout.strip().splitlines()[-1]))
-    return {"cold_s": parts[0]["total_s"], "cached_s": parts[1]["total_s"], "cold": parts[0], "cached": parts[1]}
+    cold, cached = (json.loads(line) for line in _cold_then_cached(_FIRST_CALL_GYM.format(env_id=env_id)))
+    return {"cold_s": cold["total_s"], "cached_s": cached["total_s"], "cold": cold, "cached": cached}
 
 
 def time_wrapper(n_agents: int, seconds: float) -> tuple[float, dict]:
