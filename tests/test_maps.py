@@ -10,6 +10,7 @@ radius 6 or 10 m: sagitta at most 10 (1 - cos 9 deg) = 0.12 m), so lateral dista
 import dataclasses
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -328,18 +329,41 @@ def _osm_text(nodes: dict[int, tuple[float, float]], ways: dict[int, list[int]],
 def test_split_bounds_are_rebuilt_from_their_ways_and_unrepairable_lanelets_dropped(tmp_path):
     # Lanelet 1: right bound one way (y = 0), left bound split over ways 11 + 12 (y = 4); way 13 is a decoy that
     # leaves the left bound's middle node towards the lane's end but 3 m further out. Lanelet 2 (further along)
-    # has both bounds split: nothing to measure a rebuilt bound against, so it is dropped.
+    # has both bounds split, its right ways listed against the driving direction: both are rebuilt from the ways
+    # its relation lists. Lanelet 3 (beyond) lists left ways 5 m apart and a split right bound: dropped, and why.
     nodes = {1: (0, 0), 2: (10, 0), 3: (20, 0), 4: (0, 4), 5: (10, 4), 6: (20, 4), 7: (20, 7),
-             8: (30, 0), 9: (40, 0), 10: (30, 4), 11: (40, 4)}
-    ways = {10: [1, 2, 3], 11: [4, 5], 12: [5, 6], 13: [5, 7], 20: [3, 8], 21: [8, 9], 22: [6, 10], 23: [10, 11]}
-    lanelets = {1: {"left": [11, 12], "right": [10]}, 2: {"left": [22, 23], "right": [20, 21]}}
+             8: (30, 0), 9: (40, 0), 10: (30, 4), 11: (40, 4),
+             12: (50, 0), 13: (60, 0), 14: (45, 4), 15: (50, 4), 16: (55, 4), 17: (60, 4)}
+    ways = {10: [1, 2, 3], 11: [4, 5], 12: [5, 6], 13: [5, 7], 20: [8, 9], 21: [3, 8], 22: [6, 10], 23: [10, 11],
+            30: [9, 12], 31: [12, 13], 32: [11, 14], 33: [15, 16, 17]}
+    lanelets = {1: {"left": [11, 12], "right": [10]}, 2: {"left": [22, 23], "right": [20, 21]},
+                3: {"left": [32, 33], "right": [30, 31]}}
     path = tmp_path / "split.osm"
     path.write_text(_osm_text(nodes, ways, lanelets))
     road = load_map(path)
-    assert road.repaired == [1] and road.dropped == [2] and len(road.load_errors) == 3
-    left = road.lanelet(1).leftBound
-    assert [p.id for p in left] == [4, 5, 6]
+    assert road.repaired == [1, 2] and road.dropped == [3] and len(road.load_errors) == 5
+    assert "do not join end to end (5.0 m apart)" in road.drop_reasons[3] and "3: both bounds broken" in road.describe()
+    assert [p.id for p in road.lanelet(1).leftBound] == [4, 5, 6]
+    assert [p.id for p in road.lanelet(2).leftBound] == [6, 10, 11] and [p.id for p in road.lanelet(2).rightBound] == [3, 8, 9]
     np.testing.assert_allclose(road.centerlines[1][[0, -1]], [[0, 2], [20, 2]], atol=1e-3)
+    np.testing.assert_allclose(road.centerlines[2][[0, -1]], [[20, 2], [40, 2]], atol=1e-3)
+    # the rebuilt bounds keep the file's nodes, so the routing graph connects the lanelets
+    assert [int(ll.id) for ll in road.graph.following(road.lanelet(1))] == [2]
+    assert road.summary()["drop_reasons"] == {"3": road.drop_reasons[3]}
+
+
+def test_lanelets_across_a_gap_follow_each_other(tmp_path):
+    # Lanelet 2 starts 0.5 m after lanelet 1 ends, on nodes of its own (non-adjacent bounds): lanelet2's graph
+    # has no successor; the map adds one. Lanelet 3 starts 5 m sideways of lanelet 1's end: not a successor.
+    nodes = {1: (0, 0), 2: (20, 0), 3: (0, 4), 4: (20, 4), 5: (20.5, 0), 6: (40, 0), 7: (20.5, 4), 8: (40, 4),
+             9: (20, 5), 10: (40, 5), 11: (20, 9), 12: (40, 9)}
+    ways = {10: [1, 2], 11: [3, 4], 20: [5, 6], 21: [7, 8], 30: [9, 10], 31: [11, 12]}
+    lanelets = {1: {"left": [11], "right": [10]}, 2: {"left": [21], "right": [20]}, 3: {"left": [31], "right": [30]}}
+    path = tmp_path / "gap.osm"
+    path.write_text(_osm_text(nodes, ways, lanelets))
+    road = load_map(path)
+    assert list(road.graph.following(road.lanelet(1))) == [] and road.gap_successors == {1: [2]}
+    assert "1 successors across gaps" in road.describe()
 
 
 def test_pedestrians_get_no_lane_route(tmp_path):
@@ -356,3 +380,63 @@ def test_pedestrians_get_no_lane_route(tmp_path):
     assert (routes.causal[pedestrian[table.track]] == -1).all()
     stats = route_stats(routes, table)
     assert stats["tracks"] == 1 and stats["matched_fraction"] == 1.0
+
+
+def _with_defects(clean: Path, out: Path) -> Path:
+    """The crossing map with the defects of maps the project has not seen: arm 0's left turn (1003) has both
+    bounds split over two ways each, arm 3's incoming lanelet (4000) has its right bound written against the
+    driving direction, and arm 1's exit (2001) starts on nodes of its own about 0.5 m on (non-adjacent bounds: no
+    lanelet of the routing graph leads into it)."""
+    import xml.etree.ElementTree as ElementTree
+
+    tree = ElementTree.parse(clean)
+    root = tree.getroot()
+    ways = {int(w.get("id")): w for w in root.iter("way")}
+    nodes = {int(n.get("id")): n for n in root.iter("node")}
+    relations = {int(r.get("id")): r for r in root.iter("relation")}
+    next_id = max(max(ways), max(nodes), max(relations)) + 1
+
+    def bound(lanelet: int, role: str):
+        return next(m for m in relations[lanelet].iter("member") if m.get("role") == role)
+
+    for role in ("left", "right"):  # split: the second half of the way becomes a way of its own, listed after it
+        member = bound(1003, role)
+        way = ways[int(member.get("ref"))]
+        refs = way.findall("nd")
+        tail = ElementTree.SubElement(root, "way", {"id": str(next_id), "version": "1"})
+        for nd in refs[len(refs) // 2:]:
+            ElementTree.SubElement(tail, "nd", {"ref": nd.get("ref")})
+        for tag in way.iter("tag"):
+            ElementTree.SubElement(tail, "tag", dict(tag.attrib))
+        for nd in refs[len(refs) // 2 + 1:]:
+            way.remove(nd)
+        members = list(relations[1003])
+        relations[1003].insert(members.index(member) + 1,
+                               ElementTree.Element("member", {"type": "way", "ref": str(next_id), "role": role}))
+        next_id += 1
+    way = ways[int(bound(4000, "right").get("ref"))]  # reversed
+    refs = way.findall("nd")
+    for nd in refs:
+        way.remove(nd)
+    for nd in refs[::-1]:
+        way.insert(0, nd)
+    for role in ("left", "right"):  # non-adjacent: a new first node 1.5% of the way along the (straight) bound
+        way = ways[int(bound(2001, role).get("ref"))]
+        first, second = (nodes[int(nd.get("ref"))] for nd in way.findall("nd")[:2])
+        lat, lon = (float(first.get(k)) + 0.015 * (float(second.get(k)) - float(first.get(k))) for k in ("lat", "lon"))
+        ElementTree.SubElement(root, "node", {"id": str(next_id), "version": "1", "lat": f"{lat:.12f}", "lon": f"{lon:.12f}"})
+        way.find("nd").set("ref", str(next_id))
+        next_id += 1
+    tree.write(out)
+    return out
+
+
+def test_a_map_with_split_reversed_and_non_adjacent_bounds_still_matches_every_track(crossing, tmp_path):
+    root, _, table, clean, _ = crossing
+    road = load_map(_with_defects(default_map_path(root, SCENARIO), tmp_path / "defects.osm"))
+    assert road.repaired == [1003] and road.dropped == [] and len(road.load_errors) == 2
+    # every lanelet that led into arm 1's exit on the clean map leads into it across the gap
+    assert sorted(a for a, bs in road.gap_successors.items() if 2001 in bs) == sorted(
+        int(ll.id) for ll in clean.graph.previous(clean.lanelet(2001)))
+    stats = route_stats(match_routes(table, road), table)
+    assert stats["matched_fraction"] >= 0.95 and stats["lateral"]["p95"] <= 1.5 and not stats.get("unmatched")

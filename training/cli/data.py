@@ -129,8 +129,7 @@ def run_interaction(args: argparse.Namespace) -> int:
         print(f"map: none (no --map and no {default_map_path(args.root, args.scenario)}): scenes carry no lane routes, "
               f"everything else as without a map")
     else:
-        print(f"map: {road.path} ({len(road.centerlines)} lanelets, {len(road.repaired)} with a rebuilt bound, "
-              f"{len(road.dropped)} dropped; {len(road.stop_lines)} stop lines, {len(road.regulatory_elements)} "
+        print(f"map: {road.path} ({road.describe()}; {len(road.stop_lines)} stop lines, {len(road.regulatory_elements)} "
               f"regulatory elements); routes in {t_routes - t_index:.2f} s, scene paths: {args.route}")
         print(format_route_stats(scene_set.metadata["routes"]["stats"]))
     build_s = (t_build - t_read) - (t_routes - t_index)  # scenes without the route matching

@@ -7,11 +7,20 @@ positions land on the lanelets).
 
 Repair (a documented choice, ``docs/maps.md``): lanelet2 requires one way per lanelet bound, while some INTERACTION
 lanelets list a bound as several consecutive ways. ``loadRobust`` keeps such a lanelet with an empty bound and
-reports the error. The bound is rebuilt from the map's own line strings: a chain of *orphan* ways (no lanelet
-bounds them and no regulatory element names them any more: the dropped members) joined at shared end nodes, on
-the correct side of the intact bound, with its ends closest to that bound's ends and its length closest to its
-length, chosen jointly over the map's broken lanelets so that no way bounds two of them. A lanelet with both bounds
-broken, or without such a chain, is dropped; ``RoadMap.repaired`` / ``dropped`` say which. Routing uses
+reports the error. The bound is rebuilt from the ways the lanelet's own relation lists for it (the member list
+lanelet2 discarded, read from the file with the standard library's XML parser: nothing else of the file is parsed
+by hand), joined end to end at shared nodes (or ends within ``JOIN_TOLERANCE``) and oriented along the other bound,
+so a lanelet with both bounds split is rebuilt too. Where the members do not join, the bound is searched among
+the map's *orphan* ways (no lanelet bounds them and no regulatory element names them any more): a chain joined at
+shared end nodes, on the correct side of the intact bound, with its ends closest to that bound's ends and its
+length closest to its length, chosen jointly over those lanelets so that no way bounds two of them. A lanelet
+that neither rebuilds is dropped; ``RoadMap.repaired`` / ``dropped`` say which and ``drop_reasons`` why.
+
+Lanelets whose bounds do not share nodes where one ends and the next begins (non-adjacent bounds) are not
+successors in lanelet2's routing graph. ``RoadMap.gap_successors`` adds them: lanelet b follows a when a's exit
+(centreline end) lies within ``GAP_TOLERANCE`` of b's entry, their headings there differ by less than
+``GAP_MAX_TURN``, a has no successor or b no predecessor in the graph (two connected lanes whose ends lie close
+are a merge or a split, not a gap), and the graph has no successor path from a to b. Routing uses
 lanelet2's German vehicle traffic rules (the only location lanelet2 ships; it reads the map's ``one_way`` and
 ``subtype`` tags, so walkways are not driveable).
 
@@ -38,6 +47,9 @@ MAX_CHAIN = 4  # ways in one rebuilt bound
 MAX_CANDIDATES = 6  # rebuilt bounds considered per lanelet
 DROP_COST = 50.0  # m of score: a lanelet is dropped rather than given a bound this bad
 NOT_A_BOUND = ("traffic_sign", "stop_line", "pedestrian_marking", "traffic_light")  # line string types
+JOIN_TOLERANCE = 0.5  # m: member ways of one bound join where their ends lie this close (or share a node)
+GAP_TOLERANCE = 1.5  # m: a lanelet's exit this close to another's entry makes it a successor (non-adjacent bounds)
+GAP_MAX_TURN = float(np.radians(30.0))  # rad: and their headings there differ by less than this
 
 
 class MapError(FileFormatError):
@@ -60,7 +72,9 @@ class RoadMap:
     ``lanelet2.core.LaneletMap``; ``graph``: its ``lanelet2.routing.RoutingGraph``; ``centerlines``: lanelet id ->
     ``(P, 2)`` centreline points (entry to exit); ``stop_lines``: id -> ``StopLine``; ``yield_stop``: lanelet id ->
     the stop line id a driver on that lanelet stops at (it yields there or it is an all-way stop);
-    ``regulatory_elements``: JSON-able list of ``{"id", "subtype", roles...}``.
+    ``regulatory_elements``: JSON-able list of ``{"id", "subtype", roles...}``; ``repaired`` / ``dropped``: the
+    lanelets given a rebuilt bound / left out, ``drop_reasons`` why each was left out; ``gap_successors``: lanelet id
+    -> the lanelets that follow it across a gap (module docstring), beside the routing graph's successors.
     """
 
     path: str
@@ -74,6 +88,8 @@ class RoadMap:
     repaired: list[int]
     dropped: list[int]
     load_errors: list[str]
+    drop_reasons: dict[int, str] = dataclasses.field(default_factory=dict)
+    gap_successors: dict[int, list[int]] = dataclasses.field(default_factory=dict)
 
     @property
     def lanelet_ids(self) -> list[int]:
@@ -81,6 +97,15 @@ class RoadMap:
 
     def lanelet(self, lanelet_id: int):
         return self.lanelet_map.laneletLayer[int(lanelet_id)]
+
+    def describe(self) -> str:
+        """The build line's account of the lanelets: counts, then each dropped lanelet with its reason."""
+        text = (f"{len(self.centerlines)} lanelets, {len(self.repaired)} with a rebuilt bound, {len(self.dropped)} "
+                f"dropped")
+        if self.dropped:
+            text += " (" + "; ".join(f"{i}: {self.drop_reasons.get(i, 'unknown')}" for i in self.dropped) + ")"
+        n_gaps = sum(len(v) for v in self.gap_successors.values())
+        return text + (f", {n_gaps} successors across gaps" if n_gaps else "")
 
     def summary(self) -> dict:
         """What the cache's metadata keeps about the map (``"map"`` entry)."""
@@ -91,6 +116,8 @@ class RoadMap:
             "lanelets": len(self.centerlines),
             "repaired_lanelets": self.repaired,
             "dropped_lanelets": self.dropped,
+            "drop_reasons": {str(k): v for k, v in sorted(self.drop_reasons.items())},
+            "gap_successors": {str(k): v for k, v in sorted(self.gap_successors.items())},
             "regulatory_elements": self.regulatory_elements,
             "stop_lines": {str(k): v.points.round(3).tolist() for k, v in sorted(self.stop_lines.items())},
             "yield_stop": {str(k): v for k, v in sorted(self.yield_stop.items())},
@@ -178,6 +205,111 @@ def _assign_bounds(options: list[list[tuple[float, list[int], list]]]) -> list[i
     return best[1]
 
 
+def _relation_members(raw: bytes) -> dict[int, dict[str, list[int]]]:
+    """Lanelet relation id -> ``{"left": [way ids], "right": [way ids]}`` in the file's order: the member lists
+    lanelet2 discards for a bound it cannot parse (module docstring). A file the XML parser cannot read gives {}."""
+    import xml.etree.ElementTree as ElementTree
+
+    try:
+        root = ElementTree.fromstring(raw)
+    except ElementTree.ParseError:
+        return {}
+    out: dict[int, dict[str, list[int]]] = {}
+    for relation in root.iter("relation"):
+        tags = {tag.get("k"): tag.get("v") for tag in relation.iter("tag")}
+        if tags.get("type") != "lanelet":
+            continue
+        members: dict[str, list[int]] = {"left": [], "right": []}
+        for member in relation.iter("member"):
+            if member.get("type") == "way" and member.get("role") in members:
+                members[member.get("role")].append(int(member.get("ref")))
+        out[int(relation.get("id"))] = members
+    return out
+
+
+def _gap(p, q) -> float:
+    return float(np.hypot(p.x - q.x, p.y - q.y))
+
+
+def _join_ways(ways: list, ids: list[int]) -> tuple[list | None, str]:
+    """The points of ``ways`` joined end to end in their listed order (each reversed where needed; ends join at a
+    shared node or within ``JOIN_TOLERANCE``), or ``None`` and why not."""
+    if not ways:
+        return None, "its relation lists no way for it"
+    chain = list(ways[0])
+    for k, way in enumerate(ways[1:], 1):
+        points = list(way)
+        heads = [chain, chain[::-1]] if k == 1 else [chain]  # the first way's direction is known once two join
+        options = [(c, q) for c in heads for q in (points, points[::-1])]
+        joined = next(((c, q) for c, q in options if c[-1].id == q[0].id or _gap(c[-1], q[0]) <= JOIN_TOLERANCE), None)
+        if joined is None:
+            gap = min(_gap(c[-1], q[0]) for c, q in options)
+            return None, f"its ways {', '.join(map(str, ids))} do not join end to end ({gap:.1f} m apart)"
+        chain = joined[0] + joined[1][1:]
+    if len(chain) < 2:
+        return None, "its ways have fewer than two points"
+    return chain, ""
+
+
+def _oriented(chain: list, reference: np.ndarray) -> list:
+    """``chain`` in the direction of the ``reference (P, 2)`` polyline (its start nearest the reference's start)."""
+    pts = np.array([[p.x, p.y] for p in chain])
+    forward = np.hypot(*(pts[0] - reference[0])) + np.hypot(*(pts[-1] - reference[-1]))
+    backward = np.hypot(*(pts[-1] - reference[0])) + np.hypot(*(pts[0] - reference[-1]))
+    return chain if forward <= backward else chain[::-1]
+
+
+def _rebuild_from_members(lanelet, members: dict[str, list[int]], line_layer) -> tuple[dict[str, list] | None, str]:
+    """The broken bound(s) of ``lanelet`` rebuilt from its relation's member ways: ``{"left"/"right": points}``,
+    or ``None`` and why not."""
+    intact = {side: bound for side, bound in (("left", lanelet.leftBound), ("right", lanelet.rightBound))
+              if len(bound) >= 2}
+    rebuilt: dict[str, list] = {}
+    for side in ("right", "left"):
+        if side in intact:
+            continue
+        ids = [w for w in members.get(side, []) if line_layer.exists(w)]
+        chain, why = _join_ways([line_layer[w] for w in ids], ids)
+        if chain is None:
+            return None, f"{side} bound split and {why}"
+        rebuilt[side] = chain
+    right = _points(intact["right"]) if "right" in intact else None
+    if "left" in rebuilt:  # orient the left bound along the right one (intact, or rebuilt in the file's order)
+        reference = right if right is not None else np.array([[p.x, p.y] for p in rebuilt["right"]])
+        rebuilt["left"] = _oriented(rebuilt["left"], reference)
+    if "right" in rebuilt and "left" in intact:
+        rebuilt["right"] = _oriented(rebuilt["right"], _points(intact["left"]))
+    left = np.array([[p.x, p.y] for p in rebuilt["left"]]) if "left" in rebuilt else _points(intact["left"])
+    right = np.array([[p.x, p.y] for p in rebuilt["right"]]) if "right" in rebuilt else right
+    if _side(right, left) <= 0:
+        if intact:
+            return None, "its rebuilt bound lies on the wrong side of the intact one"
+        rebuilt = {side: chain[::-1] for side, chain in rebuilt.items()}  # both rebuilt: the file ran against them
+    return rebuilt, ""
+
+
+def _gap_successors(centerlines: dict[int, np.ndarray], graph, lanelet_map) -> dict[int, list[int]]:
+    """Lanelet id -> lanelets whose entry lies within ``GAP_TOLERANCE`` of its exit, headed within
+    ``GAP_MAX_TURN`` of it, where one of the two is unconnected there and the routing graph does not reach the
+    second from the first (module docstring)."""
+    def heading(d):
+        return np.arctan2(d[1], d[0])
+
+    out: dict[int, list[int]] = {}
+    ends = {i: (c[-1], heading(c[-1] - c[-2]), c[0], heading(c[1] - c[0])) for i, c in centerlines.items() if len(c) >= 2}
+    for a, (exit_point, exit_heading, _, _) in ends.items():
+        for b, (_, _, entry_point, entry_heading) in ends.items():
+            turn = abs((exit_heading - entry_heading + np.pi) % (2 * np.pi) - np.pi)
+            if a == b or np.hypot(*(exit_point - entry_point)) > GAP_TOLERANCE or turn > GAP_MAX_TURN:
+                continue
+            la, lb = lanelet_map.laneletLayer[a], lanelet_map.laneletLayer[b]
+            if graph.following(la) and graph.previous(lb):  # both connected: lanes that meet at a merge or split
+                continue
+            if graph.shortestPath(la, lb, 0, False) is None:
+                out.setdefault(a, []).append(b)
+    return out
+
+
 def load_map(path: str | Path) -> RoadMap:
     """Read ``path`` (a Lanelet2 ``.osm`` map) with lanelet2; raises ``MapError`` / ``FileNotFoundError``."""
     path = check_readable(path, "Lanelet2 map (.osm)")
@@ -195,17 +327,38 @@ def load_map(path: str | Path) -> RoadMap:
     except Exception as err:  # lanelet2 raises its own C++ exception types (ParseError, ...)
         raise MapError(f"{path}: not a readable Lanelet2 map ({type(err).__name__}: {str(err).splitlines()[0][:200]})") from None
     errors = [e.strip() for e in errors if e.strip() and not e.startswith("Errors ocurred")]
-    orphans = _orphan_ways(full_map)
+    members = _relation_members(raw)
     usable = [ll for ll in full_map.laneletLayer if len(ll.leftBound) >= 2 and len(ll.rightBound) >= 2]
-    # One bound to rebuild, the other to measure it against; both broken: dropped.
-    broken = [ll for ll in full_map.laneletLayer if (len(ll.leftBound) >= 2) != (len(ll.rightBound) >= 2)]
-    dropped = [int(ll.id) for ll in full_map.laneletLayer if len(ll.leftBound) < 2 and len(ll.rightBound) < 2]
-    options = [_bound_candidates(orphans, ll.leftBound if len(ll.leftBound) >= 2 else ll.rightBound,
-                                 len(ll.leftBound) < 2) for ll in broken]
     repaired: list[int] = []
-    for lanelet, choice, candidates in zip(broken, _assign_bounds(options), options):
+    drop_reasons: dict[int, str] = {}
+    used_ways: set[int] = set()
+    search = []  # one bound broken, its members do not rebuild it: searched among the orphan ways below
+    for lanelet in full_map.laneletLayer:
+        if len(lanelet.leftBound) >= 2 and len(lanelet.rightBound) >= 2:
+            continue
+        rebuilt, why = _rebuild_from_members(lanelet, members.get(int(lanelet.id), {}), full_map.lineStringLayer)
+        if rebuilt is None:
+            if (len(lanelet.leftBound) >= 2) != (len(lanelet.rightBound) >= 2):
+                search.append((lanelet, why))
+            else:
+                drop_reasons[int(lanelet.id)] = f"both bounds broken: {why}"
+            continue
+        for side, chain in rebuilt.items():
+            bound = LineString3d(getId(), chain)
+            if side == "left":
+                lanelet.leftBound = bound
+            else:
+                lanelet.rightBound = bound
+            used_ways.update(members[int(lanelet.id)][side])
+        repaired.append(int(lanelet.id))
+        usable.append(lanelet)
+    orphans = [line for line in _orphan_ways(full_map) if int(line.id) not in used_ways]
+    options = [_bound_candidates(orphans, ll.leftBound if len(ll.leftBound) >= 2 else ll.rightBound,
+                                 len(ll.leftBound) < 2) for ll, _ in search]
+    for (lanelet, why), choice, candidates in zip(search, _assign_bounds(options), options):
         if choice < 0:
-            dropped.append(int(lanelet.id))
+            drop_reasons[int(lanelet.id)] = (f"{why}; no chain of unused ways fits it (ends within "
+                                             f"{MAX_REPAIR_GAP:g} m of the other bound's, {len(candidates)} tried)")
             continue
         bound = LineString3d(getId(), candidates[choice][2])
         if len(lanelet.leftBound) < 2:
@@ -214,6 +367,7 @@ def load_map(path: str | Path) -> RoadMap:
             lanelet.rightBound = bound
         repaired.append(int(lanelet.id))
         usable.append(lanelet)
+    dropped = sorted(drop_reasons)
     if not usable:
         detail = f" ({errors[0]})" if errors else ""
         raise MapError(f"{path}: no lanelets in this map{detail}")
@@ -222,6 +376,7 @@ def load_map(path: str | Path) -> RoadMap:
                                           lanelet2.traffic_rules.Participants.Vehicle)
     graph = lanelet2.routing.RoutingGraph(lanelet_map, rules)
     centerlines = {int(ll.id): _points(ll.centerline) for ll in lanelet_map.laneletLayer}
+    gap_successors = _gap_successors(centerlines, graph, lanelet_map)
 
     stop_lines: dict[int, StopLine] = {}
     for line in full_map.lineStringLayer:
@@ -249,7 +404,7 @@ def load_map(path: str | Path) -> RoadMap:
         path=str(path), sha256=hashlib.sha256(raw).hexdigest(), lanelet_map=lanelet_map, graph=graph,
         centerlines=centerlines, stop_lines=stop_lines, yield_stop=yield_stop,
         regulatory_elements=sorted(elements, key=lambda e: e["id"]), repaired=sorted(repaired),
-        dropped=sorted(dropped), load_errors=errors,
+        dropped=dropped, load_errors=errors, drop_reasons=drop_reasons, gap_successors=gap_successors,
     )
 
 

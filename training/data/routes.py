@@ -38,6 +38,11 @@ from training.data.interaction import FRAME_MS, TrackTable
 from training.data.maps import RoadMap
 
 ROUTE_CHOICES = ("driven", "causal")
+# Why a track has no driven route (``TrackRoutes.unmatched_reason``): not a vehicle (lanes are for vehicles); fewer
+# than ``min_coverage`` of its sampled rows have a lanelet within ``candidate_distance`` heading its way (off the
+# map, or where the map's lanelets are missing); no lanelet sequence of the routing graph links its rows (a missing
+# successor); a sequence exists but leaves too many of its rows off their lanelets.
+UNMATCHED_REASONS = ("matched", "not_a_vehicle", "no_lane_nearby", "no_route", "off_lane")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -170,7 +175,9 @@ class TrackRoutes:
     ``lateral`` (distance of the row to its track's path, NaN if unmatched), ``causal`` (index into the candidate
     routes, -1 where the row has no candidate lanelet), ``causal_lanelet`` (the lanelet the causal pass puts the row
     on, -1 none). Candidate routes ``(P, ...)``: ``candidate_path (P, W, 2)``, ``candidate_stop_arc (P,)``,
-    ``candidate_offsets (P + 1,)`` into ``candidate_lanelets``.
+    ``candidate_offsets (P + 1,)`` into ``candidate_lanelets``. ``unmatched_reason (K,)``: index into
+    ``UNMATCHED_REASONS`` of why a track has no driven route (0 for matched tracks; ``None`` in caches written
+    before it existed).
     """
 
     matched: np.ndarray
@@ -186,15 +193,19 @@ class TrackRoutes:
     candidate_stop_arc: np.ndarray
     candidate_lanelets: np.ndarray
     candidate_offsets: np.ndarray
+    unmatched_reason: np.ndarray | None = None
 
     PREFIX = "routes."
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        return {self.PREFIX + f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return {self.PREFIX + f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if getattr(self, f.name) is not None}
 
     @classmethod
     def from_arrays(cls, arrays) -> "TrackRoutes":
-        return cls(**{f.name: np.asarray(arrays[cls.PREFIX + f.name]) for f in dataclasses.fields(cls)})
+        present = {f.name: np.asarray(arrays[cls.PREFIX + f.name]) for f in dataclasses.fields(cls)
+                   if cls.PREFIX + f.name in arrays}
+        return cls(**present)
 
     @classmethod
     def names(cls) -> tuple[str, ...]:
@@ -208,6 +219,8 @@ class TrackRoutes:
                     "lanelet_offsets": (k + 1,), "lateral": (r,), "causal": (r,), "causal_lanelet": (r,),
                     "candidate_path": (self.candidate_stop_arc.shape[0], w, 2),
                     "candidate_offsets": (self.candidate_stop_arc.shape[0] + 1,)}
+        if self.unmatched_reason is not None:
+            expected["unmatched_reason"] = (k,)
         for name, shape in expected.items():
             if getattr(self, name).shape != shape:
                 raise ValueError(f"routes.{name} has shape {getattr(self, name).shape}, expected {shape}")
@@ -268,6 +281,7 @@ class _Lanes:
             for side in (graph.left(la), graph.right(la), graph.adjacentLeft(la), graph.adjacentRight(la)):
                 if side is not None and int(side.id) in self.index:
                     neighbours[a, self.index[int(side.id)]] = True
+        self._add_gap_successors(road, config, follow, follow_via)
         self.transition = follow.copy()
         self.expansion: dict[tuple[int, int], list[tuple[int, bool]]] = {
             key: [(i, False) for i in via] for key, via in follow_via.items()}
@@ -293,6 +307,24 @@ class _Lanes:
         self._lanelet_layer = road.lanelet_map.laneletLayer
         self._point = lanelet2.core.BasicPoint2d
         self._find = lanelet2.geometry.findWithin2d
+
+    def _add_gap_successors(self, road: RoadMap, config: RouteConfig, follow: np.ndarray,
+                            follow_via: dict[tuple[int, int], list[int]]) -> None:
+        """Successor steps across the map's gaps (``RoadMap.gap_successors``: bounds that do not share nodes), and
+        the successor paths through them, for the pairs the routing graph does not connect (its own paths stay)."""
+        gaps = [(self.index[a], self.index[b]) for a, bs in road.gap_successors.items() for b in bs
+                if a in self.index and b in self.index]
+        if not gaps:
+            return
+        unreached = ~np.isfinite(follow)
+        for a, b in gaps:
+            follow[a, b] = config.hop_cost
+            follow_via[(a, b)] = [b]
+        for k in range(len(self.ids)):  # Floyd-Warshall over the pairs nothing connected before
+            through = follow[:, k, None] + follow[None, k, :]
+            for a, b in zip(*np.nonzero(unreached & (through < follow))):
+                follow[a, b] = through[a, b]
+                follow_via[(a, b)] = follow_via[(a, k)] + follow_via[(k, b)]
 
     def candidates(self, x: np.ndarray, y: np.ndarray, psi: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per point: candidate lanelet indices ``(C,)`` and their costs ``(C,)``."""
@@ -434,6 +466,7 @@ def match_routes(table: TrackTable, road: RoadMap, config: RouteConfig = RouteCo
     by_start, cand_seq, cand_path, cand_turn = _candidate_routes(lanes, config)
     n_rows, n_tracks, w = table.n_rows, table.n_tracks, config.n_points
     matched = np.zeros(n_tracks, bool)
+    reason = np.zeros(n_tracks, np.int8)
     path = np.full((n_tracks, w, 2), np.nan, np.float32)
     path_length = np.full(n_tracks, np.nan, np.float32)
     stop_arc = np.full(n_tracks, np.nan, np.float32)
@@ -451,6 +484,7 @@ def match_routes(table: TrackTable, road: RoadMap, config: RouteConfig = RouteCo
             continue
         k = int(table.track[start])
         if table.agent_type[k] != AGENT_TYPE_VEHICLE:  # lanes are for vehicles: pedestrians/bicycles get no route
+            reason[k] = UNMATCHED_REASONS.index("not_a_vehicle")
             continue
         rows = np.arange(start, stop)
         x, y, psi = table.x[rows], table.y[rows], table.psi[rows]
@@ -480,6 +514,10 @@ def match_routes(table: TrackTable, road: RoadMap, config: RouteConfig = RouteCo
         choice, total = _viterbi(emission[sampled], lanes.transition)
         on_candidate = [choice[j] in cands[m][0] for j, m in enumerate(sampled)]
         if np.mean(on_candidate) < config.min_coverage or not np.isfinite(total):
+            if np.mean(has_candidate[sampled]) < config.min_coverage:
+                reason[k] = UNMATCHED_REASONS.index("no_lane_nearby")
+            else:
+                reason[k] = UNMATCHED_REASONS.index("no_route" if not np.isfinite(total) else "off_lane")
             continue
         seq: list[int] = []
         cuts: dict[int, tuple[float, float]] = {}
@@ -509,7 +547,7 @@ def match_routes(table: TrackTable, road: RoadMap, config: RouteConfig = RouteCo
         lateral=lateral, causal=causal, causal_lanelet=causal_lanelet,
         candidate_path=cand_path.astype(np.float32), candidate_stop_arc=cand_stop,
         candidate_lanelets=np.asarray([int(lanes.ids[i]) for s in cand_seq for i in s], np.int64),
-        candidate_offsets=cand_offsets,
+        candidate_offsets=cand_offsets, unmatched_reason=reason,
     )
 
 
@@ -532,6 +570,10 @@ def route_stats(routes: TrackRoutes, table: TrackTable, future_seconds: float = 
     vehicles = table.agent_type == AGENT_TYPE_VEHICLE
     out: dict = {"tracks": int(vehicles.sum()), "matched": int((routes.matched & vehicles).sum())}
     out["matched_fraction"] = out["matched"] / max(out["tracks"], 1)
+    if routes.unmatched_reason is not None:  # every unmatched vehicle track, counted by reason
+        codes = routes.unmatched_reason[vehicles & ~routes.matched]
+        out["unmatched"] = {name: int((codes == k).sum()) for k, name in enumerate(UNMATCHED_REASONS)
+                            if k > 1 and (codes == k).any()}
     lat = routes.lateral[routes.matched[table.track] & vehicles[table.track]]
     lat = lat[np.isfinite(lat)]
     out["lateral"] = {"n": int(lat.size), "median": float(np.median(lat)) if lat.size else float("nan"),
@@ -581,7 +623,9 @@ def route_stats(routes: TrackRoutes, table: TrackTable, future_seconds: float = 
 def format_route_stats(stats: dict) -> str:
     """The one ``resp data stats`` line of the issue's contract."""
     lat = stats["lateral"]
-    return (f"routes: matched {100 * stats['matched_fraction']:.1f}% of tracks; lateral distance to centerline "
+    unmatched = stats.get("unmatched") or {}
+    why = f" (unmatched: {', '.join(f'{n} {name}' for name, n in unmatched.items())})" if unmatched else ""
+    return (f"routes: matched {100 * stats['matched_fraction']:.1f}% of tracks{why}; lateral distance to centerline "
             f"median {lat['median']:.2f} m, p95 {lat['p95']:.2f} m")
 
 
