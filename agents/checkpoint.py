@@ -21,6 +21,7 @@ import jax
 
 from resp_env.atomic import atomic_open
 from resp_env.file_format import FileFormatError, check_header, check_readable
+from resp_env.free_flow import PROFILE_FILE
 
 FORMAT_NAME = "resp-model"
 # Version 2: the filter settings are one nested ``filter`` entry and training settings are not in the config.
@@ -88,8 +89,9 @@ def load_model(path: str | os.PathLike) -> Any:
     header = read_header(path)
     leaves_path, config_path = checkpoint_paths(path)
     check_readable(leaves_path, "resp model checkpoint (.eqx)")
+    config = _with_run_profile(header["config"], config_path.parent / PROFILE_FILE)
     try:
-        skeleton = model_class(header["kind"]).from_config(header["config"], jax.random.PRNGKey(0))
+        skeleton = model_class(header["kind"]).from_config(config, jax.random.PRNGKey(0))
     except (TypeError, ValueError) as err:
         raise ValueError(f"{config_path}: invalid {header['kind']} config: {_first_line(err)}") from None
     try:
@@ -99,6 +101,14 @@ def load_model(path: str | os.PathLike) -> Any:
             f"{leaves_path} is truncated or does not match the {header['kind']} model of {config_path.name} "
             f"({type(err).__name__}: {_first_line(err)})"
         ) from None
+
+
+def _with_run_profile(config: dict, profile_path: Path) -> dict:
+    """A ``free_flow`` model's config from before models stored their road (``desired_profile``): the profile its
+    run folder kept beside it (``RUN/free_flow.json``), so the model still acts with the road it was trained on."""
+    if config.get("desired") != "free_flow" or config.get("desired_profile") is not None or not profile_path.is_file():
+        return config
+    return dict(config, desired_profile=json.loads(profile_path.read_text()))
 
 
 def load_run_model(run: str | os.PathLike, expected: type | None = None, command: str = "a resp training") -> Any:

@@ -54,14 +54,20 @@ class DictConfig:
     """Mixin for frozen dataclass configs: ``to_dict`` and a ``from_dict`` that names unknown options.
 
     A field whose value is itself a ``DictConfig`` dataclass or a ``FilterParams`` is written as a nested
-    dictionary and rebuilt from one (the filter through ``filter_from_dict``).
+    dictionary and rebuilt from one (the filter through ``filter_from_dict``). A field whose metadata names a
+    ``"json"`` class (one with ``to_json`` / ``from_json``, e.g. ``resp_env.free_flow.FreeFlowProfile``) is written
+    with ``to_json`` and read back with that class's ``from_json`` (``None`` stays ``None``).
     """
 
     def to_dict(self) -> dict[str, Any]:
         out = {}
         for field in dataclasses.fields(self):  # type: ignore[arg-type]
             value = getattr(self, field.name)
-            out[field.name] = value.to_dict() if isinstance(value, (DictConfig, FilterParams)) else value
+            if isinstance(value, (DictConfig, FilterParams)):
+                value = value.to_dict()
+            elif "json" in field.metadata and value is not None:
+                value = value.to_json()
+            out[field.name] = value
         return out
 
     @classmethod
@@ -75,7 +81,9 @@ class DictConfig:
         built = {}
         for name, value in values.items():
             default = _default(fields[name])
-            if isinstance(value, dict) and isinstance(default, FilterParams):
+            if isinstance(value, dict) and "json" in fields[name].metadata:
+                value = fields[name].metadata["json"].from_json(value)
+            elif isinstance(value, dict) and isinstance(default, FilterParams):
                 value = filter_from_dict(value)
             elif isinstance(value, dict) and isinstance(default, DictConfig):
                 value = type(default).from_dict(value)

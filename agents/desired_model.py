@@ -25,6 +25,7 @@ from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from agents.checkpoint import load_run_model
 from agents.config import DictConfig
+from resp_env.desired import LEARNED, DesiredPolicy
 from resp_env.dynamics import DEFAULT_DT
 from resp_env.dynamics import step as dynamics_step
 from resp_env.features import HEADING_MIN_SPEED, recent_acceleration, rotate, wrap_angle
@@ -90,6 +91,16 @@ class DesiredModel(eqx.Module):
         feats = jnp.where(mask[..., None], feats, 0.0)  # (T, N, F)
         return jnp.moveaxis(feats, 0, 1).reshape(feats.shape[1], -1)
 
+    @property
+    def history_steps(self) -> int:
+        """Steps of the agent's own history the model reads (``resp_env.desired.DesiredPolicy.history_steps``)."""
+        return self.config.history_steps
+
+    @property
+    def recent_window(self) -> int:
+        """Steps over which the recent acceleration it corrects is measured."""
+        return self.config.recent_window
+
     def correction(self, feats: Float[Array, "N F"]) -> Float[Array, "N 2"]:
         x = feats
         for layer in self.layers[:-1]:
@@ -154,10 +165,32 @@ def load_desired(desired: str) -> DesiredModel:
     return _LOADED[run]
 
 
-def learned_u_des(model: DesiredModel, samples: SceneSample, chunk: int = 4096) -> jax.Array:
-    """``u_des (S, N, 2)`` of a batched host ``SceneSample`` (each scene's frame) from the learned model."""
-    run = jax.jit(jax.vmap(lambda h, m, a: model(h, m, a)))
+def desired_policy(spec: str, gain: float = 0.5, profile=None) -> DesiredPolicy:
+    """The ``DesiredPolicy`` a spec names: a ``resp_env.desired`` policy (with its ``gain`` and, for ``free_flow``,
+    its road ``profile``) or ``learned:RUN`` (that run's model, loaded once per run folder)."""
+    if is_learned(spec):
+        return DesiredPolicy(LEARNED, gain, learned=load_desired(spec), source=spec)
+    return DesiredPolicy(spec, gain, profile=profile if spec == "free_flow" else None)
+
+
+def desired_policy_from_dict(values: dict) -> DesiredPolicy:
+    """The inverse of ``DesiredPolicy.to_dict`` (the record a run or dataset stores)."""
+    from resp_env.free_flow import FreeFlowProfile
+
+    profile = values.get("profile")
+    return desired_policy(values["policy"], float(values.get("gain", 0.5)),
+                          None if profile is None else FreeFlowProfile.from_json(profile))
+
+
+def desired_u_of_samples(policy: DesiredPolicy, samples: SceneSample, chunk: int = 4096) -> np.ndarray:
+    """``u_des (S, N, 2)`` of a batched host ``SceneSample`` (each scene's frame) under ``policy``, from each
+    sample's stored desired context (and, for a learned policy, each agent's own history); 0 for absent slots."""
+    def one(sample):
+        u = policy(sample.states, sample.desired, sample.history, sample.history_mask)
+        return jnp.where(sample.present[:, None], u, 0.0)
+
+    run = jax.jit(jax.vmap(one))
     n = int(samples.present.shape[0])
-    parts = [np.asarray(run(jnp.asarray(samples.history[i:i + chunk]), jnp.asarray(samples.history_mask[i:i + chunk]),
-                            jnp.asarray(samples.desired.recent_accel[i:i + chunk]))) for i in range(0, n, chunk)]
-    return np.concatenate(parts, 0)
+    parts = [np.asarray(run(jax.tree_util.tree_map(lambda x: jnp.asarray(x[i:i + chunk]), samples)))
+             for i in range(0, n, chunk)]
+    return np.concatenate(parts, 0).astype(np.asarray(samples.u_des).dtype)

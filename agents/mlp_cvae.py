@@ -29,6 +29,7 @@ from agents.config import DictConfig
 from agents.model import Prediction, ResponsibilityModel, gaussian_kl
 from resp_env.activations import ACTIVATIONS, apply_activation
 from resp_env.filter import FilterParams, FilterResult, responsibility_filter
+from resp_env.free_flow import FreeFlowProfile
 from resp_env.sample import SceneSample
 
 LATENTS = ("continuous", "discrete")
@@ -44,7 +45,8 @@ class MLPCVAEConfig(DictConfig):
     discrete latent). ``gamma_activation`` is one of ``resp_env.activations.ACTIVATIONS``. ``sigma`` is the fixed
     likelihood standard deviation (m/s^2), or the initial one when ``sigma_mode == "learned"`` (one per agent slot
     and axis). The ``*_scale`` fields divide positions, velocities and accelerations before the MLPs. ``filter``:
-    the responsibility filter (``FilterParams``), which must match the data's.
+    the responsibility filter (``FilterParams``), which must match the data's; ``desired`` / ``desired_gain``: the
+    desired policy of the data (the corridor's constant acceleration).
     """
 
     n_agents: int = 2
@@ -61,6 +63,9 @@ class MLPCVAEConfig(DictConfig):
     velocity_scale: float = 2.0
     accel_scale: float = 1.0
     filter: FilterParams = dataclasses.field(default_factory=FilterParams)
+    desired: str = "constant_acceleration"
+    desired_gain: float = 0.5
+    desired_profile: FreeFlowProfile | None = dataclasses.field(default=None, metadata={"json": FreeFlowProfile})
 
     def __post_init__(self) -> None:
         choices = {

@@ -11,6 +11,8 @@ responsibility allocations and the controls the responsibility filter makes of t
   reparameterised posterior draw) used by ``training.losses``; ``free_nats`` floors each KL term;
 - ``sigma() -> (N, 2)`` or ``(1, 2)``: the likelihood std of ``p(u | s, z)``;
 - ``filter_params``: the filter the model was trained with (its ``config.filter``, a ``FilterParams``, whole);
+- ``desired``: the desired policy it was trained with (``resp_env.desired.DesiredPolicy``, from its config's
+  ``desired``, ``desired_gain`` and, where it has one, ``desired_profile``): the u_des its filter projects;
 - ``predicts_gamma`` (``False`` for direct-u), ``history_steps`` (steps of history it conditions on) and
   ``fixed_slots`` (the agent-slot count a model is built for, ``None`` if any count works).
 
@@ -27,6 +29,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from agents.desired_model import desired_policy
+from resp_env.desired import DesiredPolicy
 from resp_env.filter import FilterParams
 from resp_env.sample import SceneSample
 
@@ -55,6 +59,11 @@ class ResponsibilityModel(eqx.Module):
     @property
     def filter_params(self) -> FilterParams:
         return self.config.filter
+
+    @property
+    def desired(self) -> DesiredPolicy:
+        config = self.config
+        return desired_policy(config.desired, config.desired_gain, config.desired_profile)
 
     @property
     def predicts_gamma(self) -> bool:

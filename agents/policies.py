@@ -10,7 +10,10 @@ One protocol (``Policy``): a policy is an Equinox module with
   environment's ``EnvState`` and a PRNG key;
 - ``filter_params``: the ``FilterParams`` its actions are meant for, whole (a learned policy's: the checkpoint's
   ``config.filter``, the filter it was trained with), or ``None`` (any filter: the env's). Every closed-loop
-  consumer builds the env with ``policy.filter_params or <its default filter>``.
+  consumer builds the env with ``policy.filter_params or <its default filter>``;
+- ``desired``: the ``resp_env.desired.DesiredPolicy`` it acts through (a learned policy's: the checkpoint's, the
+  desired policy it was trained with), or ``None`` (any: the env's). Consumers build the env's
+  ``EnvParams.desired`` from it the same way.
 
 Policies here:
 
@@ -48,6 +51,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from agents.checkpoint import load_run_model
 from agents.model import ResponsibilityModel
+from resp_env.desired import DesiredPolicy
 from resp_env.env import desired_controls
 from resp_env.env_routes import target_heading
 from resp_env.env_types import EnvParams, EnvState
@@ -64,6 +68,7 @@ class Policy(StatefulPolicy, Protocol):
 
     action_mode: str
     filter_params: FilterParams | None
+    desired: DesiredPolicy | None
 
     def init(self, state: EnvState, params: EnvParams, recorded: "History | None" = None) -> Any: ...
 
@@ -161,9 +166,8 @@ def ego_samples(
         mask,
         jnp.where(valid, history.agent_type[idx], 0),
         jnp.where(valid, state.radii[idx], 0.0),
-        desired_policy=params.desired_policy,
+        desired=params.desired,
         desired_speed=state.desired_speed[egos],
-        desired_gain=params.desired_gain,
         dt=params.dt,
     )
     u_des_world = desired_controls(state, params)[idx]  # (E, M, 2)
@@ -177,6 +181,7 @@ class DesiredControlPolicy(eqx.Module):
 
     action_mode: ClassVar[str] = "control"
     filter_params: ClassVar[None] = None
+    desired: ClassVar[None] = None
 
     def init(self, state: EnvState, params: EnvParams, recorded: History | None = None) -> tuple:
         return ()
@@ -191,6 +196,7 @@ class FixedGammaPolicy(eqx.Module):
     gamma: float = eqx.field(static=True, default=1.0)
     action_mode: ClassVar[str] = "responsibility"
     filter_params: ClassVar[None] = None
+    desired: ClassVar[None] = None
 
     def init(self, state: EnvState, params: EnvParams, recorded: History | None = None) -> tuple:
         return ()
@@ -211,6 +217,11 @@ class _SequencePolicy(eqx.Module):
     def filter_params(self) -> FilterParams:
         """The checkpoint's filter, whole (``ResponsibilityModel.filter_params``)."""
         return self.model.filter_params
+
+    @property
+    def desired(self) -> DesiredPolicy:
+        """The checkpoint's desired policy, whole (``ResponsibilityModel.desired``)."""
+        return self.model.desired
 
     def init(self, state: EnvState, params: EnvParams, recorded: History | None = None) -> History:
         if recorded is None:
@@ -319,6 +330,10 @@ class GammaOverride(eqx.Module):
     @property
     def filter_params(self) -> FilterParams | None:
         return self.base.filter_params
+
+    @property
+    def desired(self) -> DesiredPolicy | None:
+        return self.base.desired
 
     def init(self, state: EnvState, params: EnvParams, recorded: History | None = None) -> Any:
         return self.base.init(state, params, recorded)

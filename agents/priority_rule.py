@@ -71,6 +71,7 @@ class PriorityRulePolicy(eqx.Module):
     slope: float = eqx.field(static=True, default=SLOPE)
     action_mode: ClassVar[str] = "responsibility"
     filter_params: ClassVar[None] = None
+    desired: ClassVar[None] = None
 
     def init(self, state: EnvState, params: EnvParams, recorded=None) -> tuple:
         return ()

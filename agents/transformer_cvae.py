@@ -39,6 +39,7 @@ from agents.model import Prediction, ResponsibilityModel, gaussian_kl
 from resp_env.activations import ACTIVATIONS, apply_activation
 from resp_env.cbf import CBFParams
 from resp_env.filter import FilterParams, FilterResult, responsibility_filter
+from resp_env.free_flow import FreeFlowProfile
 from resp_env.sample import SceneSample
 
 TRANSFORMER_FILTER = FilterParams(iterations=12, cbf=CBFParams(a1=4.0, a2=4.0, margin=0.0))
@@ -54,8 +55,9 @@ class TransformerCVAEConfig(DictConfig):
 
     Paper defaults (Sec. V-B): 4 layers, 8 heads, embedding 64, hidden 256, latent 32, history 30 steps (3 s).
     ``quick()`` is a CPU-sized variant. ``sigma`` is the decoder's std of ``p(u | s, z)`` (m/s^2): fixed, or the
-    initial value when ``learn_sigma`` (learned per axis, floored at ``SIGMA_FLOOR``). ``desired``: the desired
-    policy whose ``u_des`` the filter projects (the data's).
+    initial value when ``learn_sigma`` (learned per axis, floored at ``SIGMA_FLOOR``). ``desired``,
+    ``desired_gain`` and ``desired_profile`` (a ``free_flow`` policy's road, ``None`` otherwise): the desired policy
+    whose ``u_des`` the filter projects (the data's), stored whole so that ``model.desired`` acts as trained.
 
     Filter (``filter``, a ``FilterParams``): CBF gains ``a1 = a2 = 4`` (1/s), no margin, 12 iterations: with these
     gains the filter leaves recorded controls of non-closing pairs as they are, so it binds only on genuinely
@@ -73,6 +75,8 @@ class TransformerCVAEConfig(DictConfig):
     activation: str = "tanh"
     direct_u: bool = False
     desired: str = "linear_feedback"
+    desired_gain: float = 0.5
+    desired_profile: FreeFlowProfile | None = dataclasses.field(default=None, metadata={"json": FreeFlowProfile})
     position_scale: float = 10.0
     velocity_scale: float = 10.0
     control_scale: float = 1.0

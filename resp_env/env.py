@@ -9,7 +9,7 @@ jit-able (``EnvParams`` and the scenario are static, hashable modules) and vmap-
 Action modes (``EnvParams.action_mode``):
 
 - ``responsibility``: ``actions (N,)`` or ``(N, 1)`` is each agent's gamma; the desired policy
-  (``EnvParams.desired_policy``) gives u_des and the filter projects it jointly.
+  (``EnvParams.desired``, a ``resp_env.desired.DesiredPolicy``) gives u_des and the filter projects it jointly.
 - ``control``: ``actions (N, 2)`` is each agent's desired acceleration, projected by the filter with the sampled
   gamma (``EnvState.gamma``), or only clipped to ``|u_c| <= u_max`` when ``use_filter`` is off. Either way the
   applied control respects the speed limit ``EnvParams.speed_limit`` (``control_bounds``).
@@ -32,10 +32,11 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from resp_env.cbf import pair_indices, start_conditions
-from resp_env.desired import DesiredContext, desired_control
+from resp_env.desired import DesiredContext
 from resp_env.dynamics import step as integrate
 from resp_env.env_routes import advance_waypoints, target_heading
 from resp_env.env_types import EnvParams, EnvState, StepInfo
+from resp_env.features import HEADING_MIN_SPEED, recent_acceleration
 from resp_env.filter import responsibility_filter
 from resp_env.observation import observe
 from resp_env.priority import draw_priorities
@@ -102,20 +103,48 @@ def reset(key: jax.Array, params: EnvParams, scenario: SceneSource) -> tuple[Env
         next_id=jnp.max(agent_id, initial=-1) + 1,
         key=key,
         unsafe_start=start_unsafe(states, jnp.asarray(scene.radii, states.dtype), present, params),
+        history=jnp.zeros((params.desired.history_steps, params.max_agents, 6), states.dtype),
+        history_mask=jnp.zeros((params.desired.history_steps, params.max_agents), bool),
     )
+    state = push_history(state, present, present)
     return state, observe(state, params)
 
 
+def push_history(state: EnvState, still: Bool[Array, "N"], entered: Bool[Array, "N"]) -> EnvState:
+    """``state`` with its current states appended to ``EnvState.history`` (the oldest row dropped): rows of
+    agents that ``entered`` their slot now are cleared first, and only ``still`` agents' new rows are marked
+    observed. A no-op for ``T = 0``."""
+    if state.history.shape[0] == 0:
+        return state
+    states = state.states
+    towards = target_heading(states[:, :2], state.route, state.target_index)
+    moving = jnp.sum(states[:, 2:] ** 2, -1) >= HEADING_MIN_SPEED**2
+    psi = jnp.where(moving, jnp.arctan2(states[:, 3], jnp.where(moving, states[:, 2], 1.0)), towards)
+    row = jnp.concatenate([jnp.zeros_like(states[:, :1]), states, psi[:, None]], -1)
+    kept = state.history_mask[1:] & ~entered[None]
+    return dataclasses.replace(state, history=jnp.concatenate([state.history[1:], row[None]], 0),
+                               history_mask=jnp.concatenate([kept, still[None]], 0))
+
+
 def desired_controls(state: EnvState, params: EnvParams) -> Float[Array, "N 2"]:
-    """u_des ``(N, 2)`` of the configured desired policy, heading along each agent's route (0 for empty slots)."""
+    """u_des ``(N, 2)`` of ``params.desired``, heading along each agent's route (0 for empty slots). A policy with
+    a road profile looks each agent's target speed up at its position (the env's frame is the world's; no yaw
+    rate: the route's heading does the turning); a learned one reads ``state.history`` and its recent
+    acceleration from it, any other policy's recent acceleration is the scene's ``u_des``."""
+    policy = params.desired
     heading = target_heading(state.states[:, :2], state.route, state.target_index)
+    speed = jnp.sqrt(jnp.sum(state.states[:, 2:] ** 2, -1) + 1e-12)
+    no_turn = jnp.zeros_like(state.desired_speed)
+    recent = state.u_des
+    if policy.history_steps:
+        recent = recent_acceleration(state.history[..., 3:5], state.history_mask, policy.learned.recent_window, params.dt)
     ctx = DesiredContext(
-        desired_speed=state.desired_speed,
+        desired_speed=policy.road_speed(state.states[:, :2], heading, speed, no_turn, state.desired_speed),
         heading=heading,
-        recent_accel=state.u_des,
-        yaw_rate=jnp.zeros_like(state.desired_speed),
+        recent_accel=recent,
+        yaw_rate=no_turn,
     )
-    u = desired_control(params.desired_policy, state.states, ctx, params.desired_gain)
+    u = policy(state.states, ctx, state.history, state.history_mask)
     return jnp.where(state.present[:, None], u, 0.0)
 
 
@@ -251,6 +280,8 @@ def _admit_arrivals(
         next_id=state.next_id + n_spawned,
         key=state.key,
         unsafe_start=state.unsafe_start & ~spawned,
+        history=state.history,
+        history_mask=state.history_mask,
     )
     return state, spawned, held
 
@@ -325,6 +356,7 @@ def step(
     still = (present & ~terminated) | spawned
     next_state = dataclasses.replace(combined, present=still, agent_id=jnp.where(still, combined.agent_id, -1),
                                      unsafe_start=combined.unsafe_start & still)
+    next_state = push_history(next_state, still, spawned)
     no_more = (~jnp.any(still)) & (params.arrivals is None)
     info = StepInfo(
         u_des=u_des,

@@ -14,6 +14,7 @@ import jax
 from jaxtyping import Array, Bool, Float, Int
 
 from resp_env.cbf import CBFParams
+from resp_env.desired import DesiredPolicy
 from resp_env.filter import GAMMA_MAX, FilterParams
 from resp_env.gamma_sampler import GammaSampler
 from resp_env.priority import PriorityLaw
@@ -79,6 +80,10 @@ class EnvState(eqx.Module):
     - ``key``: the PRNG key of the step (or reset) that produced this state, for replays.
     - ``unsafe_start (N,)``: the agent was present at ``reset`` in a pair that broke the admission rule
       (``resp_env.env.start_unsafe``); arrivals never are (they wait instead). Cleared when the agent leaves.
+    - ``history (T, N, 6)``, ``history_mask (T, N)``: each agent's own last ``T = EnvParams.desired.history_steps``
+      states as rows ``[type, x, y, vx, vy, psi]`` (the last row is the current state; psi along the velocity, or
+      towards the target waypoint below ``resp_env.features.HEADING_MIN_SPEED``), for a desired policy that reads
+      them (a learned one); ``T = 0`` otherwise. A slot's rows are cleared when a new agent enters it.
     """
 
     states: Float[Array, "N 4"]
@@ -96,6 +101,8 @@ class EnvState(eqx.Module):
     next_id: Int[Array, ""]
     key: jax.Array
     unsafe_start: Bool[Array, "N"]
+    history: Float[Array, "T N 6"]
+    history_mask: Bool[Array, "T N"]
 
 
 class StepInfo(eqx.Module):
@@ -178,7 +185,9 @@ class EnvParams(eqx.Module):
     - ``action_mode``: ``"responsibility"`` (action = the agent's gamma, shape ``(N,)`` or ``(N, 1)``; the filter
       projects the desired policy's controls) or ``"control"`` (action = acceleration ``(N, 2)``, filtered with the
       sampled gamma).
-    - ``desired_policy``, ``desired_gain``: name and gain of the ``resp_env.desired`` policy giving u_des.
+    - ``desired``: the ``resp_env.desired.DesiredPolicy`` giving u_des (name, gain and, for ``free_flow``, the road
+      profile the env looks each agent's target speed up in; a learned policy reads each agent's history, kept in
+      ``EnvState.history``).
     - ``gamma``: the gamma sampler (fixed / uniform / corridor_bimodal / priority_road; per episode or per step).
     - ``gamma_action_range``: bounds of the responsibility action space (default ``GAMMA_RANGE``); ``step`` clips
       gamma actions into it, and ``control`` actions into ``|u_c| <= filter.u_max``.
@@ -204,8 +213,7 @@ class EnvParams(eqx.Module):
     filter: FilterParams = eqx.field(static=True, default_factory=_default_filter)
     use_filter: bool = eqx.field(static=True, default=True)
     action_mode: str = eqx.field(static=True, default="responsibility")
-    desired_policy: str = eqx.field(static=True, default="linear_feedback")
-    desired_gain: float = eqx.field(static=True, default=0.5)
+    desired: DesiredPolicy = eqx.field(static=True, default=DesiredPolicy())
     gamma: GammaSampler = eqx.field(static=True, default=GammaSampler())
     gamma_action_range: tuple[float, float] = eqx.field(static=True, default=GAMMA_RANGE)
     rewards: RewardWeights = eqx.field(static=True, default=RewardWeights())

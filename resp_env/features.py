@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from resp_env.desired import DesiredContext, desired_control
+from resp_env.desired import DesiredContext, DesiredPolicy
 from resp_env.dynamics import DEFAULT_DT
 from resp_env.sample import SceneSample
 
@@ -162,9 +162,8 @@ def observe_scene(
     agent_type,
     radii,
     *,
-    desired_policy: str,
+    desired: DesiredPolicy,
     desired_speed=None,
-    desired_gain: float = 0.5,
     recent_window: int = 3,
     dt: float = DEFAULT_DT,
     control=None,
@@ -182,7 +181,8 @@ def observe_scene(
     ``future_mask (*B, H, N)`` (``H = horizon`` empty steps if ``None``).
 
     The desired context is causal (it uses only the history): heading = psi at T, recent acceleration and yaw
-    rate over the last ``recent_window`` steps; ``u_des = desired_control(desired_policy, states_T, context)``.
+    rate over the last ``recent_window`` steps; ``u_des = desired(states_T, context, history, history_mask)`` (a
+    ``resp_env.desired.DesiredPolicy``; a learned one reads the ego-frame history).
     """
     xp = _xp(states, heading, mask, agent_type, radii)
     ego_origin = states[..., -1, 0, :2]
@@ -205,7 +205,7 @@ def observe_scene(
         recent_accel=xp.where(present[..., None], recent_acceleration(local_velocity, mask, recent_window, dt), 0.0),
         yaw_rate=xp.where(present, recent_yaw_rate(history[..., 5], mask, recent_window, dt), 0.0),
     )
-    u_des = xp.asarray(desired_control(desired_policy, local_states, context, desired_gain)).astype(states.dtype)
+    u_des = xp.asarray(desired(local_states, context, history, mask)).astype(states.dtype)
     u_des = xp.where(present[..., None], u_des, 0.0)
     if control is None:
         u = xp.zeros_like(local_states[..., :2])

@@ -32,7 +32,7 @@ TURNING_YAW_RATE = 0.05  # rad/s: below this the fallback applies no turn cap
 MIN_LAT_ACCEL = 1.0  # m/s^2: floor of the fitted lateral-acceleration limit (a training split without turns)
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class FreeFlowProfile:
     """Median free-flow speed per (cell, heading bin) plus the fallback and the policy gain (module docstring).
 
@@ -50,6 +50,19 @@ class FreeFlowProfile:
     gain: float
     lookahead_s: float
     fit: dict = dataclasses.field(default_factory=dict)
+
+    def _fingerprint(self) -> tuple:
+        # Equal and hashed by content (its grid included), so a ``resp_env.desired.DesiredPolicy`` holding it is
+        # a valid static jit argument and two loads of one file are the same policy.
+        speeds = np.ascontiguousarray(self.speeds, np.float64)
+        return (tuple(self.origin), self.cell_m, self.heading_bins, speeds.shape, speeds.tobytes(), self.global_speed,
+                self.lat_accel_max, self.gain, self.lookahead_s)
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, FreeFlowProfile) and self._fingerprint() == other._fingerprint()
+
+    def __hash__(self) -> int:
+        return hash(self._fingerprint())
 
     def cell_speed(self, xy, heading):
         """The cell's median speed at ``xy`` in direction ``heading`` (NaN where unknown or off the grid).

@@ -14,6 +14,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from resp_env.desired import DesiredPolicy
 from resp_env.env_types import EnvParams
 from resp_env.gamma_sampler import GammaSampler
 from resp_env.types import Scene
@@ -100,4 +101,4 @@ class CorridorScenario(Scenario):
         """Env parameters for this scene: the paper's constant-acceleration desired policy, one slot per agent,
         time for the slowest agent to cross (``overrides`` replace any field)."""
         gamma = GammaSampler(kind="corridor_bimodal") if self.config.n_agents >= 2 else GammaSampler()
-        return self.params_with(overrides, desired_policy="constant_acceleration", horizon=150, gamma=gamma)
+        return self.params_with(overrides, desired=DesiredPolicy("constant_acceleration"), horizon=150, gamma=gamma)

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from resp_env.desired import DesiredPolicy
 from resp_env.env_types import ArrivalProcess, EnvParams, EnvState
 from resp_env.gamma_sampler import GammaSampler
 from resp_env.types import Scene
@@ -166,6 +167,6 @@ class IntersectionScenario(Scenario):
         filter keeps rows with each agent's ``NEIGHBOURS`` nearest agents (``FilterParams.neighbours``: pruning
         starts above 2 NEIGHBOURS + 1 slots, so the default 8 slots keep every pair)."""
         base = EnvParams().filter
-        return self.params_with(overrides, desired_policy="linear_feedback", desired_gain=1.0, horizon=300,
+        return self.params_with(overrides, desired=DesiredPolicy("linear_feedback", 1.0), horizon=300,
                                gamma=GammaSampler(kind="uniform", low=0.1, high=1.0),
                                filter=dataclasses.replace(base, neighbours=NEIGHBOURS))

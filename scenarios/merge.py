@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from resp_env.desired import DesiredPolicy
 from resp_env.env_types import ArrivalProcess, EnvParams, EnvState
 from resp_env.gamma_sampler import GammaSampler
 from resp_env.types import Scene
@@ -129,6 +130,6 @@ class MergeScenario(Scenario):
         agents it leans on the slack where a ramp agent and a main-road agent reach the merge together (a few
         fallback steps in 256 x 50 s episodes, 0 collisions; docs/results.md, "The merge")."""
         base = EnvParams().filter
-        return self.params_with(overrides, desired_policy="linear_feedback", desired_gain=1.0, horizon=300,
+        return self.params_with(overrides, desired=DesiredPolicy("linear_feedback", 1.0), horizon=300,
                                 gamma=GammaSampler(kind="uniform", low=0.1, high=1.0),
                                 filter=dataclasses.replace(base, cbf=dataclasses.replace(base.cbf, kind=CBF_KIND)))

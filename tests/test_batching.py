@@ -7,6 +7,7 @@ import pytest
 
 from resp_env.features import observe_scene
 from training.data.batching import SceneBatches, take
+from resp_env.desired import DesiredPolicy
 
 
 def samples(n=10, t=4, agents=3, horizon=5):
@@ -16,7 +17,7 @@ def samples(n=10, t=4, agents=3, horizon=5):
     mask[:, :, -1] = rng.uniform(size=(n, t)) > 0.5
     mask[:, -1, 0] = True
     sample = observe_scene(states, rng.normal(size=(n, t, agents)), mask, np.zeros((n, agents), int),
-                           np.full((n, agents), 0.9), desired_policy="constant_velocity", horizon=horizon)
+                           np.full((n, agents), 0.9), desired=DesiredPolicy("constant_velocity"), horizon=horizon)
     # Tag each scene with its index (in gamma_true) to track it through batching.
     tag = np.repeat(np.arange(n, dtype=np.float32)[:, None], agents, 1)
     return eqx.tree_at(lambda s: s.gamma_true, sample, tag)

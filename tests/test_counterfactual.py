@@ -122,6 +122,7 @@ class SlotGamma(eqx.Module):
     values: jax.Array
     action_mode = "responsibility"
     filter_params = None  # any filter: the env's (agents.policies protocol)
+    desired = None  # any desired policy: the env's
 
     def init(self, state, params, recorded=None):
         return ()

@@ -8,7 +8,8 @@ import numpy as np
 from agents.desired_model import DesiredModel, DesiredModelConfig
 from training.data.loading import with_desired
 from training.transformer.rollout import RolloutConfig, follow_desired
-from agents.desired_model import learned_u_des
+from agents.desired_model import desired_policy, desired_u_of_samples
+from resp_env.desired import LEARNED, DesiredPolicy
 from training.train_desired import free_motion_ade, train_desired
 from training.transformer.train import synthetic_scene_samples
 
@@ -18,7 +19,7 @@ CONFIG = DesiredModelConfig(history_steps=6, hidden=16, depth=1, rollout_horizon
 def test_untrained_model_is_constant_acceleration_and_ego_only():
     samples = synthetic_scene_samples(0, 4, n_agents=3, history=8, horizon=5)
     model = DesiredModel(CONFIG, jax.random.PRNGKey(0))
-    u = learned_u_des(model, samples)
+    u = desired_u_of_samples(DesiredPolicy(LEARNED, learned=model), samples)
     np.testing.assert_allclose(u, samples.desired.recent_accel, atol=1e-5)
     # Constant-acceleration agents: the free rollout of the untrained model reproduces their future.
     one = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), samples)
@@ -51,7 +52,8 @@ def test_training_reduces_the_loss_and_plugs_in_as_learned_run(tmp_path):
     losses = [h["loss"] for h in result.history if "loss" in h]
     assert losses[-1] < losses[0]
     name = f"learned:{tmp_path / 'des'}"
-    relabelled = with_desired(samples, name, 0.5)
-    np.testing.assert_allclose(relabelled.u_des, learned_u_des(result.model, samples), atol=1e-6)
-    pred = follow_desired(samples, 5, RolloutConfig(desired=name))
+    relabelled = with_desired(samples, desired_policy(name))
+    direct = desired_u_of_samples(DesiredPolicy(LEARNED, learned=result.model), samples)
+    np.testing.assert_allclose(relabelled.u_des, direct, atol=1e-6)
+    pred = follow_desired(samples, 5, RolloutConfig(desired=desired_policy(name)))
     assert pred.shape == (32, 1, 5, 2, 2) and np.isfinite(pred).all()

@@ -17,7 +17,7 @@ from training.data.free_flow import FreeFlowConfig, fit_free_flow, free_flow_row
 from training.data.interaction import read_scenario
 from training.data.scenes import SceneConfig, build_scene_set
 from training.data.split import SplitConfig
-from training.data.loading import load_split
+from training.data.loading import cache_desired, load_split
 from training.transformer.evaluate import rollout_config
 from training.transformer.rollout import follow_desired
 
@@ -104,7 +104,7 @@ def test_following_free_flow_reproduces_free_driving(recording, tmp_path):
     keep = (track_id != str(N_CARS + 1)) & (x_world > -20) & (x_world < 20) & samples.future_mask[:, -1, 0]
     assert keep.sum() >= 5
     sub = _index(samples, keep)
-    pred = follow_desired(sub, 30, rollout_config(settings, "free_flow", cache))[:, 0, :, 0]
+    pred = follow_desired(sub, 30, rollout_config(settings, cache_desired(cache, "free_flow")))[:, 0, :, 0]
     cv = constant_velocity(sub, 30, DT)[:, 0, :, 0]
     truth = sub.future[:, :, 0]
     ade = np.linalg.norm(pred - truth, axis=-1).mean()

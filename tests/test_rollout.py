@@ -6,18 +6,19 @@ import numpy as np
 from agents.transformer_cvae import TransformerCVAE, TransformerCVAEConfig
 from training.transformer.rollout import RolloutConfig, follow_desired, model_policy, rollout_batch
 from training.transformer.train import synthetic_scene_samples
+from resp_env.desired import DesiredPolicy
 
 
 def test_following_constant_acceleration_reproduces_the_future():
     # Recent acceleration is recomputed from the rolled-out history each step; on constant-acceleration agents
     # it stays the true one, so following u_des is exact.
     s = synthetic_scene_samples(0, 4, n_agents=3, history=4, horizon=12, n_present=2)
-    pred = follow_desired(s, 12, RolloutConfig(desired="constant_acceleration"))
+    pred = follow_desired(s, 12, RolloutConfig(desired=DesiredPolicy("constant_acceleration")))
     assert pred.shape == (4, 1, 12, 3, 2)
     np.testing.assert_allclose(pred[:, 0][s.future_mask], s.future[s.future_mask], atol=1e-3)
     np.testing.assert_array_equal(pred[:, 0, :, 2], 0.0)  # absent agents stay absent
     # Constant velocity as the desired policy drifts by a t^2 / 2 instead.
-    cv = follow_desired(s, 12, RolloutConfig(desired="constant_velocity"))
+    cv = follow_desired(s, 12, RolloutConfig(desired=DesiredPolicy("constant_velocity")))
     t = 0.1 * np.arange(1, 13)[None, :, None, None]
     np.testing.assert_allclose((s.future - cv[:, 0])[:, :, :2], (0.5 * s.desired.recent_accel[:, None] * t**2)[:, :, :2], atol=1e-3)
 

@@ -12,6 +12,7 @@ from agents.transformer_cvae import TransformerCVAE, TransformerCVAEConfig
 from training.losses import masked_displacement
 from training.transformer.rollout import RolloutConfig
 from training.transformer.train import RolloutLoss, TransformerTrainConfig, make_transformer_loss, synthetic_scene_samples
+from resp_env.desired import DesiredPolicy
 
 TINY = TransformerCVAEConfig(
     n_layers=1, n_heads=2, embed=8, hidden=16, latent=4, history_steps=4, activation="none",
@@ -37,7 +38,7 @@ def test_rollout_loss_finite_differentiable_and_decreasing():
     data = jax.tree_util.tree_map(
         jnp.asarray, synthetic_scene_samples(1, 4, n_agents=4, history=4, horizon=HORIZON, n_present=3)
     )
-    settings = RolloutLoss(weight=1.0, horizon=HORIZON, rollout=RolloutConfig(desired="constant_acceleration"))
+    settings = RolloutLoss(weight=1.0, horizon=HORIZON, rollout=RolloutConfig(desired=DesiredPolicy("constant_acceleration")))
     loss_fn = make_transformer_loss(TINY, TransformerTrainConfig(), settings)
     elbo_fn = make_transformer_loss(TINY, TransformerTrainConfig())
     model = TransformerCVAE(TINY, jax.random.PRNGKey(0))
@@ -71,6 +72,7 @@ def test_rollout_loss_finite_differentiable_and_decreasing():
 
 def test_rollout_loss_rejects_bad_settings():
     with pytest.raises(ValueError, match="desired"):
-        make_transformer_loss(TINY, TransformerTrainConfig(), RolloutLoss(1.0, 2, RolloutConfig(desired="linear_feedback")))
+        make_transformer_loss(TINY, TransformerTrainConfig(), RolloutLoss(1.0, 2, RolloutConfig(desired=DesiredPolicy("linear_feedback"))))
     with pytest.raises(ValueError, match="horizon"):
-        make_transformer_loss(TINY, TransformerTrainConfig(), RolloutLoss(1.0, 0, RolloutConfig(desired="constant_acceleration")))
+        constant = RolloutConfig(desired=DesiredPolicy("constant_acceleration"))
+        make_transformer_loss(TINY, TransformerTrainConfig(), RolloutLoss(1.0, 0, constant))

@@ -11,6 +11,7 @@ from training.data.export import export_rollout, filtered_rollout
 from training.data.interaction import read_scenario
 from training.data.scenes import SceneConfig, build_scene_set
 from training.data.split import SplitConfig
+from resp_env.desired import DesiredPolicy
 
 N_STEPS = 60
 IDS = ["7", "8", "9", "P4", "11"]
@@ -148,7 +149,7 @@ def test_online_features_match_offline_numpy():
     mask = rng.uniform(size=(3, 6, 4)) > 0.2
     mask[:, -1, 0] = True
     kinds, radii = np.array([[0, 0, 1, 0]] * 3), np.full((3, 4), 0.9)
-    kw = dict(desired_policy="constant_turn_rate", recent_window=3, horizon=5)
+    kw = dict(desired=DesiredPolicy("constant_turn_rate"), recent_window=3, horizon=5)
     ref = observe_scene(states, heading, mask, kinds, radii, **kw)
     online = jax.jit(lambda *a: observe_scene(*a, **kw))(*(jax.numpy.asarray(v) for v in (states, heading, mask, kinds, radii)))
     for x, y in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(online)):

@@ -31,6 +31,7 @@ import numpy as np
 from training.progress import first_compiles
 
 from agents.policies import DirectControlPolicy, load_policy
+from resp_env.desired import DesiredPolicy
 from resp_env.rollout import Trajectory, rollout_episodes
 from scenarios.registry import make_scenario
 from training.run_folder import save_figure, write_json
@@ -41,6 +42,15 @@ COLLISION_EPS = 0.0
 @eqx.filter_jit
 def _run_chunk(env_keys, params, scenario, policy, n_steps):
     return rollout_episodes(env_keys, params, scenario, policy, n_steps)[1]
+
+
+def scenario_desired(own: DesiredPolicy | None, scenario_default: DesiredPolicy) -> DesiredPolicy:
+    """The desired policy a policy acts through in a simulated scenario: its own (a model's, as trained: name,
+    gain, learned model) without a road profile (a profile is a recorded map's road, not the scenario's: the
+    scenario's agents keep their own target speeds), else the scenario's."""
+    if own is None:
+        return scenario_default
+    return own.without_profile()
 
 
 def run_episodes(params, scenario, policy, episodes: int, seed: int, steps: int, batch: int,
@@ -191,7 +201,8 @@ def simulate(scenario_name: str, policy_spec: str, episodes: int, seed: int, ste
     direct = isinstance(policy, DirectControlPolicy)
     base = scenario.default_params()
     params = scenario.default_params(horizon=steps, action_mode=policy.action_mode, use_filter=not direct,
-                                     filter=policy.filter_params or base.filter)
+                                     filter=policy.filter_params or base.filter,
+                                     desired=scenario_desired(policy.desired, base.desired))
     responsibility = policy.action_mode == "responsibility"
     start = time.perf_counter()
     traj = run_episodes(params, scenario, policy, episodes, seed, steps, batch, progress)
@@ -206,8 +217,8 @@ def simulate(scenario_name: str, policy_spec: str, episodes: int, seed: int, ste
                    "episodes": episodes, "seed": seed, "steps": steps, "batch": batch, "n_slots": n_slots,
                    "dt": params.dt, "use_filter": params.use_filter, "filter_beta1": params.filter.beta1,
                    "filter_beta2": params.filter.beta2, "filter": params.filter.to_dict(),
-                   "desired_policy": params.desired_policy,
-                   "desired_gain": params.desired_gain, "gamma_sampler": _module_fields(params.gamma)},
+                   "desired_policy": params.desired.spec, "desired_gain": params.desired.gain,
+                   "desired": params.desired.describe(), "gamma_sampler": _module_fields(params.gamma)},
         **metrics,
         "timing": {"seconds": elapsed, "agent_steps_per_s": float(np.asarray(traj.acted).sum() / max(elapsed, 1e-9))},
     }

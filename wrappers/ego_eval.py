@@ -68,6 +68,7 @@ class ConstantGammaPolicy(eqx.Module):
     gamma: Float[Array, ""]
     action_mode = "responsibility"
     filter_params = None
+    desired = None  # any desired policy: the env's
 
     def init(self, state, params, recorded=None) -> tuple:
         return ()

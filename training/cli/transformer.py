@@ -74,7 +74,7 @@ def register(cli) -> None:
 
 def _train(args: argparse.Namespace) -> int:
     from training.data.cache import read_metadata
-    from training.data.loading import load_split
+    from training.data.loading import cache_desired, load_split
     from training.transformer.evaluate import rollout_config
     from training.train import describe
     from training.run_folder import file_sha256
@@ -89,13 +89,14 @@ def _train(args: argparse.Namespace) -> int:
     if args.rollout_loss_weight < 0 or args.rollout_horizon < 1:
         raise ValueError("--rollout-loss-weight must be >= 0 and --rollout-horizon >= 1")
     samples, settings = load_split(args.data, "train", desired, args.max_scenes, args.seed)
-    if desired == "free_flow":  # the road knowledge the run's desired policy used, for the record
-        from training.data.loading import free_flow_profile
-
-        free_flow_profile(args.data).save(Path(args.out) / "free_flow.json")
+    # The model stores its desired policy whole (gain, and a free_flow policy's road), so it acts as trained.
+    policy = cache_desired(args.data, desired)
+    config = dataclasses.replace(config, desired_gain=policy.gain, desired_profile=policy.profile)
+    if policy.profile is not None:  # the road knowledge the run's desired policy used, for the record
+        policy.profile.save(Path(args.out) / "free_flow.json")
     rollout_loss = None
     if args.rollout_loss_weight > 0:
-        rollout_loss = RolloutLoss(args.rollout_loss_weight, args.rollout_horizon, rollout_config(settings, desired, args.data))
+        rollout_loss = RolloutLoss(args.rollout_loss_weight, args.rollout_horizon, rollout_config(settings, policy))
     result = train_transformer(
         config, training, samples, args.out,
         run_info={"data": str(Path(args.data).resolve()), "data_sha256": file_sha256(args.data),

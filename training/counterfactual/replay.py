@@ -14,7 +14,9 @@ whose changes are arrays, so an unchanged counterfactual reproduces the factual 
 agent or factor reuses the compiled replay. Agents stay after a collision (``terminate_on_collision=False``) so
 that every agent is compared over the whole replay.
 
-The replay's env: the scene's dt and gain, no arrivals, the policy's filter (``policy_filter``) and the env's
+The replay's env: the scene's dt, the policy's desired policy (``policy_desired``: a model's own, with its gain;
+linear feedback at the scene's gain for a policy of no model; a road profile's speeds looked up at the start,
+``with_road_speeds``), no arrivals, the policy's filter (``policy_filter``) and the env's
 default speed limit (``EnvParams.speed_limit`` where the env declares one: enforced in its step). The policy's
 own gammas are clipped into the env's usual gamma range (``EnvParams().gamma_action_range``) before a change is
 applied, exactly as a plain closed-loop run would clip them; the replay's gamma range is ``MAX_FACTOR`` times
@@ -34,6 +36,7 @@ import numpy as np
 
 from agents.policies import ResponsibilityCVAEPolicy
 from resp_env.env import reset
+from resp_env.desired import DesiredPolicy
 from resp_env.env_types import EnvParams
 from resp_env.gamma_sampler import GammaSampler
 from resp_env.rollout import Trajectory
@@ -67,13 +70,33 @@ def policy_filter(policy):
     return policy.filter_params or EnvParams().filter
 
 
+def policy_desired(policy, replay: ReplayScene) -> DesiredPolicy:
+    """The desired policy the replay's agents follow: the policy's own (``policy.desired``: the checkpoint's, as the
+    model was trained), else (a policy of no model) linear feedback at the scene's gain."""
+    return policy.desired or DesiredPolicy("linear_feedback", replay.desired_gain)
+
+
+def with_road_speeds(replay: ReplayScene, desired: DesiredPolicy) -> ReplayScene:
+    """``replay`` with each agent's target speed from ``desired``'s road profile, looked up once at its start
+    (world position and the heading to its first waypoint), where the policy has one; else unchanged. A replay
+    holds its speeds (the scene's frame is not the world's, so the env cannot look the road up as it drives)."""
+    if desired.profile is None:
+        return replay
+    scene = replay.scene
+    speed = np.hypot(*np.asarray(scene.states, np.float64)[:, 2:].T)
+    road = desired.profile.desired_speed(replay.world_positions(), replay.world_headings(), speed, np.zeros_like(speed))
+    road = np.where(np.asarray(scene.present), road, 0.0).astype(np.float32)
+    return dataclasses.replace(replay, scene=dataclasses.replace(scene, desired_speed=road))
+
+
 def replay_params(replay: ReplayScene, policy, n_steps: int) -> EnvParams:
-    """Env settings of a replay (module docstring)."""
+    """Env settings of a replay (module docstring); the desired policy's road, if any, is in the scene's speeds
+    (``with_road_speeds``)."""
     base = policy_filter(policy)
     wide = dataclasses.replace(base, gamma_max=base.gamma_max * MAX_FACTOR)
     return EnvParams(
         dt=replay.dt, horizon=n_steps, max_agents=replay.n_slots, filter=wide, action_mode="responsibility",
-        desired_policy="linear_feedback", desired_gain=replay.desired_gain,
+        desired=policy_desired(policy, replay).without_profile(),
         gamma=GammaSampler(kind="fixed", value=1.0), gamma_action_range=wide.gamma_range,
         terminate_on_collision=False, arrivals=None,
     )
@@ -126,6 +149,7 @@ def run_worlds(replays: list[ReplayScene], policy, changes: list[list[GammaChang
     padded to a multiple of ``WORLD_MULTIPLE``, so a single counterfactual (2 worlds) and an evaluation batch of
     one conflict (6 worlds) share one compiled replay."""
     params = replay_params(replays[0], policy, n_steps) if params is None else params
+    replays = [with_road_speeds(r, policy_desired(policy, r)) for r in replays]
     objective = objective_of(params.filter)
     n_worlds = len(changes[0])
     if any(len(c) != n_worlds for c in changes):
@@ -159,7 +183,7 @@ def posterior_gamma(replay: ReplayScene, policy, params: EnvParams, key: jax.Arr
         raise ValueError("--mode posterior needs a learned responsibility checkpoint as --policy")
     if replay.control is None:
         raise ValueError(f"{replay.source}: the scene has no observed control, which --mode posterior needs")
-    state, _ = reset(key, params, _to_jax(replay.scene))
+    state, _ = reset(key, params, _to_jax(with_road_speeds(replay, policy_desired(policy, replay)).scene))
     carry = policy.init(state, params, None if replay.history is None else _to_jax(replay.history))
     return np.asarray(policy.posterior_gamma(jax.random.fold_in(key, 7), state, carry, params,
                                              jnp.asarray(replay.control)))

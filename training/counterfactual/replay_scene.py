@@ -54,8 +54,11 @@ SCENE_FIELDS = ("states", "present", "radii", "route", "desired_speed", "u_des",
 class ReplayScene:
     """A scene to replay: ``scene`` (NumPy ``Scene`` of N slots), optional ``history`` before it, optional observed
     ``control (N, 2)``, ``labels`` (agent name per slot, ``""`` for empty slots), ``dt``, ``desired_gain``, and the
-    recorded future ``future (H, N, 2)``/``future_mask (H, N)`` when there is one (drawn in plots), and each
-    agent's ``reference (N, 2)`` point for arrival times, named by ``reference_name``."""
+    recorded future ``future (H, N, 2)``/``future_mask (H, N)`` when there is one (drawn in plots), each
+    agent's ``reference (N, 2)`` point for arrival times, named by ``reference_name``, and the scene's ``frame``
+    in the world (``[x, y, yaw]``; a road profile is looked up in world coordinates).
+
+    ``world_positions`` / ``world_headings`` map the scene's start back to the world frame."""
 
     scene: Scene
     labels: list[str]
@@ -68,10 +71,25 @@ class ReplayScene:
     future_mask: np.ndarray | None = None
     reference: np.ndarray | None = None
     reference_name: str = "the end of the route"
+    frame: np.ndarray | None = None  # (3,) [x, y, yaw] of the scene's frame in the world (None: it is the world's)
 
     @property
     def n_slots(self) -> int:
         return int(np.asarray(self.scene.present).shape[0])
+
+    def world_positions(self) -> np.ndarray:
+        """``(N, 2)`` the agents' start positions in the world frame."""
+        xy = np.asarray(self.scene.states, np.float64)[:, :2]
+        if self.frame is None:
+            return xy
+        c, s = np.cos(self.frame[2]), np.sin(self.frame[2])
+        return np.stack([c * xy[:, 0] - s * xy[:, 1], s * xy[:, 0] + c * xy[:, 1]], -1) + self.frame[:2]
+
+    def world_headings(self) -> np.ndarray:
+        """``(N,)`` the direction (rad, world frame) from each agent's start to its first route waypoint ahead."""
+        route = np.asarray(self.scene.route, np.float64)
+        ahead = route[:, 1] - np.asarray(self.scene.states, np.float64)[:, :2]
+        return np.arctan2(ahead[:, 1], ahead[:, 0]) + (0.0 if self.frame is None else self.frame[2])
 
 
 # -- scene files -----------------------------------------------------------------------------------------------
@@ -193,7 +211,8 @@ def replay_from_sample(sample, labels: list[str], dt: float, desired_gain: float
                   agent_id=np.where(present, np.arange(n), -1).astype(np.int32))
     return ReplayScene(scene=scene, labels=labels, dt=dt, desired_gain=desired_gain, source=source, history=recorded,
                        control=np.asarray(sample.u, np.float32), future=future, future_mask=future_mask,
-                       reference=reference, reference_name="the end of the recorded path")
+                       reference=reference, reference_name="the end of the recorded path",
+                       frame=np.array([*np.asarray(sample.ego_origin, np.float64), float(sample.ego_yaw)]))
 
 
 def materialize_rows(scene_set, rows: np.ndarray, route_frames: int | None = None):

@@ -23,6 +23,7 @@ from typing import Sequence
 
 import numpy as np
 
+from resp_env.desired import DesiredPolicy
 from resp_env.atomic import atomic_open
 from resp_env.dynamics import DEFAULT_DT
 from resp_env.features import heading_from_velocity
@@ -180,7 +181,7 @@ def filtered_rollout(
     n_steps: int,
     *,
     present: np.ndarray | None = None,
-    desired_policy: str = "linear_feedback",
+    desired: DesiredPolicy | None = None,
     desired_speed: float = 8.0,
     dt: float = DEFAULT_DT,
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -213,7 +214,7 @@ def filtered_rollout(
     )
     params = EnvParams(
         dt=float(dt), horizon=n_steps, max_agents=n_agents, filter=FilterParams(), action_mode="responsibility",
-        desired_policy=desired_policy, terminate_on_collision=False, arrivals=None,
+        desired=desired or DesiredPolicy(), terminate_on_collision=False, arrivals=None,
     )
     gammas = jax.numpy.asarray(gamma, jax.numpy.float32)
     _, traj = episode(jax.random.PRNGKey(0), params, jax.tree_util.tree_map(jax.numpy.asarray, scene),

@@ -25,7 +25,8 @@ from typing import Protocol
 
 import numpy as np
 
-from resp_env.desired import FREE_FLOW_MAX_YAW_RATE
+from agents.desired_model import desired_u_of_samples
+from resp_env.desired import FREE_FLOW_MAX_YAW_RATE, DesiredPolicy
 from resp_env.features import wrap_angle
 from resp_env.free_flow import MIN_LAT_ACCEL, FreeFlowProfile, heading_bin
 from resp_env.sample import SceneSample
@@ -178,15 +179,9 @@ def free_flow_speeds(profile: FreeFlowProfile, samples: SceneSample) -> np.ndarr
 
 def with_free_flow(samples: SceneSample, profile: FreeFlowProfile) -> SceneSample:
     """The samples with the ``free_flow`` desired context (per-agent free-flow speed) and ``u_des``."""
-    import jax.numpy as jnp
-
-    from resp_env.desired import desired_control
-
     context = dataclasses.replace(samples.desired, desired_speed=free_flow_speeds(profile, samples))
-    u_des = np.asarray(desired_control("free_flow", jnp.asarray(samples.states),
-                                       jax_tree(context), profile.gain))
-    u_des = np.where(np.asarray(samples.present)[..., None], u_des, 0.0).astype(np.float32)
-    return dataclasses.replace(samples, desired=context, u_des=u_des)
+    samples = dataclasses.replace(samples, desired=context)
+    return dataclasses.replace(samples, u_des=desired_u_of_samples(DesiredPolicy("free_flow", profile.gain, profile), samples))
 
 
 def jax_tree(tree):

@@ -1,21 +1,20 @@
-"""Scenes of a cache split as a run sees them: the cache's settings (``cache_settings``), ``u_des`` recomputed for
-another desired policy (``with_desired``), and the ``free_flow`` profile fitted on the cache's train split
-(``free_flow_profile``). Shared by evaluation, the oracle, the yield test, the plots and the CLI."""
+"""Scenes of a cache split as a run sees them: the cache's settings (``cache_settings``), its desired policy as
+an object (``cache_desired``), ``u_des`` recomputed for another desired policy (``with_desired``), and the
+``free_flow`` profile fitted on the cache's train split (``free_flow_profile``). Shared by evaluation, the oracle,
+the yield test, the plots and the CLI."""
 
 from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from agents.desired_model import is_learned, learned_u_des, load_desired
-from resp_env.desired import desired_control
+from agents.desired_model import desired_policy, desired_u_of_samples
+from resp_env.desired import DesiredPolicy
 from resp_env.free_flow import FreeFlowProfile
 from resp_env.sample import SceneSample
-from training.data.cache import load_scene_set
+from training.data.cache import load_scene_set, read_metadata
 from training.data.free_flow import fit_free_flow, with_free_flow
 from training.data.scenes import DT as SCENE_DT
 from training.data.scenes import SceneSet
@@ -33,22 +32,27 @@ def cache_settings(metadata: dict) -> dict:
     }
 
 
-def with_desired(samples: SceneSample, desired: str, gain: float, cache=None) -> SceneSample:
-    """The same samples with ``u_des`` recomputed for the desired policy ``desired`` (NumPy arrays); ``learned:RUN``
-    applies that ego-only model to each agent's own history (``training.train_desired``); ``free_flow`` looks up
-    each agent's free-flow speed in the profile fitted on ``cache``'s train split (``free_flow_profile``; a path or
-    a ``SceneSet``)."""
-    if desired == "free_flow":
-        if cache is None:
-            raise ValueError("the free_flow desired policy needs the cache its speed profile is fitted on")
-        return with_free_flow(samples, free_flow_profile(cache))
-    if is_learned(desired):
-        u_des = np.asarray(learned_u_des(load_desired(desired), samples))
-    else:
-        context = jax.tree_util.tree_map(jnp.asarray, samples.desired)
-        u_des = np.asarray(desired_control(desired, jnp.asarray(samples.states), context, gain))
-    u_des = np.where(np.asarray(samples.present)[..., None], u_des, 0.0).astype(samples.u_des.dtype)
-    return dataclasses.replace(samples, u_des=u_des)
+def cache_desired(cache, spec: str | None = None, scene_set: SceneSet | None = None) -> DesiredPolicy:
+    """The ``DesiredPolicy`` named ``spec`` (default: the one the cache was built with) on a cache (a path or a
+    loaded ``SceneSet``; ``scene_set``: the path's, when already loaded): ``free_flow`` with the profile fitted on
+    its train split (``free_flow_profile``) and that fit's gain, ``learned:RUN`` that run's model, any other
+    policy with the cache's gain."""
+    loaded = cache if isinstance(cache, SceneSet) else scene_set
+    settings = cache_settings(loaded.metadata if loaded is not None else read_metadata(cache))
+    spec = spec or settings["desired"]
+    if spec == "free_flow":
+        profile = free_flow_profile(cache, scene_set)
+        return desired_policy(spec, profile.gain, profile)
+    return desired_policy(spec, settings["desired_gain"])
+
+
+def with_desired(samples: SceneSample, desired: DesiredPolicy) -> SceneSample:
+    """The same samples (NumPy arrays) with ``u_des`` recomputed by ``desired``: a policy with a road profile
+    (``free_flow``) first looks up each agent's free-flow speed at its world position (``with_free_flow``); a
+    learned one reads each agent's own history."""
+    if desired.profile is not None:
+        return with_free_flow(samples, desired.profile)
+    return dataclasses.replace(samples, u_des=desired_u_of_samples(desired, samples))
 
 
 def load_split(
@@ -67,15 +71,15 @@ def load_split(
     if max_scenes and indices.size > max_scenes:
         indices = np.sort(np.random.default_rng(seed).choice(indices, max_scenes, replace=False))
     samples = scene_set.samples(indices=indices)
-    if (desired or settings["desired"]) == "free_flow":  # per-agent free-flow speeds, fitted on the train split
-        profile = free_flow_profile(cache, scene_set)
-        if settings["desired"] != "free_flow":  # a cache built with --desired free_flow has them already
-            samples = with_free_flow(samples, profile)
-        settings = dict(settings, desired="free_flow", desired_gain=profile.gain, desired_speed="free_flow_profile",
-                        free_flow=dict(profile.fit, lookahead_s=profile.lookahead_s, gain=profile.gain,
-                                       global_speed=profile.global_speed, lat_accel_max=profile.lat_accel_max))
-    elif desired is not None and desired != settings["desired"]:
-        samples = with_desired(samples, desired, settings["desired_gain"], cache)
+    policy = cache_desired(cache, desired, scene_set)
+    if policy != scene_set.desired:
+        samples = with_desired(samples, policy)
+    settings = dict(settings, desired=policy.spec, desired_gain=policy.gain)
+    if policy.profile is not None:  # per-agent free-flow speeds, fitted on the train split
+        road = policy.profile
+        settings = dict(settings, desired_speed="free_flow_profile",
+                        free_flow=dict(road.fit, lookahead_s=road.lookahead_s, gain=road.gain,
+                                       global_speed=road.global_speed, lat_accel_max=road.lat_accel_max))
     settings = dict(settings, split=split, n_scenes=int(indices.size), scene_indices_seed=seed)
     return samples, settings
 

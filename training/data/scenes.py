@@ -31,7 +31,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from training.progress import progress_bar
 
-from resp_env.desired import DESIRED_POLICIES
+from resp_env.desired import DESIRED_POLICIES, DesiredPolicy
+from resp_env.free_flow import FreeFlowProfile
 from resp_env.features import nearest_slots, observe_scene
 from resp_env.geometry import disc_radius
 from resp_env.sample import AGENT_TYPE_PEDESTRIAN, SceneSample
@@ -145,6 +146,14 @@ class SceneSet:
     routes: "TrackRoutes | None" = None
 
     @property
+    def desired(self) -> DesiredPolicy:
+        """The desired policy the scenes' ``u_des`` come from: the config's name and gain, and for ``free_flow`` the
+        road profile fitted on the train split (stored in the metadata when the cache was built)."""
+        stored = self.metadata.get("free_flow_profile") if self.config.desired_policy == "free_flow" else None
+        profile = None if stored is None else FreeFlowProfile.from_json(stored)
+        return DesiredPolicy(self.config.desired_policy, profile.gain if profile else self.config.desired_gain, profile)
+
+    @property
     def n_scenes(self) -> int:
         return int(self.scene_rows.shape[0])
 
@@ -226,9 +235,8 @@ def materialize(scene_set: SceneSet, scene_idx: np.ndarray) -> SceneSample:
         mask[:, hist],
         np.where(filled, table.row_agent_type[rows_t], 0),
         np.where(filled, scene_set.radius[rows_t], 0.0),
-        desired_policy=cfg.desired_policy,
+        desired=DesiredPolicy(cfg.desired_policy, cfg.desired_gain),  # a road profile is applied below
         desired_speed=cfg.desired_speed,
-        desired_gain=cfg.desired_gain,
         recent_window=cfg.recent_window,
         dt=DT,
         control=np.where(filled[..., None], scene_set.control[rows_t], 0.0),
@@ -242,11 +250,11 @@ def materialize(scene_set: SceneSet, scene_idx: np.ndarray) -> SceneSample:
     )
     if scene_set.routes is not None and _SAMPLE_HAS_PATH:
         sample = _with_paths(sample, scene_set, scene_idx, rows_t)
-    if cfg.desired_policy == "free_flow":  # per-agent road speeds from the profile fitted on the train split
-        from resp_env.free_flow import FreeFlowProfile
+    road = scene_set.desired.profile
+    if road is not None:  # per-agent road speeds from the profile fitted on the train split
         from training.data.free_flow import with_free_flow
 
-        sample = with_free_flow(sample, FreeFlowProfile.from_json(scene_set.metadata["free_flow_profile"]))
+        sample = with_free_flow(sample, road)
     return sample
 
 

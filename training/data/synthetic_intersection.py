@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from resp_env.desired import DesiredPolicy
 from resp_env.atomic import atomic_open
 from resp_env.gamma_laws import PriorityRoadLaw, on_major_road, on_priority_side
 from resp_env.gamma_sampler import GammaSampler
@@ -87,10 +88,10 @@ def simulation_params(config: SyntheticIntersectionConfig):
     speed = (config.desired_speed, config.desired_speed)
     scenario = make_scenario("intersection", max_agents=config.max_agents, arrival_rate=config.arrival_rate,
                              speed=speed, entry_speed_fraction=config.entry_speed_fraction)
-    params = with_cbf_kind(scenario, config.cbf_kind, horizon=config.n_steps, desired_gain=config.desired_gain,
+    # desired_heading inverts the linear_feedback policy, so the simulation runs on it
+    params = with_cbf_kind(scenario, config.cbf_kind, horizon=config.n_steps,
+                           desired=DesiredPolicy("linear_feedback", config.desired_gain),
                            gamma=GammaSampler(kind="priority_road", priority_law=config.law))
-    if params.desired_policy != "linear_feedback":  # desired_heading inverts that policy
-        raise ValueError(f"the synthetic intersection needs the linear_feedback desired policy, got {params.desired_policy!r}")
     return scenario, params
 
 
@@ -157,7 +158,7 @@ def write_synthetic_intersection(root: str | os.PathLike, config: SyntheticInter
         _, trajectory = rollout_episodes_jit(chunk_keys, params, scenario, None, config.n_steps)
         n_real = config.chunk - pad
         trajectory = jax.tree_util.tree_map(lambda a: a[:, :n_real], trajectory)
-        heading = desired_heading(trajectory, params.desired_gain)
+        heading = desired_heading(trajectory, params.desired.gain)
         export_trajectory(trajectory, root, config.scenario, params.dt, first_file=start, heading=heading)
         truth_dir.mkdir(parents=True, exist_ok=True)
         for b in range(n_real):

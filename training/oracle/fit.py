@@ -60,7 +60,7 @@ from resp_env.names import parse_kind_gain
 from training.progress import progress_bar
 from training.oracle.conflicts import pair_samples, yield_conflicts
 from training.data.scenes import concatenate_samples
-from training.data.loading import cache_settings, with_desired
+from training.data.loading import cache_desired, cache_settings, with_desired
 from training.data.synthetic_intersection import true_gamma_table
 from training.oracle.yield_eval import YieldConfig, auc, score_with_truth
 from training.run_folder import new_figure, save_figure
@@ -318,7 +318,7 @@ def oracle(scene_set, config: OracleConfig = OracleConfig(), progress: bool = Fa
         x64 = bool(jax.config.jax_enable_x64)
         jax.config.update("jax_enable_x64", False)
         try:
-            samples = with_desired(samples, desired, settings["desired_gain"], scene_set)
+            samples = with_desired(samples, cache_desired(scene_set, desired))
         finally:
             jax.config.update("jax_enable_x64", x64)
     if config.radius_scale != 1.0:

@@ -40,7 +40,7 @@ import numpy as np
 from training.oracle.conflicts import ConflictRules, cv_arrival, find_candidates, pair_samples, yield_conflicts
 from training.data.synthetic_intersection import true_gamma_table
 from training.data.cache import load_scene_set
-from training.data.loading import cache_settings, load_split, with_desired
+from training.data.loading import load_split, with_desired
 from training.run_folder import write_json
 from training.transformer.train import load_transformer
 
@@ -230,19 +230,18 @@ def evaluate_yield(runs, cache, out, n_samples: int = 8, max_scenes: int = 0, se
 
     out = Path(out)
     scene_set = load_scene_set(cache)
-    settings = cache_settings(scene_set.metadata)
     reports = {}
     for run in runs:
         model = load_transformer(run)
         if model.config.direct_u:
             continue
-        desired = model.config.desired
+        desired = model.desired  # the model judged with the desired policy it was trained with
 
         def samples_fn(samples, desired=desired):
-            return samples if desired == settings["desired"] else with_desired(samples, desired, settings["desired_gain"], cache)
+            return with_desired(samples, desired)
 
         report = yield_test(model, scene_set, samples_fn, config)
-        test, _ = load_split(cache, "test", desired, max_scenes or 200, seed)
+        test = with_desired(load_split(cache, "test", None, max_scenes or 200, seed)[0], desired)
         draw = jax.jit(jax.vmap(lambda s, k, model=model: model.sample(k, s, n_samples).gamma))
         keys = jax.random.split(jax.random.PRNGKey(seed), test.present.shape[0])
         gamma = np.concatenate([np.asarray(draw(jax.tree_util.tree_map(lambda x, i=i: jnp.asarray(x[i:i + 256]), test),

@@ -37,24 +37,18 @@ from training.transformer.rollout import (
     rollout_batch,
 )
 from training.run_folder import atomic_write_bytes, write_json
-from training.data.loading import free_flow_profile, load_split, with_desired
+from resp_env.desired import DesiredPolicy
+from training.data.loading import cache_desired, load_split, with_desired
 from agents.desired_model import is_learned
 
 CSV_COLUMNS = ("method", "activation", "desired", "horizon_s", "ade", "ade_se", "miss_rate", "miss_rate_se", "collision_rate", "k")
 HORIZONS_S = (1.0, 3.0)
 
 
-def rollout_config(settings: dict, desired: str, cache: str | Path | None = None) -> RolloutConfig:
-    """How rollouts rebuild samples for ``desired``; ``free_flow`` carries the profile fitted on ``cache``'s train
-    split (its gain, and the road the rollout looks up at every step)."""
-    if desired != "free_flow":
-        return RolloutConfig(desired=desired, desired_gain=settings["desired_gain"],
-                             recent_window=settings["recent_window"], dt=settings["dt"])
-    if cache is None:
-        raise ValueError("the free_flow desired policy needs the cache its speed profile is fitted on")
-    profile = free_flow_profile(cache)
-    return RolloutConfig(desired=desired, desired_gain=profile.gain, recent_window=settings["recent_window"],
-                         dt=settings["dt"], free_flow=profile)
+def rollout_config(settings: dict, desired: DesiredPolicy) -> RolloutConfig:
+    """How rollouts rebuild samples with the desired policy ``desired`` (a model's ``model.desired``, or a
+    cache's ``cache_desired``), at the cache's recent window and step."""
+    return RolloutConfig(desired=desired, recent_window=settings["recent_window"], dt=settings["dt"])
 
 
 def _rows_for(
@@ -111,13 +105,12 @@ def evaluate(
     for run in runs:
         model = load_transformer(run)
         models_desired.append(model.config.desired)
-        c = model.config
-        samples = (base_samples if c.desired == settings["desired"]
-                   else with_desired(base_samples, c.desired, settings["desired_gain"], cache))
+        c, desired = model.config, model.desired  # the model acts with the desired policy it was trained with
+        samples = with_desired(base_samples, desired)
         started = time.perf_counter()
         pred, _ = rollout_batch(
             model_policy(model), samples, jax.random.PRNGKey(seed), horizon, n_samples,
-            rollout_config(settings, c.desired, cache), progress=progress,
+            rollout_config(settings, desired), progress=progress,
         )
         timings[str(run)] = time.perf_counter() - started
         method = "direct_u" if c.direct_u else "responsibility"
@@ -125,7 +118,7 @@ def evaluate(
         if not c.direct_u:  # the ablation: same weights, filter removed (u = gamma / (gamma + beta1) u_des)
             pred_nf, _ = rollout_batch(
                 model_no_filter_policy(model), samples, jax.random.PRNGKey(seed), horizon, n_samples,
-                rollout_config(settings, c.desired, cache), progress=progress,
+                rollout_config(settings, desired), progress=progress,
             )
             rows += _rows_for("responsibility_no_filter", c.activation, c.desired, pred_nf, samples, dt)
     if baselines:
@@ -145,8 +138,9 @@ def _baseline_rows(base_samples: SceneSample, settings: dict, horizon: int, desi
                    cache: str | Path) -> list[dict]:
     dt, rows = settings["dt"], []
     for desired in desired_policies:
-        samples = base_samples if desired == settings["desired"] else with_desired(base_samples, desired, settings["desired_gain"], cache)
-        pred = follow_desired(samples, horizon, rollout_config(settings, desired, cache))
+        policy = cache_desired(cache, desired)
+        samples = base_samples if desired == settings["desired"] else with_desired(base_samples, policy)
+        pred = follow_desired(samples, horizon, rollout_config(settings, policy))
         rows += _rows_for("u_des", "", desired, pred, samples, dt)
     for name in KINEMATIC_BASELINES:
         rows += _rows_for(name, "", "", kinematic_prediction(name, base_samples, horizon, dt), base_samples, dt)

@@ -96,16 +96,16 @@ def plot_gamma_density(
 def plot_first_run(run: str | Path, cache: str | Path, out: str | Path, seed: int = 0, n_samples: int = 64,
                    scene: int = 0, horizon: int = 30) -> Path:
     """Roll out the model of ``run`` on test scene ``scene`` of ``cache`` and draw ``out/gamma_density.png``."""
-    from training.data.loading import load_split
+    from training.data.loading import load_split, with_desired
     from training.transformer.evaluate import rollout_config
     from training.transformer.rollout import model_policy, rollout_batch
     from training.transformer.train import load_transformer
 
     model = load_transformer(run)
-    samples, settings = load_split(cache, "test", model.config.desired, 0, seed)
-    one = jax.tree_util.tree_map(lambda x: x[scene : scene + 1], samples)
+    samples, settings = load_split(cache, "test", None, 0, seed)
+    one = with_desired(jax.tree_util.tree_map(lambda x: x[scene : scene + 1], samples), model.desired)
     pos, gam = rollout_batch(model_policy(model), one, jax.random.PRNGKey(seed), horizon, n_samples,
-                             rollout_config(settings, model.config.desired, cache))
+                             rollout_config(settings, model.desired))
     single = jax.tree_util.tree_map(lambda x: np.asarray(x[0]), one)
     title = f"{Path(run).name}: activation {model.config.activation}, u_des {model.config.desired}"
     return plot_gamma_density(single, pos[0], gam[0], Path(out) / "gamma_density.png", title=title)

@@ -27,29 +27,25 @@ from training.progress import first_compiles
 
 from agents.model import ResponsibilityModel
 from resp_env.dynamics import DEFAULT_DT, step as dynamics_step
-from resp_env.desired import FREE_FLOW_MAX_YAW_RATE
+from resp_env.desired import FREE_FLOW_MAX_YAW_RATE, DesiredPolicy
 from resp_env.features import HEADING_MIN_SPEED, observe_scene, recent_yaw_rate, rotate
-from resp_env.free_flow import FreeFlowProfile
 from resp_env.sample import SceneSample
-from agents.desired_model import is_learned, load_desired
 
 Policy = Callable[[SceneSample, jax.Array], tuple[jax.Array, jax.Array]]
 
 
 @dataclasses.dataclass(frozen=True)
 class RolloutConfig:
-    """How rebuilt samples are made: the dataset's desired policy and its settings (from the cache metadata)."""
+    """How rebuilt samples are made: the dataset's (or model's) desired policy, whole (a ``DesiredPolicy``: a
+    ``free_flow`` one's road profile is looked up at every step's world position, a learned one reads the rebuilt
+    history), and the recent-window and step of the data."""
 
-    desired: str = "linear_feedback"  # a resp_env.desired policy, or "learned:RUN" (training.train_desired)
-    desired_gain: float = 0.5
+    desired: DesiredPolicy = DesiredPolicy()
     recent_window: int = 3
     dt: float = DEFAULT_DT
-    # the road of the free_flow policy (resp_env.free_flow), looked up at every step's world position
-    free_flow: FreeFlowProfile | None = dataclasses.field(default=None, compare=False, repr=False)
 
     def to_dict(self) -> dict:
-        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "free_flow"}
-        return out | {"free_flow": None if self.free_flow is None else "fitted on the cache's train split"}
+        return {"desired": self.desired.describe(), "recent_window": self.recent_window, "dt": self.dt}
 
 
 class RolloutResult(eqx.Module):
@@ -104,30 +100,23 @@ def rollout_scene(
     radii = sample.radii
     speed = jnp.where(present, sample.desired.desired_speed, 0.0)  # each agent's, held over the rollout
 
-    learned = load_desired(config.desired) if is_learned(config.desired) else None
-    road = config.free_flow if config.desired == "free_flow" else None
-    if config.desired == "free_flow" and road is None:
-        raise ValueError("the free_flow rollout needs RolloutConfig.free_flow (its speed profile)")
+    desired = config.desired
 
     def road_speed(states_w, heading_w, mask_w):
-        """Each agent's free-flow speed at its current world position (the sample's frame -> world)."""
+        """Each agent's target speed at its current world position (the sample's frame -> world): the policy's
+        road profile where it has one, else the speed held from the sample."""
         xy = rotate(states_w[-1, :, :2], sample.ego_yaw) + sample.ego_origin
         v = jnp.sqrt(jnp.sum(states_w[-1, :, 2:] ** 2, -1) + 1e-12)
         omega = jnp.clip(recent_yaw_rate(heading_w, mask_w, config.recent_window, config.dt),
                          -FREE_FLOW_MAX_YAW_RATE, FREE_FLOW_MAX_YAW_RATE)
-        return jnp.where(present, road.desired_speed(xy, heading_w[-1] + sample.ego_yaw, v, omega), 0.0)
+        return jnp.where(present, desired.road_speed(xy, heading_w[-1] + sample.ego_yaw, v, omega, speed), 0.0)
 
     def body(carry, step_key):
         states_w, heading_w, mask_w = carry
         current = observe_scene(
-            states_w, heading_w, mask_w, agent_type, radii,
-            desired_policy="constant_acceleration" if learned is not None else config.desired,
-            desired_speed=speed if road is None else road_speed(states_w, heading_w, mask_w),
-            desired_gain=config.desired_gain, recent_window=config.recent_window, dt=config.dt,
+            states_w, heading_w, mask_w, agent_type, radii, desired=desired,
+            desired_speed=road_speed(states_w, heading_w, mask_w), recent_window=config.recent_window, dt=config.dt,
         )
-        if learned is not None:  # the ego-only learned policy, on the rebuilt history (training.train_desired)
-            u_des = learned(current.history, current.history_mask, current.desired.recent_accel)
-            current = eqx.tree_at(lambda s: s.u_des, current, u_des.astype(current.u_des.dtype))
         u_local, gamma = policy(current, step_key)
         u_world = rotate(jnp.where(present[:, None], u_local, 0.0), current.ego_yaw)
         new_state = dynamics_step(states_w[-1], u_world, config.dt)

@@ -114,9 +114,9 @@ def make_transformer_loss(
     loss = make_elbo_loss(kl_schedule(training), training.kl_free_nats)
     if rollout_loss is None:
         return loss
-    if rollout_loss.rollout.desired != config.desired:
+    if rollout_loss.rollout.desired.spec != config.desired:
         raise ValueError(
-            f"rollout loss desired policy {rollout_loss.rollout.desired!r} differs from the model's {config.desired!r}"
+            f"rollout loss desired policy {rollout_loss.rollout.desired.spec!r} differs from the model's {config.desired!r}"
         )
     return with_rollout_loss(loss, rollout_positions(rollout_loss), rollout_loss.weight, rollout_loss.horizon)
 
