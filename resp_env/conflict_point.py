@@ -174,6 +174,19 @@ def first_crossing(seg_i: Segments, seg_j: Segments, s0_i: Array, s0_j: Array, c
                     sin_theta=jnp.where(found, pick(sin_theta), 1.0), found=found)
 
 
+def path_meeting(path_a: Float[Array, "W 2"], path_b: Float[Array, "V 2"], clear: float = 0.0) -> tuple[float, float] | None:
+    """Where two paths meet as the conflict-point rows see them (the project's one answer; host values): the arc
+    lengths ``(arc_a, arc_b)`` (m, from each path's start) of their ``first_crossing`` with zone half-length
+    ``clear / max(sin theta, MIN_SIN)``, or ``None`` when they never cross (shared parallel stretches are the
+    ``following`` relation, not a crossing)."""
+    seg_a = segments(jnp.asarray(path_a)[None], jnp.ones((1, len(path_a)), bool))
+    seg_b = segments(jnp.asarray(path_b)[None], jnp.ones((1, len(path_b)), bool))
+    found = first_crossing(seg_a, seg_b, jnp.zeros(1), jnp.zeros(1), jnp.full(1, clear))
+    if not bool(found.found[0]):
+        return None
+    return float(found.arc_i[0]), float(found.arc_j[0])
+
+
 def crossing_row(s_y, v_y, t_y, s_p, v_p, t_p, zone, params: CBFParams):
     """Form A for the order "p passes, y yields": ``(c_y (P, 2), c_p (P, 2), drift (P,), h (P,), tau_p (P,))``,
     unnormalised: the row is ``c_y . u_y + c_p . u_p + drift >= 0`` (drift includes ``alpha h``)."""

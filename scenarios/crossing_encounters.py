@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from resp_env.conflict_point import first_crossing, project, segments
+from resp_env.conflict_point import path_meeting, project, segments
 from resp_env.env_types import GAMMA_RANGE, EnvParams
 from resp_env.rollout import episode
 from resp_env.types import Scene
@@ -70,13 +70,11 @@ class Encounters(eqx.Module):
 
 def _crossing_arcs(route_a: np.ndarray, route_b: np.ndarray, clear: float) -> tuple[float, float]:
     """Arc lengths of the first crossing of two routes from their waypoint 1 (the box edge)."""
-    seg_a, seg_b = segments(jnp.asarray(route_a)[None], jnp.ones((1, len(route_a)), bool)), \
-        segments(jnp.asarray(route_b)[None], jnp.ones((1, len(route_b)), bool))
-    found = first_crossing(seg_a, seg_b, jnp.zeros(1), jnp.zeros(1), jnp.full(1, clear))
-    assert bool(found.found[0]), "the routes do not cross"
+    meeting = path_meeting(route_a, route_b, clear)
+    assert meeting is not None, "the routes do not cross"
     edge_a = float(np.linalg.norm(route_a[1] - route_a[0]))
     edge_b = float(np.linalg.norm(route_b[1] - route_b[0]))
-    return float(found.arc_i[0]) - edge_a, float(found.arc_j[0]) - edge_b
+    return meeting[0] - edge_a, meeting[1] - edge_b
 
 
 def crossing_encounters(config: EncounterConfig = EncounterConfig(),

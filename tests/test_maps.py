@@ -22,7 +22,8 @@ from training.data.cache import load_scene_set, read_metadata, save_scene_set
 from training.data.export import export_rollout
 from training.data.interaction import read_scenario
 from training.data.maps import MapError, default_map_path, load_map
-from training.data.routes import (RouteConfig, conflict_point, format_route_stats, match_routes, resample_polyline,
+from resp_env.conflict_point import path_meeting
+from training.data.routes import (RouteConfig, format_route_stats, match_routes, resample_polyline,
                                   route_stats)
 
 pytest.importorskip("lanelet2")
@@ -143,17 +144,17 @@ def test_causal_route_uses_the_past_only(crossing):
     np.testing.assert_array_equal(cut.candidate_path[cut.causal[cut_rows]], routes.candidate_path[routes.causal[rows]])
 
 
-def test_conflict_points_of_crossing_and_merging_routes():
+def test_routes_meet_where_the_conflict_point_rows_see_them_meet():
+    # The project's one "where do two paths meet" (resp_env.conflict_point.path_meeting) on the map's routes.
     table = route_table(IntersectionConfig())
     west_straight = resample_polyline(table[0, 0], 64)  # y = -2, heading +x from x = -30
     south_straight = resample_polyline(table[1, 0], 64)  # x = 2, heading +y from y = -30
-    x, y, arc_a, arc_b = conflict_point(west_straight, south_straight)
-    np.testing.assert_allclose([x, y, arc_a, arc_b], [2.0, -2.0, 32.0, 28.0], atol=1e-4)
+    np.testing.assert_allclose(path_meeting(west_straight, south_straight), [32.0, 28.0], atol=1e-4)  # at (2, -2)
     west_right = resample_polyline(table[0, 2], 64)  # turns right onto x = -2, heading -y
     north_straight = resample_polyline(table[3, 0], 64)  # x = -2, heading -y from y = 30
-    x, y, _, arc_b = conflict_point(west_right, north_straight)
-    assert abs(x + 2.0) < 0.5 and -8.5 < y < -5.5 and abs(arc_b - (30.0 - y)) < 0.5  # where they merge
-    assert conflict_point(west_straight, resample_polyline(table[2, 0], 64)) is None  # opposite lanes never meet
+    _, arc_b = path_meeting(west_right, north_straight)
+    assert 37.5 < arc_b < 39.5  # where the turn joins the lane: y = -8.8, at the box edge (y = -8)
+    assert path_meeting(west_straight, resample_polyline(table[2, 0], 64)) is None  # opposite lanes never meet
 
 
 def test_cli_map_flag_default_lookup_and_stats_line(crossing, tmp_path, capsys):

@@ -149,22 +149,6 @@ def polyline_crossings(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out[np.argsort(out[:, 2])] if len(out) else out.reshape(0, 4)
 
 
-def conflict_point(path_a: np.ndarray, path_b: np.ndarray, merge_distance: float = 0.5) -> np.ndarray | None:
-    """Where two routes first meet: ``[x, y, arc_a, arc_b]`` (m) or ``None`` when they never do.
-
-    Crossing routes meet at their first crossing; merging routes (one joins the other's lane, or both follow the
-    same lanes) where their centrelines first come within ``merge_distance``: the first point of ``path_a``
-    within it, and its projection on ``path_b``."""
-    crossings = polyline_crossings(path_a, path_b)
-    dist, arc_b, _ = project_polyline(path_a, path_b)
-    close = np.flatnonzero(dist <= merge_distance)
-    arc_a = np.r_[0.0, np.cumsum(np.hypot(*np.diff(np.asarray(path_a, np.float64), axis=0).T))]
-    merge = None if close.size == 0 else np.r_[path_a[close[0]], arc_a[close[0]], arc_b[close[0]]]
-    if crossings.size and (merge is None or crossings[0, 2] <= merge[2]):
-        return crossings[0]
-    return merge
-
-
 @dataclasses.dataclass(frozen=True)
 class TrackRoutes:
     """Routes of every track of a ``TrackTable`` (stored in the scene cache as ``routes.<field>``).
