@@ -25,7 +25,7 @@ from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from agents.checkpoint import load_run_model
 from agents.config import DictConfig
-from resp_env.desired import LEARNED, DesiredPolicy
+from resp_env.desired import LEARNED, ROAD_PROFILE, DesiredPolicy
 from resp_env.dynamics import DEFAULT_DT
 from resp_env.dynamics import step as dynamics_step
 from resp_env.features import HEADING_MIN_SPEED, recent_acceleration, rotate, wrap_angle
@@ -167,10 +167,10 @@ def load_desired(desired: str) -> DesiredModel:
 
 def desired_policy(spec: str, gain: float = 0.5, profile=None) -> DesiredPolicy:
     """The ``DesiredPolicy`` a spec names: a ``resp_env.desired`` policy (with its ``gain`` and, for ``free_flow``,
-    its road ``profile``) or ``learned:RUN`` (that run's model, loaded once per run folder)."""
+    ``lane_following``, its road ``profile``) or ``learned:RUN`` (that run's model, loaded once per run folder)."""
     if is_learned(spec):
         return DesiredPolicy(LEARNED, gain, learned=load_desired(spec), source=spec)
-    return DesiredPolicy(spec, gain, profile=profile if spec == "free_flow" else None)
+    return DesiredPolicy(spec, gain, profile=profile if spec in ROAD_PROFILE else None)
 
 
 def desired_policy_from_dict(values: dict) -> DesiredPolicy:

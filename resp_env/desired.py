@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from resp_env.env_routes import lane_heading
 from resp_env.names import DESIRED_POLICIES  # the one spelling of the names
 
 if TYPE_CHECKING:  # free_flow.py imports features.py, which imports this module
@@ -88,13 +89,23 @@ def free_flow(states: Array, ctx: DesiredContext, gain: float = 0.5) -> Array:
     return linear_feedback(states, ctx, gain) + omega[..., None] * jnp.stack([-vel[..., 1], vel[..., 0]], axis=-1)
 
 
+def lane_following(states: Array, ctx: DesiredContext, gain: float = 0.5) -> Array:
+    """Follow the agent's route: linear feedback ``k (v_des [cos psi, sin psi] - v)`` with ``psi`` the pure-pursuit
+    heading towards a point ahead on its path (``resp_env.env_routes.lane_heading``, put into ``ctx.heading`` by
+    ``DesiredPolicy.path_heading``) and ``v_des`` the road's free-flow speed where the policy has a profile."""
+    return linear_feedback(states, ctx, gain)
+
+
 _POLICIES: dict[str, Callable[..., Array]] = {
     "linear_feedback": linear_feedback,
     "constant_velocity": constant_velocity,
     "constant_acceleration": constant_acceleration,
     "constant_turn_rate": constant_turn_rate,
     "free_flow": free_flow,
+    "lane_following": lane_following,
 }
+PATH_FOLLOWING = ("lane_following",)  # policies whose heading comes from the agent's path
+ROAD_PROFILE = ("free_flow", "lane_following")  # policies that may hold a road profile
 
 
 def desired_control(name: str, states: Array, ctx: DesiredContext, gain: float = 0.5) -> Float[Array, "... N 2"]:
@@ -158,8 +169,8 @@ class DesiredPolicy(eqx.Module):
         elif self.name not in DESIRED_POLICIES:
             raise ValueError(f"unknown desired policy {self.name!r}; choose one of {', '.join(DESIRED_POLICIES)} "
                              f"or learned:RUN")
-        if self.profile is not None and self.name != "free_flow":
-            raise ValueError(f"a road profile belongs to the free_flow policy, not {self.name!r}")
+        if self.profile is not None and self.name not in ROAD_PROFILE:
+            raise ValueError(f"a road profile belongs to the {' / '.join(ROAD_PROFILE)} policies, not {self.name!r}")
 
     def _identity(self) -> tuple:
         learned = None if self.learned is None else (self.source or id(self.learned.model))
@@ -180,6 +191,21 @@ class DesiredPolicy(eqx.Module):
     def history_steps(self) -> int:
         """Steps of the agent's own history the policy reads (0: only the current state and context)."""
         return 0 if self.learned is None else int(self.learned.history_steps)
+
+    @property
+    def follows_path(self) -> bool:
+        """Whether its heading is the pursuit of the agent's path (``path_heading``) rather than the context's."""
+        return self.name in PATH_FOLLOWING
+
+    def path_heading(self, position: Float[Array, "... N 2"], speed: Float[Array, "... N"],
+                     paths: Float[Array, "... N W 2"] | None, path_mask: Array | None,
+                     fallback: Float[Array, "... N"]) -> Float[Array, "... N"]:
+        """``ctx.heading`` for this policy: the pure pursuit of each agent's path (``lane_heading``) for a
+        path-following policy given paths, else ``fallback``."""
+        if not self.follows_path or paths is None:
+            return fallback
+        mask = jnp.ones(paths.shape[:-1], bool) if path_mask is None else path_mask
+        return lane_heading(position, speed, paths, mask, fallback)
 
     def without_profile(self) -> "DesiredPolicy":
         """The same policy with the context's target speeds used as given (a frame that is not the profile's

@@ -127,13 +127,15 @@ def push_history(state: EnvState, still: Bool[Array, "N"], entered: Bool[Array, 
 
 
 def desired_controls(state: EnvState, params: EnvParams) -> Float[Array, "N 2"]:
-    """u_des ``(N, 2)`` of ``params.desired``, heading along each agent's route (0 for empty slots). A policy with
+    """u_des ``(N, 2)`` of ``params.desired``, heading along each agent's route (0 for empty slots): towards its
+    target waypoint, or for a path-following policy the pure pursuit of the route (``lane_heading``). A policy with
     a road profile looks each agent's target speed up at its position (the env's frame is the world's; no yaw
     rate: the route's heading does the turning); a learned one reads ``state.history`` and its recent
     acceleration from it, any other policy's recent acceleration is the scene's ``u_des``."""
     policy = params.desired
-    heading = target_heading(state.states[:, :2], state.route, state.target_index)
     speed = jnp.sqrt(jnp.sum(state.states[:, 2:] ** 2, -1) + 1e-12)
+    towards = target_heading(state.states[:, :2], state.route, state.target_index)
+    heading = policy.path_heading(state.states[:, :2], speed, state.route, None, towards)
     no_turn = jnp.zeros_like(state.desired_speed)
     recent = state.u_des
     if policy.history_steps:

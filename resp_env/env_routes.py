@@ -1,6 +1,8 @@
 """Route following on waypoint polylines: which waypoint an agent heads to, and when it has left at the exit.
 
-A route is ``(W, 2)`` waypoints; waypoint 0 is the entry and ``W - 1`` the exit. Shorter routes are padded by
+A route is ``(W, 2)`` waypoints; waypoint 0 is the entry and ``W - 1`` the exit. ``lane_heading`` is the pure
+pursuit of the ``lane_following`` desired policy: towards the point ``max(LANE_MIN_LOOKAHEAD, LANE_LOOKAHEAD_S *
+speed)`` ahead along the path, so an agent off its path steers back onto it. Shorter routes are padded by
 repeating their last waypoint (zero-length segments are passed at once). An agent heading to waypoint ``k`` has
 *passed* it once its position, projected on the segment ``k-1 -> k``, lies within ``lookahead`` of it (the exit
 uses no lookahead: it must really be crossed). All functions broadcast over a leading slot axis ``(N, ...)``.
@@ -10,6 +12,11 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
+
+from resp_env.conflict_point import Segments, project, segments
+
+LANE_LOOKAHEAD_S = 1.0  # s: the pursued point lies this far ahead at the agent's speed ...
+LANE_MIN_LOOKAHEAD = 3.0  # m: ... and at least this far
 
 
 def _passed(position: Array, route: Array, index: Array, lookahead: float) -> Array:
@@ -53,3 +60,27 @@ def target_heading(position: Float[Array, "N 2"], route: Float[Array, "N W 2"], 
 def target_point(route: Float[Array, "N W 2"], index: Int[Array, "N"]) -> Float[Array, "N 2"]:
     """The waypoint each agent is heading to."""
     return jnp.take_along_axis(route, index[:, None, None], axis=1)[:, 0]
+
+
+def point_at_arc(seg: Segments, arc: Float[Array, "..."]) -> Float[Array, "... 2"]:
+    """The point at arc length ``arc`` along each path (``segments``), on the last usable segment that starts
+    before it (extended along its tangent beyond the path's end)."""
+    started = seg.ok & (seg.start <= arc[..., None])
+    n = seg.ok.shape[-1]
+    last = n - 1 - jnp.argmax(started[..., ::-1], axis=-1)
+    k = jnp.where(jnp.any(started, axis=-1), last, jnp.argmax(seg.ok, axis=-1))
+    take = lambda x: jnp.take_along_axis(x, k[..., None], axis=-1)[..., 0]  # noqa: E731
+    a = jnp.stack([take(seg.a[..., 0]), take(seg.a[..., 1])], -1)
+    unit = jnp.stack([take(seg.unit[..., 0]), take(seg.unit[..., 1])], -1)
+    return a + (arc - take(seg.start))[..., None] * unit
+
+
+def lane_heading(position: Float[Array, "... 2"], speed: Float[Array, "..."], paths: Float[Array, "... W 2"],
+                 path_mask: Bool[Array, "... W"], fallback: Float[Array, "..."]) -> Float[Array, "..."]:
+    """Heading (rad) from each agent to the point ``max(LANE_MIN_LOOKAHEAD, LANE_LOOKAHEAD_S * speed)`` ahead of
+    its projection along its path (pure pursuit); ``fallback`` for agents without a usable path."""
+    seg = segments(paths, path_mask)
+    arc, _, _, has_path = project(position, seg)
+    ahead = arc + jnp.maximum(LANE_MIN_LOOKAHEAD, LANE_LOOKAHEAD_S * speed)
+    d = point_at_arc(seg, ahead) - position
+    return jnp.where(has_path, jnp.arctan2(d[..., 1], d[..., 0]), fallback)

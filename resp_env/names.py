@@ -2,7 +2,8 @@
 JAX: the CLI builds its parsers (``choices=``) from this module, so ``resp ... --help`` and every refused input
 answer before JAX is imported. The modules that implement each choice import their table from here (one spelling)."""
 
-DESIRED_POLICIES = ("linear_feedback", "constant_velocity", "constant_acceleration", "constant_turn_rate", "free_flow")
+DESIRED_POLICIES = ("linear_feedback", "constant_velocity", "constant_acceleration", "constant_turn_rate", "free_flow",
+                    "lane_following")
 ACTIVATIONS = ("none", "softmax", "clip0", "clip_neg_beta", "tanh", "exp")
 CBF_KINDS = ("distance", "collision_cone", "collision_cone_horizon", "braking", "conflict_point")
 SOLVERS = ("structured", "qpax")

@@ -124,3 +124,26 @@ def test_a_learned_run_acts_inside_the_env_step(tmp_path):
     u = np.asarray(desired_controls(state, params))
     np.testing.assert_allclose(u, np.asarray(expected), atol=1e-5)
     assert np.abs(u - np.asarray(accel)).max() > 0.1  # the model's correction, not constant acceleration
+
+
+def test_lane_following_pursues_the_route_back_onto_it():
+    # A straight route along y = 0, an agent 1 m to its left heading +x at 4 m/s: the pursued point is
+    # max(3 m, 1 s x 4 m/s) = 4 m ahead on the route, so u_des turns it right, towards the lane.
+    scene = two_agents()
+    states = np.array([[0.0, 1.0, 4.0, 0.0], [50.0, 50.0, 4.0, 0.0]], np.float32)
+    route = np.stack([np.array([[-10.0, 0.0], [40.0, 0.0]]), np.array([[40.0, 50.0], [90.0, 50.0]])]).astype(np.float32)
+    scene = dataclasses.replace(scene, states=states, route=route, desired_speed=np.full(2, 4.0, np.float32))
+    params = EnvParams(max_agents=2, use_filter=False, desired=DesiredPolicy("lane_following", 1.0))
+    state, _ = reset(jax.random.PRNGKey(0), params, jax.tree_util.tree_map(jnp.asarray, scene))
+    u = np.asarray(desired_controls(state, params))
+    psi = np.arctan2(-1.0, 4.0)
+    np.testing.assert_allclose(u[0], [4.0 * np.cos(psi) - 4.0, 4.0 * np.sin(psi)], atol=1e-5)
+    np.testing.assert_allclose(u[1], [0.0, 0.0], atol=1e-5)  # on its route: keep going
+    with pytest.raises(ValueError, match="road profile belongs"):
+        DesiredPolicy("constant_velocity", 0.5, road())
+    from training.data.desired import with_desired
+    from training.transformer.train import synthetic_scene_samples
+
+    samples = synthetic_scene_samples(0, 2, n_agents=2, history=4, horizon=3)
+    with pytest.raises(ValueError, match="build the cache with a map"):
+        with_desired(samples, DesiredPolicy("lane_following", 1.0))

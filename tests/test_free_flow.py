@@ -13,7 +13,8 @@ from resp_env.free_flow import FreeFlowProfile
 from training.transformer.baselines import constant_velocity
 from training.data.cache import save_scene_set
 from training.data.export import export_rollout
-from training.data.free_flow import FreeFlowConfig, fit_free_flow, free_flow_rows, free_flow_speeds, with_free_flow
+from training.data.desired import with_free_flow
+from training.data.free_flow import FreeFlowConfig, fit_free_flow, free_flow_rows, free_flow_speeds
 from training.data.interaction import read_scenario
 from training.data.scenes import SceneConfig, build_scene_set
 from training.data.split import SplitConfig

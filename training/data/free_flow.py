@@ -25,8 +25,7 @@ from typing import Protocol
 
 import numpy as np
 
-from agents.desired_model import desired_u_of_samples
-from resp_env.desired import FREE_FLOW_MAX_YAW_RATE, DesiredPolicy
+from resp_env.desired import FREE_FLOW_MAX_YAW_RATE
 from resp_env.features import wrap_angle
 from resp_env.free_flow import MIN_LAT_ACCEL, FreeFlowProfile, heading_bin
 from resp_env.sample import SceneSample
@@ -175,13 +174,6 @@ def free_flow_speeds(profile: FreeFlowProfile, samples: SceneSample) -> np.ndarr
     yaw_rate = np.clip(np.asarray(samples.desired.yaw_rate, np.float64), -FREE_FLOW_MAX_YAW_RATE, FREE_FLOW_MAX_YAW_RATE)
     v = profile.desired_speed(world, heading, speed, yaw_rate)
     return np.where(np.asarray(samples.present), v, 0.0).astype(np.float32)
-
-
-def with_free_flow(samples: SceneSample, profile: FreeFlowProfile) -> SceneSample:
-    """The samples with the ``free_flow`` desired context (per-agent free-flow speed) and ``u_des``."""
-    context = dataclasses.replace(samples.desired, desired_speed=free_flow_speeds(profile, samples))
-    samples = dataclasses.replace(samples, desired=context)
-    return dataclasses.replace(samples, u_des=desired_u_of_samples(DesiredPolicy("free_flow", profile.gain, profile), samples))
 
 
 def jax_tree(tree):

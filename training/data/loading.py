@@ -5,17 +5,17 @@ the yield test, the plots and the CLI."""
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import numpy as np
 
-from agents.desired_model import desired_policy, desired_u_of_samples
-from resp_env.desired import DesiredPolicy
+from agents.desired_model import desired_policy
+from resp_env.desired import ROAD_PROFILE, DesiredPolicy
 from resp_env.free_flow import FreeFlowProfile
 from resp_env.sample import SceneSample
 from training.data.cache import load_scene_set, read_metadata
-from training.data.free_flow import fit_free_flow, with_free_flow
+from training.data.desired import with_desired
+from training.data.free_flow import fit_free_flow
 from training.data.scenes import DT as SCENE_DT
 from training.data.scenes import SceneSet
 
@@ -40,19 +40,10 @@ def cache_desired(cache, spec: str | None = None, scene_set: SceneSet | None = N
     loaded = cache if isinstance(cache, SceneSet) else scene_set
     settings = cache_settings(loaded.metadata if loaded is not None else read_metadata(cache))
     spec = spec or settings["desired"]
-    if spec == "free_flow":
+    if spec in ROAD_PROFILE:  # the road of the cache's train split, and the gain fitted on it
         profile = free_flow_profile(cache, scene_set)
         return desired_policy(spec, profile.gain, profile)
     return desired_policy(spec, settings["desired_gain"])
-
-
-def with_desired(samples: SceneSample, desired: DesiredPolicy) -> SceneSample:
-    """The same samples (NumPy arrays) with ``u_des`` recomputed by ``desired``: a policy with a road profile
-    (``free_flow``) first looks up each agent's free-flow speed at its world position (``with_free_flow``); a
-    learned one reads each agent's own history."""
-    if desired.profile is not None:
-        return with_free_flow(samples, desired.profile)
-    return dataclasses.replace(samples, u_des=desired_u_of_samples(desired, samples))
 
 
 def load_split(

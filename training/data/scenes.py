@@ -31,11 +31,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 from training.progress import progress_bar
 
-from resp_env.desired import DESIRED_POLICIES, DesiredPolicy
+from resp_env.desired import DESIRED_POLICIES, ROAD_PROFILE, DesiredPolicy
 from resp_env.free_flow import FreeFlowProfile
 from resp_env.features import nearest_slots, observe_scene
 from resp_env.geometry import disc_radius
 from resp_env.sample import AGENT_TYPE_PEDESTRIAN, SceneSample
+from training.data.desired import with_desired
 from training.data.interaction import (
     ReadSummary,
     TrackTable,
@@ -147,9 +148,10 @@ class SceneSet:
 
     @property
     def desired(self) -> DesiredPolicy:
-        """The desired policy the scenes' ``u_des`` come from: the config's name and gain, and for ``free_flow`` the
-        road profile fitted on the train split (stored in the metadata when the cache was built)."""
-        stored = self.metadata.get("free_flow_profile") if self.config.desired_policy == "free_flow" else None
+        """The desired policy the scenes' ``u_des`` come from: the config's name and gain, and for ``free_flow`` /
+        ``lane_following`` the road profile fitted on the train split (stored in the metadata when the cache was
+        built) and its gain."""
+        stored = self.metadata.get("free_flow_profile") if self.config.desired_policy in ROAD_PROFILE else None
         profile = None if stored is None else FreeFlowProfile.from_json(stored)
         return DesiredPolicy(self.config.desired_policy, profile.gain if profile else self.config.desired_gain, profile)
 
@@ -250,11 +252,9 @@ def materialize(scene_set: SceneSet, scene_idx: np.ndarray) -> SceneSample:
     )
     if scene_set.routes is not None and _SAMPLE_HAS_PATH:
         sample = _with_paths(sample, scene_set, scene_idx, rows_t)
-    road = scene_set.desired.profile
-    if road is not None:  # per-agent road speeds from the profile fitted on the train split
-        from training.data.free_flow import with_free_flow
-
-        sample = with_free_flow(sample, road)
+    policy = scene_set.desired
+    if policy.profile is not None or policy.follows_path:  # road speeds (train split's profile), path headings
+        sample = with_desired(sample, policy)
     return sample
 
 
@@ -380,7 +380,7 @@ def build_scene_set(
     }
     scene_set = SceneSet(table=table, control=controls, radius=radius, scene_rows=rows[kept], split=labels[kept],
                          config=config, metadata=metadata)
-    if config.desired_policy == "free_flow":  # the road of the free_flow policy, from the train split only
+    if config.desired_policy in ROAD_PROFILE:  # the road of the free_flow policy, from the train split only
         from training.data.free_flow import fit_free_flow
 
         metadata["free_flow_profile"] = fit_free_flow(scene_set).to_json()

@@ -139,6 +139,8 @@ def _baseline_rows(base_samples: SceneSample, settings: dict, horizon: int, desi
     dt, rows = settings["dt"], []
     for desired in desired_policies:
         policy = cache_desired(cache, desired)
+        if policy.follows_path and base_samples.path is None:  # a cache without a map: no path to follow
+            continue
         samples = base_samples if desired == settings["desired"] else with_desired(base_samples, policy)
         pred = follow_desired(samples, horizon, rollout_config(settings, policy))
         rows += _rows_for("u_des", "", desired, pred, samples, dt)

@@ -117,6 +117,15 @@ def rollout_scene(
             states_w, heading_w, mask_w, agent_type, radii, desired=desired,
             desired_speed=road_speed(states_w, heading_w, mask_w), recent_window=config.recent_window, dt=config.dt,
         )
+        if desired.follows_path and sample.path is not None:
+            # Pursue the sample's path: it and the carry are in the initial sample's frame, ``current`` is
+            # re-centred on the ego (headings differ by its ``ego_yaw``).
+            now = states_w[-1]
+            heading = desired.path_heading(now[:, :2], jnp.sqrt(jnp.sum(now[:, 2:] ** 2, -1) + 1e-12), sample.path,
+                                           sample.path_mask, current.desired.heading + current.ego_yaw)
+            context = dataclasses.replace(current.desired, heading=heading - current.ego_yaw)
+            u_des = jnp.where(present[:, None], desired(current.states, context), 0.0).astype(current.u_des.dtype)
+            current = dataclasses.replace(current, desired=context, u_des=u_des)
         u_local, gamma = policy(current, step_key)
         u_world = rotate(jnp.where(present[:, None], u_local, 0.0), current.ego_yaw)
         new_state = dynamics_step(states_w[-1], u_world, config.dt)
