@@ -281,6 +281,11 @@ def test_eval_counterfactual_end_to_end(conflict_cache, tmp_path, capsys):
         assert change["against_route"] == 0
         if name != "swap":
             assert change["mode_holds"]["share_of_replays"] == 1.0
+    # alone from the replay's start (1.5 s before the passer passed), each at its 5 m/s: the passer needs 1.5 s,
+    # the yielder (6.2 s - 5 s + 1.5 s) 2.7 s
+    alone = report["per_conflict"][0]["desired_arrival_s"]
+    assert alone["passer"] == pytest.approx(1.5, abs=0.15) and alone["gap_s"] == pytest.approx(1.2, abs=0.15)
+    assert report["factual"]["desired_arrival_gap_s"]["n"] == 1
     swap = report["changes"]["swap"]  # equal gammas: the swap changes nothing
     assert swap["order_flip"]["share"] == 0.0 and swap["delay_s"]["yielder"]["values"] == [0.0]
     assert "order flip" in capsys.readouterr().out

@@ -31,7 +31,10 @@ conflicts, ``--bootstrap`` resamples):
   ``off_route_beyond_factual``: replays whose largest distance from a route exceeds the factual one's by 1 m.
 
 ``factual``: share of conflicts whose factual replay keeps the recorded order (``order_matches_recording``) and
-whose pair row binds (``pair_row_binds``), collisions, undetermined orders.
+whose pair row binds (``pair_row_binds``), collisions, undetermined orders, and the distribution of
+``desired_arrival_gap_s``. Per conflict, ``desired_arrival_s``: when the yielder and the passer would reach the
+conflict point following their desired controls alone from the replay's start (``desired_arrivals``; ``gap_s``
+yielder minus passer): a gap near 0 was a contest, a large one was decided by who came first.
 """
 
 from __future__ import annotations
@@ -44,10 +47,12 @@ import jax
 import numpy as np
 
 from training.counterfactual.replay import (
+    policy_desired,
     policy_gamma_range,
     replay_params,
     run_worlds,
     speed_limit,
+    with_road_speeds,
 )
 from training.counterfactual.modes import ABOVE, BELOW, GammaChange, mode_holds, objective_of, parse_gamma
 from training.counterfactual.outcomes import agent_outcomes, delay, pair_gap, pair_row_binds
@@ -56,7 +61,7 @@ from training.counterfactual.replay_scene import ReplayScene, materialize_rows, 
 from training.oracle.conflicts import pair_scene_rows, yield_conflicts
 from resp_env.features import world_to_ego
 from training.data.scenes import DT
-from agents.policies import load_policy
+from agents.policies import FixedGammaPolicy, load_policy
 from resp_env.compilation_cache import configure as configure_compilation_cache
 from training.data.cache import load_scene_set
 from training.counterfactual.plots import plot_counterfactual_eval
@@ -110,6 +115,21 @@ def conflict_replays(scene_set, scenes: list[ConflictScene], n_steps: int, sourc
         reference = np.array(replay.reference, np.float64)
         reference[[cs.slot_yielder, cs.slot_passer]] = point
         out.append(dataclasses.replace(replay, reference=reference, reference_name="the conflict point"))
+    return out
+
+
+def desired_arrivals(replays: list[ReplayScene], policy, params, n_steps: int, key) -> list[list[float | None]]:
+    """Per replay and slot: when the agent would reach its reference point (the conflict point for the pair)
+    following its desired control alone from the replay's start (the replay's env, desired policy and road
+    speeds, with the filter off: nobody yields), in s; ``None`` if not within the replay. Says which conflicts were
+    contests (desired arrivals close together) and which were decided by the arrival order."""
+    free = dataclasses.replace(params, use_filter=False)
+    held = [with_road_speeds(r, policy_desired(policy, r)) for r in replays]  # the model's road, as in its replay
+    worlds = run_worlds(held, FixedGammaPolicy(1.0), [[GammaChange.identity(r.n_slots)] for r in held], n_steps, key, free)
+    out = []
+    for replay, (traj,) in zip(held, worlds):
+        arrival = agent_outcomes(traj, replay.dt, replay.reference)["arrival_s"]
+        out.append([float(a) if np.isfinite(a) else None for a in arrival])
     return out
 
 
@@ -281,9 +301,19 @@ def evaluate_counterfactuals(run: str, cache: str, out: str | Path, lead_s: floa
         t0 = time.perf_counter()
         worlds = run_worlds(padded, policy, changes, n_steps, key, params)
         timing.setdefault("first_batch_s", time.perf_counter() - t0)
-        for replay, cs, w in zip(chunk, cs_chunk, worlds):
-            records.append(_replay_record(replay, cs, w, params.filter, limit))
+        alone = desired_arrivals(padded, policy, params, n_steps, key)
+        for replay, cs, w, arrival in zip(chunk, cs_chunk, worlds, alone):
+            record = _replay_record(replay, cs, w, params.filter, limit)
+            t_y, t_p = arrival[cs.slot_yielder], arrival[cs.slot_passer]
+            record["desired_arrival_s"] = {"yielder": t_y, "passer": t_p,
+                                           "gap_s": None if t_y is None or t_p is None else t_y - t_p}
+            records.append(record)
     factual, change_report = summarise(records, n_bootstrap, seed)
+    gaps = np.array([r["desired_arrival_s"]["gap_s"] for r in records if r["desired_arrival_s"]["gap_s"] is not None])
+    factual["desired_arrival_gap_s"] = {  # yielder minus passer, each alone from the replay's start
+        "n": int(gaps.size), **({} if gaps.size == 0 else {
+            "median": float(np.median(gaps)), "p10": float(np.percentile(gaps, 10)), "p90": float(np.percentile(gaps, 90)),
+            "share_within_1s": float(np.mean(np.abs(gaps) <= 1.0))})}
     timing["total_s"] = time.perf_counter() - started
     report = {
         "config": {"run": str(run), "run_name": Path(str(run)).name, "data": str(cache), "data_name": Path(cache).stem,
