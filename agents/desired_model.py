@@ -30,6 +30,7 @@ from resp_env.dynamics import DEFAULT_DT
 from resp_env.dynamics import step as dynamics_step
 from resp_env.features import HEADING_MIN_SPEED, recent_acceleration, rotate, wrap_angle
 from resp_env.sample import SceneSample
+from resp_env.free_flow import FreeFlowProfile
 
 STEP_FEATURES = 7
 
@@ -175,8 +176,6 @@ def desired_policy(spec: str, gain: float = 0.5, profile=None) -> DesiredPolicy:
 
 def desired_policy_from_dict(values: dict) -> DesiredPolicy:
     """The inverse of ``DesiredPolicy.to_dict`` (the record a run or dataset stores)."""
-    from resp_env.free_flow import FreeFlowProfile
-
     profile = values.get("profile")
     return desired_policy(values["policy"], float(values.get("gain", 0.5)),
                           None if profile is None else FreeFlowProfile.from_json(profile))

@@ -80,6 +80,7 @@ from resp_env.cbf_params import RETIRED_FIELDS, CBFParams, known_fields  # noqa:
 from resp_env.names import CBF_KINDS  # noqa: F401 (the one spelling of the names; re-exported)
 from resp_env.cbf_kinds import KINDS, cbf_kind  # noqa: F401 (re-exported)
 from resp_env.pair_barriers import normalise_coefficients, pair_incidence, pair_indices  # noqa: F401 (re-exported)
+from resp_env.conflict_point import conflict_point_rows
 
 
 class PairRows(eqx.Module):
@@ -206,8 +207,6 @@ def pair_rows(
 def _with_conflict_rows(rows: PairRows, states, radii, params: CBFParams, dp, paths, path_mask, weights,
                         pairs=None) -> PairRows:
     """``rows`` (the braking backstop) replaced by the ``conflict_point`` rows (vmapped over leading axes)."""
-    from resp_env.conflict_point import conflict_point_rows
-
     lead = states.shape[:-2]
     if path_mask is None:
         path_mask = jnp.ones(paths.shape[:-1], bool)

@@ -51,6 +51,8 @@ from resp_env.cbf import (CBFParams, PairRows, dense_constraint_matrix, inert_ab
 from resp_env.pair_barriers import pair_incidence_of
 
 from resp_env.names import DEFAULT_SOLVER, OBJECTIVES, SOLVERS  # the one spelling of the names
+from resp_env.structured_qp import solve_structured
+from resp_env.structured_qp import default_tolerance, structured_kkt_residual
 GAMMA_MAX = 1e4
 # beta1 at or below this leaves the unconstrained optimum u0 = gamma / (gamma + beta1) udes within 1e-4 / gamma of
 # udes: gamma acts only through binding rows (the "constraint_only" objective); above it, the paper's.
@@ -293,8 +295,6 @@ def solve(qp: FilterQP, params: FilterParams) -> tuple[Array, Array, Array, Arra
     if params.solver == "qpax":
         return _solve_qpax(qp, params)
     if params.solver == "structured":
-        from resp_env.structured_qp import solve_structured
-
         return solve_structured(qp, params)
     raise ValueError(f"unknown filter solver {params.solver!r}; choose one of {', '.join(SOLVERS)}")
 
@@ -380,8 +380,6 @@ class _PrunedReport(eqx.Module):
 
 def _diagnostics(qp, clamped, x, duals, iters, resolved, params, fallback, inputs_finite,
                  pruned: _PrunedReport | None = None) -> FilterDiagnostics:
-    from resp_env.structured_qp import default_tolerance, structured_kkt_residual
-
     n_agents = qp.lower.shape[0]
     rows = qp.rows
     x_ng = jax.lax.stop_gradient(x)

@@ -28,6 +28,7 @@ from matplotlib.colorbar import ColorbarBase
 from matplotlib.colors import LogNorm
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
+from resp_env.atomic import atomic_path
 
 GAMMA_OFFSET = 0.1  # the filter's default beta1: gamma + beta1 is the agent's weight (resp_env.filter)
 DPI = 80
@@ -190,8 +191,6 @@ def render_rgb(states, present, radii, gamma, extent, route=None, title=None, si
 def write_gif(path: str | os.PathLike, frames: Sequence[np.ndarray], frame_s: float) -> Path:
     """Write ``frames`` (``(H, W, 3)`` uint8 each) as a looping GIF showing each for ``frame_s`` seconds."""
     import imageio.v2 as imageio
-
-    from resp_env.atomic import atomic_path
 
     path = Path(path)
     with atomic_path(path, suffix=".gif") as tmp:

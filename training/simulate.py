@@ -35,6 +35,8 @@ from resp_env.desired import DesiredPolicy
 from resp_env.rollout import Trajectory, rollout_episodes
 from scenarios.registry import make_scenario
 from training.run_folder import save_figure, write_json
+from training.run_folder import new_figure
+from resp_env.render import SceneRenderer, write_gif
 
 COLLISION_EPS = 0.0
 
@@ -135,8 +137,6 @@ def compute_metrics(traj: Trajectory, dt: float, responsibility: bool) -> dict:
 
 
 def plot_summary(path: Path, traj: Trajectory, series: dict, dt: float, responsibility: bool, title: str) -> None:
-    from training.run_folder import new_figure
-
     fig, axes = new_figure(2, 2, figsize=(10, 7))
     t = (np.arange(series["min_distance"].shape[0]) + 1) * dt
     ax = axes[0, 0]
@@ -175,8 +175,6 @@ def plot_summary(path: Path, traj: Trajectory, series: dict, dt: float, responsi
 def animate_episode(path: Path, traj: Trajectory, episode_index: int, extent, dt: float, size_px: int = 320,
                     max_frames: int = 100) -> None:
     """GIF of one episode: discs coloured by the gamma applied at each step."""
-    from resp_env.render import SceneRenderer, write_gif
-
     acted = np.asarray(traj.acted)[:, episode_index]
     gamma = np.asarray(traj.gamma)[:, episode_index]
     hi = float(max(1.0, np.nanmax(np.where(acted, gamma, 0.0))))

@@ -33,6 +33,8 @@ from resp_env.observation import observation_bounds
 from resp_env.spaces import action_space as gymnasium_action_space
 from wrappers.ego import EgoCore, EgoState
 from wrappers.population import LAW, load_population
+from wrappers.gymnasium_env import versioned_config
+from wrappers.registration import ENV_IDS, ID_DEFAULTS
 
 
 @struct.dataclass
@@ -105,9 +107,6 @@ class RespGymnaxEnv(environment.Environment):
 def make(env_id: str, others: Any = None, ego_slot: int | None = None, **keywords) -> tuple[RespGymnaxEnv, RespGymnaxParams]:
     """``(env, env_params)`` of a registered Gymnasium id (``wrappers.registration.ENV_IDS``), with that id's
     defaults (its population) and ``keywords`` (``max_cycles``, the scenario's config, ...), like ``gymnax.make``."""
-    from wrappers.gymnasium_env import versioned_config
-    from wrappers.registration import ENV_IDS, ID_DEFAULTS
-
     if env_id not in ENV_IDS:
         raise ValueError(f"unknown env id {env_id!r}; choose one of {', '.join(ENV_IDS)}")
     if others is None:

@@ -37,6 +37,7 @@ from resp_env.observation import observation_size
 from resp_env.rollout import step_key_stream, step_keys
 from resp_env.spaces import action_size, env_actions
 from resp_env.types import Scene
+from resp_env.rollout import default_policy
 
 # (name, width); width None = the observation size D.
 SLOT_FIELDS = (
@@ -238,8 +239,6 @@ def population_actions(population, key, state: EnvState, carry, params: EnvParam
     """``(actions (N, A), carry)`` of ``population`` (a ``resp_env.rollout.StatefulPolicy``; ``None``: the env's
     own behaviour, ``resp_env.rollout.default_policy``) for every slot."""
     if population is None:
-        from resp_env.rollout import default_policy
-
         actions = default_policy(params)(key, None, state, params)
     else:
         actions, carry = population(key, state, carry, params)

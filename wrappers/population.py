@@ -14,6 +14,8 @@ from __future__ import annotations
 from typing import Any
 
 from resp_env.env_types import EnvParams
+from agents.policies import FixedGammaPolicy, load_policy
+from agents.priority_rule import PriorityRulePolicy
 
 LAW = "law"
 PRIORITY_RULE = "priority_rule"
@@ -24,10 +26,7 @@ def load_population(source: Any, params: EnvParams):
     if source is None or source == LAW:
         return None
     if source == PRIORITY_RULE:
-        from agents.priority_rule import PriorityRulePolicy
-
         return PriorityRulePolicy()
-    from agents.policies import FixedGammaPolicy, load_policy
 
     if isinstance(source, (int, float)) and not isinstance(source, bool):
         policy = FixedGammaPolicy(float(source))

@@ -67,6 +67,8 @@ def make_vector_env(num_envs: int, version: str, ego_slot: int | None = None, ot
     autoreset_mode=AutoresetMode.NEXT_STEP)``."""
     if render_mode is not None:
         raise ValueError("the JAX vector env does not render; use vectorization_mode='sync' to render each env")
+    # Deferred on purpose: this module is gymnasium's plugin entry point ("gymnasium.envs"), imported by every
+    # `import gymnasium`; registering the ids must not import JAX and the envs.
     from wrappers.gymnasium_env import versioned_config
     from wrappers.vector import EgoVectorEnv
 

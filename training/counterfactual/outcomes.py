@@ -25,6 +25,8 @@ from __future__ import annotations
 import functools
 
 import numpy as np
+from resp_env.filter import binding_pairs
+from resp_env.cbf import pair_indices
 
 REVERSE_TOLERANCE = 0.5  # m/s backwards along the route
 OFF_ROUTE_TOLERANCE = 2.5  # m from the route polyline (about half a lane plus the waypoint lookahead's corner cut)
@@ -141,8 +143,6 @@ def pair_gap(traj, a: int, b: int) -> float:
 def _binding_program():
     import jax
 
-    from resp_env.filter import binding_pairs
-
     @functools.partial(jax.jit, static_argnames="params")
     def over_time(u_des, states, gamma, present, radii, route, params):
         return jax.vmap(lambda u, x, g, m, r, p: binding_pairs(u, x, g, m, r, params, paths=p))(
@@ -163,8 +163,6 @@ def pair_row_binds(traj, a: int, b: int, filter_params) -> bool:
     replay's routes are the paths ahead, so the ``conflict_point`` kind is measured on its crossing rows, not on
     its braking backstop."""
     import jax.numpy as jnp
-
-    from resp_env.cbf import pair_indices
 
     states, present = jnp.asarray(np.asarray(traj.states)[:-1]), jnp.asarray(np.asarray(traj.acted))
     gamma = jnp.asarray(np.asarray(traj.gamma), states.dtype)

@@ -9,6 +9,8 @@ import numpy as np
 from resp_env.rollout import Trajectory
 from training.counterfactual.replay_scene import ReplayScene
 from training.run_folder import save_figure
+from training.run_folder import new_figure
+from resp_env.render import SceneRenderer, write_gif
 
 OTHER_COLOURS = ("C0", "C1", "C2", "C4", "C5", "C6", "C7", "C8", "C9")  # no red: red marks altered agents
 
@@ -31,8 +33,6 @@ def plot_side_by_side(path: Path, replay: ReplayScene, factual: Trajectory, coun
 
     from matplotlib.lines import Line2D
     from matplotlib.patches import Circle
-
-    from training.run_folder import new_figure
 
     present = np.asarray(replay.scene.present, bool)
     extent = _extent(replay, factual, counterfactual)
@@ -82,8 +82,6 @@ def plot_side_by_side(path: Path, replay: ReplayScene, factual: Trajectory, coun
 def plot_counterfactual_eval(path: Path, report: dict) -> None:
     """``resp eval counterfactual``'s figure: the passing-order flip share per change (95% bootstrap interval)
     and the distributions of the yielder's and the passer's delay at the conflict point per change."""
-    from training.run_folder import new_figure
-
     changes = list(report["changes"])
     fig, axes = new_figure(1, 2, figsize=(13, 4.8))
     share = [report["changes"][c]["order_flip"] for c in changes]
@@ -124,8 +122,6 @@ def plot_counterfactual_eval(path: Path, report: dict) -> None:
 def animate_side_by_side(path: Path, replay: ReplayScene, factual: Trajectory, counterfactual: Trajectory,
                          size_px: int = 320, max_frames: int = 60) -> None:
     """A GIF: factual (left) and counterfactual (right) frame by frame, discs coloured by gamma."""
-    from resp_env.render import SceneRenderer, write_gif
-
     extent = _extent(replay, factual, counterfactual)
     gamma_hi = float(max(1.0, np.nanmax(np.asarray(factual.gamma)), np.nanmax(np.asarray(counterfactual.gamma))))
     renderers = [SceneRenderer(extent, size_px, gamma_range=(0.0, gamma_hi)) for _ in range(2)]

@@ -58,6 +58,10 @@ from training.counterfactual.outcomes import agent_outcomes, delay
 from training.progress import phase
 from training.counterfactual.replay_scene import ReplayScene, load_replay_scene
 from training.run_folder import write_json
+from resp_env.rollout import _act_and_init, _advance, _scan, _start
+from agents.policies import load_policy
+from resp_env.compilation_cache import configure as configure_compilation_cache
+from training.counterfactual.plots import animate_side_by_side, plot_side_by_side
 
 WORLD_MULTIPLE = 6  # replays run in batches of a multiple of this: 1 + the eval's 5 changes
 DEFAULT_STEPS = 60  # 6 s: twice the cache's 3 s horizon, so a delay of up to 3 s at the path's end is measured
@@ -120,8 +124,6 @@ def _run_batch(key, scenes, recorded, policy, changes, objective, params, n_step
     """Episodes of a flat batch: scene b (leading axis of ``scenes``/``recorded``) under ``changes[b] (N,)``, one
     key for all: a time-major ``Trajectory`` ``(T, B, ...)``. The step is vmapped inside ONE scan over time (a
     vmap of a scan would re-batch the scan's body until its carry's batching settles: several times the trace)."""
-    from resp_env.rollout import _act_and_init, _advance, _scan, _start
-
     clipped = _ClippedPolicy(policy, *policy_gamma_range(params))
 
     def act_of(change):
@@ -277,10 +279,6 @@ def counterfactual_command(scene: str, agents: list[str], gamma: str | None, mod
                            n_steps: int, seed: int, out: str | Path, n_slots: int = 6, time_warm: bool = False,
                            swap: list[str] | None = None) -> dict:
     """Everything ``resp counterfactual`` does; returns the summary written to ``OUT/summary.json``."""
-    from agents.policies import load_policy
-    from resp_env.compilation_cache import configure as configure_compilation_cache
-    from training.counterfactual.plots import animate_side_by_side, plot_side_by_side
-
     configure_compilation_cache()  # on already since `import resp_env`; idempotent
     if n_steps < 1:
         raise ValueError(f"--steps must be >= 1, got {n_steps}")

@@ -41,6 +41,9 @@ from agents.policies import History
 from resp_env.atomic import atomic_write_bytes
 from resp_env.file_format import check_header, read_npz, require_keys
 from resp_env.types import Scene
+from training.data.scenes import materialize
+from training.data.cache import load_scene_set
+from training.data.scenes import DT
 
 SCENE_FORMAT = "resp.scene"
 SCENE_FORMAT_VERSION = 1
@@ -219,8 +222,6 @@ def materialize_rows(scene_set, rows: np.ndarray, route_frames: int | None = Non
     """``SceneSample`` (NumPy) of scenes given by their slot rows ``rows (S, n_max)`` (the cache's own
     ``scene_rows`` or pair scenes built elsewhere), with ``max(cache horizon, route_frames)`` recorded future
     steps."""
-    from training.data.scenes import materialize
-
     horizon = max(scene_set.config.horizon, int(route_frames or 0))
     custom = dataclasses.replace(scene_set, scene_rows=np.asarray(rows), split=np.ones(len(rows), scene_set.split.dtype),
                                  config=dataclasses.replace(scene_set.config, horizon=horizon))
@@ -236,9 +237,6 @@ def row_labels(scene_set, rows: np.ndarray) -> list[str]:
 def load_cache_scene(path: str | Path, index: int, route_frames: int | None = None) -> ReplayScene:
     """Scene ``index`` of a real-data cache as a ``ReplayScene`` (labels: the recorded track ids; routes over
     ``route_frames`` recorded steps, module docstring)."""
-    from training.data.cache import load_scene_set
-    from training.data.scenes import DT
-
     scene_set = load_scene_set(path)
     if not 0 <= index < scene_set.n_scenes:
         raise ValueError(f"{path}: scene index {index} out of range (the cache has {scene_set.n_scenes} scenes)")

@@ -30,6 +30,7 @@ from resp_env.cbf_kinds import with_gain
 from resp_env.filter import FilterParams, FilterResult, binding_pairs, responsibility_filter
 from resp_env.geometry import disc_offsets, disc_radius
 from resp_env.names import parse_kind_gain
+from training.data.routes import paths_ahead
 
 DEFAULT_FAMILIES = (
     ("distance", 1.0), ("distance", 2.0), ("distance", 4.0),
@@ -106,8 +107,6 @@ def scene_arrays(scene_set, indices: np.ndarray, config: ActivityConfig) -> dict
     offsets = disc_offsets(table.psi[safe], length, config.geometry)
     f32 = lambda a: np.where(present[(...,) + (None,) * (a.ndim - 2)], a, 0.0).astype(np.float32)
     if scene_set.routes is not None:
-        from training.data.routes import paths_ahead
-
         world, valid = scene_set.scene_paths(indices)
         s, n, w, _ = world.shape
         paths = paths_ahead(world.reshape(s * n, w, 2), states[..., :2].reshape(s * n, 2)).reshape(s, n, w, 2)

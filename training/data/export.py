@@ -30,6 +30,10 @@ from resp_env.features import heading_from_velocity
 from resp_env.rollout import Trajectory
 from resp_env.sample import AGENT_TYPE_PEDESTRIAN
 from training.data.track_schema import FRAME_MS, PEDESTRIAN_COLUMNS, TRACK_COLUMNS
+from resp_env.env_types import EnvParams
+from resp_env.filter import FilterParams
+from resp_env.rollout import episode
+from resp_env.types import Scene
 
 VEHICLE_TYPE_NAME = "car"
 PEDESTRIAN_TYPE_NAME = "pedestrian/bicycle"
@@ -194,11 +198,6 @@ def filtered_rollout(
     ``controls (n_steps, N, 2)`` (the filtered control applied at step t).
     """
     import jax
-
-    from resp_env.env_types import EnvParams
-    from resp_env.filter import FilterParams
-    from resp_env.rollout import episode
-    from resp_env.types import Scene
 
     x0 = np.asarray(initial_states, np.float32)
     n_agents = x0.shape[0]

@@ -80,6 +80,8 @@ from training.data.export import export_rollout
 from training.data.highway_config import SUMMARY_NAME, HighwayConfig  # noqa: F401  (re-exported)
 from training.data.track_schema import FRAME_MS, FRAME_S, TRACK_COLUMNS, TrackRows
 from training.run_folder import atomic_write_bytes
+from training.run_folder import new_figure
+from training.progress import progress_bar
 
 SIMULATION_HZ = 10
 ENV_ID = "intersection-v0"
@@ -305,8 +307,6 @@ def scenario_dir(root: str | Path, scenario: str) -> Path:
 
 def plot_recording(path: Path, first: EpisodeRecording, results: list[dict], vehicles_per_frame: list[np.ndarray]) -> None:
     """PNG: the first episode's paths with its crashes, and vehicles on the road per episode with its windows."""
-    from training.run_folder import new_figure
-
     fig, (ax_map, ax_count) = new_figure(1, 2, figsize=(12, 5.5))
     bounds = np.flatnonzero(np.diff(first.track_id)) + 1
     for start, stop in zip(np.r_[0, bounds], np.r_[bounds, first.track_id.size]):
@@ -340,8 +340,6 @@ def record_dataset(root: str | Path, episodes: int, seed: int, config: HighwayCo
     seed, vehicles, frames, rows, ego_track_id, crashes, gridlocks, windows, dropped_rows, wall_s.
     """
     from importlib.metadata import version
-
-    from training.progress import progress_bar
 
     if episodes < 1:
         raise ValueError(f"episodes must be at least 1, got {episodes}")

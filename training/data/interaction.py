@@ -44,6 +44,7 @@ from training.data.track_schema import (  # noqa: F401  (FRAME_MS re-exported: i
     VEHICLE_COLUMNS,
     TrackRows,
 )
+from training.progress import progress_bar
 
 MAX_EXAMPLES = 10
 
@@ -380,8 +381,6 @@ def read_scenario(
     Vehicle and pedestrian files of the same recording number are one recording (they share frames); the
     ``source`` of a track is its file, the recording is ``recording_of_file``.
     """
-    from training.progress import progress_bar
-
     paths = scenario_files(root, scenario, files)
     summary = ReadSummary()
     tables = [read_track_file(p, 0, summary) for p in progress_bar(paths, desc="read", disable=not progress)]

@@ -36,6 +36,7 @@ import numpy as np
 from resp_env.sample import AGENT_TYPE_VEHICLE
 from training.data.interaction import FRAME_MS, TrackTable
 from training.data.maps import RoadMap
+from training.progress import progress_bar
 
 ROUTE_CHOICES = ("driven", "causal")
 # Why a track has no driven route (``TrackRoutes.unmatched_reason``): not a vehicle (lanes are for vehicles); fewer
@@ -444,8 +445,6 @@ def match_routes(table: TrackTable, road: RoadMap, config: RouteConfig = RouteCo
                  progress: bool = False) -> TrackRoutes:
     """Driven and causal routes of every vehicle track of ``table`` on ``road`` (see the module docstring);
     pedestrian/bicycle tracks get none (unmatched, no causal route)."""
-    from training.progress import progress_bar
-
     lanes = _Lanes(road, config)
     by_start, cand_seq, cand_path, cand_turn = _candidate_routes(lanes, config)
     n_rows, n_tracks, w = table.n_rows, table.n_tracks, config.n_points

@@ -44,6 +44,8 @@ from training.data.interaction import (
 )
 from training.data.split import SPLIT_NAMES, SplitConfig, split_scenes
 from training.data.track_schema import FRAME_S
+from training.data.routes import paths_ahead
+from training.data.free_flow import fit_free_flow
 
 if TYPE_CHECKING:
     from training.data.routes import TrackRoutes
@@ -264,8 +266,6 @@ _SAMPLE_HAS_PATH = "path" in {field.name for field in dataclasses.fields(SceneSa
 def _with_paths(sample: SceneSample, scene_set: SceneSet, scene_idx: np.ndarray, rows_t: np.ndarray) -> SceneSample:
     """``sample`` with ``path (S, N, W, 2)`` / ``path_mask (S, N, W)``: each slot's route (``config.route_path``)
     from 2 m behind the agent at T to its end (``training.data.routes.paths_ahead``), in the ego frame."""
-    from training.data.routes import paths_ahead
-
     world, valid = scene_set.scene_paths(scene_idx)
     table = scene_set.table
     safe = np.maximum(rows_t, 0)
@@ -381,7 +381,6 @@ def build_scene_set(
     scene_set = SceneSet(table=table, control=controls, radius=radius, scene_rows=rows[kept], split=labels[kept],
                          config=config, metadata=metadata)
     if config.desired_policy in ROAD_PROFILE:  # the road of the free_flow policy, from the train split only
-        from training.data.free_flow import fit_free_flow
 
         metadata["free_flow_profile"] = fit_free_flow(scene_set).to_json()
     return scene_set

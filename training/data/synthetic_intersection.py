@@ -42,6 +42,11 @@ from resp_env.atomic import atomic_open
 from resp_env.gamma_laws import PriorityRoadLaw, on_major_road, on_priority_side
 from resp_env.gamma_sampler import GammaSampler
 from training.data.export import export_trajectory, trajectory_tracks
+from scenarios.closed_loop import with_cbf_kind
+from scenarios.registry import make_scenario
+from resp_env.features import heading_from_velocity
+from resp_env.rollout import rollout_episodes_jit
+from training.data.crossing_map import write_crossing_map
 
 SCENARIO = "sim_intersection"
 TRUE_GAMMA_DIR = "true_gamma"
@@ -82,9 +87,6 @@ class SyntheticIntersectionConfig:
 
 def simulation_params(config: SyntheticIntersectionConfig):
     """``(scenario, EnvParams)`` of the simulation: the intersection on ``config.cbf_kind`` with the law's gammas."""
-    from scenarios.closed_loop import with_cbf_kind
-    from scenarios.registry import make_scenario
-
     speed = (config.desired_speed, config.desired_speed)
     scenario = make_scenario("intersection", max_agents=config.max_agents, arrival_rate=config.arrival_rate,
                              speed=speed, entry_speed_fraction=config.entry_speed_fraction)
@@ -99,8 +101,6 @@ def desired_heading(trajectory, desired_gain: float) -> np.ndarray:
     """``(T+1, B, N)`` the heading (rad) each slot's linear-feedback u_des steered to: ``u_des = k (v_d [cos psi,
     sin psi] - v)`` inverted, ``psi = atan2(u_des / k + v)``; the last state (no u_des) keeps the previous
     step's heading, an agent first seen there its velocity's."""
-    from resp_env.features import heading_from_velocity
-
     vel = np.asarray(trajectory.states[:-1, ..., 2:], np.float64)
     aim = np.asarray(trajectory.u_des, np.float64) / desired_gain + vel  # = v_d [cos psi, sin psi]
     psi = np.arctan2(aim[..., 1], aim[..., 0])
@@ -140,9 +140,6 @@ def write_synthetic_intersection(root: str | os.PathLike, config: SyntheticInter
     """Simulate and write the dataset under ``root`` (module docstring); returns the summary also written to
     ``root/synthetic.json``. ``progress(done, total)`` is called after each chunk of episodes."""
     import jax
-
-    from resp_env.rollout import rollout_episodes_jit
-    from training.data.crossing_map import write_crossing_map
 
     root = Path(root)
     scenario, params = simulation_params(config)

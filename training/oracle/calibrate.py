@@ -25,6 +25,7 @@ import numpy as np
 
 from resp_env.cbf import CBFParams, pair_condition, pair_rows
 from resp_env.cbf_kinds import with_gain
+from training.progress import progress_bar
 
 GRID = tuple(
     [("distance", g, m, 3.0, s) for g, m, s in itertools.product((0.5, 1.0, 2.0, 4.0, 8.0), (0.0, 0.5, 1.0), (1.0, 1.5))]
@@ -84,8 +85,6 @@ def row_shares(samples, kind, gain, margin, horizon_s, radius_scale, tolerance=1
 
 def calibrate(samples, max_violation: float = 0.01, grid=GRID, progress: bool = False) -> tuple[Calibration, list[dict]]:
     """The chosen candidate and every candidate's shares (module docstring)."""
-    from training.progress import progress_bar
-
     table = []
     for kind, gain, margin, horizon_s, scale in progress_bar(grid, desc="calibrate rows", disable=not progress):
         violated, near = row_shares(samples, kind, gain, margin, horizon_s, scale)

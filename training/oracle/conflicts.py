@@ -39,6 +39,7 @@ import dataclasses
 import numpy as np
 
 from training.data.interaction import recording_of_file
+from training.data.scenes import materialize
 
 FRAMES_PER_S = 10
 RULES = ("pet", "distance", "queue", "scorable")
@@ -278,8 +279,6 @@ class PairScenes:
 
 def pair_samples(scene_set, conflicts: list[Conflict], lead_s: float, split: str | None = "test") -> PairScenes:
     """The pair scenes of ``conflicts`` at ``lead_s`` (module docstring)."""
-    from training.data.scenes import materialize
-
     found = pair_scene_rows(scene_set, conflicts, lead_s, split)
     keep = [k for k, h in enumerate(found) if h is not None]
     if not keep:

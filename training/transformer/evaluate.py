@@ -40,6 +40,7 @@ from training.run_folder import atomic_write_bytes, write_json
 from resp_env.desired import DesiredPolicy
 from training.data.loading import cache_desired, load_split, with_desired
 from agents.desired_model import is_learned
+from training.transformer.train import load_transformer
 
 CSV_COLUMNS = ("method", "activation", "desired", "horizon_s", "ade", "ade_se", "miss_rate", "miss_rate_se", "collision_rate", "k")
 HORIZONS_S = (1.0, 3.0)
@@ -92,8 +93,6 @@ def evaluate(
     progress: bool = True,
 ) -> list[dict]:
     """Evaluate models and baselines on the cache's test split; write ``results.csv``, ``results.md``, ``eval.json``."""
-    from training.transformer.train import load_transformer
-
     out = Path(out)
     with phase("load test split", progress):
         base_samples, settings = load_split(cache, "test", None, max_scenes, seed)

@@ -18,6 +18,10 @@ from matplotlib.patches import Circle
 from resp_env.dynamics import DEFAULT_DT
 from resp_env.sample import SceneSample
 from training.run_folder import new_figure, save_figure
+from training.data.loading import load_split, with_desired
+from training.transformer.evaluate import rollout_config
+from training.transformer.rollout import model_policy, rollout_batch
+from training.transformer.train import load_transformer
 
 COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive")
 
@@ -96,11 +100,6 @@ def plot_gamma_density(
 def plot_first_run(run: str | Path, cache: str | Path, out: str | Path, seed: int = 0, n_samples: int = 64,
                    scene: int = 0, horizon: int = 30) -> Path:
     """Roll out the model of ``run`` on test scene ``scene`` of ``cache`` and draw ``out/gamma_density.png``."""
-    from training.data.loading import load_split, with_desired
-    from training.transformer.evaluate import rollout_config
-    from training.transformer.rollout import model_policy, rollout_batch
-    from training.transformer.train import load_transformer
-
     model = load_transformer(run)
     samples, settings = load_split(cache, "test", None, 0, seed)
     one = with_desired(jax.tree_util.tree_map(lambda x: x[scene : scene + 1], samples), model.desired)
