@@ -215,6 +215,13 @@ def test_train_and_eval_transformer_end_to_end(trained_run, capsys):
     rows = (out / "results.csv").read_text().splitlines()
     assert len(rows) >= 2 and "responsibility" in rows[1]
     json.loads((out / "yield.json").read_text())
+    # --split all: the whole cache, for a model trained on another recording; --table and --yield both use it
+    whole = run.parent / "eval_all"
+    assert main(["eval", "transformer", "--run", str(run), "--data", str(cache), "--split", "all", "--table", "--yield",
+                 "--samples", "2", "--max-scenes", "8", "--no-baselines", "--out", str(whole)]) == 0
+    capsys.readouterr()
+    assert json.loads((whole / "eval.json").read_text())["settings"]["split"] == "all"
+    assert json.loads((whole / "yield.json").read_text())["split"] == "all"
 
 
 def test_offsets_take_each_pair_row_between_its_closest_discs():

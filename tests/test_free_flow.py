@@ -99,6 +99,8 @@ def test_following_free_flow_reproduces_free_driving(recording, tmp_path):
     cache = save_scene_set(scene_set, tmp_path / "road.npz")
     samples, settings = load_split(cache, "test", "free_flow")
     assert settings["desired"] == "free_flow" and settings["desired_gain"] == pytest.approx(fit_free_flow(scene_set).gain)
+    # "all": the whole cache (a model trained on another recording), train and test scenes together
+    assert load_split(cache, "all")[1]["n_scenes"] == scene_set.n_scenes == len(scene_set.indices("train")) + len(samples.present)
     # scenes whose ego drives through the bend alone: only the lone cars (not the follower)
     track_id = scene_set.table.track_id[scene_set.table.track[scene_set.scene_rows[scene_set.indices("test"), 0]]]
     x_world = samples.ego_origin[:, 0]

@@ -64,6 +64,9 @@ def register(cli) -> None:
     p.add_argument("--max-scenes", type=int, default=0, help="evaluate a random subset of test scenes (0: all)")
     p.add_argument("--no-baselines", action="store_true", help="skip the u_des and kinematic baselines")
     p.add_argument("--plot", action="store_true", help="also draw the gamma-density figure for one test scene")
+    p.add_argument("--split", choices=("test", "all"), default="test",
+                   help="scenes and conflicts of the test split (default) or of the whole cache (for a model trained "
+                        "on another recording); --table and --yield both use it")
     p.add_argument("--yield", dest="yield_test", action="store_true",
                    help="the yield test: does gamma rank the agent that gave way as more responsible (yield.json)")
     p.add_argument("--seed", type=int, default=0)
@@ -151,12 +154,14 @@ def _eval(args: argparse.Namespace) -> int:
     output_dir(args.out, overwrite=args.overwrite)
     runs = find_runs(args.run)
     if args.table:
-        rows = evaluate(runs, args.data, args.out, args.samples, args.max_scenes, args.seed, not args.no_baselines)
+        rows = evaluate(runs, args.data, args.out, args.samples, args.max_scenes, args.seed, not args.no_baselines,
+                        split=args.split)
         print(markdown_table(rows))
     if args.yield_test:
         from training.oracle.yield_eval import evaluate_yield
 
-        print(json.dumps(evaluate_yield(runs, args.data, args.out, args.samples, args.max_scenes, args.seed), indent=1))
+        print(json.dumps(evaluate_yield(runs, args.data, args.out, args.samples, args.max_scenes, args.seed,
+                                        split=args.split), indent=1))
     if args.plot:
         from training.transformer.plots import plot_first_run
 

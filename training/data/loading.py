@@ -49,14 +49,15 @@ def cache_desired(cache, spec: str | None = None, scene_set: SceneSet | None = N
 def load_split(
     cache: str | Path, split: str, desired: str | None = None, max_scenes: int = 0, seed: int = 0
 ) -> tuple[SceneSample, dict]:
-    """Scenes of ``split`` (``"train"``/``"test"``) from a cache, optionally a random subset of ``max_scenes``,
-    with ``u_des`` for ``desired`` (default: the cache's). Returns ``(samples, settings)``."""
+    """Scenes of ``split`` (``"train"``, ``"test"``, or ``"all"``: the whole cache, for a model trained on another
+    recording) from a cache, optionally a random subset of ``max_scenes``, with ``u_des`` for ``desired`` (default:
+    the cache's). Returns ``(samples, settings)``."""
     cache = Path(cache)
     if not cache.exists():
         raise FileNotFoundError(f"scene cache {cache} not found (build one with `resp data interaction`)")
     scene_set = load_scene_set(cache)
     settings = cache_settings(scene_set.metadata)
-    indices = scene_set.indices(split)
+    indices = scene_set.indices(None if split == "all" else split)
     if indices.size == 0:
         raise ValueError(f"{cache} has no {split} scenes")
     if max_scenes and indices.size > max_scenes:

@@ -224,8 +224,9 @@ def gamma_spread(gamma: np.ndarray, present: np.ndarray) -> dict:
 
 
 def evaluate_yield(runs, cache, out, n_samples: int = 8, max_scenes: int = 0, seed: int = 0,
-                   config: YieldConfig = YieldConfig()) -> dict:
-    """``yield.json`` and ``gamma_spread.json`` for each run (in ``out``, or ``out/<run name>/`` for several)."""
+                   config: YieldConfig = YieldConfig(), split: str = "test") -> dict:
+    """``yield.json`` and ``gamma_spread.json`` for each run (in ``out``, or ``out/<run name>/`` for several), over
+    the conflicts and scenes of ``split`` (``"test"``, or ``"all"``: the whole cache)."""
     from pathlib import Path
 
     out = Path(out)
@@ -240,8 +241,9 @@ def evaluate_yield(runs, cache, out, n_samples: int = 8, max_scenes: int = 0, se
         def samples_fn(samples, desired=desired):
             return with_desired(samples, desired)
 
-        report = yield_test(model, scene_set, samples_fn, config)
-        test = with_desired(load_split(cache, "test", None, max_scenes or 200, seed)[0], desired)
+        report = yield_test(model, scene_set, samples_fn, config, None if split == "all" else split)
+        report["split"] = split
+        test = with_desired(load_split(cache, split, None, max_scenes or 200, seed)[0], desired)
         draw = jax.jit(jax.vmap(lambda s, k, model=model: model.sample(k, s, n_samples).gamma))
         keys = jax.random.split(jax.random.PRNGKey(seed), test.present.shape[0])
         gamma = np.concatenate([np.asarray(draw(jax.tree_util.tree_map(lambda x, i=i: jnp.asarray(x[i:i + 256]), test),

@@ -91,11 +91,13 @@ def evaluate(
     seed: int = 0,
     baselines: bool = True,
     progress: bool = True,
+    split: str = "test",
 ) -> list[dict]:
-    """Evaluate models and baselines on the cache's test split; write ``results.csv``, ``results.md``, ``eval.json``."""
+    """Evaluate models and baselines on the cache's ``split`` (``"test"``, or ``"all"`` for a model trained on
+    another recording); write ``results.csv``, ``results.md``, ``eval.json``."""
     out = Path(out)
-    with phase("load test split", progress):
-        base_samples, settings = load_split(cache, "test", None, max_scenes, seed)
+    with phase(f"load the {split} scenes", progress):
+        base_samples, settings = load_split(cache, split, None, max_scenes, seed)
     dt = settings["dt"]
     horizon = int(round(max(HORIZONS_S) / dt))
     rows: list[dict] = []
