@@ -38,6 +38,9 @@ def test_is_a_gymnax_environment_with_the_ids_spaces(face):
         make("resp/Nothing-v0")
 
 
+# Slow marker (issue 33, session 12): a whole episode of both faces stepped from Python (about 25 s cold); the
+# traced step limit and the gymnax loop stay in the default suite. Assertions unchanged.
+@pytest.mark.slow
 def test_plays_the_gymnasium_ids_episode_of_a_seed_and_auto_resets(face):
     import gymnasium
 

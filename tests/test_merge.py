@@ -79,6 +79,9 @@ def test_bad_configurations_are_refused():
         MergeConfig(max_agents=8, n_initial=8, initial_distance=(8.0, 20.0))  # the fourth in a queue starts 50 m out
 
 
+# Slow marker (issue 33, session 12): the API test with the filter on and an episode stepped from Python (about 20 s
+# cold); check_env[resp/Merge-v0] (filter off) stays in the default suite. Assertions unchanged.
+@pytest.mark.slow
 def test_merge_v0_passes_the_pettingzoo_api_with_the_filter_and_keeps_agents_apart():
     from pettingzoo.test import parallel_api_test
 

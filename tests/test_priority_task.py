@@ -123,6 +123,9 @@ def test_priority_ids_are_registered_with_the_task_settings():
     assert priority_intersection_v0.raw_env.metadata["name"] == "priority_intersection_v0"
 
 
+# Slow marker (issue 33, session 12: the default suite ran 757 s cold, over its 12 minutes): a whole episode stepped
+# from Python (about 30 s cold); assertions unchanged.
+@pytest.mark.slow
 def test_ego_acting_like_the_others_scores_the_teams_return_over_the_whole_episode():
     """With the ego's episode the env's (``whole_episode``, on with a priority-weighted reward) and the ego acting
     with the others' rule, the ego's return is the team's: the single-agent view cannot score differently from the
