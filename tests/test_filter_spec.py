@@ -224,6 +224,9 @@ def test_train_and_eval_transformer_end_to_end(trained_run, capsys):
     assert json.loads((whole / "yield.json").read_text())["split"] == "all"
 
 
+# Slow marker (issue 33, session 12): about 30 s cold (the filter eagerly, single and batched, with and without
+# offsets: ~450 programs); assertions unchanged.
+@pytest.mark.slow
 def test_offsets_take_each_pair_row_between_its_closest_discs():
     """``responsibility_filter(..., offsets=)``: the rows of multi-disc agents (``resp_env.geometry``), as
     ``training.data.constraint_stats`` needs them, with the filter's own convergence check and diagnostics."""
