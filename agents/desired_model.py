@@ -28,7 +28,7 @@ from agents.config import DictConfig
 from resp_env.desired import LEARNED, ROAD_PROFILE, DesiredPolicy
 from resp_env.dynamics import DEFAULT_DT
 from resp_env.dynamics import step as dynamics_step
-from resp_env.features import HEADING_MIN_SPEED, recent_acceleration, rotate, wrap_angle
+from resp_env.features import recent_acceleration, rotate, step_heading, wrap_angle
 from resp_env.sample import SceneSample
 from resp_env.free_flow import FreeFlowProfile
 
@@ -131,10 +131,7 @@ class DesiredModel(eqx.Module):
             accel = recent_acceleration(hist[..., 3:5], m, window, dt)
             u = self(hist, m, accel)
             state = dynamics_step(hist[-1, :, 1:5], u, dt)
-            moving = jnp.sum(state[:, 2:] ** 2, -1) >= HEADING_MIN_SPEED**2
-            vx = jnp.where(moving, state[:, 2], 1.0)  # finite gradients of arctan2 for slow agents
-            vy = jnp.where(moving, state[:, 3], 0.0)
-            psi = jnp.where(moving, jnp.arctan2(vy, vx), hist[-1, :, 5])
+            psi = step_heading(state[:, 2:], hist[-1, :, 5])
             row = jnp.concatenate([hist[-1, :, :1], state, psi[:, None]], -1)
             row = jnp.where(present[:, None], row, hist[-1])
             hist = jnp.concatenate([hist[1:], row[None]], 0)

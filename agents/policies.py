@@ -56,7 +56,7 @@ from resp_env.env import desired_controls
 from resp_env.env_routes import target_heading
 from resp_env.env_types import EnvParams, EnvState
 from resp_env.filter import FilterParams
-from resp_env.features import HEADING_MIN_SPEED, nearest_slots, observe_scene, rotate
+from resp_env.features import nearest_slots, observe_scene, rotate, step_heading
 from resp_env.rollout import StatefulPolicy
 from resp_env.sample import SceneSample
 
@@ -128,11 +128,8 @@ def push_history(history: History, state: EnvState) -> History:
     ``HEADING_MIN_SPEED``; an agent with no held heading (new, or slow since it appeared) faces along its route."""
     same = history.agent_id == state.agent_id
     mask = history.mask & same[None, :]
-    vel = state.states[:, 2:]
-    speed = jnp.linalg.norm(vel, axis=-1)
     route_heading = target_heading(state.states[:, :2], state.route, state.target_index)
-    held = jnp.where(mask[-1], history.heading[-1], route_heading)
-    heading = jnp.where(speed >= HEADING_MIN_SPEED, jnp.arctan2(vel[:, 1], vel[:, 0]), held)
+    heading = step_heading(state.states[:, 2:], jnp.where(mask[-1], history.heading[-1], route_heading))
     return History(
         states=jnp.concatenate([history.states[1:], state.states[None]], axis=0),
         heading=jnp.concatenate([history.heading[1:], heading[None].astype(history.heading.dtype)], axis=0),

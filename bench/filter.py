@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 jax.config.update("jax_enable_x64", True)
 
-from resp_env.filter import FilterParams, batched_filter, build_qp, dense_inequalities  # noqa: E402
+from resp_env.filter import FilterInputs, FilterParams, batched_filter, build_qp, dense_inequalities  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 SEED = 0
@@ -88,7 +88,7 @@ def make_ours(params, mode):
 
 def make_qpax(params, mode):
     def dense_one(u_des, states, gamma, present, radii):
-        qp, _ = build_qp(u_des, states, gamma, present, radii, params)
+        qp, _ = build_qp(FilterInputs(u_des, states, gamma, present, radii), params)
         a, c = dense_inequalities(qp)
         n = qp.hess_diag.shape[0]
         x = qpax.solve_qp_primal(
@@ -149,7 +149,7 @@ def run(sizes, batches, dtypes) -> list[dict]:
         compile_time(peer, args)
         ours_s, peer_s = rate(ours, args), rate(peer, args, rounds=PEER_ROUNDS)
         res = jax.jit(lambda *a: batched_filter(*a, params))(*args)
-        qps, _ = jax.vmap(lambda u, s, g, p, r: build_qp(u, s, g, p, r, params))(*args)
+        qps, _ = jax.vmap(lambda u, s, g, p, r: build_qp(FilterInputs(u, s, g, p, r), params))(*args)
         if (n_agents, dtype_name) not in osqp_cache:
             a_all, c_all = jax.vmap(dense_inequalities)(qps)
             qps_np = tuple(np.asarray(v, np.float64) for v in (qps.hess_diag, qps.linear, a_all, c_all))

@@ -3,8 +3,8 @@
 The names a user needs, imported on first use (``import resp_env`` itself loads nothing heavy); everything else
 stays in its module (``resp_env.filter.build_qp``, ``resp_env.cbf.pair_rows``, ...). See docs/api.md.
 
-- filter: ``responsibility_filter``, ``batched_filter``, ``FilterParams``, ``FilterResult``, ``FilterDiagnostics``,
-  ``CBFParams``;
+- filter: ``responsibility_filter``, ``batched_filter``, ``filter_scene`` (the filter on one ``FilterInputs``),
+  ``FilterInputs``, ``FilterParams``, ``FilterResult``, ``FilterDiagnostics``, ``CBFParams``;
 - scenes: ``Scene`` (what ``reset`` starts from), ``SceneSample`` (what models condition on);
 - env: ``reset``, ``env_step``, ``desired_controls``, ``observe``, ``EnvParams``, ``EnvState``, ``StepInfo``,
   ``ArrivalProcess``, ``RewardWeights``, ``GammaSampler``, ``VectorEnv`` (the pure JAX vector env; the host
@@ -30,6 +30,8 @@ _configure_cpu_loops()  # batch-1 filter loops as one XLA kernel (resp_env.cpu_l
 _EXPORTS = {
     "responsibility_filter": "resp_env.filter",
     "batched_filter": "resp_env.filter",
+    "filter_scene": "resp_env.filter",
+    "FilterInputs": "resp_env.filter",
     "FilterParams": "resp_env.filter",
     "FilterResult": "resp_env.filter",
     "FilterDiagnostics": "resp_env.filter",

@@ -36,7 +36,7 @@ from resp_env.desired import DesiredContext
 from resp_env.dynamics import step as integrate
 from resp_env.env_routes import advance_waypoints, target_heading
 from resp_env.env_types import EnvParams, EnvState, StepInfo
-from resp_env.features import HEADING_MIN_SPEED, recent_acceleration
+from resp_env.features import recent_acceleration, step_heading
 from resp_env.filter import responsibility_filter
 from resp_env.observation import observe
 from resp_env.priority import draw_priorities
@@ -118,8 +118,7 @@ def push_history(state: EnvState, still: Bool[Array, "N"], entered: Bool[Array, 
         return state
     states = state.states
     towards = target_heading(states[:, :2], state.route, state.target_index)
-    moving = jnp.sum(states[:, 2:] ** 2, -1) >= HEADING_MIN_SPEED**2
-    psi = jnp.where(moving, jnp.arctan2(states[:, 3], jnp.where(moving, states[:, 2], 1.0)), towards)
+    psi = step_heading(states[:, 2:], towards)
     row = jnp.concatenate([jnp.zeros_like(states[:, :1]), states, psi[:, None]], -1)
     kept = state.history_mask[1:] & ~entered[None]
     return dataclasses.replace(state, history=jnp.concatenate([state.history[1:], row[None]], 0),

@@ -21,6 +21,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float
 
 from resp_env.desired import DesiredContext, DesiredPolicy
 from resp_env.dynamics import DEFAULT_DT
@@ -57,6 +58,18 @@ def world_to_ego(points, origin, yaw):
 def ego_to_world(points, origin, yaw):
     """Inverse of ``world_to_ego``: ``R(yaw) p + origin``."""
     return rotate(points, yaw) + origin
+
+
+def step_heading(velocity: Float[Array, "N 2"], held: Float[Array, "N"],
+                 min_speed: float = HEADING_MIN_SPEED) -> Float[Array, "N"]:
+    """The heading (rad) of one new step: along ``velocity``, or ``held`` where the agent is slower than
+    ``min_speed`` (the rule of ``heading_from_velocity``, one step at a time: simulated double integrators have no
+    yaw). Differentiable everywhere: slow agents take a dummy velocity, since the gradients of ``arctan2`` at 0 are
+    NaN and ``where`` would multiply them by 0 rather than drop them."""
+    moving = jnp.sum(velocity**2, axis=-1) >= min_speed**2
+    vx = jnp.where(moving, velocity[..., 0], 1.0)
+    vy = jnp.where(moving, velocity[..., 1], 0.0)
+    return jnp.where(moving, jnp.arctan2(vy, vx), held)
 
 
 def heading_from_velocity(velocity, mask, min_speed: float = HEADING_MIN_SPEED):

@@ -206,6 +206,54 @@ class FilterResult(eqx.Module):
     diagnostics: FilterDiagnostics
 
 
+class FilterInputs(eqx.Module):
+    """Everything the filter is told about one scene (a batch: the same on leading axes), the one type every
+    internal step takes (``build_qp``, the pruned solve, ``binding_pairs``): a new input is a new field here.
+
+    ``u_des (N, 2)``, ``states (N, 4)`` rows ``[px, py, vx, vy]``, ``gamma (N,)``, ``present (N,)``, ``radii (N,)``
+    (disc radius per agent, m); optional per-agent boxes ``lower, upper (N, 2)`` (default ``+-u_max``), disc
+    centres ``offsets (N, K, 2)`` relative to each agent's centre (world frame, ``resp_env.geometry``), and the
+    paths ahead ``paths (N, W, 2)`` with ``path_mask (N, W)`` (the ``conflict_point`` kind's; ignored by the
+    others)."""
+
+    u_des: Float[Array, "N 2"]
+    states: Float[Array, "N 4"]
+    gamma: Float[Array, "N"]
+    present: Bool[Array, "N"]
+    radii: Float[Array, "N"]
+    lower: Float[Array, "N 2"] | None = None
+    upper: Float[Array, "N 2"] | None = None
+    offsets: Float[Array, "N K 2"] | None = None
+    paths: Float[Array, "N W 2"] | None = None
+    path_mask: Bool[Array, "N W"] | None = None
+
+    @property
+    def n_agents(self) -> int:
+        return self.states.shape[-2]
+
+    def fields(self) -> tuple:
+        """The fields in declaration order (``FilterInputs(*inputs.fields())`` rebuilds it)."""
+        return tuple(getattr(self, f.name) for f in dataclasses.fields(self))
+
+    def sanitised(self) -> tuple[Array, Array, "FilterInputs"]:
+        """``(inputs_finite (), agent_finite (N,), copy)``: every non-finite entry of a float input replaced by 0.
+
+        A scene with a non-finite input of a present agent (or box) is solved on this finite copy, reported
+        unconverged and given the fallback. Solving the copy, not the raw input, is what keeps gradients finite: a
+        NaN inside the solve would turn every zero cotangent of the batch's shared parameters into NaN."""
+        agent_finite = jnp.ones(self.present.shape, bool)
+        cleaned = {}
+        for name in ("u_des", "states", "gamma", "radii", "lower", "upper", "offsets", "paths"):
+            a = getattr(self, name)
+            if a is None:
+                continue
+            finite = jnp.isfinite(a)
+            agent_finite = agent_finite & jnp.all(finite.reshape(finite.shape[0], -1), axis=1)
+            cleaned[name] = jnp.where(finite, a, jnp.zeros((), a.dtype))
+        agent_finite = agent_finite | ~self.present
+        return jnp.all(agent_finite), agent_finite, dataclasses.replace(self, **cleaned)
+
+
 NO_PAIR_VALUE = 1e6
 
 
@@ -215,24 +263,16 @@ def default_bounds(n_agents: int, params: FilterParams, dtype) -> tuple[Array, A
 
 
 def build_qp(
-    u_des: Float[Array, "N 2"],
-    states: Float[Array, "N 4"],
-    gamma: Float[Array, "N"],
-    present: Bool[Array, "N"],
-    radii: Float[Array, "N"],
+    inputs: FilterInputs,
     params: FilterParams,
-    lower: Float[Array, "N 2"] | None = None,
-    upper: Float[Array, "N 2"] | None = None,
-    offsets: Float[Array, "N K 2"] | None = None,
-    paths: Float[Array, "N W 2"] | None = None,
-    path_mask: Bool[Array, "N W"] | None = None,
     pairs: tuple[Int[Array, "S"], Int[Array, "S"]] | None = None,
 ) -> tuple[FilterQP, Bool[Array, "N"]]:
     """Assemble the structured QP of one scene (weights normalised by ``W``, module docstring); also returns
-    which gammas were clipped into ``params.gamma_range``. ``offsets``: disc centres per agent (``pair_rows``).
-    ``paths``, ``path_mask``: the agents' paths ahead, used by the ``conflict_point`` kind
-    (``resp_env.cbf.pair_rows``), which also gets the weights and the unconstrained optimum to choose the order at
-    crossings. ``pairs``: run-time row slots (pruned rows, ``resp_env.pruning``); default all pairs."""
+    which gammas were clipped into ``params.gamma_range``. ``inputs.offsets``: disc centres per agent
+    (``pair_rows``). ``inputs.paths``, ``path_mask``: the agents' paths ahead, used by the ``conflict_point`` kind
+    (``resp_env.cbf.pair_rows``), which also gets the weights to choose the order at crossings. ``pairs``: run-time
+    row slots (pruned rows, ``resp_env.pruning``); default all pairs."""
+    u_des, states, gamma, present, radii, lower, upper, offsets, paths, path_mask = inputs.fields()
     n_agents = states.shape[0]
     dtype = states.dtype
     if lower is None or upper is None:
@@ -310,29 +350,20 @@ def pair_values(qp: FilterQP, u: Float[Array, "N 2"]) -> Float[Array, "P"]:
 
 
 def binding_pairs(
-    u_des: Float[Array, "N 2"],
-    states: Float[Array, "N 4"],
-    gamma: Float[Array, "N"],
-    present: Bool[Array, "N"],
-    radii: Float[Array, "N"],
+    inputs: FilterInputs,
     params: FilterParams = FilterParams(),
-    lower: Float[Array, "N 2"] | None = None,
-    upper: Float[Array, "N 2"] | None = None,
-    offsets: Float[Array, "N K 2"] | None = None,
-    paths: Float[Array, "N W 2"] | None = None,
-    path_mask: Bool[Array, "N W"] | None = None,
     tolerance: float = 1e-6,
     at: Float[Array, "N 2"] | None = None,
 ) -> Bool[Array, "P"]:
     """Which of the C(N,2) pair rows bind: the rows the filter itself builds from these inputs (``build_qp``,
-    the same arguments as ``responsibility_filter``, paths and weights included, so the ``conflict_point`` kind
-    gets its crossing rows and its order), violated by more than ``tolerance`` at the unconstrained optimum
+    the filter's own inputs, paths and weights included, so the ``conflict_point`` kind gets its crossing rows
+    and its order), violated by more than ``tolerance`` at the unconstrained optimum
     ``clip(gamma / (gamma + beta1) u_des)`` (the solution where no row binds), or at the controls ``at (N, 2)``
     (e.g. recorded ones). The one place outside the filter
     that tells whether gamma can change what a pair does (``training.counterfactual.outcomes.pair_row_binds``,
     the data statistics). Where a single row binds it is exactly the filter's active row
     (``FilterDiagnostics.active_pairs``; tests/test_filter_basics.py)."""
-    qp, _ = build_qp(u_des, states, gamma, present, radii, params, lower, upper, offsets, paths, path_mask)
+    qp, _ = build_qp(inputs, params)
     if at is None:
         at = jnp.clip(-qp.linear[:-1] / qp.hess_diag[:-1], qp.lower.reshape(-1), qp.upper.reshape(-1)).reshape(-1, 2)
     return qp.rows.present & (pair_values(qp, at) < -tolerance)
@@ -472,20 +503,25 @@ def responsibility_filter(
     ``offsets (N, K, 2)``: K disc centres per agent relative to its centre (world frame, ``resp_env.geometry``);
     each pair's row is then taken between its closest discs (``resp_env.cbf.pair_rows``) and ``radii`` is each
     disc's radius. Optional paths ahead ``paths (N, W, 2)`` with ``path_mask (N, W)`` (the ``conflict_point``
-    kind's; ignored by the others). For a batch of scenes use ``batched_filter`` or ``jax.vmap`` (the same
-    computation).
+    kind's; ignored by the others): the fields of ``FilterInputs``, which ``filter_scene`` takes whole. For a batch
+    of scenes use ``batched_filter`` or ``jax.vmap`` (the same computation).
     """
+    return filter_scene(FilterInputs(u_des, states, gamma, present, radii, lower, upper, offsets, paths, path_mask),
+                        params)
+
+
+def filter_scene(inputs: FilterInputs, params: FilterParams = FilterParams()) -> FilterResult:
+    """``responsibility_filter`` on one scene's ``FilterInputs`` (``jax.vmap`` it over a batch)."""
     _check_solver(params)
-    inputs_finite, agent_finite, (u_des, states, gamma, radii, lower, upper, offsets, paths) = _sanitise(
-        present, u_des, states, gamma, radii, lower, upper, offsets, paths)
-    qp, clamped = build_qp(u_des, states, gamma, present, radii, params, lower, upper, offsets, paths, path_mask)
-    if states.shape[0] < 2:
+    inputs_finite, agent_finite, inputs = inputs.sanitised()
+    present, u_des = inputs.present, inputs.u_des
+    qp, clamped = build_qp(inputs, params)
+    if inputs.n_agents < 2:
         return _unconstrained(qp, clamped, present, u_des, params, inputs_finite)
-    if pruning.prunes(states.shape[0], params.neighbours):
-        return _pruned_filter(params, inputs_finite, agent_finite, u_des, states, gamma, present, radii, lower, upper,
-                              offsets, paths, path_mask)
+    if pruning.prunes(inputs.n_agents, params.neighbours):
+        return _pruned_filter(params, inputs_finite, agent_finite, inputs)
     # Pairs touching an agent with non-finite inputs are ignored by the fallback and the distance diagnostics.
-    ii, jj = pair_indices(states.shape[0])
+    ii, jj = pair_indices(inputs.n_agents)
     qp = eqx.tree_at(lambda q: q.rows.present, qp, qp.rows.present & agent_finite[ii] & agent_finite[jj])
     x, duals, iters, resolved = solve(qp, params)
     return _result(qp, clamped, x, duals, iters, resolved, present, u_des, params, inputs_finite)
@@ -504,13 +540,11 @@ def _slots(params: FilterParams, priority, agent_finite, states, present, radii,
     return pruning.neighbour_slots(jax.lax.stop_gradient(jnp.where(priority, -jnp.inf, gap)), params.neighbours)
 
 
-def _solve_on_slots(params: FilterParams, slots, u_des, states, gamma, present, radii, lower, upper, offsets, paths,
-                    path_mask):
+def _solve_on_slots(params: FilterParams, slots, inputs: FilterInputs):
     """Build and solve the QP on the row slots ``(pair_i, pair_j, keep)``: ``(qp, clamped, x, duals, iterations,
     resolved)``."""
     pair_i, pair_j, keep = slots
-    qp, clamped = build_qp(u_des, states, gamma, present, radii, params, lower, upper, offsets, paths, path_mask,
-                           pairs=(pair_i, pair_j))
+    qp, clamped = build_qp(inputs, params, pairs=(pair_i, pair_j))
     rows = inert_absent(dataclasses.replace(qp.rows, present=qp.rows.present & keep), params.cbf.inert_h)
     qp = eqx.tree_at(lambda q: q.rows, qp, rows)
     return (qp, clamped, *solve(qp, params))
@@ -530,7 +564,8 @@ def _pruned_violations(full_rows: PairRows, qp: FilterQP, x: Array) -> Array:
 @partial(jax.custom_vjp, nondiff_argnums=(0,))
 def _with_slot_gradient(params, x, slots, *inputs):
     """``x`` (the solution found by the repair loop, computed without gradients) with the gradient of the QP on
-    its final ``slots``: the backward pass solves that QP again and differentiates it (``_solve_on_slots``)."""
+    its final ``slots``: the backward pass solves that QP again and differentiates it (``_solve_on_slots``).
+    ``inputs``: ``FilterInputs.fields()`` (a flat tuple, so integer and boolean fields can take ``None``)."""
     return x
 
 
@@ -540,7 +575,7 @@ def _slot_gradient_fwd(params, x, slots, *inputs):
 
 def _slot_gradient_bwd(params, residuals, x_bar):
     slots, inputs = residuals
-    _, pullback = jax.vjp(lambda *a: _solve_on_slots(params, slots, *a)[2], *inputs)
+    _, pullback = jax.vjp(lambda *a: _solve_on_slots(params, slots, FilterInputs(*a))[2], *inputs)
     cotangents = pullback(x_bar)
     # Integer and boolean inputs (the presence and path masks) take no cotangent.
     cotangents = tuple(None if a is None or not jnp.issubdtype(a.dtype, jnp.floating) else c
@@ -551,26 +586,25 @@ def _slot_gradient_bwd(params, residuals, x_bar):
 _with_slot_gradient.defvjp(_slot_gradient_fwd, _slot_gradient_bwd)
 
 
-def _pruned_filter(params, inputs_finite, agent_finite, u_des, states, gamma, present, radii, lower, upper, offsets,
-                   paths, path_mask) -> FilterResult:
+def _pruned_filter(params, inputs_finite, agent_finite, inputs: FilterInputs) -> FilterResult:
     """The filter on ``params.neighbours`` rows per agent, checked against every pair (``resp_env.pruning``).
 
     A ``lax.while_loop`` solves on the nearest-neighbour slots, checks the pruned pairs at the solution and, while
     one is violated (at most ``PRUNED_REPAIRS`` times), solves again with every pair violated so far ranked
     first. Under ``vmap`` the loop runs another round only while some scene of the batch needs one. The loop
     runs without gradients; ``_with_slot_gradient`` gives the solution the gradient of the QP on its final slots."""
-    n_agents = states.shape[0]
+    n_agents = inputs.n_agents
     ii, jj = pair_indices(n_agents)
     # The check's rows: every pair, without paths (the conflict_point kind's braking backstop).
-    full_rows = jax.lax.stop_gradient(pair_rows(states, radii, present, params.cbf, offsets))
+    full_rows = jax.lax.stop_gradient(pair_rows(inputs.states, inputs.radii, inputs.present, params.cbf,
+                                                inputs.offsets))
     full_rows = inert_absent(dataclasses.replace(full_rows, present=full_rows.present & agent_finite[ii]
                                                  & agent_finite[jj]), params.cbf.inert_h)
-    inputs = (u_des, states, gamma, present, radii, lower, upper, offsets, paths, path_mask)
     frozen = jax.lax.stop_gradient(inputs)
 
     def solve_round(priority):
-        slots = _slots(params, priority, agent_finite, frozen[1], frozen[3], frozen[4], frozen[7])
-        out = _solve_on_slots(params, slots, *frozen)
+        slots = _slots(params, priority, agent_finite, frozen.states, frozen.present, frozen.radii, frozen.offsets)
+        out = _solve_on_slots(params, slots, frozen)
         return out, _pruned_violations(full_rows, out[0], out[2])
 
     def cond(carry):
@@ -591,28 +625,10 @@ def _pruned_filter(params, inputs_finite, agent_finite, u_des, states, gamma, pr
     _, _, out, violated, first_violation = jax.lax.while_loop(cond, body, start)
     qp, clamped, x, duals, iters, resolved = out
     slots = (qp.rows.pair_i, qp.rows.pair_j, qp.rows.present)
-    x = _with_slot_gradient(params, x, slots, *inputs)
+    x = _with_slot_gradient(params, x, slots, *inputs.fields())
     report = _PrunedReport(full_rows=full_rows, violation=first_violation, unresolved=jnp.any(violated))
-    return _result(qp, clamped, x, duals, iters, resolved, present, u_des, params, inputs_finite, report)
-
-
-def _sanitise(present, *arrays):
-    """``(inputs_finite (), agent_finite (N,), arrays)``: every non-finite entry replaced by 0 (``None`` stays).
-
-    A scene with a non-finite input of a present agent (or box) is solved on this finite copy, reported
-    unconverged and given the fallback. Solving the copy, not the raw input, is what keeps gradients finite: a
-    NaN inside the solve would turn every zero cotangent of the batch's shared parameters into NaN."""
-    agent_finite = jnp.ones(present.shape, bool)
-    cleaned = []
-    for a in arrays:
-        if a is None:
-            cleaned.append(None)
-            continue
-        finite = jnp.isfinite(a)
-        agent_finite = agent_finite & jnp.all(finite.reshape(finite.shape[0], -1), axis=1)
-        cleaned.append(jnp.where(finite, a, jnp.zeros((), a.dtype)))
-    agent_finite = agent_finite | ~present
-    return jnp.all(agent_finite), agent_finite, tuple(cleaned)
+    return _result(qp, clamped, x, duals, iters, resolved, inputs.present, inputs.u_des, params, inputs_finite,
+                   report)
 
 
 def batched_filter(
@@ -633,6 +649,5 @@ def batched_filter(
     It is a plain ``jax.vmap``: under vmap the structured solver folds the mapped axis into its batch-last kernel
     (``structured_qp``'s ``custom_vmap``), so nested or outer vmaps (e.g. over environments) run it too.
     """
-    return jax.vmap(responsibility_filter, in_axes=(0, 0, 0, 0, 0, None, 0, 0, 0, 0, 0))(
-        u_des, states, gamma, present, radii, params, lower, upper, offsets, paths, path_mask
-    )
+    inputs = FilterInputs(u_des, states, gamma, present, radii, lower, upper, offsets, paths, path_mask)
+    return jax.vmap(filter_scene, in_axes=(0, None))(inputs, params)

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
-from resp_env.filter import FilterParams, build_qp
+from resp_env.filter import FilterInputs, FilterParams, build_qp
 
 
 def _polish_on(hess, lin, a, c, active):
@@ -46,8 +46,8 @@ def reference_solution(u_des, states, gamma, present, radii, params=FilterParams
     """``(u (N, 2), slack)`` of one scene in float64, or ``None`` when Clarabel finds the QP infeasible."""
     with jax.enable_x64(True):
         f64 = lambda v: None if v is None else jnp.asarray(np.asarray(v, np.float64))  # noqa: E731
-        qp, _ = build_qp(f64(u_des), f64(states), f64(gamma), jnp.asarray(present), f64(radii), params, f64(lower),
-                         f64(upper))
+        qp, _ = build_qp(FilterInputs(f64(u_des), f64(states), f64(gamma), jnp.asarray(present), f64(radii),
+                                      f64(lower), f64(upper)), params)
     return reference_qp_solution(qp)
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from resp_env.cbf import CBFParams
-from resp_env.filter import FilterParams, binding_pairs, build_qp, pair_values, responsibility_filter
+from resp_env.filter import FilterInputs, FilterParams, binding_pairs, build_qp, pair_values, responsibility_filter
 from resp_env.names import CBF_KINDS
 
 # Each kind compiles its own two-agent filter (~15 s on 2 cores): the default suite checks the kind the helper
@@ -45,8 +45,8 @@ def test_binding_pairs_is_the_filters_active_row(kind):
     def both(u_des, states, gamma, paths):
         def one(u, s, g, p):
             result = responsibility_filter(u, s, g, present, radii, params, paths=p)
-            binds = binding_pairs(u, s, g, present, radii, params, paths=p)
-            qp, _ = build_qp(u, s, g, present, radii, params, paths=p)
+            binds = binding_pairs(FilterInputs(u, s, g, present, radii, paths=p), params)
+            qp, _ = build_qp(FilterInputs(u, s, g, present, radii, paths=p), params)
             u0 = jnp.clip(-qp.linear[:-1] / qp.hess_diag[:-1], qp.lower.reshape(-1), qp.upper.reshape(-1))
             return binds[0], result.diagnostics.active_pairs[0], pair_values(qp, u0.reshape(-1, 2))[0], \
                 result.diagnostics.converged

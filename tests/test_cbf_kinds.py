@@ -12,7 +12,7 @@ import pytest
 from scipy import sparse
 
 from resp_env.cbf import CBF_KINDS, CBFParams, pair_condition, pair_indices, pair_rows
-from resp_env.filter import FilterParams, batched_filter, build_qp, dense_inequalities
+from resp_env.filter import FilterInputs, FilterParams, batched_filter, build_qp, dense_inequalities
 from resp_env.geometry import GEOMETRIES, disc_offsets, disc_radius, n_discs
 
 X64 = True  # float64 for this module (tests/conftest.py)
@@ -191,7 +191,7 @@ def test_filter_kkt_osqp_and_gradients(kind):
     res = run(*args)
     assert float(res.diagnostics.kkt_residual.max()) < 1e-6 and bool(res.diagnostics.converged.all())
     assert int(res.diagnostics.active_pairs.sum()) >= BATCH  # the cone rows bind
-    qps = jax.vmap(lambda *a: build_qp(*a, params)[0])(*args)
+    qps = jax.vmap(lambda *a: build_qp(FilterInputs(*a), params)[0])(*args)
     for b in range(BATCH):
         x_ref = _osqp(jax.tree_util.tree_map(lambda v, b=b: v[b], qps))
         np.testing.assert_allclose(np.asarray(res.u[b]).reshape(-1), x_ref[:-1], atol=1e-5)

@@ -13,7 +13,7 @@ import pytest
 from scipy import sparse
 
 from resp_env import FilterParams, batched_filter, responsibility_filter
-from resp_env.filter import build_qp, dense_inequalities
+from resp_env.filter import FilterInputs, build_qp, dense_inequalities
 from resp_env.cbf import pair_condition, pair_indices
 from resp_env.desired import DesiredContext, linear_feedback
 from resp_env.dynamics import step
@@ -83,7 +83,7 @@ def osqp_solution(qp):
 
 
 def _qps(args):
-    return jax.vmap(lambda u, s, g, p, r: build_qp(u, s, g, p, r, PARAMS))(*args)[0]
+    return jax.vmap(lambda u, s, g, p, r: build_qp(FilterInputs(u, s, g, p, r), PARAMS))(*args)[0]
 
 
 def _check_against_osqp(args, res, atol):
@@ -147,7 +147,7 @@ def closed_form(u_des, states, gamma, params=PARAMS):
     beta2 and coefficient 1 (its quadratic cost makes eps = mu / beta2 > 0 whenever the constraint binds), the
     agents' weights normalised by their largest (resp_env.filter's scale-free objective).
     Written in jnp so that jax.grad gives the exact derivative."""
-    qp, _ = build_qp(u_des, states, gamma, jnp.array([True, True, False]), jnp.full(SMALL, 0.5), params)
+    qp, _ = build_qp(FilterInputs(u_des, states, gamma, jnp.array([True, True, False]), jnp.full(SMALL, 0.5)), params)
     weight = gamma[:2] + params.beta1
     w = weight / jnp.max(weight)
     u0 = gamma[:2, None] / weight[:, None] * u_des[:2]
@@ -208,7 +208,7 @@ def gradient_batch():
     """Scenes 0-2 are finite-differenced: three agents with a binding pair, the same far apart (nothing binds),
     the two-agent closed form; scene 3 sits exactly at an active-set switch; the rest repeat scene 0."""
     switch = list(head_on([0.5, 0.5]))
-    qp, _ = build_qp(*(jnp.asarray(a) for a in switch), PARAMS)
+    qp, _ = build_qp(FilterInputs(*(jnp.asarray(a) for a in switch)), PARAMS)
     n = np.asarray(qp.rows.normal[0])
     t = -float(qp.rows.h[0]) / (2.0 * np.sum(n * n))  # n.(u0_1 - u0_2) + h = 0 with u0_1 = t n, u0_2 = -t n
     w = 0.5 + PARAMS.beta1

@@ -20,7 +20,7 @@ import pytest
 from filter_reference import hard_scene, reference_qp_solution
 
 from resp_env.cbf import dense_constraint_matrix, normalise_coefficients, pair_condition, pair_indices
-from resp_env.filter import FilterParams, _result, build_qp, safe_fallback_control, solve
+from resp_env.filter import FilterInputs, FilterParams, _result, build_qp, safe_fallback_control, solve
 
 X64 = True  # float64 for this module (tests/conftest.py); float32 runs from float32 inputs
 PARAMS = FilterParams()
@@ -35,7 +35,7 @@ def _with_rows(qp, coef_i, coef_j, h):
 
 def coupled_qp(u_des, states, gamma, present, radii, lower, upper, coef_i, coef_j, h):
     """The filter's QP of one scene with its pair rows replaced by ``(coef_i, coef_j, h)``, absent pairs inert."""
-    qp, clamped = build_qp(u_des, states, gamma, present, radii, PARAMS, lower, upper)
+    qp, clamped = build_qp(FilterInputs(u_des, states, gamma, present, radii, lower, upper), PARAMS)
     keep = qp.rows.present
     coef_i = jnp.where(keep[:, None], coef_i, 0.0)
     coef_j = jnp.where(keep[:, None], coef_j, 0.0)

@@ -19,10 +19,10 @@ def _two(gamma, u_des=((0.5, 0.2), (-0.3, 0.1)), states=((0.0, 0.0, 2.0, 0.0), (
 
 
 def _row_values(res, args, params=FilterParams()):
-    from resp_env.filter import build_qp
+    from resp_env.filter import FilterInputs, build_qp
     from resp_env.filter import pair_values
 
-    qp, _ = build_qp(*args, params)
+    qp, _ = build_qp(FilterInputs(*args), params)
     return np.asarray(pair_values(qp, res.u))
 
 

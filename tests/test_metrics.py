@@ -80,14 +80,18 @@ def test_results_csv_columns_and_markdown(tmp_path):
 
     row = dict(method="responsibility", activation="none", desired="constant_acceleration", horizon_s=1.0, ade=0.1,
                ade_se=0.01, miss_rate=0.02, miss_rate_se=0.005, collision_rate=0.0, k=4)
-    write_results([row, dict(row, method="constant_velocity", activation="", desired="", k=1)], tmp_path)
+    write_results([row, dict(row, method="constant_velocity", activation="", desired="", k=1),
+                   dict(row, run="cp_run", cbf_kind="conflict_point")], tmp_path)
     header = (tmp_path / "results.csv").read_text().splitlines()[0]
-    assert header == "method,activation,desired,horizon_s,ade,ade_se,miss_rate,miss_rate_se,collision_rate,k"
+    assert header == "method,activation,desired,horizon_s,ade,ade_se,miss_rate,miss_rate_se,collision_rate,k,run,cbf_kind"
     assert tuple(header.split(",")) == CSV_COLUMNS
     rows = read_results(tmp_path / "results.csv")
     assert rows[0]["method"] == "responsibility" and float(rows[0]["miss_rate"]) == 0.02 and rows[1]["k"] == "1"
     md = (tmp_path / "results.md").read_text()
     assert "| responsibility, none (u_des: constant_acceleration) | 4 | 0.100" in md and "2.00 ± 0.50" in md
+    # Several runs evaluated together: each model row names its run and constraint kind.
+    assert rows[2]["run"] == "cp_run" and rows[2]["cbf_kind"] == "conflict_point" and rows[0]["run"] == ""
+    assert "| responsibility, none (u_des: constant_acceleration) [cp_run, conflict_point] | 4 |" in md
 
 
 def test_gamma_density_plot_picks_interacting_agents(tmp_path):

@@ -25,7 +25,7 @@ from __future__ import annotations
 import functools
 
 import numpy as np
-from resp_env.filter import binding_pairs
+from resp_env.filter import FilterInputs, binding_pairs
 from resp_env.cbf import pair_indices
 
 REVERSE_TOLERANCE = 0.5  # m/s backwards along the route
@@ -145,7 +145,7 @@ def _binding_program():
 
     @functools.partial(jax.jit, static_argnames="params")
     def over_time(u_des, states, gamma, present, radii, route, params):
-        return jax.vmap(lambda u, x, g, m, r, p: binding_pairs(u, x, g, m, r, params, paths=p))(
+        return jax.vmap(lambda u, x, g, m, r, p: binding_pairs(FilterInputs(u, x, g, m, r, paths=p), params))(
             u_des, states, gamma, present, radii, route)
 
     return over_time

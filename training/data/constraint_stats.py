@@ -27,7 +27,7 @@ from tqdm.auto import tqdm
 
 from resp_env.cbf import CBFParams, pair_indices
 from resp_env.cbf_kinds import with_gain
-from resp_env.filter import FilterParams, FilterResult, binding_pairs, responsibility_filter
+from resp_env.filter import FilterInputs, FilterParams, FilterResult, binding_pairs, responsibility_filter
 from resp_env.geometry import disc_offsets, disc_radius
 from resp_env.names import parse_kind_gain
 from training.data.routes import paths_ahead
@@ -142,8 +142,8 @@ def measure(scene_set, split: str = "test", config: ActivityConfig = ActivityCon
             # The filter's own rows (resp_env.filter.binding_pairs: paths and weights as the solve below gets
             # them), evaluated at the recorded controls.
             gamma = jnp.full(present.shape, config.gamma, u.dtype)
-            binds = jax.vmap(lambda *a: binding_pairs(a[0], a[1], a[2], a[3], a[4], fparams, offsets=a[5], paths=a[6],
-                                                      path_mask=a[7], tolerance=config.tolerance, at=a[0]))(
+            binds = jax.vmap(lambda *a: binding_pairs(FilterInputs(a[0], a[1], a[2], a[3], a[4], offsets=a[5], paths=a[6],
+                                                                   path_mask=a[7]), fparams, config.tolerance, at=a[0]))(
                 u, states, gamma, present, radii, offsets, paths, path_mask)
             pair_present = present[:, ii] & present[:, jj]
             near = pair_present & (jnp.linalg.norm(states[:, ii, :2] - states[:, jj, :2], axis=-1) <= config.pair_range)

@@ -4,11 +4,12 @@ For every test scene: K autoregressive rollouts of each trained model (``trainin
 u_des" rollout for each desired policy, and the kinematic extrapolations (``training.transformer.baselines``); metrics from
 ``training.transformer.metrics``. Output: ``results.csv`` with columns exactly
 
-    method, activation, desired, horizon_s, ade, ade_se, miss_rate, miss_rate_se, collision_rate, k
+    method, activation, desired, horizon_s, ade, ade_se, miss_rate, miss_rate_se, collision_rate, k, run, cbf_kind
 
 (rates are fractions in [0, 1]; ``k = 1`` rows are the metric of one draw averaged over the K draws, ``k = K``
-rows are best-of-K; empty ``activation`` / ``desired`` where not applicable), ``results.md`` (a table like
-Table I) and ``eval.json`` (settings, seeds, scene counts).
+rows are best-of-K; ``run`` the run folder's name and ``cbf_kind`` its filter's constraint kind, so the rows of
+several runs evaluated together tell apart; empty ``activation`` / ``desired`` / ``run`` / ``cbf_kind`` where not
+applicable), ``results.md`` (a table like Table I) and ``eval.json`` (settings, seeds, scene counts).
 
 Data: ``training.data.loading.load_split`` reads a scene cache split and, when a run uses a desired policy other
 than the cache's, recomputes ``u_des`` from the stored desired context (``resp_env.desired``).
@@ -42,7 +43,8 @@ from training.data.loading import cache_desired, load_split, with_desired
 from agents.desired_model import is_learned
 from training.transformer.train import load_transformer
 
-CSV_COLUMNS = ("method", "activation", "desired", "horizon_s", "ade", "ade_se", "miss_rate", "miss_rate_se", "collision_rate", "k")
+CSV_COLUMNS = ("method", "activation", "desired", "horizon_s", "ade", "ade_se", "miss_rate", "miss_rate_se", "collision_rate", "k",
+               "run", "cbf_kind")
 HORIZONS_S = (1.0, 3.0)
 
 
@@ -53,7 +55,8 @@ def rollout_config(settings: dict, desired: DesiredPolicy) -> RolloutConfig:
 
 
 def _rows_for(
-    method: str, activation: str, desired: str, pred: np.ndarray, samples: SceneSample, dt: float
+    method: str, activation: str, desired: str, pred: np.ndarray, samples: SceneSample, dt: float, run: str = "",
+    cbf_kind: str = "",
 ) -> list[dict]:
     rows = []
     k_total = pred.shape[1]
@@ -67,7 +70,7 @@ def _rows_for(
             )
             rows.append(dict(method=method, activation=activation, desired=desired, horizon_s=horizon_s, ade=m.ade,
                              ade_se=m.ade_se, miss_rate=m.miss_rate, miss_rate_se=m.miss_rate_se,
-                             collision_rate=m.collision_rate, k=m.k))
+                             collision_rate=m.collision_rate, k=m.k, run=run, cbf_kind=cbf_kind))
     return rows
 
 
@@ -115,13 +118,14 @@ def evaluate(
         )
         timings[str(run)] = time.perf_counter() - started
         method = "direct_u" if c.direct_u else "responsibility"
-        rows += _rows_for(method, "" if c.direct_u else c.activation, c.desired, pred, samples, dt)
+        named = dict(run=Path(run).name, cbf_kind="" if c.direct_u else model.filter_params.cbf.kind)
+        rows += _rows_for(method, "" if c.direct_u else c.activation, c.desired, pred, samples, dt, **named)
         if not c.direct_u:  # the ablation: same weights, filter removed (u = gamma / (gamma + beta1) u_des)
             pred_nf, _ = rollout_batch(
                 model_no_filter_policy(model), samples, jax.random.PRNGKey(seed), horizon, n_samples,
                 rollout_config(settings, desired), progress=progress,
             )
-            rows += _rows_for("responsibility_no_filter", c.activation, c.desired, pred_nf, samples, dt)
+            rows += _rows_for("responsibility_no_filter", c.activation, c.desired, pred_nf, samples, dt, **named)
     if baselines:
         learned = sorted({m for m in models_desired if is_learned(m)})
         with phase("baselines (u_des and kinematic)", progress):
@@ -155,18 +159,24 @@ def write_results(rows: list[dict], out: Path) -> None:
     writer = csv.DictWriter(buffer, fieldnames=CSV_COLUMNS, lineterminator="\n")
     writer.writeheader()
     for row in rows:
-        writer.writerow({k: (f"{row[k]:.6g}" if isinstance(row[k], float) else row[k]) for k in CSV_COLUMNS})
+        writer.writerow({k: (f"{row[k]:.6g}" if isinstance(row.get(k, ""), float) else row.get(k, "")) for k in CSV_COLUMNS})
     atomic_write_bytes(out / "results.csv", buffer.getvalue().encode())
     atomic_write_bytes(out / "results.md", markdown_table(rows).encode())
 
 
+def _run_suffix(row: dict) -> str:
+    """`` [RUN, KIND]`` for a model's row (either part where known), else nothing."""
+    parts = [p for p in (row.get("run", ""), row.get("cbf_kind", "")) if p]
+    return f" [{', '.join(parts)}]" if parts else ""
+
+
 def _label(row: dict) -> str:
     if row["method"] == "responsibility":
-        return f"responsibility, {row['activation']} (u_des: {row['desired']})"
+        return f"responsibility, {row['activation']} (u_des: {row['desired']}){_run_suffix(row)}"
     if row["method"] == "responsibility_no_filter":
-        return f"responsibility without filter, {row['activation']} (u_des: {row['desired']})"
+        return f"responsibility without filter, {row['activation']} (u_des: {row['desired']}){_run_suffix(row)}"
     if row["method"] == "direct_u":
-        return "Direct u prediction"
+        return f"Direct u prediction{_run_suffix(row)}"
     if row["method"] == "u_des":
         return f"Following u_des ({row['desired']})"
     return row["method"].replace("_", " ")

@@ -28,7 +28,7 @@ from training.progress import first_compiles
 from agents.model import ResponsibilityModel
 from resp_env.dynamics import DEFAULT_DT, step as dynamics_step
 from resp_env.desired import FREE_FLOW_MAX_YAW_RATE, DesiredPolicy
-from resp_env.features import HEADING_MIN_SPEED, observe_scene, recent_yaw_rate, rotate
+from resp_env.features import observe_scene, recent_yaw_rate, rotate, step_heading
 from resp_env.sample import SceneSample
 
 Policy = Callable[[SceneSample, jax.Array], tuple[jax.Array, jax.Array]]
@@ -130,12 +130,7 @@ def rollout_scene(
         u_world = rotate(jnp.where(present[:, None], u_local, 0.0), current.ego_yaw)
         new_state = dynamics_step(states_w[-1], u_world, config.dt)
         new_state = jnp.where(present[:, None], new_state, 0.0)
-        # Squared speed and a dummy velocity for slow/absent agents keep the gradient finite: the gradients of
-        # norm and arctan2 at 0 are NaN, and jnp.where would multiply them by 0 rather than drop them.
-        moving = jnp.sum(new_state[:, 2:] ** 2, axis=-1) >= HEADING_MIN_SPEED**2
-        vx = jnp.where(moving, new_state[:, 2], 1.0)
-        vy = jnp.where(moving, new_state[:, 3], 0.0)
-        new_heading = jnp.where(moving, jnp.arctan2(vy, vx), heading_w[-1])
+        new_heading = step_heading(new_state[:, 2:], heading_w[-1])  # finite gradients for slow/absent agents
         # The model may compute in another precision than the recorded history (e.g. x64 on): keep the carry's.
         states_w = jnp.concatenate([states_w[1:], new_state[None].astype(states_w.dtype)], axis=0)
         heading_w = jnp.concatenate([heading_w[1:], new_heading[None].astype(heading_w.dtype)], axis=0)
