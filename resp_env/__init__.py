@@ -9,7 +9,8 @@ stays in its module (``resp_env.filter.build_qp``, ``resp_env.cbf.pair_rows``, .
 - env: ``reset``, ``env_step``, ``desired_controls``, ``observe``, ``EnvParams``, ``EnvState``, ``StepInfo``,
   ``ArrivalProcess``, ``RewardWeights``, ``GammaSampler``, ``VectorEnv`` (the pure JAX vector env; the host
   adapters, PettingZoo, Gymnasium and numpy vector envs, live in the ``wrappers`` package);
-- rollouts: ``rollout``, ``rollout_jit``, ``rollout_episodes``, ``rollout_in_chunks``, ``episode``, ``Trajectory``, ``StatefulPolicy``,
+- rollouts: ``rollout``, ``rollout_jit``, ``rollout_episodes``, ``rollout_in_chunks``, ``replay_worlds`` (a batch of
+  worlds, each from its own scene with its own policy), ``episode``, ``Trajectory``, ``StatefulPolicy``,
   ``default_policy``, ``sampled_gamma_policy``, ``desired_control_policy``, ``export_gif``;
 - constants: ``DEFAULT_DT``, ``ACTIVATIONS``, ``DESIRED_POLICIES``.
 
@@ -53,6 +54,7 @@ _EXPORTS = {
     "rollout_jit": "resp_env.rollout",
     "rollout_episodes": "resp_env.rollout",
     "rollout_in_chunks": "resp_env.rollout",
+    "replay_worlds": "resp_env.rollout",
     "episode": "resp_env.rollout",
     "Trajectory": "resp_env.rollout",
     "StatefulPolicy": "resp_env.rollout",

@@ -260,6 +260,38 @@ def rollout(
     return rollout_episodes(jax.random.split(key, n_envs), params, scenario, policy, n_steps)
 
 
+def replay_worlds(
+    key: jax.Array,
+    params: EnvParams,
+    scenes: Any,
+    policy_of: Callable[[Any], Policy | StatefulPolicy],
+    world: Any,
+    n_steps: int,
+    recorded: Any = None,
+) -> Trajectory:
+    """Replays of a flat batch of B worlds, THE batched-replay entry point (counterfactuals, replays of recorded
+    scenes): world b starts from ``reset`` of scene b (``scenes``: a ``Scene`` with leading axis B; ``recorded``,
+    leading B or ``None``, goes to a stateful policy's ``init``) and acts with ``policy_of(world[b])`` (``world``:
+    any pytree with leading axis B, e.g. each world's gamma change). Every world runs on ``key``, so two worlds of
+    one scene differ only by what ``world`` changes: the same noise, another policy. The step is vmapped inside ONE
+    scan over time (a vmap of a scan would re-batch the scan's body until its carry's batching settles: several
+    times the trace). Returns a time-major ``Trajectory`` ``(T, B, ...)``. Jit with ``params``, ``policy_of`` and
+    ``n_steps`` static (``eqx.filter_jit``)."""
+    _check_steps(n_steps)
+
+    def start(scene, rec, w):
+        init, _ = _act_and_init(policy_of(w), params)
+        return _start(key, params, scene, init, rec)
+
+    def advance(loop, stream, t, w):
+        _, act = _act_and_init(policy_of(w), params)
+        return _advance(loop, stream, t, params, act)
+
+    loop, streams = jax.vmap(start)(scenes, recorded, world)
+    batched = jax.vmap(advance, in_axes=(0, 0, None, 0))
+    return _scan(lambda carry, stream, t: batched(carry, stream, t, world), loop, streams, n_steps)[1]
+
+
 rollout_jit = jax.jit(rollout, static_argnames=("params", "scenario", "policy", "n_envs", "n_steps"))
 """``rollout`` compiled once per (params, scenario, policy, n_envs, n_steps)."""
 

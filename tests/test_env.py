@@ -2,6 +2,7 @@
 
 import csv
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,7 +12,7 @@ from resp_env.env import pad_scene, reset, step
 from resp_env.env_export import export_gif
 from resp_env.gamma_sampler import GammaSampler
 from resp_env.observation import OBS_NEIGHBOUR, OBS_OWN, observation_size
-from resp_env.rollout import rollout_in_chunks, rollout_jit
+from resp_env.rollout import episode, replay_worlds, rollout_in_chunks, rollout_jit
 from scenarios import make_scenario
 from training.data.export import TRACK_COLUMNS, export_trajectory
 
@@ -45,6 +46,31 @@ def test_rollout_in_chunks_keeps_each_episode_and_pads_its_last_chunk(corridor_r
     assert not np.array_equal(np.asarray(more.states[:, N_ENVS:]), np.asarray(more.states[:, :5]))  # not copies
     with pytest.raises(ValueError, match="chunk"):
         rollout_in_chunks(jax.random.PRNGKey(0), CORRIDOR_PARAMS, CORRIDOR, None, 4, 5, 0)
+
+
+class _GammaPolicy(eqx.Module):
+    """Memoryless responsibility policy with a traced gamma (so every world of a batch may hold its own)."""
+
+    gamma: jax.Array
+
+    def __call__(self, key, obs, state, params):
+        return jnp.full(state.present.shape, self.gamma, state.states.dtype)
+
+
+@pytest.mark.slow  # two programs of their own (~10 s cold); the counterfactual tests run replay_worlds by default
+def test_replay_worlds_runs_each_world_as_its_own_episode():
+    # Two worlds, each its own scene and gamma, on one key: each equals that scene's episode with that policy.
+    scenes = [CORRIDOR(jax.random.PRNGKey(s)) for s in (3, 4)]
+    gammas = np.asarray([0.05, 20.0], np.float32)
+    stacked = jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *scenes)  # host: no programs
+    key, n_steps = jax.random.PRNGKey(7), 30
+    worlds = eqx.filter_jit(replay_worlds)(key, CORRIDOR_PARAMS, stacked, _GammaPolicy, gammas, n_steps)
+    one = eqx.filter_jit(episode)
+    for b in range(2):
+        _, alone = one(key, CORRIDOR_PARAMS, scenes[b], _GammaPolicy(gammas[b]), n_steps)
+        np.testing.assert_allclose(np.asarray(worlds.states[:, b]), np.asarray(alone.states), atol=1e-5)
+        np.testing.assert_array_equal(np.asarray(worlds.gamma[:, b]), np.asarray(alone.gamma))
+    assert worlds.states.shape[:2] == (n_steps + 1, 2) and worlds.u_safe.shape[:2] == (n_steps, 2)
 
 
 def test_reset_shapes_and_observation_layout():

@@ -92,7 +92,7 @@ def test_old_flattened_checkpoints_keep_loading(tmp_path):
 def _train_args(**flags):
     values = dict(direct_u=False, activation=None, epochs=None, max_steps=None, output_bias=None,
                   learning_rate=None, free_nats=None, cbf_kind=None, cbf_gain=None, cbf_margin=None, objective=None, seed=0,
-                  paper=False)
+                  paper=False, history_steps=None)
     values.update(flags)
     return argparse.Namespace(**values)
 
@@ -121,6 +121,16 @@ def test_cbf_margin_sets_the_radius_margin_and_refuses_a_negative_one():
     assert dataclasses.replace(config.filter.cbf, margin=default.filter.cbf.margin) == default.filter.cbf
     with pytest.raises(ValueError, match="--cbf-margin"):
         transformer_configs(_train_args(cbf_margin=-0.1), "linear_feedback", recommended=False)
+
+
+def test_history_steps_flag_sets_the_context_length_and_refuses_zero():
+    from training.cli.transformer import transformer_configs
+
+    default, _ = transformer_configs(_train_args(), "linear_feedback", recommended=True)
+    longer, _ = transformer_configs(_train_args(history_steps=30), "linear_feedback", recommended=True)
+    assert longer.history_steps == 30 and dataclasses.replace(longer, history_steps=default.history_steps) == default
+    with pytest.raises(ValueError, match="--history-steps"):
+        transformer_configs(_train_args(history_steps=0), "linear_feedback", recommended=False)
 
 
 def test_objective_flag_and_with_objective_switch_only_the_objective_numbers():

@@ -34,6 +34,9 @@ def register(cli) -> None:
     p.add_argument("--learning-rate", "--lr", dest="learning_rate", type=float, default=None,
                    help="override the configuration's Adam step size")
     p.add_argument("--free-nats", type=float, default=None, help="per-agent KL floor (free bits), nats")
+    p.add_argument("--history-steps", type=int, default=None,
+                   help="steps of history the model conditions on (default: the configuration's; at most the "
+                        "cache's history)")
     p.add_argument("--rollout-loss-weight", type=float, default=0.0,
                    help="weight (per metre) of a multi-step rollout displacement loss added to the ELBO (0: off)")
     p.add_argument("--rollout-horizon", type=int, default=10, help="steps of the training rollout (with the weight)")
@@ -123,6 +126,10 @@ def transformer_configs(args: argparse.Namespace, desired: str, recommended: boo
     model_settings = {"activation": "tanh", **base["model"], "desired": desired, "direct_u": args.direct_u}
     if args.activation is not None:
         model_settings["activation"] = args.activation
+    if args.history_steps is not None:
+        if args.history_steps < 1:
+            raise ValueError(f"--history-steps must be >= 1, got {args.history_steps}")
+        model_settings["history_steps"] = args.history_steps
     train_settings = {**base["train"], "seed": args.seed}
     for flag, field in (("epochs", "epochs"), ("max_steps", "max_steps"), ("output_bias", "output_bias"),
                         ("learning_rate", "learning_rate"), ("free_nats", "kl_free_nats")):

@@ -58,7 +58,7 @@ from training.counterfactual.outcomes import agent_outcomes, delay
 from training.progress import phase
 from training.counterfactual.replay_scene import ReplayScene, load_replay_scene
 from training.run_folder import write_json
-from resp_env.rollout import _act_and_init, _advance, _scan, _start
+from resp_env.rollout import replay_worlds
 from agents.policies import load_policy
 from resp_env.compilation_cache import configure as configure_compilation_cache
 from training.counterfactual.plots import animate_side_by_side, plot_side_by_side
@@ -122,22 +122,10 @@ class _ClippedPolicy(GammaMapPolicy):
 @eqx.filter_jit
 def _run_batch(key, scenes, recorded, policy, changes, objective, params, n_steps):
     """Episodes of a flat batch: scene b (leading axis of ``scenes``/``recorded``) under ``changes[b] (N,)``, one
-    key for all: a time-major ``Trajectory`` ``(T, B, ...)``. The step is vmapped inside ONE scan over time (a
-    vmap of a scan would re-batch the scan's body until its carry's batching settles: several times the trace)."""
+    key for all (``resp_env.rollout.replay_worlds``): a time-major ``Trajectory`` ``(T, B, ...)``."""
     clipped = _ClippedPolicy(policy, *policy_gamma_range(params))
-
-    def act_of(change):
-        return _act_and_init(ChangedGammaPolicy(clipped, change, objective), params)
-
-    def start(scene, rec, change):
-        return _start(key, params, scene, act_of(change)[0], rec)
-
-    def advance(loop, stream, t, change):
-        return _advance(loop, stream, t, params, act_of(change)[1])
-
-    loop, streams = jax.vmap(start)(scenes, recorded, changes)
-    batched = jax.vmap(advance, in_axes=(0, 0, None, 0))
-    return _scan(lambda carry, stream, t: batched(carry, stream, t, changes), loop, streams, n_steps)[1]
+    return replay_worlds(key, params, scenes, lambda change: ChangedGammaPolicy(clipped, change, objective), changes,
+                         n_steps, recorded)
 
 
 def _to_jax(tree):
