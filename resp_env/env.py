@@ -32,9 +32,9 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from resp_env.cbf import pair_indices, start_conditions
-from resp_env.desired import DesiredContext
+from resp_env.desired import FREE_FLOW_MAX_YAW_RATE, DesiredContext
 from resp_env.dynamics import step as integrate
-from resp_env.env_routes import advance_waypoints, target_heading
+from resp_env.env_routes import advance_waypoints, pursuit_yaw_rate, target_heading
 from resp_env.env_types import EnvParams, EnvState, StepInfo
 from resp_env.features import recent_acceleration, step_heading
 from resp_env.filter import responsibility_filter
@@ -128,22 +128,25 @@ def push_history(state: EnvState, still: Bool[Array, "N"], entered: Bool[Array, 
 def desired_controls(state: EnvState, params: EnvParams) -> Float[Array, "N 2"]:
     """u_des ``(N, 2)`` of ``params.desired``, heading along each agent's route (0 for empty slots): towards its
     target waypoint, or for a path-following policy the pure pursuit of the route (``lane_heading``). A policy with
-    a road profile looks each agent's target speed up at its position (the env's frame is the world's; no yaw
-    rate: the route's heading does the turning); a learned one reads ``state.history`` and its recent
-    acceleration from it, any other policy's recent acceleration is the scene's ``u_des``."""
+    a road profile looks each agent's target speed up at its position (the env's frame is the world's). The yaw
+    rate a policy may read (``free_flow``'s turn term, ``constant_turn_rate``) is the pure pursuit of the target
+    waypoint (``resp_env.env_routes.pursuit_yaw_rate``): where recorded data hold the agent's own turning, the env
+    has its route. A learned policy reads ``state.history`` and its recent acceleration from it, any other
+    policy's recent acceleration is the scene's ``u_des``."""
     policy = params.desired
     speed = jnp.sqrt(jnp.sum(state.states[:, 2:] ** 2, -1) + 1e-12)
     towards = target_heading(state.states[:, :2], state.route, state.target_index)
     heading = policy.path_heading(state.states[:, :2], speed, state.route, None, towards)
-    no_turn = jnp.zeros_like(state.desired_speed)
+    # The turn the route asks for, where recorded data give the agent's own yaw rate (pursuit_yaw_rate).
+    turn = pursuit_yaw_rate(state.states, state.route, state.target_index, FREE_FLOW_MAX_YAW_RATE)
     recent = state.u_des
     if policy.history_steps:
         recent = recent_acceleration(state.history[..., 3:5], state.history_mask, policy.learned.recent_window, params.dt)
     ctx = DesiredContext(
-        desired_speed=policy.road_speed(state.states[:, :2], heading, speed, no_turn, state.desired_speed),
+        desired_speed=policy.road_speed(state.states[:, :2], heading, speed, turn, state.desired_speed),
         heading=heading,
         recent_accel=recent,
-        yaw_rate=no_turn,
+        yaw_rate=turn,
     )
     u = policy(state.states, ctx, state.history, state.history_mask)
     return jnp.where(state.present[:, None], u, 0.0)

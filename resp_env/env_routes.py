@@ -57,6 +57,24 @@ def target_heading(position: Float[Array, "N 2"], route: Float[Array, "N W 2"], 
     return jnp.arctan2(direction[:, 1], direction[:, 0])
 
 
+PURSUIT_MIN_DISTANCE = 2.0  # m: a waypoint closer than this is pursued as if this far (bounded yaw rates)
+
+
+def pursuit_yaw_rate(states: Float[Array, "N 4"], route: Float[Array, "N W 2"], index: Int[Array, "N"],
+                     max_rate: float) -> Float[Array, "N"]:
+    """The yaw rate (rad/s) that turns each agent's velocity onto the circular arc through its target waypoint
+    (pure pursuit): ``v kappa = 2 v sin(alpha) / L = 2 (v x d) / |d|^2``, with ``d`` the vector to the waypoint
+    (``|d|`` floored at ``PURSUIT_MIN_DISTANCE``) and ``alpha`` its angle from the velocity; clipped to
+    ``+-max_rate``. It is the env's stand-in for an agent's own recent yaw rate, which recorded data give a desired
+    policy that reads ``DesiredContext.yaw_rate`` (``free_flow``'s turn term): without it such an agent turns
+    only through its gain towards the waypoint's heading and runs wide of every turn. Smooth in the state (no
+    division by the speed: a standing agent gets 0)."""
+    to_target = target_point(route, index) - states[:, :2]
+    distance_sq = jnp.maximum(jnp.sum(to_target**2, -1), PURSUIT_MIN_DISTANCE**2)
+    cross = states[:, 2] * to_target[:, 1] - states[:, 3] * to_target[:, 0]
+    return jnp.clip(2.0 * cross / distance_sq, -max_rate, max_rate)
+
+
 def target_point(route: Float[Array, "N W 2"], index: Int[Array, "N"]) -> Float[Array, "N 2"]:
     """The waypoint each agent is heading to."""
     return jnp.take_along_axis(route, index[:, None, None], axis=1)[:, 0]

@@ -5,7 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from resp_env.env_routes import advance_waypoints
+from resp_env.desired import FREE_FLOW_MAX_YAW_RATE, DesiredContext, free_flow
+from resp_env.dynamics import step as integrate
+from resp_env.env_routes import advance_waypoints, pursuit_yaw_rate, target_heading
 from scenarios import SCENARIOS, CorridorConfig, corridor_scene, make_scenario
 from scenarios.base import Scenario
 from scenarios.intersection import ROUTES, IntersectionConfig, intersection_scene, route_table
@@ -120,6 +122,41 @@ def test_route_following_reaches_the_exit_along_a_turn():
         assert int(new_index[0]) >= int(index[0])
         index = new_index
     assert bool(exited[0]) and int(index[0]) == route.shape[1] - 1
+
+
+def test_pursuit_yaw_rate_turns_towards_the_waypoint_and_keeps_a_weak_gain_agent_on_a_turn():
+    # Closed form: 2 (v x d) / |d|^2, clipped; 0 straight ahead and at rest; |d| floored at 2 m.
+    states = jnp.asarray([[0, 0, 4, 0], [0, 0, 4, 0], [0, 0, 0, 0], [0, 0, 10, 0]], jnp.float32)
+    route = jnp.asarray([[[10, 0]], [[4, 4]], [[4, 4]], [[0.5, 0.5]]], jnp.float32)
+    rate = np.asarray(pursuit_yaw_rate(states, route, jnp.zeros(4, jnp.int32), 1.2))
+    np.testing.assert_allclose(rate, [0.0, 2 * 4 * 4 / 32, 0.0, 1.2], atol=1e-6)  # the last: 2 * 5 / 2^2, clipped
+
+    # free_flow at a weak gain (0.19 1/s, MA's fit) through the left turn at 5 m/s: the turn term holds it on the
+    # route; without it the agent turns only through its gain and runs wide.
+    table = jnp.asarray(route_table(IntersectionConfig()))
+    left = table[0, 1][None]
+
+    @jax.jit
+    def drive(turn_on):
+        def body(carry, _):
+            x, index = carry
+            index, _ = advance_waypoints(x[:, :2], left, index, 2.0)
+            turn = turn_on * pursuit_yaw_rate(x, left, index, FREE_FLOW_MAX_YAW_RATE)
+            ctx = DesiredContext(desired_speed=jnp.full(1, 5.0), heading=target_heading(x[:, :2], left, index),
+                                 recent_accel=jnp.zeros((1, 2)), yaw_rate=turn)
+            x = integrate(x, free_flow(x, ctx, 0.19), 0.1)
+            return (x, index), x[0, :2]
+
+        start = jnp.concatenate([left[:, 0], 5.0 * (left[:, 1] - left[:, 0]) / jnp.linalg.norm(left[:, 1] - left[:, 0])], -1)
+        return jax.lax.scan(body, (start, jnp.ones(1, jnp.int32)), None, length=120)[1]
+
+    def off_route(path):  # largest distance to the route polyline, NumPy
+        a, b = np.asarray(left[0, :-1], np.float64), np.asarray(left[0, 1:], np.float64)
+        p = np.asarray(path, np.float64)[:, None]
+        t = np.clip(np.sum((p - a) * (b - a), -1) / np.maximum(np.sum((b - a) ** 2, -1), 1e-9), 0, 1)
+        return float(np.min(np.linalg.norm(p - (a + t[..., None] * (b - a)), axis=-1), axis=1).max())
+
+    assert off_route(drive(1.0)) < 1.0 < 3.0 < off_route(drive(0.0))
 
 
 def test_intersection_initial_scene_and_config_errors():
