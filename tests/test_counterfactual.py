@@ -286,6 +286,10 @@ def test_eval_counterfactual_end_to_end(conflict_cache, tmp_path, capsys):
     alone = report["per_conflict"][0]["desired_arrival_s"]
     assert alone["passer"] == pytest.approx(1.5, abs=0.15) and alone["gap_s"] == pytest.approx(1.2, abs=0.15)
     assert report["factual"]["desired_arrival_gap_s"]["n"] == 1
+    worlds = report["per_conflict"][0]["worlds"]  # the gammas each world's filter used: fixed 1, then the modes'
+    assert worlds["factual"]["gamma_mean_yielder"] == pytest.approx(1.0) == worlds["factual"]["gamma_mean_passer"]
+    assert worlds["yielder_selfish"]["gamma_mean_yielder"] > 5 * worlds["yielder_selfish"]["gamma_mean_passer"]
+    assert worlds["yielder_yielding"]["gamma_mean_yielder"] < worlds["yielder_yielding"]["gamma_mean_passer"] / 5
     swap = report["changes"]["swap"]  # equal gammas: the swap changes nothing
     assert swap["order_flip"]["share"] == 0.0 and swap["delay_s"]["yielder"]["values"] == [0.0]
     assert "order flip" in capsys.readouterr().out

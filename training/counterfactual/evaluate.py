@@ -34,7 +34,9 @@ conflicts, ``--bootstrap`` resamples):
 whose pair row binds (``pair_row_binds``), collisions, undetermined orders, and the distribution of
 ``desired_arrival_gap_s``. Per conflict, ``desired_arrival_s``: when the yielder and the passer would reach the
 conflict point following their desired controls alone from the replay's start (``desired_arrivals``; ``gap_s``
-yielder minus passer): a gap near 0 was a contest, a large one was decided by who came first.
+yielder minus passer): a gap near 0 was a contest, a large one was decided by who came first. Per world,
+``gamma_mean_yielder`` / ``gamma_mean_passer``: the gammas the filter used, averaged over the replay (a ratio
+``R`` between them overturns ``order_time_per_decade log10(R)`` seconds of arrival advantage).
 """
 
 from __future__ import annotations
@@ -191,7 +193,10 @@ def _replay_record(replay: ReplayScene, cs: ConflictScene, worlds: list, filter_
              "off_route": bool(o["off_route"][present].any()),
              "max_off_route": float(o["max_off_route"][present].max()),
              "max_reverse_speed": float(o["max_reverse_speed"][present].max()),
-             "max_speed_component": float(o["max_speed_component"][present].max())}
+             "max_speed_component": float(o["max_speed_component"][present].max()),
+             # The gammas the filter used (means over the replay): whether the pair's gammas lie far enough apart
+             # for the order rule to overturn its arrival gap (docs/filter.md, "Who yields").
+             "gamma_mean_yielder": float(o["gamma_mean"][sy]), "gamma_mean_passer": float(o["gamma_mean"][sp])}
         if name == "factual":
             factual = w
         else:
