@@ -243,13 +243,13 @@ class FilterInputs(eqx.Module):
         NaN inside the solve would turn every zero cotangent of the batch's shared parameters into NaN."""
         agent_finite = jnp.ones(self.present.shape, bool)
         cleaned = {}
-        for name in ("u_des", "states", "gamma", "radii", "lower", "upper", "offsets", "paths"):
-            a = getattr(self, name)
-            if a is None:
+        for field in dataclasses.fields(self):  # every float input, so a new field is checked without a list here
+            a = getattr(self, field.name)
+            if a is None or not jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating):
                 continue
             finite = jnp.isfinite(a)
             agent_finite = agent_finite & jnp.all(finite.reshape(finite.shape[0], -1), axis=1)
-            cleaned[name] = jnp.where(finite, a, jnp.zeros((), a.dtype))
+            cleaned[field.name] = jnp.where(finite, a, jnp.zeros((), jnp.asarray(a).dtype))
         agent_finite = agent_finite | ~self.present
         return jnp.all(agent_finite), agent_finite, dataclasses.replace(self, **cleaned)
 
@@ -272,7 +272,8 @@ def build_qp(
     (``pair_rows``). ``inputs.paths``, ``path_mask``: the agents' paths ahead, used by the ``conflict_point`` kind
     (``resp_env.cbf.pair_rows``), which also gets the weights to choose the order at crossings. ``pairs``: run-time
     row slots (pruned rows, ``resp_env.pruning``); default all pairs."""
-    u_des, states, gamma, present, radii, lower, upper, offsets, paths, path_mask = inputs.fields()
+    u_des, states, gamma, present, radii = inputs.u_des, inputs.states, inputs.gamma, inputs.present, inputs.radii
+    lower, upper = inputs.lower, inputs.upper
     n_agents = states.shape[0]
     dtype = states.dtype
     if lower is None or upper is None:
@@ -291,8 +292,8 @@ def build_qp(
     hess = jnp.concatenate([hess_u, jnp.full((1,), 2.0 * params.beta2, dtype)])
     lin_u = (-2.0 * jnp.where(present, gamma_eff / scale, 0.0)[:, None] * u_des).reshape(-1)
     lin = jnp.concatenate([lin_u, jnp.zeros((1,), dtype)])
-    rows = pair_rows(states, radii, present, params.cbf, offsets, paths=paths, path_mask=path_mask, weights=weight,
-                     pairs=pairs)
+    rows = pair_rows(states, radii, present, params.cbf, inputs.offsets, paths=inputs.paths, path_mask=inputs.path_mask,
+                     weights=weight, pairs=pairs)
     return FilterQP(hess_diag=hess.astype(dtype), linear=lin.astype(dtype), rows=rows, lower=lower, upper=upper), clamped
 
 
