@@ -511,6 +511,11 @@ def responsibility_filter(
                         params)
 
 
+# Jitted so that an eager call (a user's first call, a script, a test) is one XLA program, not the hundreds of
+# small op-by-op ones the solver's loops and conditionals make outside a trace; inside a caller's jit, vmap or
+# grad the trace is simply inlined. ``params`` has no array leaves (every field is static), so it is part of the
+# cache key.
+@jax.jit
 def filter_scene(inputs: FilterInputs, params: FilterParams = FilterParams()) -> FilterResult:
     """``responsibility_filter`` on one scene's ``FilterInputs`` (``jax.vmap`` it over a batch)."""
     _check_solver(params)

@@ -47,6 +47,9 @@ def test_parallel_api(make, fixed_roster):
     assert not any("given" in m for m in messages), messages
 
 
+# Slow marker (issue 33): pettingzoo's seed check steps two whole episodes from Python (about 20 s cold); the
+# default suite keeps the core's seed determinism (tests/test_env.py) and the parallel API checks.
+@pytest.mark.slow
 def test_parallel_seed():
     parallel_seed_test(intersection_env)
 
