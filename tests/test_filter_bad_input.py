@@ -1,5 +1,6 @@
 """Non-finite inputs: the affected scene reports ``converged = False``; the other scenes of the batch are untouched."""
 
+import compile_stats  # tests/compile_stats.py (installed by tests/conftest.py)
 import jax.numpy as jnp
 import numpy as np
 
@@ -24,7 +25,11 @@ def _solve(u_des, states, gamma, present, radii, lower, upper):
 
 
 def test_nan_and_inf_inputs_are_flagged_and_stay_in_their_scene():
+    programs_before = compile_stats.STATS.per_test[compile_stats.STATS.current]["programs"]
     clean = _solve(*_batch())
+    # An eager call is one compiled filter program (resp_env.filter.filter_scene is jitted) plus the input
+    # conversions, not the hundreds of op-by-op programs the solver's loops made outside a trace (236 before).
+    assert compile_stats.STATS.per_test[compile_stats.STATS.current]["programs"] - programs_before <= 12
     u_des, states, *rest = _batch()
     u_des[1, 0, 0] = np.nan
     states[2, 1, 0] = np.inf
