@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Callable, Union
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -73,6 +74,10 @@ def pad_scene(scene: Scene, n_slots: int) -> Scene:
     )
 
 
+# Jitted (equinox's filter: arrays, a Scene's included, are traced; params and a scenario's settings are the cache
+# key) so that an eager reset is one compiled program, not the hundred-odd op-by-op ones of the scene generator;
+# inside a caller's jit or vmap the trace is inlined.
+@eqx.filter_jit
 def reset(key: jax.Array, params: EnvParams, scenario: SceneSource) -> tuple[EnvState, Float[Array, "N D"]]:
     """Start an episode: ``scenario(key)`` (or a given ``Scene``) padded to ``params.max_agents`` slots.
 

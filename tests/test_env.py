@@ -317,9 +317,11 @@ def test_scenario_starts_are_admissible_and_arrivals_wait_when_unsafe(intersecti
 
     for name, (scenario, params) in {"corridor": (CORRIDOR, CORRIDOR_PARAMS),
                                      "intersection": (INTERSECTION, INTERSECTION_PARAMS)}.items():
-        scenes = jax.vmap(scenario)(jax.random.split(jax.random.PRNGKey(5), 256))
-        scenes = jax.vmap(lambda s: pad_scene(s, params.max_agents))(scenes)
-        unsafe = jax.vmap(lambda s: start_unsafe(s.states, s.radii, s.present, params))(scenes)
+        def unsafe_starts(key, scenario=scenario, params=params):  # one program, not op by op
+            scene = pad_scene(scenario(key), params.max_agents)
+            return start_unsafe(scene.states, scene.radii, scene.present, params)
+
+        unsafe = jax.jit(jax.vmap(unsafe_starts))(jax.random.split(jax.random.PRNGKey(5), 256))
         assert not np.asarray(unsafe).any(), name
     _, traj = intersection_rollout
     held = np.asarray(traj.arrivals_held)
