@@ -28,7 +28,7 @@ def test_nan_and_inf_inputs_are_flagged_and_stay_in_their_scene():
     programs_before = compile_stats.STATS.per_test[compile_stats.STATS.current]["programs"]
     clean = _solve(*_batch())
     # An eager call is one compiled filter program (resp_env.filter.filter_scene is jitted) plus the input
-    # conversions, not the hundreds of op-by-op programs the solver's loops made outside a trace (236 before).
+    # conversions, not the hundreds of op-by-op programs the solver's loops made outside a trace (234 before).
     assert compile_stats.STATS.per_test[compile_stats.STATS.current]["programs"] - programs_before <= 12
     u_des, states, *rest = _batch()
     u_des[1, 0, 0] = np.nan
