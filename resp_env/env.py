@@ -24,6 +24,7 @@ enter free slots and get fresh ids ``state.next_id, next_id + 1, ...``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Callable, Union
 
 import equinox as eqx
@@ -299,6 +300,10 @@ def _gamma_from_actions(actions: Array, n: int) -> Array:
     return jnp.reshape(actions, (n,))
 
 
+# Jitted with ``params`` static (all its fields are static) for the same reason as ``reset``: an eager step is one
+# program, not the op-by-op dispatch of every operation each step; inside a caller's jit or scan it is inlined.
+# ``jax.jit``, not equinox's filter, so that actions given as Python numbers are traced, not a new cache entry each.
+@functools.partial(jax.jit, static_argnames=("params",))
 def step(
     key: jax.Array, state: EnvState, actions: Array, params: EnvParams
 ) -> tuple[EnvState, Float[Array, "N D"], Float[Array, "N"], Bool[Array, "N"], Bool[Array, "N"], StepInfo]:
