@@ -8,7 +8,7 @@ as merges (``merge_encounters``: a main-road and a ramp agent reaching the merge
 ``bench/results/crossing_order_merge.json``.
 
     python bench/crossing_order.py
-    python bench/crossing_order.py --kinds conflict_point --objectives paper constraint_only
+    python bench/crossing_order.py --kinds conflict_point --objectives paper along_track constraint_only
     python bench/crossing_order.py --scenario merge --kinds conflict_point distance
 """
 
@@ -25,11 +25,11 @@ import jax
 
 from resp_env.atomic import atomic_write_bytes
 from resp_env.filter import CONSTRAINT_ONLY_BETA1
+from resp_env.names import OBJECTIVES
 from scenarios.crossing_encounters import (EncounterConfig, crossing_encounters, encounter_params, merge_encounters,
                                           passing_order)
 
 KINDS = ("conflict_point", "distance", "braking", "collision_cone_horizon")
-OBJECTIVES = ("paper", "constraint_only")
 DRAWS = {"ratio_10_100": EncounterConfig(seed=0), "equal": EncounterConfig(ratio_range=(1.0, 1.0), seed=1),
          "ratio_10_far": EncounterConfig(ratio_range=(10.0, 10.0), min_gap_s=1.5, max_gap_s=3.0, seed=2)}
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -49,7 +49,9 @@ def main(argv=None) -> int:
     out = args.out or default_out
     records = []
     for objective in args.objectives:
-        overrides = {} if objective == "paper" else {"objective": objective, "beta1": CONSTRAINT_ONLY_BETA1}
+        overrides = {"objective": objective}
+        if objective == "constraint_only":
+            overrides["beta1"] = CONSTRAINT_ONLY_BETA1
         for kind in args.kinds:
             params = encounter_params(kind, merge=args.scenario == "merge", **overrides)
             for draw, config in DRAWS.items():

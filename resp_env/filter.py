@@ -20,6 +20,20 @@ this range (``resp_env.env_types.GAMMA_RANGE``). Absent agents are inert: their 
 h > 0``, their weight is 1 and their desired control 0, so they output ``u = 0``. Without pair rows (N = 1, or
 fewer than two agents present) the solution is the closed form ``clip(gamma_i / (gamma_i + beta1) udes_i)``.
 
+Three objectives (``FilterParams.objective``) differ only in what the ``beta1`` term pulls toward, ``beta1 |u_i -
+r_i|^2`` (``beta1_reference``), so the Hessian, the weights ``gamma_i + beta1`` and the solver are the same:
+
+- ``"paper"`` (default): ``r_i = 0``, as written above. Where no row binds, ``u_i = gamma_i / (gamma_i + beta1)
+  udes_i``: a low gamma scales the WHOLE desired control down, its turning (lateral) part too, so a responsible
+  agent in a turn leaves its lane.
+- ``"along_track"``: ``r_i`` is the part of ``udes_i`` across agent i's velocity (faded in with speed). Where no row
+  binds, that lateral part is kept whole and only the part along the velocity is scaled by ``gamma_i / (gamma_i +
+  beta1)``: gamma still acts as a per-agent gain on how hard the agent accelerates (the paper's identifying
+  channel: a yielder drives slower than desired) but never on whether it follows its lane. Binding rows share
+  their correction by the same weights as under the paper's objective.
+- ``"constraint_only"``: ``beta1 -> 0``, so ``u_i = udes_i`` wherever no row binds and gamma acts only through
+  binding rows.
+
 No unconverged solve is returned silently. ``diagnostics.converged`` is a scale-relative KKT test
 (``resp_env.structured_qp.scaled_residual`` below a per-dtype tolerance, finite outputs). The structured solver
 re-solves a batch's failures with more iterations (in float64 when JAX has it enabled) and reports
@@ -57,6 +71,9 @@ GAMMA_MAX = 1e4
 # beta1 at or below this leaves the unconstrained optimum u0 = gamma / (gamma + beta1) udes within 1e-4 / gamma of
 # udes: gamma acts only through binding rows (the "constraint_only" objective); above it, the paper's.
 CONSTRAINT_ONLY_BETA1 = 1e-4
+# The along_track objective's speed scale (m/s): below it the heading is uncertain and the beta1 term fades back to the
+# paper's (pull toward 0); at 3 v_ref and above, 90% of the lateral part of u_des is kept whatever gamma.
+ALONG_TRACK_REFERENCE_SPEED = 0.5
 # The constraint-only objective's numbers (``FilterParams.with_objective``): with gamma_margin as small, u = clip(u_des)
 # within 1e-3 wherever no row binds.
 CONSTRAINT_ONLY_SETTING = 1e-6
@@ -73,9 +90,10 @@ class FilterParams(eqx.Module):
     ``tol`` is the scale-relative KKT residual under which ``diagnostics.converged`` is set (``None``: 3e-4 in
     float32, 1e-8 in float64, ``resp_env.structured_qp.default_tolerance``). ``resolve``: re-solve failures
     (structured solver); ``safe_fallback``: replace a solve that still fails by the safe fallback.
-    ``objective`` names the objective these numbers make (``OBJECTIVES``): ``"paper"`` (``beta1 >
-    CONSTRAINT_ONLY_BETA1``: gamma also shrinks u_des) or ``"constraint_only"`` (``beta1 <= CONSTRAINT_ONLY_BETA1``:
-    gamma acts only through binding rows); a name the numbers contradict is refused.
+    ``objective`` names the objective these numbers make (``OBJECTIVES``, module docstring): ``"paper"`` (``beta1 >
+    CONSTRAINT_ONLY_BETA1``: gamma also shrinks u_des), ``"along_track"`` (the same numbers: gamma shrinks only the
+    part of u_des along the agent's velocity) or ``"constraint_only"`` (``beta1 <= CONSTRAINT_ONLY_BETA1``: gamma
+    acts only through binding rows); a name the numbers contradict is refused.
     ``neighbours``: pair pruning (``resp_env.pruning``): each agent keeps rows with its ``neighbours`` nearest
     agents by closest-approach gap within ``neighbour_horizon`` seconds (``None``, the default: every pair);
     pruned pairs are checked at the solution and re-solved with when one would have bound.
@@ -104,7 +122,7 @@ class FilterParams(eqx.Module):
         numeric = isinstance(self.beta1, (int, float))  # a traced beta1 is checked where it is made
         if numeric and (self.objective == "constraint_only") != (self.beta1 <= CONSTRAINT_ONLY_BETA1):
             raise ValueError(f"filter objective {self.objective!r} with beta1 = {self.beta1:g}: 'constraint_only' "
-                             f"needs beta1 <= {CONSTRAINT_ONLY_BETA1:g}, 'paper' beta1 above it")
+                             f"needs beta1 <= {CONSTRAINT_ONLY_BETA1:g}, 'paper' and 'along_track' beta1 above it")
 
     def to_dict(self) -> dict:
         """Every field, JSON-able, with ``cbf`` nested (lossless: ``FilterParams.from_dict(p.to_dict()) == p``)."""
@@ -126,8 +144,9 @@ class FilterParams(eqx.Module):
 
     def with_objective(self, objective: str) -> "FilterParams":
         """This filter under ``objective``: ``"constraint_only"`` sets ``beta1 = gamma_margin =
-        CONSTRAINT_ONLY_SETTING``; ``"paper"`` keeps a paper filter as it is and gives a constraint-only one the
-        defaults' ``beta1`` and ``gamma_margin``. The rows, solver and pruning are kept."""
+        CONSTRAINT_ONLY_SETTING``; ``"paper"`` and ``"along_track"`` keep the numbers of a filter under either of
+        them and give a constraint-only one the defaults' ``beta1`` and ``gamma_margin``. The rows, solver and
+        pruning are kept."""
         if objective not in OBJECTIVES:
             raise ValueError(f"unknown filter objective {objective!r}; choose one of {', '.join(OBJECTIVES)}")
         if objective == self.objective:
@@ -135,6 +154,8 @@ class FilterParams(eqx.Module):
         if objective == "constraint_only":
             return dataclasses.replace(self, beta1=CONSTRAINT_ONLY_SETTING, gamma_margin=CONSTRAINT_ONLY_SETTING,
                                        objective=objective)
+        if self.objective != "constraint_only":  # paper <-> along_track: the same numbers, another reference
+            return dataclasses.replace(self, objective=objective)
         default = FilterParams()
         return dataclasses.replace(self, beta1=default.beta1, gamma_margin=default.gamma_margin, objective=objective)
 
@@ -257,6 +278,33 @@ class FilterInputs(eqx.Module):
 NO_PAIR_VALUE = 1e6
 
 
+def beta1_reference(u_des: Float[Array, "N 2"], states: Float[Array, "N 4"], objective: str) -> Float[Array, "N 2"]:
+    """The control ``r`` that the ``beta1`` term ``beta1 |u - r|^2`` pulls each agent toward (module docstring).
+
+    ``"paper"`` and ``"constraint_only"``: ``r = 0``. ``"along_track"``: the part of ``u_des`` across the agent's
+    velocity ``v``, faded in with speed, ``r = |v|^2 / (|v|^2 + v_ref^2) (u_des - (u_des . v) v / |v|^2)`` with
+    ``v_ref = ALONG_TRACK_REFERENCE_SPEED`` (smooth in ``v``; ``r -> 0`` at rest, where the heading is undefined,
+    and the lateral part of ``u_des`` above a few ``v_ref``)."""
+    if objective != "along_track":
+        return jnp.zeros_like(u_des)
+    velocity = states[..., 2:4]
+    speed_sq = jnp.sum(velocity * velocity, axis=-1, keepdims=True)
+    along = jnp.sum(u_des * velocity, axis=-1, keepdims=True)
+    return (speed_sq * u_des - along * velocity) / (speed_sq + ALONG_TRACK_REFERENCE_SPEED**2)
+
+
+def unconstrained_optimum(
+    u_des: Float[Array, "N 2"], states: Float[Array, "N 4"], gamma: Float[Array, "N"], params: FilterParams,
+) -> Float[Array, "N 2"]:
+    """Each agent's optimum where no row binds, before the box: ``u0 = (gamma u_des + beta1 r) / (gamma + beta1)``
+    (``beta1_reference``): ``gamma / (gamma + beta1) u_des`` under the paper's objective; under ``"along_track"``
+    the part across the velocity kept whole and the part along it scaled by ``gamma / (gamma + beta1)``. The one
+    formula for every caller that needs the filter's answer without rows (the no-filter ablation, the binding
+    test). ``gamma`` is used as given (clip it into ``params.gamma_range`` first)."""
+    reference = beta1_reference(u_des, states, params.objective)
+    return (gamma[..., None] * u_des + params.beta1 * reference) / (gamma[..., None] + params.beta1)
+
+
 def default_bounds(n_agents: int, params: FilterParams, dtype) -> tuple[Array, Array]:
     upper = jnp.full((n_agents, 2), params.u_max, dtype)
     return -upper, upper
@@ -290,7 +338,9 @@ def build_qp(
     upper = jnp.where(present[:, None], upper, 1.0).astype(dtype)
     hess_u = jnp.repeat(jnp.where(present, 2.0 * weight / scale, 2.0), 2)
     hess = jnp.concatenate([hess_u, jnp.full((1,), 2.0 * params.beta2, dtype)])
-    lin_u = (-2.0 * jnp.where(present, gamma_eff / scale, 0.0)[:, None] * u_des).reshape(-1)
+    # The linear term of (gamma |u - udes|^2 + beta1 |u - r|^2) / W, r the objective's reference (module docstring).
+    pull = gamma_eff[:, None] * u_des + params.beta1 * beta1_reference(u_des, states, params.objective)
+    lin_u = (-2.0 * jnp.where(present[:, None], pull / scale, 0.0)).reshape(-1)
     lin = jnp.concatenate([lin_u, jnp.zeros((1,), dtype)])
     rows = pair_rows(states, radii, present, params.cbf, inputs.offsets, paths=inputs.paths, path_mask=inputs.path_mask,
                      weights=weight, pairs=pairs)
@@ -359,7 +409,7 @@ def binding_pairs(
     """Which of the C(N,2) pair rows bind: the rows the filter itself builds from these inputs (``build_qp``,
     the filter's own inputs, paths and weights included, so the ``conflict_point`` kind gets its crossing rows
     and its order), violated by more than ``tolerance`` at the unconstrained optimum
-    ``clip(gamma / (gamma + beta1) u_des)`` (the solution where no row binds), or at the controls ``at (N, 2)``
+    ``clip(unconstrained_optimum(...))`` (the solution where no row binds), or at the controls ``at (N, 2)``
     (e.g. recorded ones). The one place outside the filter
     that tells whether gamma can change what a pair does (``training.counterfactual.outcomes.pair_row_binds``,
     the data statistics). Where a single row binds it is exactly the filter's active row

@@ -8,8 +8,9 @@ ACTIVATIONS = ("none", "softmax", "clip0", "clip_neg_beta", "tanh", "exp")
 CBF_KINDS = ("distance", "collision_cone", "collision_cone_horizon", "braking", "conflict_point")
 SOLVERS = ("structured", "qpax")
 DEFAULT_SOLVER = "structured"
-# Filter objectives of the oracle (training.oracle.fit): the paper's, and gamma acting only through binding rows.
-OBJECTIVES = ("paper", "constraint_only")
+# Filter objectives (resp_env.filter): the paper's; gamma shrinking only the along-track part of u_des; gamma acting
+# only through binding rows.
+OBJECTIVES = ("paper", "constraint_only", "along_track")
 # Short spellings a KIND@GAIN option accepts (parse_kind_gain).
 CBF_KIND_ABBREVIATIONS = {"cone": "collision_cone", "horizon": "collision_cone_horizon"}
 

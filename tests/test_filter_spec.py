@@ -144,8 +144,17 @@ def test_objective_flag_and_with_objective_switch_only_the_objective_numbers():
     back = f.with_objective("paper")
     assert back.objective == "paper" and (back.beta1, back.gamma_margin) == (FilterParams().beta1, FilterParams().gamma_margin)
     assert back.with_objective("paper") is back and back.cbf == f.cbf
+    along = f.with_objective("along_track")  # from constraint_only: the defaults' numbers, like "paper"
+    assert along.objective == "along_track" and (along.beta1, along.gamma_margin) == (back.beta1, back.gamma_margin)
+    tuned = dataclasses.replace(back, beta1=0.3).with_objective("along_track")  # paper <-> along_track keeps beta1
+    assert tuned.beta1 == 0.3 and tuned.with_objective("paper").beta1 == 0.3
+    config, _ = transformer_configs(_train_args(cbf_kind="conflict_point", objective="along_track"), "x", recommended=True)
+    assert config.filter.objective == "along_track" and config.filter.beta1 == FilterParams().beta1
+    assert FilterParams.from_dict(config.filter.to_dict()) == config.filter
     with pytest.raises(ValueError, match="unknown filter objective"):
         f.with_objective("selfish")
+    with pytest.raises(ValueError, match="'paper' and 'along_track' beta1 above it"):
+        FilterParams(objective="along_track", beta1=CONSTRAINT_ONLY_SETTING)
 
 
 def test_closed_loop_consumers_use_the_checkpoint_filter():

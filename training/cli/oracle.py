@@ -66,7 +66,8 @@ def register_oracle(cli) -> None:
     p.add_argument("--cbf-margin", type=float, default=0.05, help="CBF radius margin (m)")
     p.add_argument("--horizon-s", type=float, default=3.0, help="horizon of collision_cone_horizon (s)")
     p.add_argument("--objective", default="paper", choices=OBJECTIVES,
-                   help="paper (beta1 = 0.1) or constraint_only (beta1 -> 0: gamma acts only through binding rows)")
+                   help="paper (beta1 = 0.1), along_track (beta1 = 0.1 on the part of u_des along the velocity only) or "
+                        "constraint_only (beta1 -> 0: gamma acts only through binding rows)")
     p.add_argument("--max-scenes", type=int, default=400, help="random scenes of the split (plus every conflict's)")
     p.add_argument("--steps", type=int, default=200, help="Adam steps of the fit")
     p.add_argument("--no-float64", action="store_true", help="do not enable float64 re-solves")

@@ -7,7 +7,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from resp_env.names import ACTIVATIONS, CBF_KINDS, DESIRED_POLICIES
+from resp_env.names import ACTIVATIONS, CBF_KINDS, DESIRED_POLICIES, OBJECTIVES
 from training.cli.outputs import add_overwrite_flag, output_dir
 from training.cli.desired import desired_choice
 
@@ -48,9 +48,10 @@ def register(cli) -> None:
     p.add_argument("--cbf-margin", type=float, default=None,
                    help="CBF radius margin (m) added to every pair's summed radii (default: the configuration's; "
                         "a synthetic dataset states the simulation's in synthetic.json)")
-    p.add_argument("--objective", choices=("paper", "constraint_only"), default=None,
+    p.add_argument("--objective", choices=OBJECTIVES, default=None,
                    help="the filter's objective (default: the configuration's, the paper's): constraint_only lets gamma "
-                        "act only through binding rows (FilterParams.with_objective)")
+                        "act only through binding rows; along_track lets it scale only the part of u_des along the "
+                        "velocity, so agents keep their lanes (FilterParams.with_objective)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run folder to write")
     p.add_argument("--resume", action="store_true",

@@ -6,7 +6,9 @@ The filter's objective, per agent, is ``gamma_i |u_i - udes_i|^2 + beta1 |u_i|^2
 only the ratios ``w_i / w_j`` decide how a binding row's correction is shared (agent i takes a share
 proportional to ``1 / w_i``). With the constraint-only objective (``FilterParams.objective``; ``beta1 <=
 resp_env.filter.CONSTRAINT_ONLY_BETA1``: ``u0_i = udes_i``, gamma acts only through binding rows) the weight is
-gamma itself. ``Objective`` names which of the two a filter uses.
+gamma itself. The along-track objective has the paper's weights and floor; only its ``u0_i`` keeps the part of
+``udes_i`` across the velocity (``resp_env.filter.unconstrained_optimum``), so a yielding agent keeps to its lane.
+``Objective`` names which of the three a filter uses.
 
 Modes, applied at every step of a replay to the gammas the policy gives that step (so they hold whatever the
 model's scale, and whatever the other agents' gammas do during the replay):
@@ -50,7 +52,7 @@ MODES = ("selfish", "yielding", "posterior")
 class Objective:
     """The filter objective a replay uses, in the terms the modes are defined in (module docstring)."""
 
-    name: str  # FilterParams.objective: "paper" (beta1 > 0) or "constraint_only" (beta1 ~ 0)
+    name: str  # FilterParams.objective: "paper", "along_track" (beta1 > 0) or "constraint_only" (beta1 ~ 0)
     beta1: float
     desired_floor: float  # the smallest gamma a yielding agent gets
 
@@ -58,6 +60,10 @@ class Objective:
         if self.name == "paper":
             return (f"paper: gamma |u - u_des|^2 + beta1 |u|^2 with beta1 = {self.beta1:g}; weight w = gamma + beta1; "
                     f"gamma < 0 drives against u_des, so yielding stays at gamma >= {self.desired_floor:g}")
+        if self.name == "along_track":
+            return (f"along_track: gamma |u - u_des|^2 + beta1 |u - u_des_lateral|^2 with beta1 = {self.beta1:g}: "
+                    "gamma scales only the part of u_des along the velocity; weight w = gamma + beta1; gamma < 0 "
+                    f"drives against u_des, so yielding stays at gamma >= {self.desired_floor:g}")
         return ("constraint_only: gamma |u - u_des|^2 (beta1 = 0): u = u_des wherever no row binds; weight w = gamma; "
                 f"yielding stays at gamma >= {self.desired_floor:g} (convexity)")
 

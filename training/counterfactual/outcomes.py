@@ -158,7 +158,7 @@ def _binding_over_time(u_des, states, gamma, present, radii, route, params):
 
 def pair_row_binds(traj, a: int, b: int, filter_params) -> bool:
     """Does the CBF row of pair ``(a, b)`` bind at some step of the replay: would the two agents' unconstrained
-    optima ``u0 = clip(gamma / (gamma + beta1) u_des)`` violate it? (If it never binds, no gamma of theirs can
+    optima (``resp_env.filter.unconstrained_optimum``, clipped into the box) violate it? (If it never binds, no gamma of theirs can
     change what they do to each other.) The rows are the filter's own (``resp_env.filter.binding_pairs``): the
     replay's routes are the paths ahead, so the ``conflict_point`` kind is measured on its crossing rows, not on
     its braking backstop."""

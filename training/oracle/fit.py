@@ -30,11 +30,12 @@ pair scenes whose yielder-passer row binds (all leads pooled), where the row its
 ``convergence``: the loss change over the last ``tail`` steps, the disagreement between the two starts, and the
 filter's re-solves, fallbacks and unconverged solves at the fit.
 
-Objectives (``OBJECTIVES``): ``"paper"`` (beta1 = 0.1: gamma also shrinks u_des, so it can act as a per-agent
-gain) and ``"constraint_only"`` (beta1 = 1e-6 with the filter's scale-free weights and the convexity margin at
-1e-6: ``u = clip(u_des)`` to within 1e-3 wherever no row binds, so gamma acts only through binding rows; log
-gamma in [1e-3, 1e3], whose 1e6 weight ratio is what float32 solves reliably). There an agent in no binding row
-has no identified gamma: it is reported as gamma = 1 (ties in the AUC).
+Objectives (``OBJECTIVES``): ``"paper"`` (beta1 = 0.1: gamma also shrinks u_des, so it can act as a per-agent gain),
+``"along_track"`` (the same, on the part of u_des along the velocity only) and ``"constraint_only"`` (beta1 = 1e-6
+with the filter's scale-free weights and the convexity margin at 1e-6: ``u = clip(u_des)`` to within 1e-3 wherever
+no row binds, so gamma acts only through binding rows; log gamma in [1e-3, 1e3], whose 1e6 weight ratio is what
+float32 solves reliably). There an agent in no binding row has no identified gamma: it is reported as gamma = 1
+(ties in the AUC).
 """
 
 from __future__ import annotations
@@ -119,7 +120,7 @@ class OracleConfig:
 
     @property
     def log_gamma_range(self) -> tuple[float, float]:
-        return (math.log(1e-4), math.log(1e4)) if self.objective == "paper" else (math.log(1e-3), math.log(1e3))
+        return (math.log(1e-3), math.log(1e3)) if self.objective == "constraint_only" else (math.log(1e-4), math.log(1e4))
 
     def filter_params(self) -> FilterParams:
         return self.filter
@@ -249,7 +250,7 @@ def fit_gamma(u_des, states, u_rec, present, radii, params: FilterParams, log_ra
 
 
 def gain_only_closed_form(u_des, u_rec, beta1: float, log_range) -> np.ndarray:
-    """The exact optimum of the gain-only fit without the box: per agent the shrink factor
+    """The exact optimum of the gain-only fit without the box, under the paper's objective: per agent the shrink factor
     ``s = <u_rec, udes> / |udes|^2`` clipped to what ``log_range`` allows, as ``log gamma = log(beta1 s / (1 - s))``.
     Shapes ``(..., 2) -> (...)``."""
     u_des, u_rec = np.asarray(u_des, np.float64), np.asarray(u_rec, np.float64)

@@ -120,7 +120,7 @@ def evaluate(
         method = "direct_u" if c.direct_u else "responsibility"
         named = dict(run=Path(run).name, cbf_kind="" if c.direct_u else model.filter_params.cbf.kind)
         rows += _rows_for(method, "" if c.direct_u else c.activation, c.desired, pred, samples, dt, **named)
-        if not c.direct_u:  # the ablation: same weights, filter removed (u = gamma / (gamma + beta1) u_des)
+        if not c.direct_u:  # the ablation: same weights, filter removed (its unconstrained optimum)
             pred_nf, _ = rollout_batch(
                 model_no_filter_policy(model), samples, jax.random.PRNGKey(seed), horizon, n_samples,
                 rollout_config(settings, desired), progress=progress,

@@ -29,6 +29,7 @@ from agents.model import ResponsibilityModel
 from resp_env.dynamics import DEFAULT_DT, step as dynamics_step
 from resp_env.desired import FREE_FLOW_MAX_YAW_RATE, DesiredPolicy
 from resp_env.features import observe_scene, recent_yaw_rate, rotate, step_heading
+from resp_env.filter import unconstrained_optimum
 from resp_env.sample import SceneSample
 
 Policy = Callable[[SceneSample, jax.Array], tuple[jax.Array, jax.Array]]
@@ -68,13 +69,14 @@ def model_policy(model: ResponsibilityModel) -> Policy:
 
 def model_no_filter_policy(model: ResponsibilityModel) -> Policy:
     """The ``responsibility_no_filter`` ablation: the model's gamma (one prior sample per step, as in
-    ``model_policy``) with the filter removed, ``u = gamma / (gamma + beta1) * u_des`` (the filter's
-    unconstrained optimum; gamma floored at the filter's convexity floor)."""
+    ``model_policy``) with the filter removed: the filter's unconstrained optimum under the model's objective
+    (``resp_env.filter.unconstrained_optimum``; ``gamma / (gamma + beta1) * u_des`` under the paper's), gamma
+    floored at the filter's convexity floor."""
     params = model.filter_params
 
     def policy(sample: SceneSample, key: jax.Array):
         gamma = jnp.maximum(model.sample_gamma(key, sample), params.gamma_floor)
-        u = gamma[:, None] / (gamma[:, None] + params.beta1) * sample.u_des
+        u = unconstrained_optimum(sample.u_des, sample.states, gamma, params)
         return jnp.where(sample.present[:, None], u, 0.0), gamma
 
     return policy
