@@ -150,6 +150,12 @@ def test_objective_flag_and_with_objective_switch_only_the_objective_numbers():
     assert tuned.beta1 == 0.3 and tuned.with_objective("paper").beta1 == 0.3
     config, _ = transformer_configs(_train_args(cbf_kind="conflict_point", objective="along_track"), "x", recommended=True)
     assert config.filter.objective == "along_track" and config.filter.beta1 == FilterParams().beta1
+    # The conflict-point kind trains under along_track unless told otherwise; the other kinds under the paper's.
+    for kind, objective in (("conflict_point", "along_track"), ("distance", "paper"), (None, "paper")):
+        default, _ = transformer_configs(_train_args(cbf_kind=kind), "x", recommended=True)
+        assert default.filter.objective == objective, kind
+    told, _ = transformer_configs(_train_args(cbf_kind="conflict_point", objective="paper"), "x", recommended=True)
+    assert told.filter.objective == "paper"
     assert FilterParams.from_dict(config.filter.to_dict()) == config.filter
     with pytest.raises(ValueError, match="unknown filter objective"):
         f.with_objective("selfish")

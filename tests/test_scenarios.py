@@ -8,6 +8,7 @@ import pytest
 from resp_env.desired import FREE_FLOW_MAX_YAW_RATE, DesiredContext, free_flow
 from resp_env.dynamics import step as integrate
 from resp_env.env_routes import advance_waypoints, pursuit_yaw_rate, target_heading
+from resp_env.filter import FilterParams, unconstrained_optimum
 from scenarios import SCENARIOS, CorridorConfig, corridor_scene, make_scenario
 from scenarios.base import Scenario
 from scenarios.intersection import ROUTES, IntersectionConfig, intersection_scene, route_table
@@ -136,15 +137,24 @@ def test_pursuit_yaw_rate_turns_towards_the_waypoint_and_keeps_a_weak_gain_agent
     table = jnp.asarray(route_table(IntersectionConfig()))
     left = table[0, 1][None]
 
+    # And a responsible agent (gamma 0.01, no binding row: the filter's unconstrained optimum) on the same turn:
+    # the paper's objective keeps 9% of the turn and runs wide; along_track keeps the turn, in its lane (2 m).
+    low_gamma = jnp.full(1, 0.01)
+    paper, along = FilterParams(), FilterParams(objective="along_track")
+
     @jax.jit
-    def drive(turn_on):
+    def drive(turn_on, gamma_objective=0):  # 0: u_des itself; 1: paper at low_gamma; 2: along_track at low_gamma
         def body(carry, _):
             x, index = carry
             index, _ = advance_waypoints(x[:, :2], left, index, 2.0)
             turn = turn_on * pursuit_yaw_rate(x, left, index, FREE_FLOW_MAX_YAW_RATE)
             ctx = DesiredContext(desired_speed=jnp.full(1, 5.0), heading=target_heading(x[:, :2], left, index),
                                  recent_accel=jnp.zeros((1, 2)), yaw_rate=turn)
-            x = integrate(x, free_flow(x, ctx, 0.19), 0.1)
+            u_des = free_flow(x, ctx, 0.19)
+            u = jnp.select([gamma_objective == 1, gamma_objective == 2],
+                           [unconstrained_optimum(u_des, x, low_gamma, paper),
+                            unconstrained_optimum(u_des, x, low_gamma, along)], u_des)
+            x = integrate(x, u, 0.1)
             return (x, index), x[0, :2]
 
         start = jnp.concatenate([left[:, 0], 5.0 * (left[:, 1] - left[:, 0]) / jnp.linalg.norm(left[:, 1] - left[:, 0])], -1)
@@ -157,6 +167,8 @@ def test_pursuit_yaw_rate_turns_towards_the_waypoint_and_keeps_a_weak_gain_agent
         return float(np.min(np.linalg.norm(p - (a + t[..., None] * (b - a)), axis=-1), axis=1).max())
 
     assert off_route(drive(1.0)) < 1.0 < 3.0 < off_route(drive(0.0))
+    # Measured: u_des 0.8 m, along_track 1.3 m (its speed is not cut for the turn), paper 23.8 m.
+    assert off_route(drive(1.0, 2)) < 2.0 < 10.0 < off_route(drive(1.0, 1))
 
 
 def test_intersection_initial_scene_and_config_errors():

@@ -183,7 +183,8 @@ def test_a_synthetic_intersection_reads_back_with_its_truth_map_and_entry_classe
     scenario, params = simulation_params(SyntheticIntersectionConfig())
     radii = np.load(tmp_path / "c.npz")["radius"]
     np.testing.assert_allclose(np.unique(radii), np.unique(np.asarray(scenario.config.radius)), atol=1e-3)
-    assert record["train_flags"] == f"--cbf-kind conflict_point --cbf-margin {params.filter.cbf.margin:g}"
+    assert record["train_flags"] == (f"--cbf-kind conflict_point --cbf-margin {params.filter.cbf.margin:g} "
+                                     f"--objective {params.filter.objective}")
 
 
 def test_order_by_gap_bins_decisive_pairs_by_their_free_flow_arrival_gap():

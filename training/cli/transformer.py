@@ -49,9 +49,10 @@ def register(cli) -> None:
                    help="CBF radius margin (m) added to every pair's summed radii (default: the configuration's; "
                         "a synthetic dataset states the simulation's in synthetic.json)")
     p.add_argument("--objective", choices=OBJECTIVES, default=None,
-                   help="the filter's objective (default: the configuration's, the paper's): constraint_only lets gamma "
-                        "act only through binding rows; along_track lets it scale only the part of u_des along the "
-                        "velocity, so agents keep their lanes (FilterParams.with_objective)")
+                   help="the filter's objective (default: along_track on --cbf-kind conflict_point, else the "
+                        "configuration's, the paper's): constraint_only lets gamma act only through binding rows; "
+                        "along_track lets it scale only the part of u_des along the velocity, so agents keep their "
+                        "lanes (FilterParams.with_objective)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run folder to write")
     p.add_argument("--resume", action="store_true",
@@ -118,10 +119,10 @@ def transformer_configs(args: argparse.Namespace, desired: str, recommended: boo
     """``(TransformerCVAEConfig, TransformerTrainConfig)`` of ``train transformer``'s flags: the paper, quick or
     recommended base, then the flags. ``--cbf-kind`` replaces the filter's CBF kind and ``--cbf-gain`` sets the
     gain of the kind then active (``resp_env.cbf_kinds.with_gain``), ``--cbf-margin`` its radius margin,
-    ``--objective`` the filter's objective."""
+    ``--objective`` the filter's objective (default ``CONFLICT_POINT_OBJECTIVE`` on the conflict-point kind)."""
     from agents.transformer_cvae import TransformerCVAEConfig
     from resp_env.cbf_kinds import with_gain
-    from training.transformer.train import RECOMMENDED, TransformerTrainConfig
+    from training.transformer.train import CONFLICT_POINT_OBJECTIVE, RECOMMENDED, TransformerTrainConfig
 
     base = RECOMMENDED if recommended else {"model": {}, "cbf": {}, "train": {}}
     model_settings = {"activation": "tanh", **base["model"], "desired": desired, "direct_u": args.direct_u}
@@ -147,8 +148,11 @@ def transformer_configs(args: argparse.Namespace, desired: str, recommended: boo
             raise ValueError(f"--cbf-margin must be >= 0 m, got {args.cbf_margin:g}")
         cbf = dataclasses.replace(cbf, margin=args.cbf_margin)
     filter_params = dataclasses.replace(config.filter, cbf=cbf)
-    if args.objective is not None:
-        filter_params = filter_params.with_objective(args.objective)
+    objective = args.objective
+    if objective is None and cbf.kind == "conflict_point":
+        objective = CONFLICT_POINT_OBJECTIVE
+    if objective is not None:
+        filter_params = filter_params.with_objective(objective)
     config = dataclasses.replace(config, filter=filter_params)
     training = (TransformerTrainConfig if args.paper else TransformerTrainConfig.quick)(**train_settings)
     return config, training

@@ -25,7 +25,7 @@ policy that made them, so the recordings are written for the pipeline to rebuild
   (its route's next waypoint, ``desired_heading``), not the velocity's (they differ on the turns);
 - footprint: ``length = width = 2 r``, so the caches' default ``half_width`` disc is the simulated disc;
 - filter: the CBF kind and radius margin of the simulation, stated in ``synthetic.json`` as the ``resp train
-  transformer`` flags (``train_flags``: ``--cbf-kind conflict_point --cbf-margin 0.2``).
+  transformer`` flags (``train_flags``: ``--cbf-kind conflict_point --cbf-margin 0.2 --objective paper``).
 """
 
 from __future__ import annotations
@@ -131,8 +131,10 @@ def _true_gamma_rows(trajectory, env_index: int, dt: float, law: PriorityRoadLaw
 
 
 def train_flags(params) -> str:
-    """The ``resp train transformer`` flags whose filter is the simulation's (kind and radius margin)."""
-    return f"--cbf-kind {params.filter.cbf.kind} --cbf-margin {params.filter.cbf.margin:g}"
+    """The ``resp train transformer`` flags whose filter is the simulation's (kind, radius margin and objective:
+    the trainer's default objective on a kind need not be the one the data were simulated with)."""
+    return (f"--cbf-kind {params.filter.cbf.kind} --cbf-margin {params.filter.cbf.margin:g} "
+            f"--objective {params.filter.objective}")
 
 
 def write_synthetic_intersection(root: str | os.PathLike, config: SyntheticIntersectionConfig = SyntheticIntersectionConfig(),

@@ -74,6 +74,13 @@ class TransformerTrainConfig(DictConfig):
 # cache's train split, ``training.data.free_flow``; written to RUN/free_flow.json). See docs/results.md for its
 # measured tables and wall time. ``model``: TransformerCVAEConfig fields; ``cbf``: CBFParams fields of the model's
 # filter; ``train``: TransformerTrainConfig fields.
+# The filter objective a model on the ``conflict_point`` kind trains with unless ``--objective`` says otherwise
+# (issue 34 item 3, docs/results.md "The same recipe under along_track"): on MA and GL it keeps the counterfactual
+# replays on their routes as constraint_only does, predicts better than both other objectives at 3 s, and the oracle
+# ranks the recorded yielder as well as under the paper's (window AUC 0.78-0.90 against 0.73-0.91). The other kinds
+# keep the paper's objective, on which their recipes were measured.
+CONFLICT_POINT_OBJECTIVE = "along_track"
+
 RECOMMENDED: dict = {
     "model": {"desired": "free_flow", "activation": "exp"},
     "cbf": {"kind": "collision_cone_horizon", "alpha": 1.0, "horizon_s": 3.0},
