@@ -63,14 +63,11 @@ def off_route_shares(traj, thresholds=OFF_ROUTE_M) -> dict[str, float]:
     route while acting exceeded each threshold: ``{"off_route_2m_share": ..., "off_route_5m_share": ...}``."""
     distance = np.asarray(_route_distance(traj.states[:-1], traj.route[:-1]))
     acted, ids = np.asarray(traj.acted), np.asarray(traj.agent_id[:-1])
-    n_envs = acted.shape[1]
-    worst: dict[tuple[int, int], float] = {}
-    for b in range(n_envs):
-        t, n = np.nonzero(acted[:, b])
-        for agent, d in zip(ids[t, b, n].tolist(), distance[t, b, n].tolist()):
-            worst[(b, agent)] = max(worst.get((b, agent), 0.0), d)
-    values = np.asarray(list(worst.values())) if worst else np.zeros(0)
-    return {f"off_route_{m:g}m_share": float(np.mean(values > m)) if values.size else 0.0 for m in thresholds}
+    t, b, n = np.nonzero(acted)
+    agents, which = np.unique(np.stack([b, ids[t, b, n]], axis=1), axis=0, return_inverse=True)
+    worst = np.zeros(len(agents))
+    np.maximum.at(worst, which.reshape(-1), distance[t, b, n])
+    return {f"off_route_{m:g}m_share": float(np.mean(worst > m)) if worst.size else 0.0 for m in thresholds}
 
 
 def mixed_gamma_policy(key, obs, state, params):

@@ -204,3 +204,24 @@ def test_large_scenes_start_without_overlap_at_the_queue_density(n_agents):
             positions = np.asarray(scene.states[:, :2])
             nearest = np.sort(np.linalg.norm(positions[:, None] - positions[None], axis=-1), axis=1)[:, 1]
             assert np.median(nearest) < 12.0  # neighbours stay as close as in the small scenes
+
+
+def test_off_route_shares_count_each_agent_of_each_episode_once_at_its_worst_distance():
+    """``scenarios.closed_loop.off_route_shares`` (the lane-keeping bench's measure): one value per (episode,
+    agent id), its largest distance from its route while acting; steps where it does not act are ignored."""
+    import types
+
+    from scenarios.closed_loop import off_route_shares
+
+    steps, envs, slots, waypoints = 2, 2, 2, 3
+    route = np.zeros((steps + 1, envs, slots, waypoints, 2), np.float32)
+    route[..., 0] = np.arange(waypoints) * 10.0  # every route runs along +x
+    states = np.zeros((steps + 1, envs, slots, 4), np.float32)
+    states[0, 0, 0, 1], states[1, 0, 0, 1] = 3.0, 1.0  # episode 0, agent 7: worst 3 m
+    states[0, 1, 1, 1] = 6.0  # episode 1, agent 7 (the same id in another episode): 6 m
+    states[1, 1, 0, 1] = 9.0  # episode 1, agent 9 at a step where it does not act: ignored
+    acted = np.ones((steps, envs, slots), bool)
+    acted[1, 1, 0] = False
+    ids = np.broadcast_to(np.array([[7, 8], [9, 7]]), (steps + 1, envs, slots))
+    traj = types.SimpleNamespace(states=jnp.asarray(states), route=jnp.asarray(route), acted=acted, agent_id=ids)
+    assert off_route_shares(traj) == {"off_route_2m_share": 0.5, "off_route_5m_share": 0.25}
