@@ -290,6 +290,14 @@ def test_eval_counterfactual_end_to_end(conflict_cache, tmp_path, capsys):
     assert worlds["factual"]["gamma_mean_yielder"] == pytest.approx(1.0) == worlds["factual"]["gamma_mean_passer"]
     assert worlds["yielder_selfish"]["gamma_mean_yielder"] > 5 * worlds["yielder_selfish"]["gamma_mean_passer"]
     assert worlds["yielder_yielding"]["gamma_mean_yielder"] < worlds["yielder_yielding"]["gamma_mean_passer"] / 5
+    weights = report["factual"]["weight_ratio"]  # fixed gamma 1 for both: weights 1.1 and 1.1
+    assert weights["n"] == 1 and weights["median"] == pytest.approx(1.0) and weights["share_decade"] == 0.0
+    from training.counterfactual.evaluate import weight_ratios
+    made = [{"worlds": {"factual": {"gamma_mean_yielder": gy, "gamma_mean_passer": gp}}}
+            for gy, gp in ((0.001, 0.01), (0.0, 9.9), (4.9, 0.4))]  # weights 0.101 / 0.11, 0.1 / 10, 5 / 0.5
+    ratios = weight_ratios(made, 0.1)
+    assert ratios["median"] == pytest.approx(0.11 / 0.101) and ratios["share_decade"] == pytest.approx(2 / 3)
+    assert weight_ratios([], 0.1) == {"n": 0}
     swap = report["changes"]["swap"]  # equal gammas: the swap changes nothing
     assert swap["order_flip"]["share"] == 0.0 and swap["delay_s"]["yielder"]["values"] == [0.0]
     assert "order flip" in capsys.readouterr().out

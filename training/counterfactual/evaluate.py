@@ -35,8 +35,10 @@ whose pair row binds (``pair_row_binds``), collisions, undetermined orders, and 
 ``desired_arrival_gap_s``. Per conflict, ``desired_arrival_s``: when the yielder and the passer would reach the
 conflict point following their desired controls alone from the replay's start (``desired_arrivals``; ``gap_s``
 yielder minus passer): a gap near 0 was a contest, a large one was decided by who came first. Per world,
-``gamma_mean_yielder`` / ``gamma_mean_passer``: the gammas the filter used, averaged over the replay (a ratio
-``R`` between them overturns ``order_time_per_decade log10(R)`` seconds of arrival advantage).
+``gamma_mean_yielder`` / ``gamma_mean_passer``: the gammas the filter used, averaged over the replay; and
+``factual.weight_ratio`` (``weight_ratios``): their filter weights ``gamma + beta1``, passer over yielder (a ratio
+``R`` between the weights overturns ``order_time_per_decade log10(R)`` seconds of arrival advantage: a gamma far
+below ``beta1`` leaves the weight at ``beta1`` whatever the gammas' ratio).
 """
 
 from __future__ import annotations
@@ -213,6 +215,23 @@ def _replay_record(replay: ReplayScene, cs: ConflictScene, worlds: list, filter_
     return record
 
 
+def weight_ratios(records: list[dict], beta1: float) -> dict:
+    """How far apart the factual replays' two filter weights were: per conflict ``w = gamma + beta1`` of the
+    yielder's and the passer's replay-mean gammas (the weight decides the crossing order and each agent's share of
+    a binding row, ``resp_env.conflict_point.order_key``), as ``passer_over_yielder`` (median, p10, p90) and the
+    share of conflicts whose larger weight is at least 10 times the smaller (``share_decade``: what overturns about
+    ``order_time_per_decade`` seconds of arrival advantage). Near 1 everywhere, no gamma change decides an order."""
+    pairs = np.array([[r["worlds"]["factual"]["gamma_mean_yielder"], r["worlds"]["factual"]["gamma_mean_passer"]]
+                      for r in records], float).reshape(-1, 2) + beta1
+    if pairs.size == 0:
+        return {"n": 0}
+    ratio = pairs[:, 1] / pairs[:, 0]
+    spread = np.maximum(ratio, 1.0 / ratio)
+    return {"n": int(len(ratio)), "median": float(np.median(ratio)), "p10": float(np.percentile(ratio, 10)),
+            "p90": float(np.percentile(ratio, 90)), "median_spread": float(np.median(spread)),
+            "share_decade": float(np.mean(spread >= 10.0)), "beta1": float(beta1)}
+
+
 def summarise(records: list[dict], n_boot: int, seed: int) -> tuple[dict, dict]:
     """``(factual, changes)`` sections of ``counterfactual.json`` from the per-conflict records."""
     rng = np.random.default_rng(seed)
@@ -319,6 +338,7 @@ def evaluate_counterfactuals(run: str, cache: str, out: str | Path, lead_s: floa
         "n": int(gaps.size), **({} if gaps.size == 0 else {
             "median": float(np.median(gaps)), "p10": float(np.percentile(gaps, 10)), "p90": float(np.percentile(gaps, 90)),
             "share_within_1s": float(np.mean(np.abs(gaps) <= 1.0))})}
+    factual["weight_ratio"] = weight_ratios(records, objective.beta1)
     timing["total_s"] = time.perf_counter() - started
     report = {
         "config": {"run": str(run), "run_name": Path(str(run)).name, "data": str(cache), "data_name": Path(cache).stem,
@@ -347,6 +367,13 @@ def evaluate_counterfactuals(run: str, cache: str, out: str | Path, lead_s: floa
     return report
 
 
+def _format_weights(w: dict) -> str:
+    if not w.get("n"):
+        return "filter weights: no conflict"
+    return (f"filter weights (gamma + beta1), passer / yielder: median {w['median']:.3g} [p10 {w['p10']:.3g}, p90 "
+            f"{w['p90']:.3g}]; a decade apart in {100 * w['share_decade']:.0f}% of conflicts")
+
+
 def format_report(report: dict) -> str:
     """A short text table of the report."""
     f = report["factual"]
@@ -354,6 +381,7 @@ def format_report(report: dict) -> str:
              f"(of {report['n_conflicts']['labelled']}), objective {report['config']['objective']['name']}",
              f"factual: order as recorded {_fmt(f['order_matches_recording'])}, pair row binds "
              f"{_fmt(f['pair_row_binds'])}, collisions {_fmt(f['collision'])}",
+             _format_weights(f.get("weight_ratio", {"n": 0})),
              "| change | order flip [95% CI] | collisions | yielder delay (s) | passer delay (s) | mode holds |",
              "|---|---|---|---|---|---|"]
     for name, c in report["changes"].items():
