@@ -301,8 +301,12 @@ def unconstrained_optimum(
     the part across the velocity kept whole and the part along it scaled by ``gamma / (gamma + beta1)``. The one
     formula for every caller that needs the filter's answer without rows (the no-filter ablation, the binding
     test). ``gamma`` is used as given (clip it into ``params.gamma_range`` first)."""
-    reference = beta1_reference(u_des, states, params.objective)
-    return (gamma[..., None] * u_des + params.beta1 * reference) / (gamma[..., None] + params.beta1)
+    return _pull(u_des, states, gamma, params) / (gamma[..., None] + params.beta1)
+
+
+def _pull(u_des, states, gamma, params: FilterParams):
+    """``gamma u_des + beta1 r``: minus half the linear term of agent i's objective before the ``1 / W`` scaling."""
+    return gamma[..., None] * u_des + params.beta1 * beta1_reference(u_des, states, params.objective)
 
 
 def default_bounds(n_agents: int, params: FilterParams, dtype) -> tuple[Array, Array]:
@@ -339,8 +343,7 @@ def build_qp(
     hess_u = jnp.repeat(jnp.where(present, 2.0 * weight / scale, 2.0), 2)
     hess = jnp.concatenate([hess_u, jnp.full((1,), 2.0 * params.beta2, dtype)])
     # The linear term of (gamma |u - udes|^2 + beta1 |u - r|^2) / W, r the objective's reference (module docstring).
-    pull = gamma_eff[:, None] * u_des + params.beta1 * beta1_reference(u_des, states, params.objective)
-    lin_u = (-2.0 * jnp.where(present[:, None], pull / scale, 0.0)).reshape(-1)
+    lin_u = (-2.0 * jnp.where(present[:, None], _pull(u_des, states, gamma_eff, params) / scale, 0.0)).reshape(-1)
     lin = jnp.concatenate([lin_u, jnp.zeros((1,), dtype)])
     rows = pair_rows(states, radii, present, params.cbf, inputs.offsets, paths=inputs.paths, path_mask=inputs.path_mask,
                      weights=weight, pairs=pairs)

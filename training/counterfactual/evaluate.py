@@ -218,9 +218,10 @@ def _replay_record(replay: ReplayScene, cs: ConflictScene, worlds: list, filter_
 def weight_ratios(records: list[dict], beta1: float) -> dict:
     """How far apart the factual replays' two filter weights were: per conflict ``w = gamma + beta1`` of the
     yielder's and the passer's replay-mean gammas (the weight decides the crossing order and each agent's share of
-    a binding row, ``resp_env.conflict_point.order_key``), as ``passer_over_yielder`` (median, p10, p90) and the
-    share of conflicts whose larger weight is at least 10 times the smaller (``share_decade``: what overturns about
-    ``order_time_per_decade`` seconds of arrival advantage). Near 1 everywhere, no gamma change decides an order."""
+    a binding row, ``resp_env.conflict_point.order_key``): the passer's over the yielder's (``median``, ``p10``,
+    ``p90``), the larger over the smaller (``median_spread``) and the share of conflicts whose larger weight is at
+    least 10 times the smaller (``share_decade``: what overturns about ``order_time_per_decade`` seconds of arrival
+    advantage). Near 1 everywhere, no gamma change decides an order."""
     pairs = np.array([[r["worlds"]["factual"]["gamma_mean_yielder"], r["worlds"]["factual"]["gamma_mean_passer"]]
                       for r in records], float).reshape(-1, 2) + beta1
     if pairs.size == 0:

@@ -69,11 +69,6 @@ class TransformerTrainConfig(DictConfig):
         return TransformerTrainConfig(**base)
 
 
-# The recommended configuration: what ``resp train transformer --data CACHE --out RUN`` trains (on top of
-# ``TransformerCVAEConfig.quick()``), with the causal ``free_flow`` desired policy (its speed profile fitted on the
-# cache's train split, ``training.data.free_flow``; written to RUN/free_flow.json). See docs/results.md for its
-# measured tables and wall time. ``model``: TransformerCVAEConfig fields; ``cbf``: CBFParams fields of the model's
-# filter; ``train``: TransformerTrainConfig fields.
 # The filter objective a model on the ``conflict_point`` kind trains with unless ``--objective`` says otherwise
 # (issue 34 item 3, docs/results.md "The same recipe under along_track"): on MA and GL it keeps the counterfactual
 # replays on their routes as constraint_only does, predicts better than both other objectives at 3 s, and the oracle
@@ -81,6 +76,11 @@ class TransformerTrainConfig(DictConfig):
 # keep the paper's objective, on which their recipes were measured.
 CONFLICT_POINT_OBJECTIVE = "along_track"
 
+# The recommended configuration: what ``resp train transformer --data CACHE --out RUN`` trains (on top of
+# ``TransformerCVAEConfig.quick()``), with the causal ``free_flow`` desired policy (its speed profile fitted on the
+# cache's train split, ``training.data.free_flow``; written to RUN/free_flow.json). See docs/results.md for its
+# measured tables and wall time. ``model``: TransformerCVAEConfig fields; ``cbf``: CBFParams fields of the model's
+# filter; ``train``: TransformerTrainConfig fields.
 RECOMMENDED: dict = {
     "model": {"desired": "free_flow", "activation": "exp"},
     "cbf": {"kind": "collision_cone_horizon", "alpha": 1.0, "horizon_s": 3.0},
